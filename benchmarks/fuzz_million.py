@@ -20,9 +20,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from anklebot_hil.daemon import Daemon  # noqa: E402
-from anklebot_hil.profile import load_profile  # noqa: E402
-from anklebot_hil.protocol import MalformedFrame, Protocol  # noqa: E402
+from anklebot_hil.device.profile import load_profile  # noqa: E402
+from anklebot_hil.device.protocol import MalformedFrame, Protocol  # noqa: E402
+from anklebot_hil.loop.daemon import Daemon  # noqa: E402
 
 FD_LENGTHS = (12, 16, 20, 24, 32, 48, 64)
 

@@ -20,11 +20,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from anklebot_hil.clock import RealtimeClock  # noqa: E402
-from anklebot_hil.daemon import Daemon  # noqa: E402
-from anklebot_hil.profile import load_profile  # noqa: E402
-from anklebot_hil.session import run_emulated, virtual_buses  # noqa: E402
-from anklebot_hil.timing import LoopTiming  # noqa: E402
+from anklebot_hil.app.session import run_emulated, virtual_buses  # noqa: E402
+from anklebot_hil.core.timing import LoopTiming  # noqa: E402
+from anklebot_hil.device.profile import load_profile  # noqa: E402
+from anklebot_hil.loop.clock import RealtimeClock  # noqa: E402
+from anklebot_hil.loop.daemon import Daemon  # noqa: E402
 from firmware_sim.firmware import Firmware  # noqa: E402
 
 

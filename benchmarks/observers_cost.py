@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, load_profile
 from anklebot_hil.observers import ObserverParams, default_observers
-from anklebot_hil.profile import DEFAULT_PROFILE, Mode, load_profile
 
 TS = 5e-4
 CASES = {

@@ -2,7 +2,7 @@
 
     python benchmarks/streaming_overhead.py [--seconds 10] [--reps 2] [--subscribers 3] [--batch-ms 10]
 
-  on   - ``run_emulated(realtime=True)`` with :class:`~anklebot_hil.outputs.Outputs`: MCAP logger
+  on   - ``run_emulated(realtime=True)`` with :class:`~anklebot_hil.io.outputs.Outputs`: MCAP logger
          process + Zenoh publisher thread (loopback peer on a free port, multicast off) and
          ``--subscribers`` copies of ``examples/subscriber.py`` in their own processes;
   off  - the same run with no outputs at all (no logging, no publishing).
@@ -27,11 +27,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from anklebot_hil.outputs import Outputs  # noqa: E402
-from anklebot_hil.profile import load_profile  # noqa: E402
-from anklebot_hil.record import COL  # noqa: E402
-from anklebot_hil.session import run_emulated  # noqa: E402
-from anklebot_hil.streaming.session import free_loopback_port, write_loopback_config  # noqa: E402
+from anklebot_hil.app.session import run_emulated  # noqa: E402
+from anklebot_hil.core.record import COL  # noqa: E402
+from anklebot_hil.device.profile import load_profile  # noqa: E402
+from anklebot_hil.io.outputs import Outputs  # noqa: E402
+from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config  # noqa: E402
 
 SUBSCRIBER = ROOT / "examples" / "subscriber.py"
 DEVICE = "anklebot01"

@@ -19,7 +19,7 @@ from typing import Annotated
 import can
 import typer
 
-from anklebot_hil.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
 from firmware_sim.faults import FaultPlan, FaultSpecError
 from firmware_sim.firmware import Firmware
 

@@ -1,6 +1,6 @@
 """The emulated motor firmware: a CAN node over any python-can bus (timing model: README, "CAN protocol").
 
-Uses the shared protocol (``anklebot_hil.protocol`` over ``device_profiles/anklebot.dbc``). One
+Uses the shared protocol (``anklebot_hil.device.protocol`` over ``device_profiles/anklebot.dbc``). One
 :meth:`Firmware.tick` = one firmware period ``Ts = 1 / rate_hz`` of emulator time:
 
 1. drain the rx queues non-blocking (MOTOR_CMD, DAEMON_HEARTBEAT on ``bus``; SIM_DISPLAY on ``sim_bus``);
@@ -41,8 +41,15 @@ from typing import NamedTuple
 
 import can
 
-from anklebot_hil.profile import Mode, Profile, load_profile
-from anklebot_hil.protocol import DaemonState, EncodeFailed, FaultBit, FwState, MalformedFrame, Protocol
+from anklebot_hil.device.profile import Mode, Profile, load_profile
+from anklebot_hil.device.protocol import (
+    DaemonState,
+    EncodeFailed,
+    FaultBit,
+    FwState,
+    MalformedFrame,
+    Protocol,
+)
 from firmware_sim.faults import ActiveFaults, Fault, FaultPlan
 from firmware_sim.noise import child_rngs
 from firmware_sim.patient import Patient, PatientParams

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from anklebot_hil.profile import Mode, Profile
+from anklebot_hil.device.profile import Mode, Profile
 from firmware_sim.noise import LowPassNoise
 from firmware_sim.plant import PlantParams
 

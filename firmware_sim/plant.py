@@ -24,7 +24,7 @@ integrator, not a smooth approximation:
 
 Departure from Eq. 4: the paper tests ``|tau_r|`` against ``tau_s``; physically the joint friction sees
 the *net* applied torque (motor + patient - spring - gravity - end stop), so that is used here. The
-observers' nominal model (``anklebot_hil.model.friction_eq4``) keeps the paper's ``tau_r`` reading: the
+observers' nominal model (``anklebot_hil.core.model.friction_eq4``) keeps the paper's ``tau_r`` reading: the
 difference is a genuine model mismatch, as on the real robot.
 
 Integrator: semi-implicit (symplectic) Euler with ``profile.emulator.substeps`` fixed sub-steps per control
@@ -46,7 +46,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from anklebot_hil.profile import Impedance, Mode, Profile, User
+from anklebot_hil.device.profile import Impedance, Mode, Profile, User
 
 
 def _sgn(x: float) -> float:

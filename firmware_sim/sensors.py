@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from anklebot_hil.profile import Profile
+from anklebot_hil.device.profile import Profile
 from firmware_sim.noise import Gauss
 
 TWO_PI = 2.0 * math.pi

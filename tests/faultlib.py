@@ -3,11 +3,11 @@
 One :class:`Rig` = one session in simulated time (firmware tick k, then daemon cycle k at ``t = k Ts``),
 with everything an integration test needs to judge a fault:
 
-- the daemon's records (:class:`~anklebot_hil.session.Collector` on the daemon's ring);
+- the daemon's records (:class:`~anklebot_hil.app.session.Collector` on the daemon's ring);
 - every frame on the control bus, seen by a third ``virtual`` bus on the same channel (a sniffer), filed
   under the cycle it was sent in: the firmware's tick-k frames and the daemon's cycle-k MOTOR_CMD;
-- an :class:`~anklebot_hil.mcap_log.McapLogger` on the daemon's ring (``/safety`` read back with
-  :func:`~anklebot_hil.mcap_recover.read_session` after :meth:`Rig.close`);
+- an :class:`~anklebot_hil.io.mcap_log.McapLogger` on the daemon's ring (``/safety`` read back with
+  :func:`~anklebot_hil.io.mcap_recover.read_session` after :meth:`Rig.close`);
 - the safety stream: a :class:`CapturePublisher` (the real :class:`Publisher` drain and change
   detection, with ``_put`` captured instead of going to Zenoh) or, with ``zenoh_port``, a real Publisher on
   a loopback session.
@@ -31,17 +31,17 @@ import can
 import numpy as np
 import orjson
 
-import anklebot_hil.daemon as daemon_mod
-from anklebot_hil.daemon import Daemon
-from anklebot_hil.mcap_log import McapLogger, build_session_metadata
-from anklebot_hil.mcap_recover import read_session
+import anklebot_hil.loop.daemon as daemon_mod
+from anklebot_hil.app.session import Collector, virtual_buses
+from anklebot_hil.core.record import COL, RecordRing
+from anklebot_hil.device.profile import Profile, load_profile
+from anklebot_hil.device.protocol import MalformedFrame, Protocol
+from anklebot_hil.io.mcap_log import McapLogger, build_session_metadata
+from anklebot_hil.io.mcap_recover import read_session
+from anklebot_hil.io.streaming.publisher import Publisher
+from anklebot_hil.loop.daemon import Daemon
 from anklebot_hil.observers import default_observers
-from anklebot_hil.profile import Profile, load_profile
-from anklebot_hil.protocol import MalformedFrame, Protocol
-from anklebot_hil.record import COL, RecordRing
 from anklebot_hil.safety import MASK, MASK_NAMES, STOP_MASK, flag_names
-from anklebot_hil.session import Collector, virtual_buses
-from anklebot_hil.streaming.publisher import Publisher
 from firmware_sim.faults import FaultPlan
 from firmware_sim.firmware import Firmware
 

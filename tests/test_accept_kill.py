@@ -21,8 +21,8 @@ import jsonschema
 import zenoh
 from mcap.reader import make_reader
 
-from anklebot_hil.mcap_recover import read_session_info, recover
-from anklebot_hil.streaming.session import free_loopback_port, write_loopback_config
+from anklebot_hil.io.mcap_recover import read_session_info, recover
+from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
 
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 DEVICE = "anklebot01"

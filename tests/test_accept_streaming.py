@@ -16,8 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-from anklebot_hil.mcap_recover import read_session_info
-from anklebot_hil.streaming.session import free_loopback_port, write_loopback_config
+from anklebot_hil.io.mcap_recover import read_session_info
+from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))

@@ -9,7 +9,9 @@ import jsonschema
 import orjson
 import pytest
 
-from anklebot_hil.commands import (
+from anklebot_hil.device.profile import Mode
+from anklebot_hil.io.streaming.schema import load_schema, validator
+from anklebot_hil.loop.commands import (
     OBSERVERS,
     PARAM_BOUNDS,
     VERBS,
@@ -19,8 +21,6 @@ from anklebot_hil.commands import (
     parse_command,
     request_schema,
 )
-from anklebot_hil.profile import Mode
-from anklebot_hil.streaming.schema import load_schema, validator
 
 
 class FakeControl:

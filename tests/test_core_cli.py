@@ -2,7 +2,7 @@
 
 from typer.testing import CliRunner
 
-from anklebot_hil.cli import app
+from anklebot_hil.app.cli import app
 
 runner = CliRunner()
 
@@ -22,7 +22,7 @@ def test_run_with_a_bad_config_names_file_field_and_reason(tmp_path):
 
 
 def test_demo_with_a_bad_profile_names_the_field(tmp_path):
-    from anklebot_hil.profile import DEFAULT_PROFILE
+    from anklebot_hil.device.profile import DEFAULT_PROFILE
 
     bad = tmp_path / "p.toml"
     bad.write_text(DEFAULT_PROFILE.read_text().replace("lever_arm_m = 0.15", "lever_arm_m = -0.15"))

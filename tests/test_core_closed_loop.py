@@ -6,12 +6,12 @@ import can
 import numpy as np
 import pytest
 
-from anklebot_hil.daemon import Daemon
-from anklebot_hil.experiments import Experiment, Segment
-from anklebot_hil.profile import Controller, Mode, load_profile
-from anklebot_hil.record import COL
-from anklebot_hil.session import Collector, run_emulated, run_lockstep, virtual_buses
-from anklebot_hil.trajectory import SineComponent
+from anklebot_hil.app.session import Collector, run_emulated, run_lockstep, virtual_buses
+from anklebot_hil.core.experiments import Experiment, Segment
+from anklebot_hil.core.record import COL
+from anklebot_hil.core.trajectory import SineComponent
+from anklebot_hil.device.profile import Controller, Mode, load_profile
+from anklebot_hil.loop.daemon import Daemon
 from firmware_sim.firmware import Firmware
 from firmware_sim.patient import PatientParams
 

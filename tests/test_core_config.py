@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from anklebot_hil.config import load_config
-from anklebot_hil.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
+from anklebot_hil.device.config import load_config
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
 
 
 def test_default_profile_loads_with_six_users():

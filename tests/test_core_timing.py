@@ -1,6 +1,6 @@
 import pytest
 
-from anklebot_hil.timing import Histogram, LoopTiming
+from anklebot_hil.core.timing import Histogram, LoopTiming
 
 
 def test_histogram_percentiles_and_max():

@@ -2,9 +2,9 @@ import math
 
 import pytest
 
-from anklebot_hil.experiments import EXPERIMENTS, get_experiment
-from anklebot_hil.profile import Mode
-from anklebot_hil.trajectory import GAIT, SINE, Trajectory
+from anklebot_hil.core.experiments import EXPERIMENTS, get_experiment
+from anklebot_hil.core.trajectory import GAIT, SINE, Trajectory
+from anklebot_hil.device.profile import Mode
 
 
 def test_sine_matches_eq2_after_ramp():

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from anklebot_hil import doctor
-from anklebot_hil.doctor import Host, Settings, run_checks, run_doctor, zenoh_endpoints
+from anklebot_hil.app import doctor
+from anklebot_hil.app.doctor import Host, Settings, run_checks, run_doctor, zenoh_endpoints
 
 REPO = Path(__file__).resolve().parent.parent
 

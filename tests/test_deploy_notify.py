@@ -9,7 +9,7 @@ import time
 import pytest
 from fakesystemd import FakeSystemd
 
-from anklebot_hil.service_notify import (
+from anklebot_hil.app.service_notify import (
     JournalFormatter,
     LoopHealth,
     ServiceNotifier,

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import threading
 
-from anklebot_hil import rt
+from anklebot_hil.loop import rt
 
 
 def _in_thread(fn):
@@ -90,7 +90,7 @@ def test_pin_cpu_in_thread():
 def test_mlockall_in_subprocess():
     """mlockall affects the whole process: try it in a child, never in the test runner."""
     code = (
-        "import logging,sys; from anklebot_hil import rt; "
+        "import logging,sys; from anklebot_hil.loop import rt; "
         "r = rt.setup_realtime(priority=None, lock=True); print(r.memory_locked); print(r.warnings)"
     )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

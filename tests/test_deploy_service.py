@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 from fakesystemd import FakeSystemd
 
-from anklebot_hil.mcap_recover import read_session_info
+from anklebot_hil.io.mcap_recover import read_session_info
 
 REPO = Path(__file__).resolve().parent.parent
 PROFILE = REPO / "device_profiles" / "anklebot.toml"
@@ -45,9 +45,9 @@ HARNESS = textwrap.dedent(
     def main(cfg_path, channel, fw_delay, stall_after, stall_s, profile, rate_hz):
         import can
 
-        from anklebot_hil import daemon as daemon_mod
-        from anklebot_hil.cli import app
-        from anklebot_hil.profile import load_profile
+        from anklebot_hil.loop import daemon as daemon_mod
+        from anklebot_hil.app.cli import app
+        from anklebot_hil.device.profile import load_profile
         from firmware_sim.firmware import Firmware
 
         addr = os.environ["NOTIFY_SOCKET"]

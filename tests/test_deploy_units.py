@@ -132,7 +132,7 @@ def test_networkd_files():
 
 
 def test_sysctl_receive_buffers_fit_daemon_request():
-    from anklebot_hil.doctor import RCVBUF_WANTED
+    from anklebot_hil.app.doctor import RCVBUF_WANTED
 
     text = (DEPLOY / "sysctl.d" / "60-anklebot-hil.conf").read_text()
     pairs = (ln.split("=") for ln in text.splitlines() if ln.strip() and not ln.startswith("#"))
@@ -142,7 +142,7 @@ def test_sysctl_receive_buffers_fit_daemon_request():
 
 
 def test_example_config_matches_schema():
-    from anklebot_hil.config import load_config
+    from anklebot_hil.device.config import load_config
 
     cfg = load_config(DEPLOY / "daemon.toml")
     assert (cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate) == ("socketcan", "can0", 1_000_000)

@@ -10,8 +10,8 @@ from collections.abc import Iterator
 import can
 import pytest
 
-from anklebot_hil.profile import Mode, load_profile
-from anklebot_hil.protocol import FaultBit, FwState, MalformedFrame, MalformedKind, Protocol
+from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.protocol import FaultBit, FwState, MalformedFrame, MalformedKind, Protocol
 from firmware_sim.faults import FaultPlan
 from firmware_sim.firmware import Firmware
 

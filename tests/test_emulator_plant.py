@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from anklebot_hil.profile import Mode, load_profile
+from anklebot_hil.device.profile import Mode, load_profile
 from firmware_sim.plant import Plant, PlantParams, true_parameters
 
 DT = 5e-4

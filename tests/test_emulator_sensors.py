@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from anklebot_hil.profile import Profile, load_profile
-from anklebot_hil.protocol import counts_to_rad
+from anklebot_hil.device.profile import Profile, load_profile
+from anklebot_hil.device.protocol import counts_to_rad
 from firmware_sim.sensors import Sensors
 
 PROFILE = load_profile()

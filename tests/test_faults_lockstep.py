@@ -23,15 +23,15 @@ import pytest
 import zenoh
 from faultlib import PROFILE, TABLE_PATH, TS, Measured, Rig, onset_cycle
 
-from anklebot_hil.daemon import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
-from anklebot_hil.experiments import Experiment, Segment
-from anklebot_hil.profile import Mode
-from anklebot_hil.record import COL
+from anklebot_hil.core.experiments import Experiment, Segment
+from anklebot_hil.core.record import COL
+from anklebot_hil.core.trajectory import SineComponent
+from anklebot_hil.device.profile import Mode
+from anklebot_hil.io.streaming import Keys, Publisher, client_config, load_config
+from anklebot_hil.io.streaming.session import free_loopback_port
+from anklebot_hil.loop.daemon import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 from anklebot_hil.safety import MASK, MASK_NAMES, STOP_MASK, SafetyConfig, Severity, Supervisor
 from anklebot_hil.safety.flags import BY_NAME
-from anklebot_hil.streaming import Keys, Publisher, client_config, load_config
-from anklebot_hil.streaming.session import free_loopback_port
-from anklebot_hil.trajectory import SineComponent
 
 T0 = 0.5  # fault onset (s) in every emulator test
 K0 = onset_cycle(T0)

@@ -18,11 +18,11 @@ import time
 
 from faultlib import PROFILE, TS, Rig
 
-from anklebot_hil.clock import RealtimeClock
-from anklebot_hil.daemon import Daemon
-from anklebot_hil.mcap_recover import read_session_info
-from anklebot_hil.record import COL
-from anklebot_hil.session import virtual_buses
+from anklebot_hil.app.session import virtual_buses
+from anklebot_hil.core.record import COL
+from anklebot_hil.io.mcap_recover import read_session_info
+from anklebot_hil.loop.clock import RealtimeClock
+from anklebot_hil.loop.daemon import Daemon
 from firmware_sim.firmware import Firmware
 
 

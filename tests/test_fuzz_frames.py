@@ -18,8 +18,8 @@ from faultlib import PROFILE, PROTO, Rig
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from anklebot_hil.protocol import MalformedFrame
-from anklebot_hil.record import COL
+from anklebot_hil.core.record import COL
+from anklebot_hil.device.protocol import MalformedFrame
 from anklebot_hil.safety import MASK
 
 PROTO_IDS = sorted(PROTO.names)

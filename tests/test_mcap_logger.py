@@ -17,12 +17,12 @@ import orjson
 import pytest
 from mcap.reader import SeekingReader, make_reader
 
-from anklebot_hil.commands import CommandInbox
-from anklebot_hil.mcap_log import CanFrameLog, McapLogger, build_session_metadata, session_filename
-from anklebot_hil.mcap_recover import load_records, read_session, read_session_info, recover
-from anklebot_hil.profile import load_profile
-from anklebot_hil.record import COL, N_FIELDS, RECORD_FIELDS, RecordRing
-from anklebot_hil.streaming.fields import MCAP_ROW_TOPICS
+from anklebot_hil.core.record import COL, N_FIELDS, RECORD_FIELDS, RecordRing
+from anklebot_hil.device.profile import load_profile
+from anklebot_hil.io.mcap_log import CanFrameLog, McapLogger, build_session_metadata, session_filename
+from anklebot_hil.io.mcap_recover import load_records, read_session, read_session_info, recover
+from anklebot_hil.io.streaming.fields import MCAP_ROW_TOPICS
+from anklebot_hil.loop.commands import CommandInbox
 
 DT = 5e-4
 REPO = Path(__file__).resolve().parents[1]
@@ -142,8 +142,8 @@ def test_closed_file_is_indexed_typed_and_complete(tmp_path: Path) -> None:
 WRITER = textwrap.dedent(
     """
     import signal, sys, time
-    from anklebot_hil.mcap_log import McapLogger, build_session_metadata
-    from anklebot_hil.record import COL, RecordRing
+    from anklebot_hil.io.mcap_log import McapLogger, build_session_metadata
+    from anklebot_hil.core.record import COL, RecordRing
     ring = RecordRing(1 << 15)
     md = build_session_metadata(None, friction_feedforward=True, gravity_feedforward=False)
     logger = McapLogger(ring, sys.argv[1], "kill", md, flush_period_s=0.5).start()

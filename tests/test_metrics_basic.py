@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from anklebot_hil.metrics import mode_segments, nrmse, segment_lag, segment_nrmse, xcorr_lag
+from anklebot_hil.evaluation.metrics import mode_segments, nrmse, segment_lag, segment_nrmse, xcorr_lag
 
 DT = 5e-4
 

@@ -10,7 +10,9 @@ import pytest
 from pydantic import ValidationError
 
 import anklebot_hil.observers.base as base
-from anklebot_hil.model import active_model, interaction_model
+from anklebot_hil.core.model import active_model, interaction_model
+from anklebot_hil.core.record import ESTIMATE_FIELDS, RECORD_FIELDS
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, load_profile
 from anklebot_hil.observers import (
     ESTIMATE_COLUMNS,
     GMO,
@@ -24,8 +26,6 @@ from anklebot_hil.observers import (
     set_user_mode,
 )
 from anklebot_hil.observers.base import ModelConsts, gravity_friction
-from anklebot_hil.profile import DEFAULT_PROFILE, Mode, load_profile
-from anklebot_hil.record import ESTIMATE_FIELDS, RECORD_FIELDS
 
 TS = 5e-4
 W_SINE = 2.0 * math.pi * 0.25

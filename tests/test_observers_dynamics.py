@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from anklebot_hil.model import NominalModel, active_model, interaction_model
+from anklebot_hil.core.model import NominalModel, active_model, interaction_model
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, load_profile
 from anklebot_hil.observers import GMO, KFMomentum, KFSine, ObserverParams
-from anklebot_hil.profile import DEFAULT_PROFILE, Mode, load_profile
 
 TS = 5e-4
 W_SINE = 2.0 * math.pi * 0.25  # Table 1, flexion-extension

@@ -9,15 +9,15 @@ import orjson
 import pytest
 from typer.testing import CliRunner
 
-from anklebot_hil.cli import app
-from anklebot_hil.mcap_log import build_session_metadata
-from anklebot_hil.mcap_recover import load_records, read_metadata, read_session_info
+from anklebot_hil.app.cli import app
+from anklebot_hil.app.session import run_emulated
+from anklebot_hil.core.record import COL
+from anklebot_hil.device.profile import load_profile
+from anklebot_hil.evaluation.replay import ReplayError, apply_sets, parse_set, replay_file, write_replay
+from anklebot_hil.io.mcap_log import build_session_metadata
+from anklebot_hil.io.mcap_recover import load_records, read_metadata, read_session_info
+from anklebot_hil.io.offline_log import write_records_mcap
 from anklebot_hil.observers import ESTIMATE_COLUMNS
-from anklebot_hil.offline_log import write_records_mcap
-from anklebot_hil.profile import load_profile
-from anklebot_hil.record import COL
-from anklebot_hil.replay import ReplayError, apply_sets, parse_set, replay_file, write_replay
-from anklebot_hil.session import run_emulated
 
 EST = [COL[c] for c in ESTIMATE_COLUMNS]
 
@@ -25,7 +25,7 @@ EST = [COL[c] for c in ESTIMATE_COLUMNS]
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """Experiment 1, 8 s (segments at 0, 2.67, 5.33 s), logged live and written offline afterwards."""
-    from anklebot_hil.outputs import Outputs
+    from anklebot_hil.io.outputs import Outputs
 
     d = tmp_path_factory.mktemp("offline")
     profile = load_profile()

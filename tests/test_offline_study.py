@@ -7,7 +7,7 @@ from pathlib import Path
 import pandas as pd
 from typer.testing import CliRunner
 
-from anklebot_hil.cli import app
+from anklebot_hil.app.cli import app
 
 
 def test_tiny_study_then_analyze(tmp_path: Path) -> None:

@@ -6,12 +6,12 @@ import time
 import orjson
 import zenoh
 
-from anklebot_hil.daemon import Daemon
-from anklebot_hil.outputs import Outputs
-from anklebot_hil.profile import Mode, load_profile
-from anklebot_hil.session import virtual_buses
-from anklebot_hil.streaming.keys import Keys
-from anklebot_hil.streaming.session import client_config, free_loopback_port, write_loopback_config
+from anklebot_hil.app.session import virtual_buses
+from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.io.outputs import Outputs
+from anklebot_hil.io.streaming.keys import Keys
+from anklebot_hil.io.streaming.session import client_config, free_loopback_port, write_loopback_config
+from anklebot_hil.loop.daemon import Daemon
 from firmware_sim.firmware import Firmware
 
 
@@ -80,7 +80,7 @@ def test_status_and_commands_cross_the_process_boundary(tmp_path):
         d_bus.shutdown()
         f_bus.shutdown()
     assert res["zenoh"]["rows"] > 0 and res["mcap"].endswith(".mcap")
-    from anklebot_hil.mcap_recover import read_session
+    from anklebot_hil.io.mcap_recover import read_session
 
     ops = read_session(res["mcap"]).get("/operator", [])
     verbs = [m["verb"] for m in ops]

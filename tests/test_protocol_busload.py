@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from anklebot_hil.busload import (
+from anklebot_hil.device.busload import (
     DEFAULT_LIMIT,
     BusLoadError,
     ScheduleEntry,
@@ -17,7 +17,7 @@ from anklebot_hil.busload import (
     max_rate_hz,
     schedule_from_dbc,
 )
-from anklebot_hil.profile import load_profile
+from anklebot_hil.device.profile import load_profile
 
 
 def test_classic_worst_case_bits():

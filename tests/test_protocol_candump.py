@@ -8,8 +8,8 @@ import sys
 
 import can
 
-from anklebot_hil.candump import CandumpWriter, format_line, message_line, parse_line
-from anklebot_hil.protocol import DEFAULT_DBC, Protocol
+from anklebot_hil.device.candump import CandumpWriter, format_line, message_line, parse_line
+from anklebot_hil.device.protocol import DEFAULT_DBC, Protocol
 
 PROTO = Protocol()
 

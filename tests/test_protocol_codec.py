@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from anklebot_hil.profile import Mode
-from anklebot_hil.protocol import (
+from anklebot_hil.device.profile import Mode
+from anklebot_hil.device.protocol import (
     DEFAULT_DBC,
     FRAMES,
     DaemonState,

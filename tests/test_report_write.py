@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pandas as pd
 
-from anklebot_hil import figures, paper_values, report, stats
+from anklebot_hil.evaluation import figures, paper_values, report, stats
 
 
 def _sessions(n: int = 2, duration_s: float = 8.0) -> dict[str, pd.DataFrame]:

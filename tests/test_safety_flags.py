@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from anklebot_hil.profile import load_profile
-from anklebot_hil.record import COL, RECORD_FIELDS
+from anklebot_hil.core.record import COL, RECORD_FIELDS
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.safety import (
     FLAGS,
     LATCH_MASK,
@@ -135,7 +135,7 @@ def test_describe_lists_every_flag_and_readme_is_in_sync() -> None:
 
 
 def test_defaults_match_the_protocol() -> None:
-    from anklebot_hil.protocol import FaultBit, FwState
+    from anklebot_hil.device.protocol import FaultBit, FwState
 
     cfg = SafetyConfig()
     assert cfg.fw_fault_states == (int(FwState.FAULT),)

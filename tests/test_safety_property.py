@@ -7,7 +7,7 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from anklebot_hil.profile import load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.safety import MASK, STOP_MASK, SafetyConfig, SafetyInput, Supervisor
 from anklebot_hil.safety.ramp import ShutdownRamp
 

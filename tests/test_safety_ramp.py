@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from anklebot_hil.profile import load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor, ramp_factor
 
 TS = 0.0005

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from anklebot_hil.profile import load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.safety import (
     FLAGS,
     FW_LATCHED_MASK,

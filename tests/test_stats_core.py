@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from scipy import stats as ss
 
-from anklebot_hil import stats
+from anklebot_hil.evaluation import stats
 
 
 def _frame(values: dict[tuple[int, str, str], list[float]], model: str = "interaction") -> pd.DataFrame:

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from anklebot_hil import stats
+from anklebot_hil.evaluation import stats
 
 
 def test_constant_frame_gives_nan_and_notes():

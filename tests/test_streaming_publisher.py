@@ -16,13 +16,13 @@ import orjson
 import pytest
 import zenoh
 
-from anklebot_hil.commands import CommandInbox
-from anklebot_hil.monitor import MonitorState, run_monitor
-from anklebot_hil.record import COL, N_FIELDS, RecordRing
-from anklebot_hil.streaming import Keys, Publisher, client_config, load_config, load_schema
-from anklebot_hil.streaming.fields import ESTIMATES_BATCH_FIELDS, STATE_BATCH_FIELDS
-from anklebot_hil.streaming.schema import build_schemas, validator
-from anklebot_hil.streaming.session import free_loopback_port
+from anklebot_hil.app.monitor import MonitorState, run_monitor
+from anklebot_hil.core.record import COL, N_FIELDS, RecordRing
+from anklebot_hil.io.streaming import Keys, Publisher, client_config, load_config, load_schema
+from anklebot_hil.io.streaming.fields import ESTIMATES_BATCH_FIELDS, STATE_BATCH_FIELDS
+from anklebot_hil.io.streaming.schema import build_schemas, validator
+from anklebot_hil.io.streaming.session import free_loopback_port
+from anklebot_hil.loop.commands import CommandInbox
 
 DT = 5e-4  # 2 kHz
 
@@ -313,7 +313,7 @@ def test_monitor_state_counts_gaps() -> None:
 
 def test_checked_in_schemas_are_current() -> None:
     for name, schema in build_schemas().items():
-        assert load_schema(name) == schema, f"{name} is stale: run python -m anklebot_hil.streaming.schema"
+        assert load_schema(name) == schema, f"{name} is stale: run python -m anklebot_hil.io.streaming.schema"
         jsonschema.Draft202012Validator.check_schema(schema)
 
 

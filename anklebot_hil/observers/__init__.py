@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from anklebot_hil.model import NominalModel, active_model, interaction_model
+from anklebot_hil.core.model import NominalModel, active_model, interaction_model
+from anklebot_hil.core.record import ESTIMATE_FIELDS
+from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.observers.base import (
     INPUT_FIELDS,
     Observer,
@@ -19,8 +21,6 @@ from anklebot_hil.observers.base import (
 from anklebot_hil.observers.gmo import GMO
 from anklebot_hil.observers.kf_momentum import KFMomentum, kf_momentum_matrices
 from anklebot_hil.observers.kf_sine import KFSine, disturbance_companion, kf_sine_matrices
-from anklebot_hil.profile import Mode, Profile
-from anklebot_hil.record import ESTIMATE_FIELDS
 
 __all__ = [
     "ESTIMATE_COLUMNS",

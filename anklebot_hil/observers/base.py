@@ -1,6 +1,6 @@
 """Common observer interface, run-time parameters and the shared Kalman machinery.
 
-An observer is an instance of (algorithm, :class:`~anklebot_hil.model.NominalModel`, parameters).
+An observer is an instance of (algorithm, :class:`~anklebot_hil.core.model.NominalModel`, parameters).
 Pure code: no CAN, Zenoh, files or logging.
 
 Hot path contract (called 6 times per cycle at 2 kHz): :meth:`Observer.update` takes exactly
@@ -27,10 +27,10 @@ import numpy as np
 import scipy.linalg
 from pydantic import BaseModel, ConfigDict, Field
 
-from anklebot_hil.model import NominalModel, eq4
+from anklebot_hil.core.model import NominalModel, eq4
 
 #: The record columns an observer consumes, in the order of :meth:`Observer.update`'s arguments
-#: (names as in :data:`anklebot_hil.record.RECORD_FIELDS`). Together with the model in force at each
+#: (names as in :data:`anklebot_hil.core.record.RECORD_FIELDS`). Together with the model in force at each
 #: cycle (record columns ``user`` and ``mode`` + the profile), the :meth:`Observer.describe` dict and
 #: the reset cycles, they are everything needed to replay an observer bit for bit.
 INPUT_FIELDS: tuple[str, str, str] = ("theta_rad", "dtheta_rad_s", "tau_r_nm")

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 
-from anklebot_hil.model import NominalModel
+from anklebot_hil.core.model import NominalModel
 from anklebot_hil.observers.base import ModelConsts, Observer, ObserverParams, gravity_friction
 
 

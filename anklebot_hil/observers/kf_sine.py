@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from anklebot_hil.model import NominalModel
+from anklebot_hil.core.model import NominalModel
 from anklebot_hil.observers.base import (
     ModelConsts,
     Observer,

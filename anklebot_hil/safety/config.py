@@ -1,7 +1,7 @@
 """Supervisor thresholds that the device profile does not define (pydantic, bounded, frozen).
 
 Range of motion, velocity limit, torque and torque-rate limits and the load-cell range come from
-the profile (:mod:`anklebot_hil.profile`); this config may only tighten the torque limit.
+the profile (:mod:`anklebot_hil.device.profile`); this config may only tighten the torque limit.
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from math import isfinite
 
-from anklebot_hil.profile import Profile
+from anklebot_hil.device.profile import Profile
 from anklebot_hil.safety import flags as F
 from anklebot_hil.safety.config import SafetyConfig
 from anklebot_hil.safety.flags import FLAGS, LATCH_MASK, LIMIT_MASK, N_FLAGS, STOP_MASK, WARN_MASK
