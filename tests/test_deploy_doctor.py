@@ -238,6 +238,7 @@ def test_lab_zenoh_config_is_never_probed_off_host():
 def test_run_doctor_with_example_config_and_exit_code():
     zpath = REPO / "deploy" / "zenoh-lab.json5"
     zfiles = {str(zpath): zpath.read_text()} if zpath.exists() else {}
+    zfiles[str(REPO / "deploy" / "anklebot.toml")] = (REPO / "device_profiles" / "anklebot.toml").read_text()
     code, lines = run_doctor(REPO / "deploy" / "daemon.toml", fake_host(zfiles))
     assert lines[0].startswith("anklebot-hil doctor")
     assert any("config: " in ln and "[ OK ]" in ln for ln in lines)

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from pydantic import ValidationError
+
 Status = Literal["ok", "warn", "fail"]
 ARPHRD_CAN = 280
 IFF_UP = 0x1
@@ -150,6 +152,8 @@ class Settings:
     zenoh_config: Path | None = None
     log_dir: Path | None = None
     source: str = "defaults (no --config)"
+    dbc: Path | None = None  # None: the packaged anklebot.dbc
+    profile: Path | None = None  # None: the packaged anklebot.toml
 
 
 def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
@@ -182,6 +186,8 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
                 zenoh_config=cfg.zenoh.config,
                 log_dir=cfg.log.dir if cfg.log.enabled else None,
                 source=str(path),
+                dbc=cfg.bus.dbc,
+                profile=cfg.profile,
             )
             if s.bitrate is None:
                 s.bitrate = _profile_bitrate(cfg.profile)
@@ -699,6 +705,38 @@ def check_python_can(host: Host, s: Settings) -> Check:
     return Check("python-can", "ok", f"version {can.__version__}, interface {s.interface!r}")
 
 
+def check_device_files(host: Host, s: Settings) -> list[Check]:
+    """Which DBC and device profile the daemon would use (read through ``host``), and whether they load."""
+    import cantools
+
+    from anklebot_hil.device.profile import DEFAULT_PROFILE, Profile, format_validation_error
+    from anklebot_hil.device.protocol import DEFAULT_DBC, Protocol
+
+    dbc, profile = s.dbc or DEFAULT_DBC, s.profile or DEFAULT_PROFILE
+    out: list[Check] = []
+    # configured files are read through ``host`` (faked in tests); the packaged defaults ship in the wheel
+    text = host.read(str(dbc)) if s.dbc else _read(str(dbc))
+    try:
+        if text is None:
+            raise FileNotFoundError("file not found")
+        db = cantools.database.load_string(text, database_format="dbc", strict=True)
+        n = len(Protocol(db=db).db.messages)
+        out.append(Check("DBC", "ok", f"{dbc} ({n} messages)" + ("" if s.dbc else ", packaged default")))
+    except Exception as exc:  # cantools / ProtocolError: several types, all mean "fix the DBC"
+        out.append(Check("DBC", "fail", f"{dbc}: {exc}", "fix [bus].dbc in the config (or remove it)"))
+    text = host.read(str(profile)) if s.profile else _read(str(profile))
+    try:
+        if text is None:
+            raise FileNotFoundError("file not found")
+        p = Profile.model_validate({**tomllib.loads(text), "source": "file"})
+        out.append(Check("device profile", "ok", f"{profile} ({p.name})"))
+    except ValidationError as err:
+        out.append(Check("device profile", "fail", format_validation_error(profile, err), "fix the profile"))
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        out.append(Check("device profile", "fail", f"{profile}: {exc}", "fix 'profile =' in the config"))
+    return out
+
+
 def run_checks(settings: Settings, host: Host | None = None) -> list[Check]:
     host = host or Host()
     out: list[Check] = [check_python_can(host, settings), check_socketcan(host, settings)]
@@ -708,6 +746,7 @@ def run_checks(settings: Settings, host: Host | None = None) -> list[Check]:
     out += [check_preempt(host, settings), check_timers(host, settings)]
     out += check_zenoh(host, settings)
     out.append(check_log_dir(host, settings))
+    out += check_device_files(host, settings)
     return out
 
 

@@ -20,6 +20,7 @@ from anklebot_hil.app.session import Collector
 from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 from anklebot_hil.device.config import BusConfig, DaemonConfig
 from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.device.protocol import Protocol, ProtocolError
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
@@ -57,6 +58,11 @@ def run_service(
         log.error("refusing to start: %s", exc)
         return EXIT_CONFIG
     log.info("bus load at %.0f Hz: %.1f %% (%s)", rate, 100 * load.fraction, load.describe())
+    try:  # [bus].dbc names another DBC; default: the packaged anklebot.dbc
+        protocol = Protocol(path=cfg.bus.dbc) if cfg.bus.dbc is not None else None
+    except ProtocolError as exc:
+        log.error("refusing to start: %s", exc)
+        return EXIT_CONFIG
 
     try:
         bus = open_bus(cfg.bus, profile)
@@ -104,6 +110,7 @@ def run_service(
         can_log=outputs.can,
         inbox=outputs.inbox,
         realtime=realtime,
+        protocol=protocol,
     )
     daemon.bus_load = bus_load_dict(load)
     collector = Collector(daemon.ring) if (as_json and duration_s is not None) else None

@@ -8,9 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, format_validation_error, load_toml
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_ZENOH_CONFIG = REPO_ROOT / "config" / "zenoh-default.json5"
+from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
 
 
 class _Strict(BaseModel):
@@ -25,6 +23,7 @@ class BusConfig(_Strict):
     bitrate: int | None = None  # default: the profile's
     fd: bool | None = None
     receive_own_messages: bool = False
+    dbc: Path | None = None  # another DBC file (default: the packaged anklebot.dbc)
 
 
 class SimBusConfig(BusConfig):
@@ -81,6 +80,8 @@ class DaemonConfig(_Strict):
             upd.profile = (base / upd.profile).resolve()
         if not upd.zenoh.config.is_absolute():
             upd.zenoh.config = (base / upd.zenoh.config).resolve()
+        if upd.bus.dbc is not None and not upd.bus.dbc.is_absolute():
+            upd.bus.dbc = (base / upd.bus.dbc).resolve()
         if not upd.log.dir.is_absolute():
             upd.log.dir = (base / upd.log.dir).resolve()
         return upd

@@ -13,8 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-PROFILE_DIR = Path(__file__).resolve().parents[2] / "device_profiles"
-DEFAULT_PROFILE = PROFILE_DIR / "anklebot.toml"
+from anklebot_hil.device.resources import DEFAULT_PROFILE
 
 
 class Mode(IntEnum):

@@ -31,7 +31,7 @@ import cantools
 from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 
-DEFAULT_DBC = Path(__file__).resolve().parents[2] / "device_profiles" / "anklebot.dbc"
+from anklebot_hil.device.resources import DEFAULT_DBC
 
 COUNTS_PER_REV = 1 << 16
 """ENCODER.angle_counts resolution (2^16 counts/rev, signed int16 = +-pi)."""

@@ -14,6 +14,7 @@ from typing import Any
 
 import jsonschema
 
+from anklebot_hil.device.resources import SCHEMA_DIR
 from anklebot_hil.io.streaming.fields import (
     ESTIMATES_BATCH_FIELDS,
     INT_FIELDS,
@@ -24,7 +25,6 @@ from anklebot_hil.io.streaming.fields import (
 from anklebot_hil.loop.commands import reply_schema, request_schema
 
 DRAFT = "https://json-schema.org/draft/2020-12/schema"
-SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
 
 _UNITS = (
     ("_nms_per_rad", "N m s/rad"),

@@ -9,7 +9,7 @@ from pathlib import Path
 import orjson
 import zenoh
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[3] / "config" / "zenoh-default.json5"
+from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG as DEFAULT_CONFIG_PATH
 
 #: Same content as config/zenoh-default.json5 (used when the package is installed without it).
 DEFAULT_CONFIG_JSON5 = """{
