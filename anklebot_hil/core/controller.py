@@ -75,8 +75,11 @@ class VelocityFilter:
         """New encoder sample ``periods`` loop periods after the previous one (1 when none was missed).
 
         Call it only when a new sample arrived: a missed sample is bridged by the difference over the
-        real elapsed time instead of a zero followed by a spike.
+        real elapsed time instead of a zero followed by a spike. ``periods < 1`` (no elapsed time) is a
+        repeat of the previous sample: the filter holds its output instead of dividing by zero.
         """
+        if periods < 1:
+            return self.value
         if not self._primed:
             self._prev = theta
             self._primed = True
@@ -91,4 +94,5 @@ class VelocityFilter:
         )
         self._x2, self._x1 = self._x1, x
         self._y2, self._y1 = self._y1, y
+        self.value = y  # held while no new sample arrives (daemon: encoder not fresh)
         return y

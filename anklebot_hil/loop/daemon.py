@@ -558,8 +558,9 @@ class Daemon:
         for name, slot in self._slots.items():
             if slot.fresh:
                 # ticks the new sample is after the previous cycle's (several if the daemon stalled
-                # and drained a backlog, or frames were lost): what theta differences span
-                slot.periods = seq_delta(slot.cycle_seq, slot.seq) if slot.cycle_seq >= 0 else 1
+                # and drained a backlog, or frames were lost): what theta differences span. 0 means the
+                # uint8 counter went a whole turn (a 256-tick backlog drained in one cycle): 256, never 0.
+                slot.periods = (seq_delta(slot.cycle_seq, slot.seq) or 256) if slot.cycle_seq >= 0 else 1
                 slot.cycle_seq = slot.seq
                 slot.age = 0
             else:
