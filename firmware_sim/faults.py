@@ -205,8 +205,8 @@ class Fault:
 class ActiveFaults:
     """The faults active at one instant, indexed for the firmware's per-tick use."""
 
-    __slots__ = ("faults", "drop_tx", "drop_rx", "delay_tx", "dup_tx", "dlc_tx", "sensor", "silence", "estop")
-    __slots__ += ("rebooting", "unknown", "fw_bits")
+    __slots__ = ("faults", "drop_tx", "drop_rx", "delay_tx", "dup_tx", "dlc_tx", "sensor", "silence", "estop",
+                 "rebooting", "unknown", "fw_bits")  # fmt: skip
 
     def __init__(self, faults: Iterable[Fault]) -> None:
         self.faults = tuple(faults)

@@ -80,7 +80,7 @@ class PlantParams:
 def true_parameters(
     profile: Profile,
     user_id: int | str,
-    seed: int | np.random.SeedSequence | None = 0,
+    seed: int | np.random.SeedSequence | np.random.Generator | None = 0,
     identification_error: float | None = None,
 ) -> PlantParams:
     """True parameters = profile nominal x (1 + e), e ~ U(-eps, +eps) per parameter, seeded.

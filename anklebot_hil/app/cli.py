@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import orjson
 import typer
@@ -21,7 +21,7 @@ app = typer.Typer(
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
 
 
-def _fail(msg: str, code: int = 2) -> None:
+def _fail(msg: str, code: int = 2) -> NoReturn:
     typer.secho(msg, err=True, fg=typer.colors.RED)
     raise typer.Exit(code)
 

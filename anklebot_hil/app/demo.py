@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 import threading
 from pathlib import Path
+from typing import Any
 
 import orjson
 from rich.console import Console
@@ -24,7 +25,7 @@ class _Stopped(KeyboardInterrupt):
         self.signame = signame
 
 
-def _install_stop_handlers() -> dict[int, object]:
+def _install_stop_handlers() -> dict[int, Any]:
     """SIGTERM/SIGINT stop the run early (once; a repeat during shutdown is ignored)."""
     if threading.current_thread() is not threading.main_thread():
         return {}
@@ -122,6 +123,7 @@ def run_demo(
             closed = outputs.close()
             for sig, handler in old_handlers.items():
                 signal.signal(sig, handler)
+    summary: dict[str, Any]
     if interrupted is not None:
         summary = {"interrupted": interrupted, "outputs": {k: v for k, v in closed.items() if k in ("mcap",)}}
         for k in ("mcap_stats", "zenoh"):

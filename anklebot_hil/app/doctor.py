@@ -169,7 +169,7 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
     try:
         from anklebot_hil.device.config import load_config
     except ImportError:  # pragma: no cover - the lead's module is part of the package
-        load_config = None
+        load_config = None  # type: ignore[assignment]
     try:
         if load_config is not None:
             cfg = load_config(path)
@@ -720,6 +720,7 @@ def check_device_files(host: Host, s: Settings) -> list[Check]:
         if text is None:
             raise FileNotFoundError("file not found")
         db = cantools.database.load_string(text, database_format="dbc", strict=True)
+        assert isinstance(db, cantools.database.can.Database)
         n = len(Protocol(db=db).db.messages)
         out.append(Check("DBC", "ok", f"{dbc} ({n} messages)" + ("" if s.dbc else ", packaged default")))
     except Exception as exc:  # cantools / ProtocolError: several types, all mean "fix the DBC"

@@ -287,4 +287,4 @@ def run_monitor(
 
 if __name__ == "__main__":  # python -m anklebot_hil.app.monitor [connect] [device_id] [--plain]
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    run_monitor(*(args[:2] or []), plain="--plain" in sys.argv)
+    run_monitor(*(args[:2] or []), plain="--plain" in sys.argv)  # type: ignore[arg-type]  # <= 2 strs

@@ -114,7 +114,7 @@ def run_service(
     )
     daemon.bus_load = bus_load_dict(load)
     collector = Collector(daemon.ring) if (as_json and duration_s is not None) else None
-    stop = {"signal": None}
+    stop: dict[str, int | None] = {"signal": None}
 
     def on_signal(signum: int, _frame: object) -> None:
         stop["signal"] = signum
@@ -144,6 +144,7 @@ def run_service(
         log.info(
             "loop starting at %g Hz (%d queued frames drained)", rate, daemon.counters.received - n_queued
         )
+        clock: RealtimeClock | LockstepClock
         if realtime:
             clock = RealtimeClock(daemon.ts)
             clock.start()
@@ -187,7 +188,7 @@ def run_service(
                 wall_s=wall,
                 realtime=realtime,
                 bus_load=daemon.bus_load,
-                collector_dropped=collector.dropped,
+                collector_dropped=collector.dropped,  # type: ignore[union-attr]  # as_json: a collector
                 channel=cfg.bus.channel,
             )
         else:

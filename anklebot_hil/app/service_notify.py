@@ -19,7 +19,7 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +39,7 @@ def _notify_address(value: str | None) -> str | bytes | None:
     return None
 
 
-def watchdog_interval_s(env: dict[str, str] | None = None) -> float | None:
+def watchdog_interval_s(env: Mapping[str, str] | None = None) -> float | None:
     """Half of ``$WATCHDOG_USEC`` in seconds, or None when systemd runs no watchdog for this process."""
     env = os.environ if env is None else env
     usec = env.get("WATCHDOG_USEC")
@@ -108,7 +108,7 @@ class ServiceNotifier:
         self,
         health: Health | None = None,
         *,
-        env: dict[str, str] | None = None,
+        env: Mapping[str, str] | None = None,
         check_period_s: float = 0.05,
     ) -> None:
         env = os.environ if env is None else env
@@ -256,7 +256,7 @@ class JournalFormatter(logging.Formatter):
         return "\n".join(prefix + line for line in super().format(record).splitlines() or [""])
 
 
-def stderr_is_journal(env: dict[str, str] | None = None) -> bool:
+def stderr_is_journal(env: Mapping[str, str] | None = None) -> bool:
     """True when stderr is connected to journald (systemd sets ``$JOURNAL_STREAM=dev:inode``)."""
     env = os.environ if env is None else env
     value = env.get("JOURNAL_STREAM", "")

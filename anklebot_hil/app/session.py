@@ -125,6 +125,7 @@ def run_emulated(
     collector = Collector(ring)
     if outputs is not None:
         outputs.attach(daemon)
+    assert daemon.experiment is not None  # autostart/experiment set by the caller
     total = daemon.experiment.duration_s
     n_cycles = int(round(total * rate_hz))
     wall0 = time.perf_counter()
@@ -221,6 +222,7 @@ def _run_realtime(
         _try_fifo(rt_priority)
     clock = RealtimeClock(daemon.ts)
     clock.start()
+    assert daemon.experiment is not None  # autostart/experiment set by the caller
     total = daemon.experiment.duration_s
     every = max(1, int(daemon.rate_hz))
     try:

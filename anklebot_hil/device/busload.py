@@ -127,6 +127,7 @@ def fd_frame_bits(n: int) -> tuple[int, int]:
 
 def _attr(db: Database, msg: Any, name: str) -> Any:
     """A message attribute's value, resolving the DBC default and ENUM indices to strings."""
+    assert db.dbc is not None  # a DBC-format database
     definition = db.dbc.attribute_definitions[name]
     attr = msg.dbc.attributes.get(name) if msg.dbc is not None else None
     value = attr.value if attr is not None else definition.default_value

@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 from types import TracebackType
-from typing import IO
+from typing import IO, Any
 
 import can
 
@@ -61,7 +61,7 @@ def parse_line(line: str) -> can.Message:
     if m is None:
         raise ValueError(f"not a candump -L line: {line!r}")
     ident = m["id"]
-    common = {
+    common: dict[str, Any] = {
         "timestamp": float(m["ts"]),
         "channel": m["ch"],
         "arbitration_id": int(ident, 16),

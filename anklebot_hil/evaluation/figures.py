@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TypeAlias
 
 import matplotlib
 
@@ -33,7 +34,7 @@ MODE_COLORS = {0: "#e8f0fb", 1: "#fbe9e7", 2: "#eaf6ea"}
 MODE_NAMES = {0: "passive", 1: "resistive", 2: "cooperative"}
 USER_MARKERS = "osD^vP*X"
 
-TimeSeries = pd.DataFrame | Mapping[str, np.ndarray]
+TimeSeries: TypeAlias = pd.DataFrame | Mapping[str, np.ndarray]
 
 
 def _col(ts: TimeSeries, name: str) -> np.ndarray | None:

@@ -61,7 +61,7 @@ def parse_set(spec: str) -> tuple[str, str, float]:
     except ValueError:
         raise ReplayError(f"--set {spec!r}: value {value.strip()!r} is not a number") from None
     try:
-        SetObserverParam(observer=observer, param=param.strip(), value=v)
+        SetObserverParam(observer=observer, param=param.strip(), value=v)  # type: ignore[arg-type]  # validated
     except ValidationError as exc:
         reasons = "; ".join(e["msg"].removeprefix("Value error, ") for e in exc.errors())
         raise ReplayError(f"--set {spec!r}: {reasons} (observers: {', '.join(OBSERVERS)})") from None

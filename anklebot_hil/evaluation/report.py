@@ -486,8 +486,8 @@ def _two_way_section(st: StudyStats) -> list[str]:
         + ", ".join(f"{e} {st.two_way[e].n}" for e in ESTIMATORS)
         + "."
     )
-    for e in ESTIMATORS:
-        out += [f"- note ({e}): {n}" for n in st.two_way[e].notes]
+    for est in ESTIMATORS:
+        out += [f"- note ({est}): {n}" for n in st.two_way[est].notes]
     return out
 
 

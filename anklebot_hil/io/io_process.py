@@ -175,6 +175,7 @@ def _child(
         publisher.close()
         out["zenoh"] = publisher.stats()
         with contextlib.suppress(Exception):
+            assert session is not None  # opened with the publisher
             session.close()
     if logger is not None:
         out["mcap"] = str(logger.close())

@@ -39,6 +39,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from anklebot_hil.core.record import COL, RECORD_FIELDS, RecordRing
+from anklebot_hil.io.ports import AuditSource, FrameSource
 from anklebot_hil.io.streaming.fields import (
     MCAP_ROW_TOPICS,
     TRUTH_FIELDS,
@@ -47,7 +48,6 @@ from anklebot_hil.io.streaming.fields import (
     severity_name,
 )
 from anklebot_hil.io.streaming.schema import build_schemas
-from anklebot_hil.loop.commands import CommandInbox
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +175,7 @@ class CanFrameLog:
 
     def drain(self, max_frames: int = 1 << 20) -> list[tuple[str, float, int, bytes]]:
         q = self._q
-        out = []
+        out: list[tuple[str, float, int, bytes]] = []
         while q and len(out) < max_frames:
             out.append(q.popleft())
         return out
@@ -198,8 +198,8 @@ class McapLogger:
         device_id: str,
         metadata: Mapping[str, str],
         *,
-        can: CanFrameLog | None = None,
-        inbox: CommandInbox | None = None,
+        can: FrameSource | None = None,
+        inbox: AuditSource | None = None,
         compression: str = "auto",
         chunk_size: int = 512 * 1024,
         flush_period_s: float = 0.5,
@@ -228,7 +228,7 @@ class McapLogger:
         self.fsync = fsync
         self._start_time = start_time
         self.path: Path | None = None
-        self._fh = None
+        self._fh: Any = None  # the open .mcap file (binary), None until start()
         self._writer: Writer | None = None
         self._ch: dict[str, int] = {}
         self._stop = threading.Event()
@@ -343,6 +343,7 @@ class McapLogger:
         log.exception("mcap logger")
 
     def _flush(self) -> None:
+        assert self._writer is not None
         self._writer.flush()
         if self.fsync:
             os.fsync(self._fh.fileno())
@@ -367,6 +368,7 @@ class McapLogger:
         return n
 
     def _add(self, topic: str, log_ns: int, data: bytes, seq: int = 0) -> None:
+        assert self._writer is not None
         self._writer.add_message(self._ch[topic], log_ns, data, log_ns, seq & 0xFFFFFFFF)
         self.counts[topic] += 1
 
@@ -386,6 +388,7 @@ class McapLogger:
                         continue
                     sub, ns, cyc = sub[m], ns[m], cyc[m]
                 cid = self._ch[topic]
+                assert self._writer is not None
                 add = self._writer.add_message
                 for lt, c, vals in zip(
                     ns.tolist(), cyc.tolist(), zip(*columns_json(sub, fields), strict=True), strict=True
@@ -406,7 +409,7 @@ class McapLogger:
         for i in np.flatnonzero(changed).tolist():
             f, s = int(flags[i]), int(sev[i])
             t_s = float(t[i])
-            msg = {
+            msg: dict[str, Any] = {
                 "device_id": self.device_id,
                 "seq": self.counts["/safety"],
                 "reason": "change",
@@ -436,6 +439,7 @@ class McapLogger:
             self._add(topic, _ns(t), orjson.dumps(msg), self.counts[topic])
 
     def _write_operator(self) -> None:
+        assert self.inbox is not None
         audit = self.inbox.audit
         while audit:
             t_s, verb, args, rep = audit.popleft()

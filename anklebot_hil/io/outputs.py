@@ -68,6 +68,7 @@ class Outputs:
             self._forwarder.start()
 
     def _forward_audit(self) -> None:
+        assert self.inbox is not None and self.io is not None
         audit = self.inbox.audit
         while not self._stop.wait(0.05):
             while audit:
@@ -75,7 +76,7 @@ class Outputs:
 
     def readers_behind(self) -> int:
         """Rows the slowest consumer still has to read (for lockstep back-pressure)."""
-        return self.ring.head - self.ring.consumer_tail if self.io is not None else 0
+        return self.ring.head - self.ring.consumer_tail if self.io is not None else 0  # type: ignore[attr-defined]
 
     def wait_caught_up(self, max_behind: int, timeout_s: float = 10.0) -> None:
         """Lockstep runs faster than real time: let the consumers keep up instead of dropping rows."""
@@ -88,6 +89,7 @@ class Outputs:
         self._stop.set()
         if self._forwarder is not None:
             self._forwarder.join(1.0)
+            assert self.inbox is not None and self.io is not None
             while self.inbox.audit:
                 self.io.operator(self.inbox.audit.popleft())
         return self.io.close() if self.io is not None else {}

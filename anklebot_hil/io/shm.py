@@ -112,7 +112,7 @@ class SharedCanLog:
     def name(self) -> str:
         return self.shm.name
 
-    def _log(self, tx: int, t: float, arb_id: int, data: bytes) -> None:
+    def _log(self, tx: int, t: float, arb_id: int, data: bytes | bytearray) -> None:
         h = int(self._head[0])
         i = h % self.capacity
         n = len(data)
@@ -123,7 +123,7 @@ class SharedCanLog:
         self._data[i, :n] = np.frombuffer(data, dtype=np.uint8, count=n)
         self._head[0] = h + 1
 
-    def log_rx(self, t: float, arb_id: int, data: bytes) -> None:
+    def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
         self._log(0, t, arb_id, data)
 
     def log_tx(self, t: float, arb_id: int, data: bytes) -> None:

@@ -51,7 +51,7 @@ CAN_ERR_RESTARTED = 0x100
 class CanLog(TypingProtocol):
     """Where raw frames go for the log (``mcap_log.CanFrameLog`` or ``shm.SharedCanLog``)."""
 
-    def log_rx(self, t: float, arb_id: int, data: bytes) -> None: ...
+    def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None: ...
 
     def log_tx(self, t: float, arb_id: int, data: bytes) -> None: ...
 
@@ -196,7 +196,7 @@ class Daemon:
         self.t_now = 0.0
         self._t_start = time.monotonic()
         self.bus_load: dict | None = None  # set by the shell after the start-up bus-load check
-        self._last_t = None
+        self._last_t: float | None = None
         self._hb_every = max(1, int(round(rate_hz / 10.0)))
         self._hb_counter = 0
         p = self.proto

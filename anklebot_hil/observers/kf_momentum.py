@@ -109,12 +109,12 @@ class KFMomentum(Observer):
         if fast == self._fast_state:
             return
         if fast:
-            self._p = float(self._kf.x[0, 0])
+            self._p: float = float(self._kf.x[0, 0])
             self._d = float(self._kf.x[1, 0])
         else:
             self._kf.x = np.array([[self._p], [self._d]])
             self._kf.P = self._plan.P.copy()
-        self._fast_state = fast
+        self._fast_state: bool = fast
 
     def reset(self) -> None:
         self._p = 0.0  # prior p for this cycle

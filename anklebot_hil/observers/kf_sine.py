@@ -183,7 +183,7 @@ class KFSine(Observer):
         else:  # fast -> full: prior and the steady-state prior covariance
             self._kf.x = self._v[:n].reshape(n, 1).copy()
             self._kf.P = self._plan.P.copy()
-        self._fast_state = fast
+        self._fast_state: bool = fast
 
     def reset(self) -> None:
         self._v[:] = 0.0

@@ -26,6 +26,7 @@ import orjson
 import zenoh
 
 from anklebot_hil.core.record import COL, RecordRing
+from anklebot_hil.io.ports import CommandSink
 from anklebot_hil.io.streaming.fields import (
     ESTIMATES_BATCH_FIELDS,
     STATE_BATCH_FIELDS,
@@ -36,7 +37,6 @@ from anklebot_hil.io.streaming.fields import (
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.queryables import QueryServer, command_handler, status_handler
 from anklebot_hil.io.streaming.session import as_config
-from anklebot_hil.loop.commands import CommandInbox
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class Publisher:
         config: str | Path | zenoh.Config | None = None,
         session: zenoh.Session | None = None,
         status: Callable[[], dict] | None = None,
-        inbox: CommandInbox | None = None,
+        inbox: CommandSink | None = None,
         batch_period_s: float = 0.010,
         max_batch_rows: int = 400,
         safety_period_s: float = 0.1,

@@ -17,8 +17,8 @@ from typing import Any
 import orjson
 import zenoh
 
+from anklebot_hil.io.ports import CommandSink
 from anklebot_hil.io.streaming.keys import Keys
-from anklebot_hil.loop.commands import CommandInbox
 
 log = logging.getLogger(__name__)
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -82,7 +82,7 @@ def _payload_bytes(query: zenoh.Query) -> bytes:
     return p.to_bytes() if p is not None else b""
 
 
-def command_handler(keys: Keys, inbox: CommandInbox) -> Callable[[zenoh.Query], bytes]:
+def command_handler(keys: Keys, inbox: CommandSink) -> Callable[[zenoh.Query], bytes]:
     """``anklebot/<id>/cmd/<verb>`` -> :meth:`CommandInbox.submit` (validation in this thread)."""
 
     def handle(query: zenoh.Query) -> bytes:
