@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Negative check of .ci/vcan_check.sh: a broken daemon must make the SocketCAN step FAIL.
+#   ignore-encoder  the daemon drops every ENCODER frame (Daemon._on_encoder is a no-op)
+#   send-nothing    the daemon never puts a frame on the bus (Daemon._send is a no-op)
+#   wrong-dbc       the daemon runs with a DBC whose MOTOR_CMD has another frame id ([bus].dbc)
+# Each case boots the vcan VM once (TCG: minutes). Passes only if every case makes vcan_check.sh exit 1
+# (its assertions failed); a VM that did not run (124/125) or a check that passed is a FAILURE here.
+# usage: .ci/vcan_negative.sh [CASE...]      (default: all three; VENV as for vcan_check.sh)
+set -uo pipefail
+REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+VENV=${VENV:-$REPO/.venv}
+case $VENV in /*) ;; *) VENV=$REPO/$VENV ;; esac
+PY=$VENV/bin/python
+CASES=("$@")
+[ ${#CASES[@]} -gt 0 ] || CASES=(ignore-encoder send-nothing wrong-dbc)
+N=$(mktemp -d /tmp/anklebot-vcan-negative.XXXXXX) # /tmp is shared with the guest
+chmod 755 "$N"
+trap 'rm -rf "$N"' EXIT
+
+shim() { # shim NAME PYTHON-PATCH: an `anklebot-hil` that runs the real CLI with one patch applied
+	cat >"$N/$1.py" <<PYEOF
+from anklebot_hil.loop.daemon import Daemon
+$2
+from anklebot_hil.app.cli import main
+main()
+PYEOF
+	echo "$PY $N/$1.py"
+}
+sed -E 's/^(BO_ )[0-9]+( MOTOR_CMD:)/\11900\2/' "$REPO/device_profiles/anklebot.dbc" >"$N/wrong.dbc"
+grep -q '^BO_ 1900 MOTOR_CMD:' "$N/wrong.dbc" || { echo "vcan_negative: could not make the wrong DBC" >&2; exit 2; }
+
+bad=0
+for c in "${CASES[@]}"; do
+	case $c in
+	ignore-encoder) env=(DAEMON_CMD="$(shim "$c" 'Daemon._on_encoder = lambda self, s: None')") ;;
+	send-nothing) env=(DAEMON_CMD="$(shim "$c" 'Daemon._send = lambda self, *a: True')") ;;
+	wrong-dbc) env=(DAEMON_DBC="$N/wrong.dbc") ;;
+	*) echo "vcan_negative: unknown case $c" >&2; exit 2 ;;
+	esac
+	echo "== vcan_negative: $c (expect the SocketCAN check to FAIL)"
+	t=$SECONDS
+	env "${env[@]}" VENV="$VENV" NO_RETRY=1 bash "$REPO/.ci/vcan_check.sh" >"$N/$c.log" 2>&1
+	rc=$?
+	grep -E 'vcan_check: (FAIL|  )|VM run took' "$N/$c.log" | sed "s/^/   $c: /"
+	if [ $rc = 1 ]; then
+		echo "== vcan_negative: $c: the check failed as it must (exit 1, $((SECONDS - t)) s)"
+	else
+		echo "== vcan_negative: $c: WRONG: the check exited $rc (want 1: assertions failed); log:" >&2
+		tail -n 40 "$N/$c.log" >&2
+		bad=1
+	fi
+done
+[ $bad = 0 ] && echo "vcan_negative: OK: every broken daemon failed the SocketCAN check (${CASES[*]})"
+exit $bad

@@ -1,0 +1,1 @@
+"""Applications: the CLI and what it runs (demo, service, study, monitor, doctor)."""

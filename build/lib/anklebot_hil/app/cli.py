@@ -1,0 +1,293 @@
+"""``anklebot-hil`` command line (typer)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, NoReturn
+
+import orjson
+import typer
+
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Profile, ProfileError, load_profile
+
+app = typer.Typer(
+    help="Real-time hardware-in-the-loop daemon for Anklebot-class ankle robots.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
+
+
+def _fail(msg: str, code: int = 2) -> NoReturn:
+    typer.secho(msg, err=True, fg=typer.colors.RED)
+    raise typer.Exit(code)
+
+
+def _load_profile(path: Path) -> Profile:
+    try:
+        return load_profile(path)
+    except ProfileError as exc:
+        _fail(f"bad profile:\n{exc}")
+
+
+@app.command()
+def demo(
+    experiment: Annotated[int, typer.Option("--experiment", "-e", min=1, max=3, help="1 sine, 2/3 gait")] = 1,
+    user: Annotated[int, typer.Option("--user", "-u", min=1, help="synthetic user 1-6")] = 1,
+    duration: Annotated[float | None, typer.Option(help="seconds (default: the protocol's)")] = None,
+    realtime: Annotated[
+        bool, typer.Option("--realtime", help="wall-clock 2 kHz instead of lockstep")
+    ] = False,
+    seed: Annotated[int, typer.Option(help="emulator seed")] = 0,
+    output: Annotated[Path, typer.Option("--output", "-o", help="output directory")] = Path("runs"),
+    rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
+    profile: ProfileOpt = DEFAULT_PROFILE,
+    fault: Annotated[list[str] | None, typer.Option(help="emulator fault, e.g. drop:encoder@2.0+0.5")] = None,
+    log: Annotated[bool, typer.Option("--log/--no-log", help="write an MCAP session log")] = True,
+    zenoh: Annotated[bool, typer.Option("--zenoh/--no-zenoh", help="publish on Zenoh (loopback)")] = False,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
+    rt_priority: Annotated[
+        int | None,
+        typer.Option(help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)"),
+    ] = None,
+) -> None:
+    """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default."""
+    from anklebot_hil.app.demo import run_demo
+    from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
+
+    prof = _load_profile(profile)
+    try:
+        check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
+    except BusLoadError as exc:
+        _fail(f"refusing to start: {exc}")
+    summary = run_demo(
+        prof,
+        experiment=experiment,
+        user=user,
+        duration_s=duration,
+        realtime=realtime,
+        seed=seed,
+        output=output,
+        rate_hz=rate,
+        faults=fault or [],
+        log=log,
+        zenoh=zenoh,
+        zenoh_config=zenoh_config,
+        quiet=as_json,
+        profile_path=profile,
+        rt_priority=rt_priority,
+    )
+    if as_json:
+        sys.stdout.write(
+            orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY).decode()
+        )
+        sys.stdout.write("\n")
+
+
+@app.command()
+def run(
+    config: Annotated[Path, typer.Option("--config", "-c", help="daemon config (TOML)")],
+    duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
+) -> None:
+    """The service entry point: bus, profile, Zenoh and logs from the config file."""
+    from anklebot_hil.app.service import run_service
+    from anklebot_hil.device.config import load_config
+
+    try:
+        cfg = load_config(config)
+    except ProfileError as exc:
+        _fail(f"bad config:\n{exc}")
+    prof = _load_profile(cfg.profile)
+    code = run_service(cfg, prof, duration_s=duration, as_json=as_json)
+    raise typer.Exit(code)
+
+
+@app.command()
+def monitor(
+    connect: Annotated[str, typer.Option(help="Zenoh endpoint of the daemon")] = "tcp/127.0.0.1:7447",
+    device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
+    duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
+    plain: Annotated[bool, typer.Option("--plain", help="one text line per second (no full screen)")] = False,
+) -> None:
+    """Live terminal dashboard: a Zenoh subscriber in its own process."""
+    from anklebot_hil.app.monitor import run_monitor
+
+    run_monitor(connect, device_id, duration_s=duration, plain=plain)
+
+
+@app.command()
+def doctor(
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="daemon config (TOML)")] = None,
+) -> None:
+    """Check this host for running the service and say what to fix (non-zero exit if it cannot run)."""
+    from anklebot_hil.app.doctor import run_doctor
+
+    code, lines = run_doctor(config)
+    for line in lines:
+        typer.echo(line)
+    raise typer.Exit(code)
+
+
+def _int_list(text: str, what: str) -> list[int]:
+    """``"1-6"``, ``"1,3,5"`` or ``"1-3,5"`` -> sorted unique ints."""
+    out: set[int] = set()
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            lo, sep, hi = part.partition("-")
+            out.update(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    except ValueError:
+        _fail(f"--{what} {text!r}: expected e.g. 1-6 or 1,2,3")
+    if not out:
+        _fail(f"--{what} {text!r}: empty")
+    return sorted(out)
+
+
+@app.command()
+def study(
+    output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path("reports/study"),
+    users: Annotated[str, typer.Option(help="users, e.g. 1-6 or 1,3")] = "1-6",
+    experiments: Annotated[str, typer.Option(help="experiments, e.g. 1,2,3")] = "1,2,3",
+    seed: Annotated[int, typer.Option(help="study seed (per-session seeds derive from it)")] = 0,
+    duration: Annotated[
+        float | None, typer.Option(min=0.5, help="seconds per session (default: the protocol's)")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="worker processes (default: CPUs)")] = None,
+    logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
+    rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
+    profile: ProfileOpt = DEFAULT_PROFILE,
+) -> None:
+    """The paper's protocol (users x Experiments 1-3) on the emulator in lockstep, then the report."""
+    import time
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from anklebot_hil.app.study import run_study
+
+    _load_profile(profile)
+    user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
+    console = Console(stderr=True)
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("[bold]sessions"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bar:
+        task = bar.add_task("", total=len(user_list) * len(exp_list))
+
+        def progress(done: int, total: int, key: str) -> None:
+            bar.update(task, completed=done, total=total, description=f"last: {key}")
+
+        try:
+            report = run_study(
+                profile,
+                output,
+                users=user_list,
+                experiments=exp_list,
+                seed=seed,
+                duration_s=duration,
+                rate_hz=rate,
+                workers=workers,
+                write_logs=logs,
+                progress=progress,
+            )
+        except (ValueError, KeyError) as exc:
+            _fail(f"study: {exc}")
+    n = len(user_list) * len(exp_list)
+    console.print(f"{n} sessions in {time.perf_counter() - t0:.1f} s wall")
+    if logs:
+        console.print(f"session logs: {output / 'logs'}")
+    typer.echo(f"report: {report}")
+
+
+@app.command()
+def analyze(
+    files: Annotated[list[Path], typer.Argument(help="session MCAP files (a directory: its *.mcap)")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path(
+        "reports/analyze"
+    ),
+    drop: Annotated[
+        float, typer.Option(min=0.0, help="seconds dropped at the start of each mode segment")
+    ] = 2.0,
+) -> None:
+    """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
+    from anklebot_hil.evaluation.analyze import AnalyzeError, analyze_files
+
+    try:
+        report = analyze_files(files, output, drop_s=drop)
+    except (AnalyzeError, OSError) as exc:
+        _fail(f"analyze: {exc}")
+    typer.echo(f"report: {report}")
+
+
+@app.command()
+def replay(
+    file: Annotated[Path, typer.Argument(help="a session MCAP file", exists=True, dir_okay=False)],
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="observer.param=value, e.g. kf_int.q=0.5 or gmo_act.K_I=8 (repeatable)"),
+    ] = None,
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="write the replayed session here (MCAP)")
+    ] = None,
+    profile: Annotated[
+        Path | None, typer.Option("--profile", help="device profile (default: the one in the log)")
+    ] = None,
+) -> None:
+    """Re-run the observers on a recorded session (same code as the daemon) and compare NRMSE."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from anklebot_hil.evaluation.replay import ReplayError, comparison_rows, fmt, replay_file, write_replay
+
+    prof = _load_profile(profile) if profile is not None else None
+    try:
+        res = replay_file(file, set_ or [], profile=prof)
+    except ReplayError as exc:
+        _fail(f"replay: {exc}")
+    console = Console()
+    same = res.identical
+    n = len(res.records)
+    if all(same.values()):
+        console.print(f"{n} cycles replayed: all six estimates identical to the recorded ones (bit for bit)")
+    else:
+        diff = res.max_abs_diff()
+        changed = ", ".join(f"{c} (max |Δ| {diff[c]:.3g} N m)" for c, ok in same.items() if not ok)
+        console.print(f"{n} cycles replayed; estimates differ from the recorded ones: {changed}")
+    if set_:
+        console.print("overrides: " + ", ".join(set_))
+    t = Table(title="NRMSE (Eq. 16) and lag (s) per mode segment: recorded → replayed")
+    for c in ("mode", "model", "estimator", "NRMSE rec", "NRMSE rep", "lag rec", "lag rep"):
+        t.add_column(c, justify="right", no_wrap=True)
+    for r in comparison_rows(res):
+        t.add_row(
+            r["mode"],
+            r["model"],
+            r["estimator"],
+            fmt(r["nrmse_before"]),
+            fmt(r["nrmse_after"]),
+            f"{r['lag_before_s']:+.3f}",
+            f"{r['lag_after_s']:+.3f}",
+        )
+    console.print(t)
+    if output is not None:
+        console.print(f"replayed session: {write_replay(res, output)}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+"""``anklebot-hil demo``: emulator + daemon, progress, and a human-readable summary."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+import orjson
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from anklebot_hil.app.session import run_emulated
+from anklebot_hil.device.profile import Profile
+from anklebot_hil.io.outputs import Outputs
+
+
+class _Stopped(KeyboardInterrupt):
+    """Raised in the main thread by SIGTERM/SIGINT: unwinds the run, then outputs are closed."""
+
+    def __init__(self, signame: str) -> None:
+        super().__init__(signame)
+        self.signame = signame
+
+
+def _install_stop_handlers() -> dict[int, Any]:
+    """SIGTERM/SIGINT stop the run early (once; a repeat during shutdown is ignored)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    fired: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        if not fired:
+            fired.append(signum)
+            raise _Stopped(signal.Signals(signum).name)
+
+    return {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+
+def run_demo(
+    profile: Profile,
+    *,
+    experiment: int = 1,
+    user: int = 1,
+    duration_s: float | None = None,
+    realtime: bool = False,
+    seed: int = 0,
+    output: Path = Path("runs"),
+    rate_hz: float = 2000.0,
+    faults: list[str] | None = None,
+    log: bool = True,
+    zenoh: bool = False,
+    zenoh_config: Path | None = None,
+    quiet: bool = False,
+    profile_path: Path | None = None,
+    device_id: str = "anklebot01",
+    rt_priority: int | None = None,
+) -> dict:
+    console = Console(stderr=True, quiet=quiet)
+    output.mkdir(parents=True, exist_ok=True)
+    metadata = None
+    if log:
+        from anklebot_hil.io.mcap_log import build_session_metadata
+
+        metadata = build_session_metadata(
+            profile,
+            user=user,
+            experiment=experiment,
+            device_id=device_id,
+            config={
+                "command": "demo",
+                "clock": "realtime" if realtime else "lockstep",
+                "rate_hz": rate_hz,
+                "duration_s": duration_s,
+                "seed": seed,
+                "faults": faults or [],
+                "profile_path": str(profile_path) if profile_path else None,
+            },
+        )
+    outputs = Outputs(
+        device_id=device_id,
+        log_dir=output if log else None,
+        metadata=metadata,
+        zenoh=zenoh,
+        zenoh_config=zenoh_config,
+    )
+    closed: dict = {}
+    interrupted: str | None = None
+    old_handlers = _install_stop_handlers()
+    with Progress(
+        TextColumn("[bold]simulating" if not realtime else "[bold]realtime"),
+        BarColumn(),
+        TextColumn("{task.completed:.1f}/{task.total:.0f} s"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+        disable=quiet,
+    ) as bar:
+        task = bar.add_task("run", total=1.0)
+
+        def progress(t: float, total: float) -> None:
+            bar.update(task, completed=t, total=total)
+
+        try:
+            result = run_emulated(
+                profile,
+                experiment=experiment,
+                user=user,
+                duration_s=duration_s,
+                rate_hz=rate_hz,
+                realtime=realtime,
+                seed=seed,
+                faults=faults,
+                progress=progress,
+                outputs=outputs,
+                rt_priority=rt_priority,
+            )
+        except _Stopped as exc:  # SIGTERM/SIGINT: stop early; the MCAP file is finished below
+            interrupted = exc.signame
+        finally:
+            closed = outputs.close()
+            for sig, handler in old_handlers.items():
+                signal.signal(sig, handler)
+    summary: dict[str, Any]
+    if interrupted is not None:
+        summary = {"interrupted": interrupted, "outputs": {k: v for k, v in closed.items() if k in ("mcap",)}}
+        for k in ("mcap_stats", "zenoh"):
+            if k in closed:
+                summary[k] = closed[k]
+        (output / "summary.json").write_bytes(orjson.dumps(summary, option=orjson.OPT_INDENT_2))
+        console.print(f"stopped by {interrupted}; outputs closed: {summary['outputs']}")
+        return summary
+    summary = result.summary
+    summary["outputs"] = {k: v for k, v in closed.items() if k in ("mcap",)}
+    if "zenoh" in closed:
+        summary["zenoh"] = closed["zenoh"]
+    (output / "summary.json").write_bytes(
+        orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)
+    )
+    summary["outputs"]["summary"] = str(output / "summary.json")
+    if not quiet:
+        print_summary(summary, console)
+    return summary
+
+
+def print_summary(s: dict, console: Console) -> None:
+    console.print(
+        f"[bold]Experiment {s['experiment']}[/] ({s['experiment_name']}), user {s['user']}, "
+        f"{s['clock']} at {s['rate_hz']:.0f} Hz: {s['cycles']} cycles, {s['simulated_s']:.1f} s in "
+        f"{s['wall_s']:.1f} s wall ({s['speed_vs_realtime']:.1f}x real time)"
+    )
+    ff = s["feedforward"]
+    onoff = {True: "on", False: "off"}
+    console.print(f"feed-forward: friction {onoff[ff['friction']]}, gravity {onoff[ff['gravity']]}")
+    t = Table(title=f"Tracking (first {s['transient_dropped_s']:.0f} s of each segment dropped)")
+    for c in ("mode", "RMS error (rad)", "RMS of θ_ref (rad)", "relative", "corr(θ_ref, θ)"):
+        t.add_column(c, justify="right")
+    for mode, v in s["tracking_rms_rad"].items():
+        t.add_row(
+            mode,
+            f"{v['rms_error_rad']:.4f}",
+            f"{v['ref_rms_rad']:.4f}",
+            f"{v['relative_error']:.2f}",
+            f"{v['correlation']:.3f}",
+        )
+    console.print(t)
+    if s.get("estimators"):
+        e = Table(title="Estimators: NRMSE (Eq. 16) and lag vs reference")
+        for c in ("mode", "model", "estimator", "NRMSE", "lag (s)"):
+            e.add_column(c, justify="right")
+        for r in s["estimators"]:
+            e.add_row(r["mode"], r["model"], r["estimator"], f"{r['nrmse']:.3f}", f"{r['lag_s']:+.3f}")
+        console.print(e)
+    tm = s["timing"]
+    lt, cp = tm["lateness"], tm["compute"]
+    console.print(
+        f"lateness p50 {lt['p50_us']:.0f} µs, p99 {lt['p99_us']:.0f} µs, p99.9 {lt['p99_9_us']:.0f} µs, "
+        f"max {lt['max_us']:.0f} µs; compute p50 {cp['p50_us']:.0f} µs, p99 {cp['p99_us']:.0f} µs; "
+        f"overruns {tm['overruns']} (longest streak {tm['max_overrun_streak']}), "
+        f"stalls >10 periods {tm['stalls_over_10_periods']}, skipped deadlines {tm['skipped_deadlines']}"
+    )
+    bl = s["bus_load"]
+    fr = s["frames"]
+    console.print(
+        f"bus load {100 * bl['fraction']:.1f} % of {bl['bitrate'] / 1e6:g} Mbit/s; frames sent {fr['sent']}, "
+        f"received {fr['received']}, dropped {fr['dropped']}, malformed {fr['malformed']}, "
+        f"sequence gaps {sum(fr['seq_gaps'].values())}"
+    )
+    sf = s["safety"]
+    console.print(f"safety flags seen: {', '.join(sf['flags_seen']) or 'none'}")
+    for k, v in s.get("outputs", {}).items():
+        console.print(f"{k}: {v}")

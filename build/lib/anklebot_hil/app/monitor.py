@@ -1,0 +1,290 @@
+"""``anklebot-hil monitor``: a live terminal dashboard of one daemon over Zenoh (its own process).
+
+Subscribes to ``state``, ``estimates``, ``safety`` and the ``alive`` liveliness token of
+``anklebot/<device_id>/`` and shows θ vs θ_ref, τ_r, every estimate against its reference (load cell
+for ``*_int``, true τ_a for ``*_act`` when the emulator provides it), safety flags, message rates
+and sequence drops. ``plain=True`` prints one line per second (headless / tests).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any, TextIO
+
+import numpy as np
+import orjson
+import zenoh
+
+from anklebot_hil.core.record import ESTIMATE_FIELDS
+from anklebot_hil.io.streaming.keys import Keys
+from anklebot_hil.io.streaming.session import client_config
+
+WINDOW_S = 1.0
+
+
+def _ref_of(est: str) -> str:
+    return "tau_lc_nm" if est.endswith("_int_nm") else "true_tau_a_nm"
+
+
+def _f(v: Any) -> float:
+    return float("nan") if v is None else float(v)
+
+
+class SequenceTracker:
+    """Contiguity of batches on one key: cycle gaps (``seq_first``) and message gaps (``batch_seq``)."""
+
+    def __init__(self) -> None:
+        self.next_cycle: int | None = None
+        self.next_batch: int | None = None
+        self.lost_cycles = 0
+        self.lost_batches = 0
+        self.rows = 0
+        self.messages = 0
+        self.source_dropped = 0
+
+    def update(self, msg: dict) -> None:
+        first, count, bseq = int(msg["seq_first"]), int(msg["count"]), int(msg["batch_seq"])
+        if self.next_cycle is not None and first != self.next_cycle:
+            self.lost_cycles += max(0, first - self.next_cycle)
+        if self.next_batch is not None and bseq != self.next_batch:
+            self.lost_batches += max(0, bseq - self.next_batch)
+        self.next_cycle = first + count
+        self.next_batch = bseq + 1
+        self.rows += count
+        self.messages += 1
+        self.source_dropped = int(msg.get("dropped_total", 0))
+
+
+class MonitorState:
+    """Pure aggregation of received messages (testable without Zenoh)."""
+
+    def __init__(self, device_id: str, clock: Callable[[], float] = time.monotonic) -> None:
+        self.device_id = device_id
+        self.clock = clock
+        self.t0 = clock()
+        self.seq = {"state": SequenceTracker(), "estimates": SequenceTracker()}
+        self.latest: dict[str, float] = {}
+        self.safety: dict | None = None
+        self.safety_messages = 0
+        self.alive: bool | None = None
+        self._arrivals: dict[str, deque[tuple[float, int]]] = {
+            k: deque() for k in ("state", "estimates", "safety")
+        }
+        self._est_window: deque[np.ndarray] = deque(maxlen=200)  # recent (est..., refs...) blocks
+        self.bad_messages = 0
+
+    def ingest(self, kind: str, payload: bytes) -> None:
+        try:
+            msg = orjson.loads(payload)
+            now = self.clock()
+            if kind in self.seq:
+                self.seq[kind].update(msg)
+                self._arrivals[kind].append((now, int(msg["count"])))
+                for k, v in msg.items():
+                    if isinstance(v, list) and v:
+                        self.latest[k] = _f(v[-1])
+                self.latest["cycle"] = float(msg["seq_first"] + msg["count"] - 1)
+                if kind == "estimates":
+                    cols = [msg[e] for e in ESTIMATE_FIELDS] + [msg[_ref_of(e)] for e in ESTIMATE_FIELDS]
+                    self._est_window.append(np.array(cols, dtype=np.float64).T)
+            elif kind == "safety":
+                self.safety = msg
+                self.safety_messages += 1
+                self._arrivals["safety"].append((now, 1))
+        except (orjson.JSONDecodeError, KeyError, TypeError, ValueError):
+            self.bad_messages += 1
+
+    def rates(self) -> dict[str, tuple[float, float]]:
+        """key -> (messages/s, rows/s) over the last second."""
+        now = self.clock()
+        out = {}
+        for k, dq in self._arrivals.items():
+            while dq and now - dq[0][0] > WINDOW_S:
+                dq.popleft()
+            span = min(WINDOW_S, max(now - self.t0, 1e-9))
+            out[k] = (len(dq) / span, sum(c for _, c in dq) / span)
+        return out
+
+    def estimate_errors(self, rows: int = 2000) -> dict[str, tuple[float, float]]:
+        """estimate -> (latest value, RMS error against its reference over the last ``rows`` cycles)."""
+        n = len(ESTIMATE_FIELDS)
+        if not self._est_window:
+            return {e: (math.nan, math.nan) for e in ESTIMATE_FIELDS}
+        block = np.concatenate(list(self._est_window))[-rows:]
+        out = {}
+        for i, e in enumerate(ESTIMATE_FIELDS):
+            err = block[:, i] - block[:, n + i]
+            err = err[np.isfinite(err)]
+            rms = float(np.sqrt(np.mean(err**2))) if len(err) else math.nan
+            out[e] = (self.latest.get(e, math.nan), rms)
+        return out
+
+    def summary(self) -> dict:
+        s = self.safety or {}
+        return {
+            "device_id": self.device_id,
+            "alive": self.alive,
+            "cycle": self.latest.get("cycle"),
+            "theta_rad": self.latest.get("theta_rad"),
+            "theta_ref_rad": self.latest.get("theta_ref_rad"),
+            "tau_r_nm": self.latest.get("tau_r_nm"),
+            "tau_lc_nm": self.latest.get("tau_lc_nm"),
+            "rates": self.rates(),
+            "lost_cycles": {k: t.lost_cycles for k, t in self.seq.items()},
+            "lost_batches": {k: t.lost_batches for k, t in self.seq.items()},
+            "source_dropped": self.seq["state"].source_dropped,
+            "rows": {k: t.rows for k, t in self.seq.items()},
+            "safety_active": s.get("active", []),
+            "severity": s.get("severity_name"),
+            "latched": s.get("latched"),
+            "estimates": self.estimate_errors(),
+            "bad_messages": self.bad_messages,
+        }
+
+    def plain_line(self) -> str:
+        s = self.summary()
+        r = s["rates"]
+
+        def g(v: Any) -> str:
+            return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:+.4f}"
+
+        est = " ".join(f"{e[4:-3]}={g(v)}" for e, (v, _) in s["estimates"].items())
+        return (
+            f"[{self.device_id}] alive={s['alive']} cycle={s['cycle'] and int(s['cycle'])} "
+            f"theta={g(s['theta_rad'])} ref={g(s['theta_ref_rad'])} tau_r={g(s['tau_r_nm'])} "
+            f"tau_lc={g(s['tau_lc_nm'])} {est} safety={','.join(s['safety_active']) or '-'}"
+            f"/{s['severity']} latched={s['latched']} "
+            f"rate state={r['state'][0]:.0f}msg/s {r['state'][1]:.0f}rows/s est={r['estimates'][0]:.0f}msg/s "
+            f"safety={r['safety'][0]:.0f}msg/s lost_cycles={s['lost_cycles']['state']}/"
+            f"{s['lost_cycles']['estimates']} lost_batches={s['lost_batches']['state']}/"
+            f"{s['lost_batches']['estimates']} src_dropped={s['source_dropped']}"
+        )
+
+    def render(self) -> Any:
+        from rich.console import Group
+        from rich.table import Table
+
+        s = self.summary()
+
+        def g(v: Any, fmt: str = "+.4f") -> str:
+            return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+
+        head = Table(title=f"anklebot/{self.device_id}  alive={s['alive']}  cycle={g(s['cycle'], '.0f')}")
+        for c in ("θ [rad]", "θ_ref [rad]", "θ_ref−θ [rad]", "τ_r [N m]", "τ_lc [N m]"):
+            head.add_column(c, justify="right")
+        th, tr = s["theta_rad"], s["theta_ref_rad"]
+        err = tr - th if th is not None and tr is not None else None
+        head.add_row(g(th), g(tr), g(err), g(s["tau_r_nm"]), g(s["tau_lc_nm"]))
+
+        est = Table(title="estimates vs reference (RMS over last 1 s of rows)")
+        est.add_column("estimate")
+        est.add_column("value [N m]", justify="right")
+        est.add_column("reference")
+        est.add_column("RMS err [N m]", justify="right")
+        for e, (v, rms) in s["estimates"].items():
+            est.add_row(e, g(v), _ref_of(e), g(rms, ".4f"))
+
+        sf = Table(title="safety / link")
+        for c in (
+            "flags",
+            "severity",
+            "latched",
+            "msg/s st/est/saf",
+            "lost cycles",
+            "lost batches",
+            "src dropped",
+        ):
+            sf.add_column(c)
+        r = s["rates"]
+        sf.add_row(
+            ", ".join(s["safety_active"]) or "—",
+            str(s["severity"]),
+            str(s["latched"]),
+            f"{r['state'][0]:.0f}/{r['estimates'][0]:.0f}/{r['safety'][0]:.0f}",
+            f"{s['lost_cycles']['state']}/{s['lost_cycles']['estimates']}",
+            f"{s['lost_batches']['state']}/{s['lost_batches']['estimates']}",
+            str(s["source_dropped"]),
+        )
+        return Group(head, est, sf)
+
+
+def run_monitor(
+    connect: str = "tcp/127.0.0.1:7447",
+    device_id: str = "anklebot",
+    duration_s: float | None = None,
+    *,
+    plain: bool = False,
+    out: TextIO | None = None,
+    config: zenoh.Config | None = None,
+) -> dict:
+    """Run the dashboard until ``duration_s`` (None: until Ctrl-C). Returns the final summary."""
+    keys = Keys(device_id)
+    state = MonitorState(device_id)
+    out = out or sys.stdout
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    while True:  # a client needs the daemon up: wait for it
+        try:
+            session = zenoh.open(config or client_config(connect))
+            break
+        except zenoh.ZError as exc:
+            if t_end is not None and time.monotonic() >= t_end:
+                print(f"[{device_id}] no daemon at {connect}: {exc}", file=out, flush=True)
+                return state.summary()
+            print(f"[{device_id}] waiting for a daemon at {connect} ...", file=out, flush=True)
+            time.sleep(1.0)
+    inbox: deque[tuple[str, bytes]] = deque(maxlen=100_000)
+
+    def cb(kind: str) -> Callable[[zenoh.Sample], None]:
+        return lambda smp: inbox.append((kind, smp.payload.to_bytes()))
+
+    subs = [
+        session.declare_subscriber(keys.state, cb("state")),
+        session.declare_subscriber(keys.estimates, cb("estimates")),
+        session.declare_subscriber(keys.safety, cb("safety")),
+    ]
+
+    def on_alive(smp: zenoh.Sample) -> None:
+        state.alive = smp.kind == zenoh.SampleKind.PUT
+
+    subs.append(session.liveliness().declare_subscriber(keys.alive, on_alive, history=True))
+    next_print = time.monotonic() + 1.0
+
+    def pump() -> None:
+        while inbox:
+            kind, payload = inbox.popleft()
+            state.ingest(kind, payload)
+
+    try:
+        if plain:
+            while t_end is None or time.monotonic() < t_end:
+                pump()
+                if time.monotonic() >= next_print:
+                    print(state.plain_line(), file=out, flush=True)
+                    next_print += 1.0
+                time.sleep(0.02)
+        else:
+            from rich.console import Console
+            from rich.live import Live
+
+            with Live(state.render(), console=Console(file=out), refresh_per_second=4) as live:
+                while t_end is None or time.monotonic() < t_end:
+                    pump()
+                    live.update(state.render())
+                    time.sleep(0.1)
+        pump()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for s in subs:
+            s.undeclare()
+        session.close()
+    return state.summary()
+
+
+if __name__ == "__main__":  # python -m anklebot_hil.app.monitor [connect] [device_id] [--plain]
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    run_monitor(*(args[:2] or []), plain="--plain" in sys.argv)  # type: ignore[arg-type]  # <= 2 strs

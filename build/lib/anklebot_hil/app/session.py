@@ -1,0 +1,253 @@
+"""Sessions: wire buses, emulator and daemon together and run them (lockstep or realtime).
+
+This is the imperative shell used by ``anklebot-hil demo``, ``run`` and ``study``.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import can
+import numpy as np
+
+from anklebot_hil.core.record import RECORD_FIELDS, RecordRing, RingReader
+from anklebot_hil.device.busload import check_profile_bus_load
+from anklebot_hil.device.profile import Profile
+from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
+from anklebot_hil.io.outputs import Outputs
+from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
+from anklebot_hil.loop.daemon import Daemon
+
+if TYPE_CHECKING:
+    from firmware_sim.firmware import Firmware
+
+
+class Collector:
+    """Keeps every record of a session (off the hot loop) for the summary and the study."""
+
+    def __init__(self, ring: RecordRing) -> None:
+        self.reader: RingReader = ring.reader()
+        self.chunks: list[np.ndarray] = []
+
+    def drain(self) -> None:
+        rows = self.reader.read()
+        if len(rows):
+            self.chunks.append(rows)
+
+    def records(self) -> np.ndarray:
+        self.drain()
+        if not self.chunks:
+            return np.zeros((0, len(RECORD_FIELDS)))
+        return np.concatenate(self.chunks)
+
+    @property
+    def dropped(self) -> int:
+        return self.reader.dropped
+
+
+@dataclass
+class SessionResult:
+    records: np.ndarray
+    summary: dict
+    extras: dict = field(default_factory=dict)
+
+
+def virtual_buses(tag: str | None = None) -> tuple[can.BusABC, can.BusABC, can.BusABC, can.BusABC, str]:
+    """Two python-can ``virtual`` channels (control + sim), each with a daemon and a firmware end."""
+    tag = tag or uuid.uuid4().hex[:8]
+    ctl, sim = f"anklebot-{tag}", f"anklebot-{tag}-sim"
+    return (
+        can.Bus(interface="virtual", channel=ctl),
+        can.Bus(interface="virtual", channel=ctl),
+        can.Bus(interface="virtual", channel=sim),
+        can.Bus(interface="virtual", channel=sim),
+        ctl,
+    )
+
+
+def run_emulated(
+    profile: Profile,
+    *,
+    experiment: int = 1,
+    user: int = 1,
+    duration_s: float | None = None,
+    rate_hz: float = 2000.0,
+    realtime: bool = False,
+    seed: int = 0,
+    faults: list[str] | None = None,
+    observer_params: dict | None = None,
+    safety: dict | None = None,
+    progress: Callable[[float, float], None] | None = None,
+    outputs: Outputs | None = None,
+    ring_capacity: int = 1 << 16,
+    sim_channel: bool = False,
+    rt_priority: int | None = None,
+) -> SessionResult:
+    """Emulator + daemon on in-process python-can ``virtual`` buses; returns all records and the summary.
+
+    The control bus always carries the real protocol. The emulator's sim channel (truth and display)
+    is a second virtual bus with ``sim_channel=True``; by default it is the in-process
+    :class:`~anklebot_hil.loop.daemon.SimLink`, which saves three frames per cycle (the same data).
+    """
+    from firmware_sim.faults import FaultPlan
+    from firmware_sim.firmware import Firmware
+
+    d_bus, f_bus, d_sim, f_sim, channel = virtual_buses()
+    ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
+    plan = FaultPlan.parse(faults or [])
+    fw = Firmware(
+        profile, user, f_bus, sim_bus=f_sim if sim_channel else None, seed=seed, rate_hz=rate_hz, faults=plan
+    )
+    daemon = Daemon(
+        profile,
+        d_bus,
+        rate_hz=rate_hz,
+        sim_bus=d_sim if sim_channel else None,
+        sim_link=None if sim_channel else fw,
+        realtime=realtime,
+        experiment=experiment,
+        user=user,
+        duration_s=duration_s,
+        observer_params=observer_params,
+        safety=safety,
+        ring=ring,
+        can_log=outputs.can if outputs is not None else None,
+        inbox=outputs.inbox if outputs is not None else None,
+    )
+    # refuses (BusLoadError) above the profile's limit, as the service does
+    daemon.bus_load = bus_load_dict(check_profile_bus_load(profile.can, rate_hz))
+    collector = Collector(ring)
+    if outputs is not None:
+        outputs.attach(daemon)
+    assert daemon.experiment is not None  # autostart/experiment set by the caller
+    total = daemon.experiment.duration_s
+    n_cycles = int(round(total * rate_hz))
+    wall0 = time.perf_counter()
+    try:
+        if realtime:
+            _run_realtime(daemon, fw, collector, n_cycles, progress, rt_priority)
+        else:
+
+            def every_block(t: float) -> None:
+                collector.drain()
+                if outputs is not None:  # lockstep outruns real time: never let a consumer fall behind
+                    outputs.wait_caught_up(ring.capacity // 2)
+                if progress is not None:
+                    progress(t, total)
+
+            run_lockstep(daemon, fw, n_cycles, every_block)
+        wall = time.perf_counter() - wall0
+        records = collector.records()
+    finally:
+        daemon.close()
+        for b in (d_bus, f_bus, d_sim, f_sim):
+            b.shutdown()
+    summary = session_summary(
+        records,
+        daemon,
+        wall_s=wall,
+        realtime=realtime,
+        bus_load=daemon.bus_load,
+        collector_dropped=collector.dropped,
+        channel=channel,
+        seed=seed,
+    )
+    summary["firmware"] = fw.stats() if hasattr(fw, "stats") else {}
+    return SessionResult(records, summary, {"daemon": daemon, "firmware": fw})
+
+
+def run_lockstep(
+    daemon: Daemon,
+    fw: Firmware,
+    n_cycles: int,
+    every_block: Callable[[float], None] | None = None,
+    block: int = 1000,
+) -> None:
+    """Deterministic simulated time: per period the firmware ticks once, then the daemon cycles once."""
+    clock = LockstepClock(daemon.ts)
+    for k in range(n_cycles):
+        fw.tick()
+        t, late = clock.wait_next()
+        daemon.cycle(t, late)
+        if every_block is not None and k % block == block - 1:
+            every_block(t)
+    if every_block is not None:
+        every_block(clock.now())
+
+
+def _run_realtime(
+    daemon: Daemon,
+    fw: Firmware,
+    collector: Collector,
+    n_cycles: int,
+    progress: Callable[[float, float], None] | None,
+    rt_priority: int | None = None,
+) -> None:
+    """Emulator thread with its own deadlines + daemon loop on this thread, sharing the GIL.
+
+    With ``rt_priority`` (needs CAP_SYS_NICE / root) the loop thread runs SCHED_FIFO at that priority
+    and the emulator thread just below it, as the service and a firmware would on a lab PC; other
+    processes (subscribers, the logger) then cannot preempt them. The previous policy is restored.
+    """
+    import sys
+
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(50e-6)  # two real-time threads in one interpreter: hand the GIL over fast
+    stop = threading.Event()
+
+    def firmware() -> None:
+        if rt_priority is not None:
+            _try_fifo(rt_priority - 1)
+        fw.run_realtime(stop)
+
+    fw_thread = threading.Thread(target=firmware, name="firmware-sim", daemon=True)
+    drain_stop = threading.Event()
+
+    def drainer() -> None:
+        while not drain_stop.wait(0.05):
+            collector.drain()
+
+    drain_thread = threading.Thread(target=drainer, name="collector", daemon=True)
+    fw_thread.start()
+    drain_thread.start()
+    time.sleep(0.02)  # let the firmware produce its first samples
+    old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+    if rt_priority is not None:
+        _try_fifo(rt_priority)
+    clock = RealtimeClock(daemon.ts)
+    clock.start()
+    assert daemon.experiment is not None  # autostart/experiment set by the caller
+    total = daemon.experiment.duration_s
+    every = max(1, int(daemon.rate_hz))
+    try:
+        for k in range(n_cycles):
+            t, late = clock.wait_next()
+            daemon.cycle(t, late)
+            if progress is not None and k % every == 0:
+                progress(t, total)
+    finally:
+        daemon.timing.skipped_deadlines = clock.skipped
+        stop.set()
+        drain_stop.set()
+        fw_thread.join(2.0)
+        drain_thread.join(2.0)
+        sys.setswitchinterval(old_switch)
+        if rt_priority is not None:
+            os.sched_setscheduler(0, *old_policy)
+
+
+def _try_fifo(priority: int) -> None:
+    from anklebot_hil.loop.rt import set_fifo
+
+    try:
+        set_fifo(priority)
+    except OSError as exc:
+        import warnings
+
+        warnings.warn(f"SCHED_FIFO {priority} not permitted ({exc}); running SCHED_OTHER", stacklevel=2)

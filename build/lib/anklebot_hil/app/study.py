@@ -1,0 +1,186 @@
+"""``anklebot-hil study``: the paper's protocol (six users x Experiments 1-3) on the emulator.
+
+Sessions run in lockstep in parallel worker processes; each returns its NRMSE/lag observations
+(per estimator and mode segment) and a decimated time series for the figures. The report
+(:mod:`anklebot_hil.evaluation.report`)
+computes the statistics of Section 3.3 and sets them next to the paper's.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from anklebot_hil.core.experiments import get_experiment
+from anklebot_hil.core.record import COL
+from anklebot_hil.device.profile import Profile, load_profile
+from anklebot_hil.evaluation.summary import DEFAULT_DROP_S, estimator_table
+from anklebot_hil.safety import FLAGS, Severity
+
+#: Columns kept (decimated) for the time-response figures (Figs. 5, 7, 8).
+FIGURE_COLUMNS = (
+    "t_s",
+    "theta_ref_rad",
+    "theta_rad",
+    "tau_r_nm",
+    "tau_lc_nm",
+    "est_kf_int_nm",
+    "est_gmo_int_nm",
+    "est_kfm_int_nm",
+    "mode",
+    "true_tau_a_nm",
+    "est_kf_act_nm",
+    "est_gmo_act_nm",
+    "est_kfm_act_nm",
+)
+TRAJECTORY = {1: "sine", 2: "gait", 3: "gait"}
+#: a session whose motor was stopped by the supervisor scores a robot that did not move: say so
+STOP_NAMES = frozenset(f.name for f in FLAGS if f.severity == Severity.STOP)
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    user: int
+    experiment: int
+    seed: int
+    duration_s: float | None = None
+
+    @property
+    def key(self) -> str:
+        return f"user{self.user}_exp{self.experiment}"
+
+
+def observations_from_records(
+    records: np.ndarray, ts: float, user: int, experiment: int, drop_s: float = DEFAULT_DROP_S
+) -> list[dict]:
+    """Tidy NRMSE/lag rows (the report's input) for one session's records."""
+    rows = []
+    for r in estimator_table(records, ts, drop_s):
+        rows.append(
+            {
+                "user": user,
+                "experiment": experiment,
+                "trajectory": TRAJECTORY[experiment],
+                "mode": r["mode"],
+                "estimator": r["estimator"],
+                "model": r["model"],
+                "nrmse": r["nrmse"],
+                "lag_s": r["lag_s"],
+            }
+        )
+    return rows
+
+
+def figure_frame(records: np.ndarray, stride: int = 10) -> pd.DataFrame:
+    """Decimated columns for plotting (every ``stride``-th cycle)."""
+    sl = records[::stride]
+    return pd.DataFrame({c: sl[:, COL[c]] for c in FIGURE_COLUMNS})
+
+
+def run_session(
+    profile_path: str, spec: SessionSpec, rate_hz: float, drop_s: float, log_dir: str | None
+) -> dict:
+    """One study session (in a worker process)."""
+    from anklebot_hil.app.session import run_emulated
+
+    profile = load_profile(profile_path)
+    res = run_emulated(
+        profile,
+        experiment=spec.experiment,
+        user=spec.user,
+        duration_s=spec.duration_s,
+        rate_hz=rate_hz,
+        seed=spec.seed,
+    )
+    ts = 1.0 / rate_hz
+    out = {
+        "key": spec.key,
+        "observations": observations_from_records(res.records, ts, spec.user, spec.experiment, drop_s),
+        "figure": figure_frame(res.records),
+        "tracking": res.summary["tracking_rms_rad"],
+        "stops": [f for f in res.summary["safety"]["flags_seen"] if f in STOP_NAMES],
+        "wall_s": res.summary["wall_s"],
+        "cycles": res.summary["cycles"],
+        "frames": res.summary["frames"],
+    }
+    if log_dir is not None:
+        from anklebot_hil.io.offline_log import write_records_mcap
+
+        path = Path(log_dir) / f"{spec.key}.mcap"
+        describe = [o.describe() for o in res.extras["daemon"].observers]
+        write_records_mcap(
+            path, res.records, profile, res.summary, profile_path=profile_path, observers_describe=describe
+        )
+        out["log"] = str(path)
+    return out
+
+
+def study_specs(
+    users: Iterable[int], experiments: Iterable[int], seed: int, duration_s: float | None
+) -> list[SessionSpec]:
+    return [SessionSpec(u, e, seed * 1000 + 10 * u + e, duration_s) for u in users for e in experiments]
+
+
+def run_study(
+    profile_path: Path,
+    out_dir: Path,
+    *,
+    users: Iterable[int] = range(1, 7),
+    experiments: Iterable[int] = (1, 2, 3),
+    seed: int = 0,
+    duration_s: float | None = None,
+    rate_hz: float = 2000.0,
+    workers: int | None = None,
+    drop_s: float = DEFAULT_DROP_S,
+    write_logs: bool = True,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> Path:
+    """Run the sessions, write ``out_dir/report.md`` (+ figures, observations.csv, logs/)."""
+    from anklebot_hil.evaluation.report import write_report
+
+    profile: Profile = load_profile(profile_path)
+    for e in experiments:
+        get_experiment(e)
+    for u in users:
+        profile.user(u)
+    specs = study_specs(list(users), list(experiments), seed, duration_s)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = out_dir / "logs" if write_logs else None
+    if log_dir is not None:
+        log_dir.mkdir(exist_ok=True)
+    workers = workers or max(1, min(len(specs), os.cpu_count() or 1))
+    results: list[dict] = []
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futs = [
+            pool.submit(run_session, str(profile_path), s, rate_hz, drop_s, str(log_dir) if log_dir else None)
+            for s in specs
+        ]
+        for i, fut in enumerate(as_completed(futs), 1):
+            r = fut.result()
+            results.append(r)
+            if progress is not None:
+                progress(i, len(specs), r["key"])
+    results.sort(key=lambda r: r["key"])
+    obs = pd.DataFrame([o for r in results for o in r["observations"]])
+    obs.to_csv(out_dir / "observations.csv", index=False)
+    series = {r["key"]: r["figure"] for r in results}
+    meta = {
+        "drop_initial_s": drop_s,
+        "synthetic_users": True,
+        "title": "anklebot-hil study: the paper's protocol on the emulator",
+        "profile": str(profile_path),
+        "seed": seed,
+        "sessions": len(results),
+        "rate_hz": rate_hz,
+        "feedforward": f"friction {profile.controller.friction_feedforward}, "
+        f"gravity {profile.controller.gravity_feedforward}",
+        "plot_sessions": [k for k in series if k.startswith("user1_")],
+        "sessions_with_stop_flags": {r["key"]: r["stops"] for r in results if r["stops"]} or "none",
+    }
+    return write_report(out_dir, obs, series, meta)

@@ -1,0 +1,104 @@
+"""The per-cycle record and the preallocated ring that hands it off the hot loop.
+
+The loop writes one row of float64 per cycle into a preallocated ring (no allocation); the
+publisher and the logger each drain it from their own thread with their own read cursor. A reader
+that falls more than ``capacity`` rows behind loses rows: they are counted, never silent.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+#: Column names (units in the names). Order is the on-the-wire / on-disk order; append only.
+RECORD_FIELDS: tuple[str, ...] = (
+    "cycle",
+    "t_s",  # controller time since start (simulated in lockstep, monotonic in realtime)
+    "experiment",
+    "user",
+    "mode",  # profile.Mode
+    "theta_ref_rad",
+    "dtheta_ref_rad_s",
+    "theta_rad",  # from the encoder
+    "dtheta_rad_s",  # differentiated + low-passed
+    "tau_r_nm",  # robot torque measured from the motor current
+    "tau_cmd_nm",  # commanded torque after supervisor and saturation
+    "tau_ff_nm",  # friction + gravity feed-forward part of the command
+    "tau_lc_nm",  # load-cell interaction torque (reference for interaction estimators)
+    "motor_enabled",
+    "kv_nm_per_rad",
+    "bv_nms_per_rad",
+    "est_gmo_int_nm",
+    "est_kf_int_nm",
+    "est_kfm_int_nm",
+    "est_gmo_act_nm",
+    "est_kf_act_nm",
+    "est_kfm_act_nm",
+    "true_theta_rad",  # emulator ground truth (NaN on a real robot)
+    "true_dtheta_rad_s",
+    "true_tau_int_nm",
+    "true_tau_a_nm",
+    "flags",  # safety flag bitmask (integer-valued)
+    "severity",  # 0 ok, 1 warn, 2 limit, 3 stop
+    "seq_enc",
+    "seq_cur",
+    "seq_lc",
+    "seq_cmd",
+    "lateness_s",
+    "compute_s",
+)
+COL: dict[str, int] = {name: i for i, name in enumerate(RECORD_FIELDS)}
+N_FIELDS = len(RECORD_FIELDS)
+ESTIMATE_FIELDS: tuple[str, ...] = tuple(f for f in RECORD_FIELDS if f.startswith("est_"))
+
+
+class RecordRing:
+    """Single-producer, multi-consumer ring of records (rows of float64)."""
+
+    def __init__(self, capacity: int = 1 << 15) -> None:
+        self.capacity = capacity
+        self.buf = np.zeros((capacity, N_FIELDS), dtype=np.float64)
+        self.head = 0  # rows written so far (monotonic)
+        self._lock = threading.Lock()
+
+    def slot(self) -> np.ndarray:
+        """The row to fill for the next record (a view; fill it, then call :meth:`commit`)."""
+        return self.buf[self.head % self.capacity]
+
+    def commit(self) -> None:
+        self.head += 1
+
+    def reader(self) -> RingReader:
+        return RingReader(self)
+
+
+class RingReader:
+    """One consumer's cursor; :meth:`read` copies out what is new (off the hot loop)."""
+
+    def __init__(self, ring: RecordRing) -> None:
+        self.ring = ring
+        self.tail = ring.head
+        self.dropped = 0
+
+    def read(self, max_rows: int | None = None) -> np.ndarray:
+        ring = self.ring
+        head = ring.head
+        behind = head - self.tail
+        if behind > ring.capacity - 1:
+            lost = behind - (ring.capacity - 1)
+            self.dropped += lost
+            self.tail += lost
+            behind = head - self.tail
+        if max_rows is not None:
+            behind = min(behind, max_rows)
+        if behind <= 0:
+            return ring.buf[:0].copy()
+        start = self.tail % ring.capacity
+        end = start + behind
+        if end <= ring.capacity:
+            out = ring.buf[start:end].copy()
+        else:
+            out = np.concatenate((ring.buf[start:], ring.buf[: end - ring.capacity]))
+        self.tail += behind
+        return out

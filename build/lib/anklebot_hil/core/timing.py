@@ -1,0 +1,90 @@
+"""Loop timing statistics kept without allocating in the loop: fixed-bin histograms."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Histogram:
+    """Linear-bin histogram of durations in seconds, exact max, O(1) add with no allocation."""
+
+    def __init__(self, bin_s: float = 5e-6, max_s: float = 0.05) -> None:
+        self.bin_s = bin_s
+        self.nbins = int(round(max_s / bin_s))
+        self.counts = np.zeros(self.nbins + 1, dtype=np.int64)  # last bin = overflow
+        self.n = 0
+        self.max = 0.0
+        self.sum = 0.0
+
+    def add(self, x: float) -> None:
+        i = int(x / self.bin_s) if x > 0.0 else 0
+        if i > self.nbins:
+            i = self.nbins
+        self.counts[i] += 1
+        self.n += 1
+        self.sum += x
+        if x > self.max:
+            self.max = x
+
+    def percentile(self, q: float) -> float:
+        """Upper edge of the bin holding the q-th percentile (the max for the overflow bin)."""
+        if self.n == 0:
+            return 0.0
+        target = q / 100.0 * self.n
+        cum = np.cumsum(self.counts)
+        i = int(np.searchsorted(cum, target, side="left"))
+        if i >= self.nbins:
+            return self.max
+        return min((i + 1) * self.bin_s, self.max)
+
+    def summary_us(self) -> dict[str, float]:
+        us = 1e6
+        return {
+            "n": self.n,
+            "mean_us": (self.sum / self.n * us) if self.n else 0.0,
+            "p50_us": self.percentile(50) * us,
+            "p99_us": self.percentile(99) * us,
+            "p99_9_us": self.percentile(99.9) * us,
+            "max_us": self.max * us,
+        }
+
+
+class LoopTiming:
+    """Period, lateness and compute-time histograms plus overrun and stall counters."""
+
+    def __init__(self, ts: float, realtime: bool = True) -> None:
+        self.ts = ts
+        self.realtime = realtime  # in lockstep (simulated time) there are no deadlines to overrun
+        self.period = Histogram(bin_s=5e-6, max_s=max(0.05, 20 * ts))
+        self.lateness = Histogram(bin_s=5e-6, max_s=max(0.05, 20 * ts))
+        self.compute = Histogram(bin_s=1e-6, max_s=max(0.01, 4 * ts))
+        self.overruns = 0  # cycles whose work finished after the next deadline
+        self.overrun_streak = 0
+        self.max_overrun_streak = 0
+        self.stalls = 0  # cycles later than 10 periods (VM/host stalls)
+        self.skipped_deadlines = 0
+
+    def add(self, period_s: float, lateness_s: float, compute_s: float) -> None:
+        self.period.add(period_s)
+        self.lateness.add(lateness_s)
+        self.compute.add(compute_s)
+        if self.realtime and lateness_s + compute_s > self.ts:
+            self.overruns += 1
+            self.overrun_streak += 1
+            if self.overrun_streak > self.max_overrun_streak:
+                self.max_overrun_streak = self.overrun_streak
+        else:
+            self.overrun_streak = 0
+        if lateness_s > 10 * self.ts:
+            self.stalls += 1
+
+    def summary(self) -> dict:
+        return {
+            "period": self.period.summary_us(),
+            "lateness": self.lateness.summary_us(),
+            "compute": self.compute.summary_us(),
+            "overruns": self.overruns,
+            "max_overrun_streak": self.max_overrun_streak,
+            "stalls_over_10_periods": self.stalls,
+            "skipped_deadlines": self.skipped_deadlines,
+        }

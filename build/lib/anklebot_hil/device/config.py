@@ -1,0 +1,98 @@
+"""Daemon configuration (TOML, pydantic). A bad file fails at start naming file, field and reason."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, format_validation_error, load_toml
+from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class BusConfig(_Strict):
+    """Any python-can bus: ``virtual`` (in-process, tests), ``socketcan`` (can0/vcan0), ..."""
+
+    interface: str = "virtual"
+    channel: str = "anklebot0"
+    bitrate: int | None = None  # default: the profile's
+    fd: bool | None = None
+    receive_own_messages: bool = False
+    dbc: Path | None = None  # another DBC file (default: the packaged anklebot.dbc)
+
+
+class SimBusConfig(BusConfig):
+    """The emulator's ground-truth / display channel; never read for control."""
+
+    enabled: bool = True
+    channel: str = "anklebot0-sim"
+
+
+class LoopConfig(_Strict):
+    rate_hz: float = Field(default=2000.0, ge=50.0, le=5000.0)
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    realtime_scheduling: bool = True  # SCHED_FIFO + affinity + mlockall for the loop thread
+    cpu: int | None = Field(default=None, ge=0)
+    sched_priority: int = Field(default=80, ge=1, le=99)
+    lock_memory: bool = True
+
+
+class ExperimentConfig(_Strict):
+    number: int = Field(default=1, ge=1, le=3)
+    user: int = Field(default=1, ge=1)
+    duration_s: float | None = Field(default=None, gt=0, le=24 * 3600)
+    autostart: bool = True
+    ramp_s: float = Field(default=2.0, ge=0, le=30)
+
+
+class ZenohConfig(_Strict):
+    enabled: bool = True
+    config: Path = DEFAULT_ZENOH_CONFIG
+    batch_ms: float = Field(default=10.0, ge=1.0, le=1000.0)
+
+
+class LogConfig(_Strict):
+    enabled: bool = True
+    dir: Path = Path("logs")
+
+
+class DaemonConfig(_Strict):
+    device_id: str = Field(default="anklebot01", pattern=r"^[A-Za-z0-9_\-]+$")
+    profile: Path = DEFAULT_PROFILE
+    bus: BusConfig = BusConfig()
+    sim_bus: SimBusConfig = SimBusConfig()
+    loop: LoopConfig = LoopConfig()
+    experiment: ExperimentConfig = ExperimentConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+    log: LogConfig = LogConfig()
+    safety: dict = Field(default_factory=dict)
+    observers: dict = Field(default_factory=dict)
+
+    def resolve_paths(self, base: Path) -> DaemonConfig:
+        """Relative paths in a config file are relative to that file's folder."""
+        upd = self.model_copy(deep=True)
+        if not upd.profile.is_absolute():
+            upd.profile = (base / upd.profile).resolve()
+        if not upd.zenoh.config.is_absolute():
+            upd.zenoh.config = (base / upd.zenoh.config).resolve()
+        if upd.bus.dbc is not None and not upd.bus.dbc.is_absolute():
+            upd.bus.dbc = (base / upd.bus.dbc).resolve()
+        if not upd.log.dir.is_absolute():
+            upd.log.dir = (base / upd.log.dir).resolve()
+        return upd
+
+
+def load_config(path: Path | str) -> DaemonConfig:
+    """Load and validate a daemon config; raise ProfileError naming file, field and reason."""
+    path = Path(path)
+    data = load_toml(path)
+    try:
+        cfg = DaemonConfig.model_validate(data)
+    except ValidationError as err:
+        raise ProfileError(format_validation_error(path, err)) from None
+    return cfg.resolve_paths(path.resolve().parent)

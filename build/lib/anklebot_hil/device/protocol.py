@@ -1,0 +1,331 @@
+"""The anklebot CAN protocol: one DBC (``device_profiles/anklebot.dbc``) and a thin codec over cantools.
+
+The DBC is the single source of truth. It is loaded once with cantools, and :class:`Protocol` caches the
+cantools :class:`~cantools.database.can.Message` of every frame by name and by frame id. Encoding is
+``Message.encode(signals, strict=True)`` (scaling on; strict checks the signal names and the DBC
+[min|max] ranges); decoding is ``Message.decode(data, decode_choices=False)`` (scaling on, enum signals
+stay ints) followed by a precomputed [min|max] check. Pure: no bus I/O besides constructing
+:class:`can.Message`.
+
+Error contract for the real-time loop:
+- :meth:`Protocol.decode` raises only :class:`MalformedFrame` (``.kind`` is a :class:`MalformedKind`)
+  for unknown IDs, wrong DLC, remote/error/extended frames, out-of-range values and non-bytes payloads
+  (any cantools exception).
+- :meth:`Protocol.encode` / :meth:`Protocol.pack` / the packers raise only :class:`EncodeFailed` (NaN,
+  inf, out of range, wrong signal names or count, non-numeric values). As in cantools, a limit is
+  exceeded when a value lies more than 1e-6 LSB beyond it; clamp before encoding.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag, StrEnum
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import can
+import cantools
+from cantools.database.can import Database
+from cantools.database.can import Message as DbcMessage
+
+from anklebot_hil.device.resources import DEFAULT_DBC
+
+COUNTS_PER_REV = 1 << 16
+"""ENCODER.angle_counts resolution (2^16 counts/rev, signed int16 = +-pi)."""
+
+# Frames the daemon and emulator rely on, with their signals in wire order (checked against the DBC).
+FRAMES: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "FW_STATUS": ("fault_word", "state", "counter", "uptime_s"),
+        "MOTOR_CMD": ("torque_setpoint_nm", "enable", "reset_faults", "seq"),
+        "ENCODER": ("angle_counts", "seq"),
+        "MOTOR_CURRENT": ("current_a", "enabled", "fault", "estop", "watchdog_tripped", "seq"),
+        "LOAD_CELL": ("force_n", "saturated", "seq"),
+        "DAEMON_HEARTBEAT": ("counter", "state"),
+        "FW_HEARTBEAT": ("counter", "state"),
+        "SIM_TRUTH_A": ("theta_rad", "dtheta_rad_s", "seq"),
+        "SIM_TRUTH_B": ("tau_int_nm", "tau_a_nm", "seq"),
+        "SIM_DISPLAY": ("theta_ref_rad", "mode", "seq"),
+    }
+)
+
+
+class FwState(IntEnum):
+    """FW_STATUS.state / FW_HEARTBEAT.state (DBC VAL_ table)."""
+
+    BOOT = 0
+    READY = 1
+    ENABLED = 2
+    FAULT = 3
+
+
+class DaemonState(IntEnum):
+    """DAEMON_HEARTBEAT.state (DBC VAL_ table)."""
+
+    INIT = 0
+    IDLE = 1
+    RUNNING = 2
+    FAULT = 3
+    STOPPING = 4
+
+
+class FaultBit(IntFlag):
+    """FW_STATUS.fault_word bits (DBC comment); latched until MOTOR_CMD.reset_faults."""
+
+    WATCHDOG = 1 << 0
+    ESTOP = 1 << 1
+    OVERCURRENT = 1 << 2
+    ENCODER_FAULT = 1 << 3
+    LOADCELL_FAULT = 1 << 4
+    REBOOT = 1 << 5
+    ROM_LIMIT = 1 << 6
+    OVERVELOCITY = 1 << 7
+    CMD_INVALID = 1 << 8
+    OVERTEMP = 1 << 9
+    BUS_ERROR = 1 << 10
+
+
+class MalformedKind(StrEnum):
+    """Why a received frame was rejected (the loop counts these per kind)."""
+
+    UNKNOWN_ID = "unknown_id"
+    DLC = "dlc"
+    RANGE = "range"
+    FRAME_TYPE = "frame_type"
+    PAYLOAD = "payload"
+
+
+class ProtocolError(Exception):
+    """Base class; also raised for a DBC that does not match :data:`FRAMES`."""
+
+
+class MalformedFrame(ProtocolError):
+    """A received frame that cannot be trusted. Never crash on it: count it, flag it, drop it."""
+
+    def __init__(self, kind: MalformedKind, reason: str, frame_id: int | None = None) -> None:
+        super().__init__(reason)
+        self.kind = kind
+        self.reason = reason
+        self.frame_id = frame_id
+
+
+class EncodeFailed(ProtocolError):
+    """A value that cannot be put on the wire (NaN, inf, out of range, unknown signal)."""
+
+
+def seq_delta(prev: int, new: int) -> int:
+    """Rolling uint8 sequence step ``(new - prev) mod 256``: 1 = next, 0 = repeat/stale, >1 = gap."""
+    return (new - prev) & 0xFF
+
+
+def counts_to_rad(counts: int) -> float:
+    """ENCODER.angle_counts to radians (before the profile's zero offset)."""
+    return counts * (2.0 * math.pi / COUNTS_PER_REV)
+
+
+def rad_to_counts(theta_rad: float) -> int:
+    """Radians to a wrapped signed int16 angle_counts value (emulator side)."""
+    c = round(theta_rad * (COUNTS_PER_REV / (2.0 * math.pi)))
+    return ((c + 0x8000) & 0xFFFF) - 0x8000
+
+
+def load_dbc(path: Path | str = DEFAULT_DBC) -> Database:
+    """Load the protocol DBC with cantools (strict: overlapping signals are an error)."""
+    try:
+        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except Exception as exc:  # cantools raises several types; re-raise one with the file named
+        raise ProtocolError(f"{path}: cannot load DBC: {exc}") from exc
+    assert isinstance(db, Database)
+    return db
+
+
+@dataclass(frozen=True, slots=True)
+class FrameIds:
+    """Frame IDs by name, read from the DBC (``proto.id.MOTOR_CMD``)."""
+
+    FW_STATUS: int
+    MOTOR_CMD: int
+    ENCODER: int
+    MOTOR_CURRENT: int
+    LOAD_CELL: int
+    DAEMON_HEARTBEAT: int
+    FW_HEARTBEAT: int
+    SIM_TRUTH_A: int
+    SIM_TRUTH_B: int
+    SIM_DISPLAY: int
+
+
+def _signal_bounds(sig: Any) -> tuple[float, float, bool]:
+    """(lo, hi, narrower): the DBC [min|max] within the raw range, with the same 1e-6 LSB tolerance
+    as cantools' strict encode; ``narrower`` when that is tighter than what the raw bits can hold."""
+    n, scale, offset = sig.length, sig.scale, sig.offset
+    rmin, rmax = (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
+    smin, smax = sorted((rmin * scale + offset, rmax * scale + offset))
+    tol = abs(scale) * 1e-6
+    lo = smin - tol if sig.minimum is None else max(sig.minimum, smin) - tol
+    hi = smax + tol if sig.maximum is None else min(sig.maximum, smax) + tol
+    narrower = bool(sig.is_float or lo > smin - tol or hi < smax + tol)
+    return lo, hi, narrower
+
+
+def _range_checks(msg: DbcMessage) -> tuple[tuple[str, float, float], ...]:
+    """(signal, lo, hi) for the signals whose DBC [min|max] is narrower than their raw range (decode)."""
+    return tuple((s.name, *b[:2]) for s in msg.signals if (b := _signal_bounds(s))[2])
+
+
+def _all_bounds(msg: DbcMessage) -> tuple[tuple[float, float], ...]:
+    """(lo, hi) per signal in wire order (encode)."""
+    return tuple(_signal_bounds(s)[:2] for s in msg.signals)
+
+
+def _make_packer(msg: DbcMessage) -> Callable[..., bytes]:
+    """``pack(*signals, **signals) -> bytes`` over the cached cantools message (wire-order positionals).
+
+    Positional calls (the hot path) check every value against its precomputed DBC range, then let
+    cantools encode with ``strict=False`` (its strict check is ~3.4 µs of a ~5 µs encode and checks the
+    same ranges). Keyword calls use cantools' strict encode, which also validates the names.
+    """
+    names = tuple(s.name for s in msg.signals)
+    bounds = tuple(zip(names, _all_bounds(msg), strict=True))
+    n = len(names)
+    encode = msg.encode
+    frame = msg.name
+
+    def pack(*args: float | int, **kwargs: float | int) -> bytes:
+        if len(args) + len(kwargs) != n:
+            raise EncodeFailed(f"{frame}: expected {n} signals {names}, got {len(args) + len(kwargs)}")
+        if not kwargs:
+            values = {}
+            for (name, (lo, hi)), v in zip(bounds, args, strict=True):
+                if not isinstance(v, (int, float)) or not lo <= v <= hi:
+                    raise EncodeFailed(f"{frame}: {name} = {v!r} outside [{lo:g}, {hi:g}] or not a number")
+                values[name] = v
+            try:
+                return encode(values, True, False, False)  # scaling=True, padding=False, strict=False
+            except Exception as exc:  # noqa: BLE001 - cantools raises several types
+                raise EncodeFailed(f"{frame}: cannot encode {values}: {exc}") from None
+        values = dict(zip(names, args, strict=False))
+        values.update(kwargs)
+        try:
+            return encode(values, True, False, True)  # scaling=True, padding=False, strict=True
+        except Exception as exc:  # cantools raises EncodeError, KeyError, TypeError, ValueError, ...
+            raise EncodeFailed(f"{frame}: cannot encode {values}: {exc}") from None
+
+    pack.__name__ = pack.__qualname__ = f"pack_{frame}"
+    return pack
+
+
+def to_message(frame_id: int, data: bytes, timestamp: float = 0.0) -> can.Message:
+    """Wrap a packed payload into a classic 11-bit :class:`can.Message`."""
+    return can.Message(timestamp=timestamp, arbitration_id=frame_id, data=data, is_extended_id=False)
+
+
+class Protocol:
+    """Build once at start: cantools messages cached by name and frame id, IDs, DLCs, periods, packers.
+
+    Hot path (per cycle): ``data = proto.packer("MOTOR_CMD")(tau, 1, 0, k & 0xFF)`` (bind the packer
+    once) or ``proto.encode("MOTOR_CMD", ...)`` (returns a can.Message); ``name, sig = proto.decode(msg)``.
+    """
+
+    def __init__(self, db: Database | None = None, path: Path | str = DEFAULT_DBC) -> None:
+        self.db: Database = db if db is not None else load_dbc(path)
+        ids: dict[str, int] = {}
+        self._packers: dict[str, Callable[..., bytes]] = {}
+        self._by_id: dict[int, tuple[str, int, Callable[..., Any], tuple[tuple[str, float, float], ...]]] = {}
+        lengths: dict[str, int] = {}
+        periods: dict[str, float | None] = {}
+        for msg in self.db.messages:
+            if msg.is_extended_frame or msg.is_fd:
+                raise ProtocolError(f"{msg.name}: only classic 11-bit frames are supported")
+            if msg.is_multiplexed() or msg.is_container:
+                raise ProtocolError(f"{msg.name}: multiplexed/container frames are not supported")
+            ids[msg.name] = msg.frame_id
+            lengths[msg.name] = msg.length
+            periods[msg.name] = msg.cycle_time / 1000.0 if msg.cycle_time else None
+            self._packers[msg.name] = _make_packer(msg)
+            self._by_id[msg.frame_id] = (msg.name, msg.length, msg.decode, _range_checks(msg))
+        for name, wanted in FRAMES.items():
+            if name not in ids:
+                raise ProtocolError(f"DBC lacks frame {name}")
+            have = tuple(s.name for s in self.db.get_message_by_name(name).signals)
+            if have != wanted:
+                raise ProtocolError(f"DBC frame {name}: signals {have}, expected {wanted}")
+        self.ids: Mapping[str, int] = MappingProxyType(ids)
+        self.names: Mapping[int, str] = MappingProxyType({v: k for k, v in ids.items()})
+        self.lengths: Mapping[str, int] = MappingProxyType(lengths)
+        self.periods_s: Mapping[str, float | None] = MappingProxyType(periods)
+        """GenMsgCycleTime in s for fixed-rate frames; None for per-cycle frames."""
+        self.id = FrameIds(**{name: ids[name] for name in FRAMES})
+
+    def signals(self, name: str) -> tuple[str, ...]:
+        """Signal names of a frame, in wire order (= the packer's positional arguments)."""
+        return tuple(s.name for s in self.db.get_message_by_name(name).signals)
+
+    def packer(self, name: str) -> Callable[..., bytes]:
+        """``pack(*signals) -> bytes`` of a frame (positional in wire order, or keyword); bind it once."""
+        return self._packers[name]
+
+    def pack(self, name: str, **signals: float | int) -> bytes:
+        """Encode signals (physical units) to payload bytes; raises :class:`EncodeFailed` only."""
+        try:
+            fn = self._packers[name]
+        except (KeyError, TypeError):
+            raise EncodeFailed(f"unknown frame {name!r}") from None
+        return fn(**signals)
+
+    def encode(self, name: str, **signals: float | int) -> can.Message:
+        """Encode to a classic 11-bit :class:`can.Message`; raises :class:`EncodeFailed` only."""
+        try:
+            fn = self._packers[name]
+        except (KeyError, TypeError):
+            raise EncodeFailed(f"unknown frame {name!r}") from None
+        return can.Message(arbitration_id=self.ids[name], data=fn(**signals), is_extended_id=False)
+
+    def decode(self, msg_or_id: can.Message | int, data: Any = None) -> tuple[str, dict[str, float | int]]:
+        """Decode a received frame to ``(name, {signal: physical value})``.
+
+        Accepts a :class:`can.Message` or ``(frame_id, data)``. Enum/flag signals come back as ints
+        (compare with :class:`FwState`, :class:`FaultBit`, ...). Raises :class:`MalformedFrame` only.
+        """
+        if isinstance(msg_or_id, can.Message):
+            m = msg_or_id
+            if m.is_extended_id or m.is_remote_frame or m.is_error_frame:
+                raise MalformedFrame(
+                    MalformedKind.FRAME_TYPE,
+                    f"0x{m.arbitration_id:X}: extended/remote/error frame not in protocol",
+                    m.arbitration_id,
+                )
+            frame_id, data = m.arbitration_id, m.data
+        else:
+            frame_id = msg_or_id
+        try:
+            name, length, decode, checks = self._by_id[frame_id]
+        except (KeyError, TypeError):
+            fid = frame_id if isinstance(frame_id, int) else None
+            raise MalformedFrame(MalformedKind.UNKNOWN_ID, f"unknown frame id {frame_id!r}", fid) from None
+        try:
+            n = len(data)
+        except TypeError:
+            raise MalformedFrame(
+                MalformedKind.PAYLOAD, f"{name}: bad payload {type(data).__name__}", frame_id
+            ) from None
+        if n != length:  # cantools would accept (and truncate) excess bytes
+            raise MalformedFrame(
+                MalformedKind.DLC, f"{name} (0x{frame_id:03X}): DLC {n} != {length}", frame_id
+            )
+        try:
+            sig = decode(data, False)  # decode_choices=False, scaling=True
+        except Exception as exc:  # any cantools/bitstruct error: not a payload we can trust
+            if isinstance(data, memoryview):  # cantools cannot reverse a memoryview: copy (off the hot path)
+                return self.decode(frame_id, bytes(data))
+            raise MalformedFrame(MalformedKind.PAYLOAD, f"{name}: bad payload: {exc}", frame_id) from None
+        for key, lo, hi in checks:
+            v = sig[key]
+            if not lo <= v <= hi:
+                raise MalformedFrame(
+                    MalformedKind.RANGE, f"{name}.{key} = {v} outside its DBC range", frame_id
+                )
+        return name, sig

@@ -1,0 +1,163 @@
+"""Evaluation metrics (paper Section 3, Eq. 16; design notes "Evaluation").
+
+* :func:`nrmse` - Eq. 16: ``RMSE(ref, est) / (max(ref) - min(ref))``.
+* :func:`segment_nrmse` - Eq. 16 per mode segment (a maximal run of equal ``modes``), normalised by
+  the reference's range *within that segment*, after dropping the first ``drop_s`` seconds of
+  each segment (default 2 s; reports must say so).
+* :func:`xcorr_lag` / :func:`segment_lag` - the cross-correlation lag of an estimate against its
+  reference, in seconds (peak of the cross-correlation, each lag normalised to a Pearson
+  coefficient over its overlap). Sign: **positive = the estimate lags (is delayed behind) the reference**,
+  i.e. ``est(t) ~ ref(t - lag)``. Resolution is one sample (no interpolation); the search is
+  limited to ``|lag| <= max_lag_s`` (default 2 s) and to half the signal's length.
+
+Samples where either signal is not finite (e.g. ``true_tau_a_nm`` on a real robot) are left out of
+the NRMSE; a segment with no finite pair, or a flat reference, gives NaN. Pure numpy/scipy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.signal
+from numpy.typing import ArrayLike
+
+
+def nrmse(ref: ArrayLike, est: ArrayLike) -> float:
+    """Eq. 16 over finite pairs: RMSE normalised by the reference's range (NaN if flat or empty)."""
+    y = np.asarray(ref, dtype=float)
+    yh = np.asarray(est, dtype=float)
+    if y.shape != yh.shape:
+        raise ValueError(f"ref and est differ in shape: {y.shape} vs {yh.shape}")
+    ok = np.isfinite(y) & np.isfinite(yh)
+    if not ok.any():
+        return float("nan")
+    y = y[ok]
+    rng = float(y.max() - y.min())
+    if rng <= 0.0:
+        return float("nan")
+    return float(np.sqrt(np.mean((y - yh[ok]) ** 2)) / rng)
+
+
+@dataclass(frozen=True, slots=True)
+class Segment:
+    """One mode segment: samples ``[start, stop)`` (after the drop), its mode and time span."""
+
+    mode: int
+    start: int
+    stop: int
+    t_start_s: float  # first kept sample
+    t_end_s: float  # last kept sample
+    dropped_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class SegmentScore:
+    """A metric value for one segment."""
+
+    segment: Segment
+    value: float
+
+    @property
+    def mode(self) -> int:
+        return self.segment.mode
+
+
+def mode_segments(t: ArrayLike, modes: ArrayLike, drop_s: float = 2.0) -> list[Segment]:
+    """Maximal runs of equal ``modes``, each with its first ``drop_s`` seconds removed.
+
+    A segment left empty by the drop is omitted. ``t`` must be non-decreasing (seconds).
+    """
+    tt = np.asarray(t, dtype=float)
+    mm = np.asarray(modes)
+    if tt.shape != mm.shape or tt.ndim != 1:
+        raise ValueError("t and modes must be 1-D arrays of the same length")
+    if drop_s < 0:
+        raise ValueError("drop_s must be >= 0")
+    if tt.size == 0:
+        return []
+    change = np.flatnonzero(mm[1:] != mm[:-1]) + 1
+    bounds = np.concatenate(([0], change, [tt.size]))
+    out: list[Segment] = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        start = int(a + np.searchsorted(tt[a:b], tt[a] + drop_s, side="left"))
+        if start >= b:
+            continue
+        out.append(Segment(int(mm[a]), start, int(b), float(tt[start]), float(tt[b - 1]), float(drop_s)))
+    return out
+
+
+def segment_nrmse(
+    t: ArrayLike, ref: ArrayLike, est: ArrayLike, modes: ArrayLike, drop_s: float = 2.0
+) -> list[SegmentScore]:
+    """Eq. 16 per mode segment, the first ``drop_s`` s of each segment dropped (design notes)."""
+    y = np.asarray(ref, dtype=float)
+    yh = np.asarray(est, dtype=float)
+    return [
+        SegmentScore(s, nrmse(y[s.start : s.stop], yh[s.start : s.stop]))
+        for s in mode_segments(t, modes, drop_s)
+    ]
+
+
+def xcorr_lag(ref: ArrayLike, est: ArrayLike, dt: float, max_lag_s: float = 2.0) -> float:
+    """Lag (s) maximising the normalised cross-correlation; positive = est lags ref.
+
+    Pairs with a non-finite sample are left out of every lag's sums. NaN if either signal is flat
+    or has fewer than two finite samples.
+    """
+    if not dt > 0:
+        raise ValueError("dt must be > 0")
+    y = np.asarray(ref, dtype=float)
+    yh = np.asarray(est, dtype=float)
+    if y.shape != yh.shape or y.ndim != 1:
+        raise ValueError("ref and est must be 1-D arrays of the same length")
+    oy, oe = np.isfinite(y), np.isfinite(yh)
+    if oy.sum() < 2 or oe.sum() < 2:
+        return float("nan")
+    y = np.where(oy, y - y[oy].mean(), 0.0)
+    yh = np.where(oe, yh - yh[oe].mean(), 0.0)
+    wy, we = oy.astype(float), oe.astype(float)
+    # c[l] = sum_n est[n + l] ref[n] peaks at l = +D when est(n) = ref(n - D). Each lag is
+    # normalised to a Pearson coefficient over the finite pairs of its own overlap, so a pure
+    # shift gives exactly 1 at l = D: no pull towards 0 from the shrinking overlap, no bias from
+    # partial periods of slow signals or from missing samples.
+    n = y.size
+
+    def xc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return scipy.signal.correlate(a, b, mode="full", method="auto")
+
+    lags = scipy.signal.correlation_lags(n, n, mode="full")
+    m = np.rint(xc(we, wy))
+    sxy = xc(yh, y)
+    se, see = xc(yh, wy), xc(yh * yh, wy)
+    sy, syy = xc(we, y), xc(we, y * y)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = np.maximum(see - se * se / m, 0.0) * np.maximum(syy - sy * sy / m, 0.0)
+        c = np.where((m >= 2) & (var > 0.0), (sxy - se * sy / m) / np.sqrt(var), -np.inf)
+    max_lag = min(int(np.floor(max_lag_s / dt + 1e-9)), n // 2)  # keep at least half the overlap
+    sel = np.abs(lags) <= max_lag
+    cs = c[sel]
+    if not np.isfinite(cs).any():
+        return float("nan")
+    return float(lags[sel][int(np.argmax(cs))] * dt)
+
+
+def segment_lag(
+    t: ArrayLike,
+    ref: ArrayLike,
+    est: ArrayLike,
+    modes: ArrayLike,
+    drop_s: float = 2.0,
+    max_lag_s: float = 2.0,
+) -> list[SegmentScore]:
+    """:func:`xcorr_lag` per mode segment (``dt`` = median sample spacing of ``t``)."""
+    tt = np.asarray(t, dtype=float)
+    y = np.asarray(ref, dtype=float)
+    yh = np.asarray(est, dtype=float)
+    if tt.size < 2:
+        return []
+    dt = float(np.median(np.diff(tt)))
+    return [
+        SegmentScore(s, xcorr_lag(y[s.start : s.stop], yh[s.start : s.stop], dt, max_lag_s))
+        for s in mode_segments(tt, modes, drop_s)
+    ]

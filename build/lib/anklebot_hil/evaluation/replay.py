@@ -1,0 +1,330 @@
+"""``anklebot-hil replay``: re-run the observers on a recorded session through the daemon's code.
+
+The observers consume exactly ``theta_rad``, ``dtheta_rad_s``, ``tau_r_nm`` per cycle plus the model
+in force (record columns ``user`` and ``mode`` + the profile), see
+:data:`anklebot_hil.observers.INPUT_FIELDS`. Replay builds the same set the daemon builds
+(:func:`~anklebot_hil.observers.default_observers` with the trajectory's frequencies, the period and
+the parameters from the log's metadata) and per cycle does what :meth:`Daemon.cycle` does: on a change
+of ``mode`` it calls ``set_model(active_model(profile, user, mode))`` on the three active observers,
+then ``update`` on all six. A change of ``user`` or ``experiment`` rebuilds the set (as
+``start_experiment`` does). With unchanged parameters the estimates equal the recorded ones exactly.
+
+Limits: a parameter changed by an operator command *during* a session is not replayed (the set runs
+with the parameters in the metadata, default ones when the log has none); neither is a restart of the
+same experiment for the same user.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+from pydantic import ValidationError
+
+from anklebot_hil.core.model import active_model
+from anklebot_hil.core.record import COL
+from anklebot_hil.device.profile import Mode, Profile, load_profile
+from anklebot_hil.io.mcap_recover import load_records, read_metadata
+from anklebot_hil.loop.commands import OBSERVERS, SetObserverParam, observer_algorithm
+from anklebot_hil.observers import ESTIMATE_COLUMNS, INPUT_FIELDS, Observer, ObserverParams, default_observers
+
+
+class ReplayError(ValueError):
+    """A log that cannot be replayed, or a bad ``--set``."""
+
+
+@dataclass
+class ReplaySetup:
+    """Everything besides the per-cycle inputs that fixes the observers' output."""
+
+    profile: Profile
+    ts: float
+    params: list[ObserverParams]  # per observer, in ESTIMATE_COLUMNS order
+    omegas: dict[int, tuple[float, ...]] = field(default_factory=dict)  # experiment -> KF omegas
+    source: str = ""
+
+
+# --------------------------------------------------------------------------------------------- --set
+def parse_set(spec: str) -> tuple[str, str, float]:
+    """``"kf_int.q=0.5"`` -> ``("kf_int", "q", 0.5)``, validated against ``commands.PARAM_BOUNDS``."""
+    name, sep, value = spec.partition("=")
+    observer, dot, param = name.strip().partition(".")
+    if not sep or not dot:
+        raise ReplayError(f"--set {spec!r}: expected observer.param=value, e.g. kf_int.q=0.5")
+    try:
+        v = float(value)
+    except ValueError:
+        raise ReplayError(f"--set {spec!r}: value {value.strip()!r} is not a number") from None
+    try:
+        SetObserverParam(observer=observer, param=param.strip(), value=v)  # type: ignore[arg-type]  # validated
+    except ValidationError as exc:
+        reasons = "; ".join(e["msg"].removeprefix("Value error, ") for e in exc.errors())
+        raise ReplayError(f"--set {spec!r}: {reasons} (observers: {', '.join(OBSERVERS)})") from None
+    return observer, param.strip(), v
+
+
+def apply_sets(params: Sequence[ObserverParams], sets: Iterable[str]) -> list[ObserverParams]:
+    """Per-observer parameters with the ``--set`` overrides applied (mapped by ``daemon.PARAM_FIELDS``)."""
+    from anklebot_hil.loop.daemon import PARAM_FIELDS
+
+    out = list(params)
+    for spec in sets:
+        observer, param, value = parse_set(spec)
+        i = OBSERVERS.index(observer)
+        fld = PARAM_FIELDS[observer_algorithm(observer)][param]
+        try:
+            out[i] = ObserverParams.model_validate({**out[i].model_dump(), fld: value})
+        except ValidationError as exc:
+            raise ReplayError(f"--set {spec!r}: {exc.errors()[0]['msg']}") from None
+    return out
+
+
+# --------------------------------------------------------------------------------------------- setup
+def _json(md: Mapping[str, str], key: str) -> Any:
+    raw = md.get(key, "")
+    if not raw:
+        return None
+    try:
+        return orjson.loads(raw)
+    except orjson.JSONDecodeError:
+        return None
+
+
+def session_period(md: Mapping[str, str], records: np.ndarray, describe: list | None = None) -> float:
+    """The loop period: observers' ``ts_s``, metadata ``ts_s``/rate, else ``1 / round(rate)`` from ``t_s``."""
+    if describe and describe[0].get("ts_s"):
+        return float(describe[0]["ts_s"])
+    for key in ("ts_s",):
+        if md.get(key):
+            return float(md[key])
+    for src in (_json(md, "configuration"), _json(md, "summary")):
+        if isinstance(src, dict):
+            for key in ("rate_hz", "rate"):
+                if src.get(key):
+                    return 1.0 / float(src[key])
+            if src.get("period_s"):
+                return float(src["period_s"])
+    t = records[:, COL["t_s"]]
+    dt = np.diff(t[np.isfinite(t)])
+    if not len(dt):
+        raise ReplayError("cannot tell the loop period (no metadata, fewer than two cycles)")
+    return 1.0 / round(1.0 / float(np.median(dt)))  # as the daemon: ts = 1 / rate_hz
+
+
+def setup_from_log(md: Mapping[str, str], records: np.ndarray, profile: Profile | None = None) -> ReplaySetup:
+    """Profile, period, parameters and KF frequencies from a session's ``session`` metadata."""
+    if profile is None:
+        prof = _json(md, "profile")
+        if isinstance(prof, dict):
+            try:
+                profile = Profile.model_validate(prof)
+            except ValidationError as exc:
+                raise ReplayError(f"the log's embedded profile does not validate: {exc}") from None
+        elif md.get("profile_path") and Path(md["profile_path"]).exists():
+            profile = load_profile(md["profile_path"])
+        else:
+            raise ReplayError("the log has no embedded profile: pass --profile")
+    describe = _json(md, "observers")
+    describe = describe if isinstance(describe, list) and len(describe) == len(OBSERVERS) else None
+    per_obs = _json(md, "observer_params")
+    if describe:
+        params = [ObserverParams.model_validate(d["params"]) for d in describe]
+    elif isinstance(per_obs, dict) and all(k in per_obs for k in OBSERVERS):
+        params = [ObserverParams.model_validate(per_obs[k]) for k in OBSERVERS]
+    else:
+        cfg = _json(md, "configuration")
+        common = cfg.get("observer_params") if isinstance(cfg, dict) else None
+        params = [ObserverParams.model_validate(common or {})] * len(OBSERVERS)
+    omegas: dict[int, tuple[float, ...]] = {}
+    if describe and "omegas_rad_s" in describe[1]:
+        exp = _json(md, "experiment")
+        if isinstance(exp, int):
+            omegas[exp] = tuple(float(w) for w in describe[1]["omegas_rad_s"])
+    return ReplaySetup(profile, session_period(md, records, describe), params, omegas)
+
+
+def _omegas(setup: ReplaySetup, experiment: int) -> tuple[float, ...]:
+    if experiment in setup.omegas:
+        return setup.omegas[experiment]
+    from anklebot_hil.core.experiments import get_experiment
+
+    return get_experiment(experiment).make_trajectory().omegas
+
+
+def _first_mode(experiment: int, fallback: int) -> Mode:
+    """The mode the daemon builds the set with: the experiment's first segment."""
+    from anklebot_hil.core.experiments import get_experiment
+
+    try:
+        return get_experiment(experiment).segments[0].mode
+    except ValueError:
+        return Mode(fallback)
+
+
+def build_set(setup: ReplaySetup, user: int, experiment: int, mode0: Mode) -> list[Observer]:
+    """The six observers as the daemon builds them (one ``default_observers`` per distinct parameter set)."""
+    omegas = _omegas(setup, experiment)
+    built: dict[ObserverParams, list[Observer]] = {}
+    out = []
+    for i, p in enumerate(setup.params):
+        if p not in built:
+            try:
+                built[p] = default_observers(setup.profile, user, mode0, omegas, setup.ts, p)
+            except ValueError as exc:
+                raise ReplayError(f"observer parameters rejected: {exc}") from None
+        out.append(built[p][i])
+    return out
+
+
+# --------------------------------------------------------------------------------------------- run
+def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
+    """Recomputed estimates, ``(n, 6)`` in ``ESTIMATE_COLUMNS`` order, cycle by cycle as the daemon does."""
+    n = len(records)
+    out = np.empty((n, len(ESTIMATE_COLUMNS)))
+    if n == 0:
+        return out
+    th_c, dth_c, tau_c = (COL[f] for f in INPUT_FIELDS)
+    users = records[:, COL["user"]]
+    exps = records[:, COL["experiment"]]
+    modes = records[:, COL["mode"]]
+    key: tuple[float, float] | None = None
+    observers: list[Observer] = []
+    active: dict[Mode, Any] = {}
+    mode = Mode.PASSIVE
+    for k in range(n):
+        row = records[k]
+        u, e = users[k], exps[k]
+        if (u, e) != key:  # start_experiment: a new set, built for the experiment's first mode
+            key = (u, e)
+            uid, exp = int(u), int(e)
+            mode = _first_mode(exp, int(modes[k]))
+            observers = build_set(setup, uid, exp, mode)
+            active = {m: active_model(setup.profile, uid, m) for m in Mode}
+            upd = [o.update for o in observers]
+            actives = observers[3:]
+        m = modes[k]
+        if m != mode:
+            mode = Mode(int(m))
+            act = active[mode]
+            for obs in actives:
+                obs.set_model(act)
+        theta, dtheta, tau_r = float(row[th_c]), float(row[dth_c]), float(row[tau_c])
+        o = out[k]
+        for j, f in enumerate(upd):
+            o[j] = f(theta, dtheta, tau_r)
+    return out
+
+
+@dataclass
+class ReplayResult:
+    records: np.ndarray  # the input records with the est_* columns recomputed
+    recorded: np.ndarray  # the recorded estimates (n, 6)
+    replayed: np.ndarray  # the recomputed estimates (n, 6)
+    setup: ReplaySetup
+    metadata: dict[str, str]
+    sets: list[str]
+
+    @property
+    def identical(self) -> dict[str, bool]:
+        """Per estimate column: recomputed == recorded, bit for bit (NaN == NaN)."""
+        return {
+            c: bool(np.array_equal(self.recorded[:, j], self.replayed[:, j], equal_nan=True))
+            for j, c in enumerate(ESTIMATE_COLUMNS)
+        }
+
+    def max_abs_diff(self) -> dict[str, float]:
+        d = np.abs(self.recorded - self.replayed)
+        return {c: float(np.nanmax(d[:, j])) if len(d) else 0.0 for j, c in enumerate(ESTIMATE_COLUMNS)}
+
+
+def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | None = None) -> ReplayResult:
+    """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after."""
+    path = Path(path)
+    sets = list(sets)
+    md = read_metadata(path).get("session", {})
+    records = load_records(path)
+    if not len(records):
+        raise ReplayError(f"{path}: no records on /state")
+    for f in (*INPUT_FIELDS, "user", "mode", "experiment"):
+        if not np.isfinite(records[:, COL[f]]).any():
+            raise ReplayError(f"{path}: column {f} is missing")
+    setup = setup_from_log(md, records, profile)
+    setup.params = apply_sets(setup.params, sets)
+    setup.source = str(path)
+    cols = [COL[c] for c in ESTIMATE_COLUMNS]
+    recorded = records[:, cols].copy()
+    replayed = replay_records(records, setup)
+    new = records.copy()
+    new[:, cols] = replayed
+    return ReplayResult(new, recorded, replayed, setup, dict(md), sets)
+
+
+def describe_set(setup: ReplaySetup, records: np.ndarray) -> list[dict]:
+    """``describe()`` of the replayed set at its first cycle (for the output log's metadata)."""
+    u, e = int(records[0, COL["user"]]), int(records[0, COL["experiment"]])
+    return [o.describe() for o in build_set(setup, u, e, _first_mode(e, int(records[0, COL["mode"]])))]
+
+
+def write_replay(result: ReplayResult, out: str | Path) -> Path:
+    """The replayed session as a new MCAP (same layout), metadata naming the source and the overrides."""
+    from anklebot_hil.evaluation.summary import estimator_table
+    from anklebot_hil.io.offline_log import write_records_mcap
+
+    src = _json(result.metadata, "summary")
+    summary: dict[str, Any] = dict(src) if isinstance(src, dict) else {}
+    summary.update(
+        {
+            "rate_hz": 1.0 / result.setup.ts,
+            "user": int(result.records[0, COL["user"]]),
+            "experiment": int(result.records[0, COL["experiment"]]),
+            "estimators": estimator_table(result.records, result.setup.ts),
+            "replay_of": str(result.setup.source),
+            "replay_sets": result.sets,
+        }
+    )
+    ff = {k: result.metadata.get(f"{k}_feedforward") for k in ("friction", "gravity")}
+    if all(v in ("true", "false") for v in ff.values()):
+        summary["feedforward"] = {k: v == "true" for k, v in ff.items()}
+    return write_records_mcap(
+        out,
+        result.records,
+        result.setup.profile,
+        summary,
+        profile_path=result.metadata.get("profile_path") or None,
+        observers_describe=describe_set(result.setup, result.records),
+        device_id=result.metadata.get("device_id") or "replay",
+        extra={"replay_of": str(result.setup.source), "replay_sets": result.sets},
+    )
+
+
+def comparison_rows(result: ReplayResult) -> list[dict]:
+    """NRMSE (Eq. 16) per mode segment and estimator, recorded vs replayed."""
+    from anklebot_hil.evaluation.summary import estimator_table
+
+    before = result.records.copy()
+    before[:, [COL[c] for c in ESTIMATE_COLUMNS]] = result.recorded
+    b = estimator_table(before, result.setup.ts)
+    a = estimator_table(result.records, result.setup.ts)
+    rows = []
+    for rb, ra in zip(b, a, strict=True):
+        rows.append(
+            {
+                "mode": rb["mode"],
+                "model": rb["model"],
+                "estimator": rb["estimator"],
+                "nrmse_before": rb["nrmse"],
+                "nrmse_after": ra["nrmse"],
+                "lag_before_s": rb["lag_s"],
+                "lag_after_s": ra["lag_s"],
+            }
+        )
+    return rows
+
+
+def fmt(x: float) -> str:
+    return "–" if not math.isfinite(x) else f"{x:.4f}"

@@ -1,0 +1,159 @@
+"""End-of-session summary: tracking per mode, estimator NRMSE (Eq. 16) and lag, timing, bus, frames."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from anklebot_hil.core.record import COL
+from anklebot_hil.device.profile import Mode
+
+if TYPE_CHECKING:
+    from anklebot_hil.device.busload import BusLoad
+    from anklebot_hil.loop.daemon import Daemon
+
+#: estimator column -> (algorithm, nominal model, reference column)
+ESTIMATORS: dict[str, tuple[str, str, str]] = {
+    "est_kf_int_nm": ("KF", "interaction", "tau_lc_nm"),
+    "est_gmo_int_nm": ("GMO", "interaction", "tau_lc_nm"),
+    "est_kfm_int_nm": ("KF-M", "interaction", "tau_lc_nm"),
+    "est_kf_act_nm": ("KF", "active", "true_tau_a_nm"),
+    "est_gmo_act_nm": ("GMO", "active", "true_tau_a_nm"),
+    "est_kfm_act_nm": ("KF-M", "active", "true_tau_a_nm"),
+}
+DEFAULT_DROP_S = 2.0
+
+
+def mode_segments(records: np.ndarray, drop_s: float = DEFAULT_DROP_S) -> list[tuple[Mode, np.ndarray]]:
+    """Contiguous runs of one mode while the experiment runs (motor on or off), first drop_s dropped.
+
+    Returns (mode, boolean row mask) per segment, in time order.
+    """
+    if len(records) == 0:
+        return []
+    mode = records[:, COL["mode"]]
+    running = records[:, COL["kv_nm_per_rad"]] > 0
+    t = records[:, COL["t_s"]]
+    segs: list[tuple[Mode, np.ndarray]] = []
+    start = None
+    for i in range(len(records) + 1):
+        boundary = i == len(records) or (start is not None and (mode[i] != mode[start] or not running[i]))
+        if start is not None and boundary:
+            idx = np.arange(start, i)
+            keep = idx[t[idx] >= t[start] + drop_s]
+            mask = np.zeros(len(records), dtype=bool)
+            mask[keep] = True
+            segs.append((Mode(int(mode[start])), mask))
+            start = None
+        if i < len(records) and start is None and running[i]:
+            start = i
+    return segs
+
+
+def tracking_by_mode(records: np.ndarray, drop_s: float = DEFAULT_DROP_S) -> dict[str, dict[str, float]]:
+    """RMS of theta_ref - theta per mode segment, next to the RMS of theta_ref itself."""
+    out: dict[str, dict[str, float]] = {}
+    for mode, mask in mode_segments(records, drop_s):
+        if not mask.any():
+            continue
+        ref = records[mask, COL["theta_ref_rad"]]
+        th = records[mask, COL["theta_rad"]]
+        err = ref - th
+        ref_rms = float(np.sqrt(np.mean(ref**2)))
+        rms = float(np.sqrt(np.mean(err**2)))
+        corr = float(np.corrcoef(ref, th)[0, 1]) if np.std(th) > 0 and np.std(ref) > 0 else float("nan")
+        out[mode.name.lower()] = {
+            "rms_error_rad": rms,
+            "ref_rms_rad": ref_rms,
+            "relative_error": rms / ref_rms if ref_rms > 0 else float("nan"),
+            "correlation": corr,
+            "amplitude_ratio": float(np.std(th) / np.std(ref)) if np.std(ref) > 0 else float("nan"),
+        }
+    return out
+
+
+def estimator_table(records: np.ndarray, ts: float, drop_s: float = DEFAULT_DROP_S) -> list[dict]:
+    """NRMSE (Eq. 16) and cross-correlation lag per estimator and mode segment."""
+    from anklebot_hil.evaluation.metrics import nrmse, xcorr_lag
+
+    rows = []
+    for mode, mask in mode_segments(records, drop_s):
+        if mask.sum() < 10:
+            continue
+        for col, (alg, model, ref_col) in ESTIMATORS.items():
+            ref = records[mask, COL[ref_col]]
+            est = records[mask, COL[col]]
+            if not np.all(np.isfinite(ref)):
+                continue
+            rows.append(
+                {
+                    "mode": mode.name.lower(),
+                    "estimator": alg,
+                    "model": model,
+                    "reference": "load cell" if ref_col == "tau_lc_nm" else "true active torque",
+                    "nrmse": float(nrmse(ref, est)),
+                    "lag_s": float(xcorr_lag(ref, est, ts)),
+                }
+            )
+    return rows
+
+
+def bus_load_dict(load: BusLoad) -> dict:
+    """A BusLoad as plain data for summaries and status."""
+    return {
+        "fraction": load.fraction,
+        "bits_per_s": load.bits_per_s,
+        "rate_hz": load.rate_hz,
+        "bitrate": load.bitrate,
+        "fd": load.fd,
+        "data_bitrate": load.data_bitrate,
+        "frames": {f.name: round(f.fraction, 5) for f in load.frames},
+        "description": load.describe(),
+    }
+
+
+def session_summary(
+    records: np.ndarray,
+    daemon: Daemon,
+    *,
+    wall_s: float,
+    realtime: bool,
+    bus_load: dict | None,
+    collector_dropped: int = 0,
+    channel: str = "",
+    seed: int = 0,
+    drop_s: float = DEFAULT_DROP_S,
+) -> dict:
+    exp = daemon.experiment
+    sim_s = len(records) * daemon.ts
+    flags_seen = int(np.bitwise_or.reduce(records[:, COL["flags"]].astype(np.int64))) if len(records) else 0
+    return {
+        "experiment": exp.number if exp else None,
+        "experiment_name": exp.name if exp else None,
+        "user": daemon.user,
+        "seed": seed,
+        "clock": "realtime" if realtime else "lockstep",
+        "rate_hz": daemon.rate_hz,
+        "cycles": int(len(records)),
+        "simulated_s": sim_s,
+        "wall_s": wall_s,
+        "speed_vs_realtime": (sim_s / wall_s) if wall_s > 0 else math.inf,
+        "feedforward": {
+            "friction": daemon.ctrl.friction_on,
+            "gravity": daemon.ctrl.gravity_on,
+        },
+        "transient_dropped_s": drop_s,
+        "tracking_rms_rad": tracking_by_mode(records, drop_s),
+        "estimators": estimator_table(records, daemon.ts, drop_s),
+        "timing": daemon.timing.summary(),
+        "bus_load": bus_load,
+        "frames": daemon.counters.as_dict(),
+        "records_dropped": collector_dropped,
+        "safety": {
+            "flags_seen": daemon.supervisor.flag_names(flags_seen),
+            "latched_now": daemon.supervisor.flag_names(daemon.supervisor.latched),
+        },
+        "channel": channel,
+    }

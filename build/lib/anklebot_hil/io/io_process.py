@@ -1,0 +1,302 @@
+"""The daemon's I/O in its own process: MCAP logger and Zenoh publisher, fed through shared memory.
+
+The loop only stores rows (:class:`~anklebot_hil.io.shm.SharedRecordRing`) and raw frames
+(:class:`~anklebot_hil.io.shm.SharedCanLog`). Serialising ~10 MCAP messages and two JSON batches per cycle
+happens on the other core, under another GIL: measured with threads in the daemon process
+(``benchmarks/streaming_overhead.py``), a publisher thread holding the GIL while preempted by other
+processes stalled the loop (priority inversion; the GIL has no priority inheritance).
+
+What crosses the process boundary besides the rings:
+- status: the parent sends a snapshot twice a second; the ``status`` queryable serves the latest;
+- commands: the ``cmd/<verb>`` queryable validates in the child (bad input is answered at once);
+  valid ones go to the parent's :class:`~anklebot_hil.loop.commands.CommandInbox`, which the loop polls,
+  and the loop's reply comes back (a rejected command changes nothing);
+- operator audit entries for the MCAP ``/operator`` channel.
+
+The child finishes the MCAP file (summary + index) and undeclares its liveliness token when asked,
+on SIGTERM, or when its parent dies (even by SIGKILL: rows already in shared memory are still
+written). Chunks are flushed at least every 0.5 s, so killing both processes loses at most ~1 s.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from anklebot_hil.io.shm import SharedCanLog, SharedRecordRing
+from anklebot_hil.loop.commands import CommandError, CommandInbox, parse_command, reply
+
+_CTX = mp.get_context("spawn")  # never fork a process that runs zenoh / python-can threads
+
+
+class _AuditSink:
+    """Stands in for ``CommandInbox`` for the logger in the child: only its ``audit`` deque is read."""
+
+    def __init__(self) -> None:
+        self.audit: deque = deque()
+
+
+class _RemoteInbox:
+    """The child's side of the parent's CommandInbox (same ``submit`` and ``counters``)."""
+
+    def __init__(self, cmd_q: Any, timeout_s: float = 2.0) -> None:
+        self._q = cmd_q
+        self._ids = itertools.count()
+        self._waiting: dict[int, tuple[threading.Event, list]] = {}
+        self._lock = threading.Lock()
+        self.timeout_s = timeout_s
+        self.counters = {"rejected": 0, "forwarded": 0, "timeouts": 0}
+
+    def submit(
+        self, verb: str, payload: bytes | bytearray | str | None, timeout_s: float | None = None
+    ) -> dict:
+        try:
+            parse_command(verb, payload)  # reject bad input here; the parent validates again
+        except CommandError as exc:
+            self.counters["rejected"] += 1
+            return reply(verb, False, error=str(exc))
+        k = next(self._ids)
+        box: list = []
+        ev = threading.Event()
+        with self._lock:
+            self._waiting[k] = (ev, box)
+        self.counters["forwarded"] += 1
+        raw = bytes(payload) if isinstance(payload, bytes | bytearray) else (payload or "").encode()
+        self._q.put((k, verb, raw))
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        if not ev.wait(timeout + 1.0):
+            self.counters["timeouts"] += 1
+        with self._lock:
+            self._waiting.pop(k, None)
+        return box[0] if box else reply(verb, False, error="timeout: no reply from the daemon")
+
+    def deliver(self, k: int, rep: dict) -> None:
+        with self._lock:
+            waiting = self._waiting.get(k)
+        if waiting is not None:
+            waiting[1].append(rep)
+            waiting[0].set()
+
+
+def _child(
+    ring_name: str,
+    ring_cap: int,
+    can_name: str,
+    can_cap: int,
+    log: dict | None,
+    zen: dict | None,
+    flag_names: dict[int, str],
+    stop: Any,
+    replies: Any,
+    audit_q: Any,
+    status_q: Any,
+    cmd_q: Any,
+    cmd_reply_q: Any,
+) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent; it stops us in order
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    parent = os.getppid()
+    ring = SharedRecordRing.attach(ring_name, ring_cap)
+    logger = publisher = session = None
+    t_listen = time.monotonic()
+    if zen is not None:  # listen first: dashboards connect while the logger and the daemon start up
+        import zenoh
+
+        from anklebot_hil.io.streaming.session import as_config
+
+        session = zenoh.open(as_config(zen["config"]))
+        t_listen = time.monotonic()
+    readers = []
+    if log is not None:
+        from anklebot_hil.io.mcap_log import McapLogger
+
+        sink = _AuditSink()
+        can = SharedCanLog(can_cap, name=can_name)
+        logger = McapLogger(
+            ring, log["dir"], log["device_id"], log["metadata"], can=can, inbox=sink, flag_names=flag_names
+        )
+        logger.reader.tail = 0  # rows written before we attached are logged too
+        logger.start()
+        readers.append(logger.reader)
+
+        def pump_audit() -> None:
+            while (item := audit_q.get()) is not None:
+                sink.audit.append(item)
+
+        threading.Thread(target=pump_audit, daemon=True).start()
+    status: dict = {"starting": True}
+    if zen is not None:
+        from anklebot_hil.io.streaming.publisher import Publisher
+
+        inbox = _RemoteInbox(cmd_q)
+
+        def pump_status() -> None:
+            while (item := status_q.get()) is not None:
+                status.clear()
+                status.update(item)
+
+        def pump_replies() -> None:
+            while (item := cmd_reply_q.get()) is not None:
+                inbox.deliver(*item)
+
+        threading.Thread(target=pump_status, daemon=True).start()
+        threading.Thread(target=pump_replies, daemon=True).start()
+        publisher = Publisher(
+            ring,
+            zen["device_id"],
+            session=session,
+            status=lambda: dict(status),
+            latched=lambda: status.get("latched"),
+            inbox=inbox,
+            batch_period_s=zen["batch_s"],
+            flag_names=flag_names,
+        )
+        publisher.reader.tail = 0
+        publisher.start()
+        readers.append(publisher.reader)
+    # subscribers that were waiting for the listener need a moment to connect and declare their
+    # interest before the first batch, or they miss it (Zenoh keeps no history for them)
+    time.sleep(max(0.0, (zen or {}).get("startup_grace_s", 0.0) - (time.monotonic() - t_listen)))
+    replies.put(("started", str(logger.path) if logger is not None else None))
+    while not stop.wait(0.02):
+        ring.consumer_tail = min(r.tail for r in readers) if readers else ring.head  # back-pressure
+        if os.getppid() != parent:  # parent died (SIGKILL): finish what is in shared memory
+            break
+    out: dict = {}
+    if publisher is not None:
+        publisher.close()
+        out["zenoh"] = publisher.stats()
+        with contextlib.suppress(Exception):
+            assert session is not None  # opened with the publisher
+            session.close()
+    if logger is not None:
+        out["mcap"] = str(logger.close())
+        out["mcap_stats"] = logger.stats()
+    replies.put(("closed", out))
+
+
+class IOProcess:
+    """Owns the shared rings and the child. The loop writes :attr:`ring` and :attr:`can`."""
+
+    def __init__(
+        self,
+        *,
+        log: dict | None = None,
+        zenoh: dict | None = None,
+        flag_names: dict[int, str] | None = None,
+        ring_capacity: int = 1 << 16,
+        can_capacity: int = 1 << 18,
+    ) -> None:
+        """``log``: {dir, device_id, metadata}; ``zenoh``: {device_id, config, batch_s}; either may be
+        None."""
+        self.ring = SharedRecordRing(ring_capacity)
+        self.can = SharedCanLog(can_capacity) if log is not None else None
+        self._stop = _CTX.Event()
+        self._replies = _CTX.Queue()
+        self._audit = _CTX.Queue()
+        self._status = _CTX.Queue()
+        self._cmd = _CTX.Queue()
+        self._cmd_reply = _CTX.Queue()
+        self.mcap_path: Path | None = None
+        self.result: dict = {}
+        self._started = False
+        self._threads: list[threading.Thread] = []
+        self._quit = threading.Event()
+        if log is not None:
+            Path(log["dir"]).mkdir(parents=True, exist_ok=True)
+            log = {**log, "dir": str(log["dir"])}
+        if zenoh is not None:
+            zenoh = {**zenoh, "config": str(zenoh["config"]) if zenoh.get("config") else None}
+        self.proc = _CTX.Process(
+            target=_child,
+            args=(
+                self.ring.name,
+                ring_capacity,
+                self.can.name if self.can is not None else "",
+                can_capacity,
+                log,
+                zenoh,
+                dict(flag_names or {}),
+                self._stop,
+                self._replies,
+                self._audit,
+                self._status,
+                self._cmd,
+                self._cmd_reply,
+            ),
+            name="anklebot-io",
+            daemon=False,
+        )
+
+    def start(self) -> None:
+        """Launch the child (its imports take a second or two); :meth:`wait_started` before the loop."""
+        self.proc.start()
+
+    def wait_started(self, timeout_s: float = 60.0) -> Path | None:
+        if self._started:
+            return self.mcap_path
+        try:
+            _, path = self._replies.get(timeout=timeout_s)[:2]
+        except Exception as exc:
+            self.close(timeout_s=2.0)
+            raise RuntimeError(f"I/O process did not start: {exc!r}") from exc
+        self._started = True
+        self.mcap_path = Path(path) if path else None
+        return self.mcap_path
+
+    def serve(self, inbox: CommandInbox, status: Any, status_period_s: float = 0.5) -> None:
+        """Parent side: relay commands to ``inbox`` (the loop polls it) and send ``status()`` snapshots."""
+
+        def relay() -> None:
+            while (item := self._cmd.get()) is not None:
+                k, verb, payload = item
+                threading.Thread(
+                    target=lambda k=k, v=verb, p=payload: self._cmd_reply.put((k, inbox.submit(v, p))),
+                    daemon=True,
+                ).start()
+
+        def snapshots() -> None:
+            while not self._quit.wait(status_period_s):
+                with contextlib.suppress(Exception):  # a status failure must not stop the relay
+                    self._status.put(status())
+
+        for fn, name in ((relay, "io-commands"), (snapshots, "io-status")):
+            th = threading.Thread(target=fn, name=name, daemon=True)
+            th.start()
+            self._threads.append(th)
+        self._status.put(status())
+
+    def operator(self, event: tuple) -> None:
+        """Forward one command audit entry (t_s, verb, args, reply) to the MCAP /operator channel."""
+        self._audit.put(event)
+
+    def close(self, timeout_s: float = 30.0) -> dict:
+        """Ask the child to finish (publisher stats, MCAP file); wait; release shared memory."""
+        self._quit.set()
+        if self.proc.is_alive():
+            self._stop.set()
+            try:
+                msg = self._replies.get(timeout=timeout_s)
+                if msg[0] == "started":
+                    msg = self._replies.get(timeout=timeout_s)
+                if msg[0] == "closed":
+                    self.result = msg[1]
+            except Exception:  # noqa: BLE001 - report below
+                self.result = {"error": "I/O process did not report closing"}
+            for q in (self._audit, self._status, self._cmd, self._cmd_reply):
+                q.put(None)
+            self.proc.join(timeout_s)
+            if self.proc.is_alive():
+                self.proc.terminate()
+        self.ring.close()
+        if self.can is not None:
+            self.can.close()
+        return self.result

@@ -1,0 +1,448 @@
+"""Session logging to MCAP: a thread that drains its own :class:`RingReader` (off the hot loop).
+
+One file per session, ``<logdir>/<device_id>_<YYYYmmddTHHMMSSZ>.mcap`` (UTC at start). Every channel
+uses ``json`` messages with a ``jsonschema`` schema, so Foxglove shows typed fields:
+
+- one message per cycle on ``/state``, ``/estimates``, ``/commands`` (torque command and feed-forward),
+  ``/timing`` and ``/truth`` (only cycles with emulator ground truth); together they hold every
+  column of ``RECORD_FIELDS`` (joined on ``cycle``, see :func:`anklebot_hil.io.mcap_recover.load_records`);
+- ``/safety``: one message per change of (flags, severity);
+- ``/can/rx``, ``/can/tx``: raw frames queued by the loop via :meth:`CanFrameLog.log_can_frame`;
+- ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`).
+
+Log time = publish time = the cycle's controller time ``t_s`` in ns (simulated time in lockstep).
+One metadata record ``session`` (profile, user, experiment, configuration, software version,
+feed-forward on/off: the design notes require the latter in every log).
+
+Crash safety: chunks are compressed (zstd when ``zstandard`` is installed, else lz4) and the current
+chunk is closed and written every ``flush_period_s`` (default 0.5 s wall clock), so a SIGKILL loses
+at most about that plus one drain period. :meth:`McapLogger.close` (call it on SIGTERM/SIGINT)
+writes the summary and indexes. A killed file is read with :mod:`anklebot_hil.io.mcap_recover`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+from mcap.writer import CompressionType, Writer
+
+from anklebot_hil.core.record import COL, RECORD_FIELDS, RecordRing
+from anklebot_hil.io.ports import AuditSource, FrameSource
+from anklebot_hil.io.streaming.fields import (
+    MCAP_ROW_TOPICS,
+    TRUTH_FIELDS,
+    columns_json,
+    flag_names_of,
+    severity_name,
+)
+from anklebot_hil.io.streaming.schema import build_schemas
+
+log = logging.getLogger(__name__)
+
+REQUIRED_METADATA = ("friction_feedforward", "gravity_feedforward")
+CAN_TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
+_C_CYCLE, _C_T, _C_FLAGS, _C_SEV = COL["cycle"], COL["t_s"], COL["flags"], COL["severity"]
+_TRUTH_IDX = [COL[f] for f in TRUTH_FIELDS]
+
+
+def _pkg_version(name: str) -> str:
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def pick_compression(name: str = "auto") -> CompressionType:
+    """``auto``: zstd if the ``zstandard`` package is importable, else lz4 (``lz4``), else none."""
+    name = name.lower()
+    if name == "auto":
+        try:
+            import zstandard  # noqa: F401
+
+            return CompressionType.ZSTD
+        except ImportError:
+            pass
+        try:
+            import lz4.frame  # noqa: F401
+
+            return CompressionType.LZ4
+        except ImportError:
+            return CompressionType.NONE
+    return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[name]
+
+
+def session_filename(device_id: str, when: datetime | None = None) -> str:
+    when = (when or datetime.now(UTC)).astimezone(UTC)
+    return f"{device_id}_{when.strftime('%Y%m%dT%H%M%SZ')}.mcap"
+
+
+def _to_str(v: Any) -> str:
+    if isinstance(v, str):
+        return v
+    if hasattr(v, "model_dump"):
+        return orjson.dumps(v.model_dump(mode="json")).decode()
+    return orjson.dumps(v, default=str).decode()
+
+
+def build_session_metadata(
+    profile: Any = None,
+    *,
+    user: int | str | None = None,
+    experiment: int | None = None,
+    config: Any = None,
+    device_id: str | None = None,
+    friction_feedforward: bool | None = None,
+    gravity_feedforward: bool | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, str]:
+    """The ``session`` metadata record (all values strings; JSON for structures).
+
+    Feed-forward flags default to the profile's ``controller`` section; pass them explicitly if
+    the daemon's configuration overrides the profile.
+    """
+    ctrl = getattr(profile, "controller", None)
+    ff = (
+        friction_feedforward
+        if friction_feedforward is not None
+        else getattr(ctrl, "friction_feedforward", None)
+    )
+    gf = (
+        gravity_feedforward if gravity_feedforward is not None else getattr(ctrl, "gravity_feedforward", None)
+    )
+    md: dict[str, Any] = {
+        "device_id": device_id or "",
+        "profile_name": getattr(profile, "name", "") or "",
+        "profile": profile if profile is not None else "",
+        "user": "" if user is None else user,
+        "experiment": "" if experiment is None else experiment,
+        "configuration": config if config is not None else "",
+        "friction_feedforward": "unknown" if ff is None else str(bool(ff)).lower(),
+        "gravity_feedforward": "unknown" if gf is None else str(bool(gf)).lower(),
+        "friction_feedforward_fraction": getattr(ctrl, "friction_feedforward_fraction", ""),
+        "software_version": _pkg_version("anklebot-hil"),
+        "python": platform.python_version(),
+        "mcap_version": _pkg_version("mcap"),
+        "zenoh_version": _pkg_version("eclipse-zenoh"),
+        "host": platform.node(),
+        "record_fields": ",".join(RECORD_FIELDS),
+        "start_utc": datetime.now(UTC).isoformat(),
+        "time_base": "log_time = controller time t_s in ns (simulated time in lockstep)",
+    }
+    if extra:
+        md.update(extra)
+    return {k: _to_str(v) for k, v in md.items()}
+
+
+class CanFrameLog:
+    """Queue of raw CAN frames from the loop to the logger (unbounded deque, capped by a length check).
+
+    Loop cost: one ``len`` + one tuple + ``deque.append`` (+ ``bytes()`` copy when ``data`` is a
+    bytearray): about 0.3 µs per frame in CPython 3.11. When full, frames are counted in
+    ``dropped`` and never block. Single consumer (the logger thread).
+    """
+
+    __slots__ = ("capacity", "dropped", "_q")
+
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        self.capacity = capacity
+        self.dropped = 0
+        self._q: deque[tuple[str, float, int, bytes]] = deque()
+
+    def log_can_frame(self, direction: str, t: float, arb_id: int, data: bytes | bytearray) -> None:
+        """Queue one frame; ``direction`` is ``"rx"`` or ``"tx"``; ``t`` in controller seconds."""
+        if len(self._q) < self.capacity:
+            self._q.append((direction, t, arb_id, bytes(data)))
+        else:
+            self.dropped += 1
+
+    def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
+        self.log_can_frame("rx", t, arb_id, data)
+
+    def log_tx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
+        self.log_can_frame("tx", t, arb_id, data)
+
+    def drain(self, max_frames: int = 1 << 20) -> list[tuple[str, float, int, bytes]]:
+        q = self._q
+        out: list[tuple[str, float, int, bytes]] = []
+        while q and len(out) < max_frames:
+            out.append(q.popleft())
+        return out
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+def _ns(t_s: float) -> int:
+    return int(round(t_s * 1e9)) if t_s == t_s and t_s >= 0 else 0
+
+
+class McapLogger:
+    """The logging thread. ``start()`` opens the file; ``close()`` finishes it (summary + index)."""
+
+    def __init__(
+        self,
+        ring: RecordRing,
+        logdir: str | Path,
+        device_id: str,
+        metadata: Mapping[str, str],
+        *,
+        can: FrameSource | None = None,
+        inbox: AuditSource | None = None,
+        compression: str = "auto",
+        chunk_size: int = 512 * 1024,
+        flush_period_s: float = 0.5,
+        poll_period_s: float = 0.02,
+        flag_names: Mapping[int, str] | None = None,
+        fsync: bool = False,
+        start_time: datetime | None = None,
+    ) -> None:
+        missing = [k for k in REQUIRED_METADATA if k not in metadata]
+        if missing:
+            raise ValueError(f"session metadata lacks {missing} (use build_session_metadata)")
+        if flush_period_s <= 0 or poll_period_s <= 0:
+            raise ValueError("flush_period_s and poll_period_s must be > 0")
+        self.reader = ring.reader()
+        self.device_id = device_id
+        self.logdir = Path(logdir)
+        self.metadata = {k: _to_str(v) for k, v in metadata.items()}
+        self.metadata.setdefault("device_id", device_id)
+        self.can = can
+        self.inbox = inbox
+        self.compression = pick_compression(compression)
+        self.chunk_size = chunk_size
+        self.flush_period_s = flush_period_s
+        self.poll_period_s = poll_period_s
+        self.flag_names = dict(flag_names) if flag_names else None
+        self.fsync = fsync
+        self._start_time = start_time
+        self.path: Path | None = None
+        self._fh: Any = None  # the open .mcap file (binary), None until start()
+        self._writer: Writer | None = None
+        self._ch: dict[str, int] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()  # serialises drain() between the thread and close()
+        self._last_flush = 0.0
+        self._last_log_ns = 0
+        self._last_safety: tuple[int, int] | None = None
+        self.counts: dict[str, int] = {}
+        self.rows = 0
+        self.flushes = 0
+        self.errors = 0
+        self.last_error: str | None = None
+        self.closed = False
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> McapLogger:
+        if self._writer is not None:
+            return self
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        name = session_filename(self.device_id, self._start_time)
+        path = self.logdir / name
+        i = 1
+        while path.exists():
+            path = self.logdir / f"{name[:-5]}_{i}.mcap"
+            i += 1
+        self.path = path
+        self._fh = open(path, "wb")  # noqa: SIM115 - closed in close()
+        w = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
+        w.start(profile="", library=f"anklebot-hil/{_pkg_version('anklebot-hil')}")
+        schemas = build_schemas()
+
+        def channel(topic: str, schema_file: str) -> None:
+            sid = w.register_schema(
+                name=f"anklebot_hil.{schema_file.removesuffix('.json')}",
+                encoding="jsonschema",
+                data=orjson.dumps(schemas[schema_file]),
+            )
+            self._ch[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self.counts[topic] = 0
+
+        for topic in MCAP_ROW_TOPICS:
+            channel(topic, f"mcap_{topic.strip('/')}.json")
+        channel("/safety", "safety.json")
+        channel("/can/rx", "mcap_can.json")
+        channel("/can/tx", "mcap_can.json")
+        channel("/operator", "mcap_operator.json")
+        w.add_metadata("session", self.metadata)
+        self._writer = w
+        self._flush()
+        self._thread = threading.Thread(target=self._run, name="mcap-logger", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self, timeout_s: float = 5.0) -> Path | None:
+        """Drain what is left, write summary and indexes, close the file. Idempotent."""
+        if self.closed:
+            return self.path
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+        with self._lock:
+            if self._writer is not None:
+                try:
+                    self._drain_locked()
+                except Exception as exc:
+                    self._error(exc)
+                self._writer.finish()
+                self._fh.flush()
+                if self.fsync:
+                    os.fsync(self._fh.fileno())
+                self._fh.close()
+                self._writer = None
+            self.closed = True
+        return self.path
+
+    def __enter__(self) -> McapLogger:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def stats(self) -> dict:
+        return {
+            "path": str(self.path) if self.path else None,
+            "rows": self.rows,
+            "dropped": self.reader.dropped,
+            "can_dropped": self.can.dropped if self.can is not None else 0,
+            "messages": dict(self.counts),
+            "flushes": self.flushes,
+            "errors": self.errors,
+            "last_error": self.last_error,
+        }
+
+    # -- thread --------------------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.wait(self.poll_period_s):
+            with self._lock:
+                if self._writer is None:
+                    return
+                try:
+                    self._drain_locked()
+                    if time.monotonic() - self._last_flush >= self.flush_period_s:
+                        self._flush()
+                except Exception as exc:
+                    self._error(exc)
+
+    def _error(self, exc: Exception) -> None:
+        self.errors += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        log.exception("mcap logger")
+
+    def _flush(self) -> None:
+        assert self._writer is not None
+        self._writer.flush()
+        if self.fsync:
+            os.fsync(self._fh.fileno())
+        self._last_flush = time.monotonic()
+        self.flushes += 1
+
+    def drain(self) -> int:
+        """Write everything new now (normally done by the thread). Returns rows written."""
+        with self._lock:
+            return self._drain_locked()
+
+    def _drain_locked(self) -> int:
+        rows = self.reader.read()
+        n = len(rows)
+        if n:
+            self.rows += n
+            self._write_rows(rows)
+        if self.can is not None and len(self.can):
+            self._write_can(self.can.drain())
+        if self.inbox is not None and self.inbox.audit:
+            self._write_operator()
+        return n
+
+    def _add(self, topic: str, log_ns: int, data: bytes, seq: int = 0) -> None:
+        assert self._writer is not None
+        self._writer.add_message(self._ch[topic], log_ns, data, log_ns, seq & 0xFFFFFFFF)
+        self.counts[topic] += 1
+
+    def _write_rows(self, rows: np.ndarray) -> None:
+        t = rows[:, _C_T]
+        t = np.where(np.isfinite(t) & (t >= 0), t, 0.0)
+        all_ns = np.rint(t * 1e9).astype(np.int64)
+        cycles = np.nan_to_num(rows[:, _C_CYCLE]).astype(np.int64)
+        truth_rows = np.isfinite(rows[:, _TRUTH_IDX]).any(axis=1)
+        for start in range(0, len(rows), 200):  # slices: give the loop thread the GIL in between
+            sl = slice(start, start + 200)
+            for topic, fields in MCAP_ROW_TOPICS.items():
+                sub, ns, cyc = rows[sl], all_ns[sl], cycles[sl]
+                if topic == "/truth":
+                    m = truth_rows[sl]
+                    if not m.any():
+                        continue
+                    sub, ns, cyc = sub[m], ns[m], cyc[m]
+                cid = self._ch[topic]
+                assert self._writer is not None
+                add = self._writer.add_message
+                for lt, c, vals in zip(
+                    ns.tolist(), cyc.tolist(), zip(*columns_json(sub, fields), strict=True), strict=True
+                ):
+                    add(cid, lt, orjson.dumps(dict(zip(fields, vals, strict=True))), lt, c & 0xFFFFFFFF)
+                self.counts[topic] += len(sub)
+            time.sleep(0)
+        self._write_safety(rows, cycles, t)
+        self._last_log_ns = int(all_ns[-1])
+
+    def _write_safety(self, rows: np.ndarray, cycles: np.ndarray, t: np.ndarray) -> None:
+        flags = np.nan_to_num(rows[:, _C_FLAGS]).astype(np.int64)
+        sev = np.nan_to_num(rows[:, _C_SEV]).astype(np.int64)
+        changed = np.empty(len(rows), dtype=bool)
+        last = self._last_safety
+        changed[0] = last is None or flags[0] != last[0] or sev[0] != last[1]
+        changed[1:] = (flags[1:] != flags[:-1]) | (sev[1:] != sev[:-1])
+        for i in np.flatnonzero(changed).tolist():
+            f, s = int(flags[i]), int(sev[i])
+            t_s = float(t[i])
+            msg: dict[str, Any] = {
+                "device_id": self.device_id,
+                "seq": self.counts["/safety"],
+                "reason": "change",
+                "cycle": int(cycles[i]),
+                "t_s": t_s,
+                "flags": f,
+                "active": flag_names_of(f, self.flag_names),
+                "severity": s,
+                "severity_name": severity_name(s),
+                "latched": None,
+            }
+            self._add("/safety", _ns(t_s), orjson.dumps(msg), msg["seq"])
+        self._last_safety = (int(flags[-1]), int(sev[-1]))
+
+    def _write_can(self, frames: list[tuple[str, float, int, bytes]]) -> None:
+        for direction, t, arb_id, data in frames:
+            topic = CAN_TOPICS.get(direction)
+            if topic is None:
+                continue
+            msg = {
+                "t_s": t,
+                "id": arb_id,
+                "id_hex": f"0x{arb_id:X}",
+                "dlc": len(data),
+                "data_hex": data.hex(),
+            }
+            self._add(topic, _ns(t), orjson.dumps(msg), self.counts[topic])
+
+    def _write_operator(self) -> None:
+        assert self.inbox is not None
+        audit = self.inbox.audit
+        while audit:
+            t_s, verb, args, rep = audit.popleft()
+            ns = _ns(t_s) if t_s is not None else self._last_log_ns
+            msg = {"t_s": t_s, "verb": verb, "args": args, "reply": rep}
+            self._add("/operator", ns, orjson.dumps(msg, default=str), self.counts["/operator"])

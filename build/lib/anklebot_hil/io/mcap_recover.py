@@ -1,0 +1,176 @@
+"""Read session MCAP files, including what a killed writer left (no summary, truncated chunk).
+
+Reading streams the records front to back (``mcap.stream_reader.StreamReader``, the reader under
+``NonSeekingReader.iter_messages(log_time_order=False)``) and stops quietly at the first incomplete
+record, so every chunk that was flushed before the kill is recovered. :func:`recover` rewrites such a
+file into a finished, indexed one; :func:`load_records` rebuilds the ``RECORD_FIELDS`` matrix.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import orjson
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
+
+from anklebot_hil.core.record import COL, N_FIELDS
+from anklebot_hil.io.mcap_log import pick_compression
+from anklebot_hil.io.streaming.fields import MCAP_ROW_TOPICS
+
+
+@dataclass
+class SessionInfo:
+    """Everything readable from one file."""
+
+    topics: dict[str, list[dict]] = field(default_factory=dict)
+    log_times: dict[str, list[int]] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    schemas: dict[str, dict] = field(default_factory=dict)  # topic -> JSON schema
+    complete: bool = False  # footer reached (file was closed properly)
+    error: str | None = None  # why reading stopped early (truncated file)
+
+
+def iter_raw(path: str | Path) -> Iterator[Schema | Channel | Message | Metadata | Footer]:
+    """Schema/Channel/Message/Metadata/Footer records in file order; stops at a truncated record."""
+    with open(path, "rb") as fh:
+        stream = io.BufferedReader(fh)  # type: ignore[arg-type]
+        reader = StreamReader(stream, record_size_limit=1 << 30)
+        it = reader.records
+        while True:
+            try:
+                rec = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:  # EndOfFile, struct.error, bad chunk: the writer was killed
+                raise _Truncated(f"{type(exc).__name__}: {exc}") from None
+            if isinstance(rec, Schema | Channel | Message | Metadata | Footer):
+                yield rec
+
+
+class _Truncated(Exception):
+    pass
+
+
+def read_session_info(path: str | Path, topics: set[str] | None = None) -> SessionInfo:
+    info = SessionInfo()
+    channels: dict[int, Channel] = {}
+    schemas: dict[int, Schema] = {}
+    try:
+        for rec in iter_raw(path):
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+                info.topics.setdefault(rec.topic, [])
+                info.log_times.setdefault(rec.topic, [])
+                if rec.schema_id in schemas and schemas[rec.schema_id].encoding == "jsonschema":
+                    info.schemas[rec.topic] = orjson.loads(schemas[rec.schema_id].data)
+            elif isinstance(rec, Message):
+                ch = channels.get(rec.channel_id)
+                if ch is None or (topics is not None and ch.topic not in topics):
+                    continue
+                info.topics[ch.topic].append(orjson.loads(rec.data))
+                info.log_times[ch.topic].append(rec.log_time)
+            elif isinstance(rec, Metadata):
+                info.metadata[rec.name] = dict(rec.metadata)
+            elif isinstance(rec, Footer):
+                info.complete = True
+    except _Truncated as exc:
+        info.error = str(exc)
+    return info
+
+
+def read_session(path: str | Path) -> dict[str, list[dict]]:
+    """``{topic: [decoded JSON message, ...]}`` in file order (works on killed files too)."""
+    return read_session_info(path).topics
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    return read_session_info(path, topics=set()).metadata
+
+
+@dataclass
+class RecoveryReport:
+    out_path: Path
+    messages: dict[str, int]
+    complete: bool
+    error: str | None
+
+
+def recover(path: str | Path, out_path: str | Path, compression: str = "auto") -> RecoveryReport:
+    """Copy every readable record of ``path`` into a finished, indexed MCAP at ``out_path``."""
+    out_path = Path(out_path)
+    counts: dict[str, int] = {}
+    schema_map: dict[int, int] = {}
+    channel_map: dict[int, int] = {}
+    topic_of: dict[int, str] = {}
+    complete, error = False, None
+    with open(out_path, "wb") as fh:
+        w = Writer(fh, compression=pick_compression(compression))
+        w.start(library="anklebot-hil/mcap_recover")
+        try:
+            for rec in iter_raw(path):
+                if isinstance(rec, Schema):
+                    schema_map[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                elif isinstance(rec, Channel):
+                    channel_map[rec.id] = w.register_channel(
+                        rec.topic, rec.message_encoding, schema_map.get(rec.schema_id, 0), dict(rec.metadata)
+                    )
+                    topic_of[rec.id] = rec.topic
+                    counts.setdefault(rec.topic, 0)
+                elif isinstance(rec, Message):
+                    if rec.channel_id in channel_map:
+                        w.add_message(
+                            channel_map[rec.channel_id],
+                            rec.log_time,
+                            rec.data,
+                            rec.publish_time,
+                            rec.sequence,
+                        )
+                        counts[topic_of[rec.channel_id]] += 1
+                elif isinstance(rec, Metadata):
+                    w.add_metadata(rec.name, dict(rec.metadata))
+                elif isinstance(rec, Footer):
+                    complete = True
+        except _Truncated as exc:
+            error = str(exc)
+        w.finish()
+    return RecoveryReport(out_path, counts, complete, error)
+
+
+def load_records(path: str | Path) -> np.ndarray:
+    """The logged records as a ``(n, N_FIELDS)`` float64 array in ``RECORD_FIELDS`` order.
+
+    Rows are the cycles present on ``/state`` (sorted by cycle); columns of other channels that are
+    missing for a cycle (e.g. ``/truth`` on a real robot, or the torn tail of a killed file) are NaN.
+    """
+    info = read_session_info(path, topics=set(MCAP_ROW_TOPICS))
+    state = info.topics.get("/state", [])
+    if not state:
+        return np.empty((0, N_FIELDS))
+    tables: dict[str, np.ndarray] = {}
+    for topic, fields in MCAP_ROW_TOPICS.items():
+        msgs = info.topics.get(topic, [])
+        arr = np.array([[m.get(f) for f in fields] for m in msgs], dtype=np.float64)
+        tables[topic] = arr.reshape(len(msgs), len(fields))
+    st = tables["/state"]
+    order = np.argsort(st[:, 0], kind="stable")
+    st = st[order]
+    cycles = st[:, 0]
+    out = np.full((len(st), N_FIELDS), np.nan)
+    for topic, fields in MCAP_ROW_TOPICS.items():
+        arr = st if topic == "/state" else tables[topic]
+        if not len(arr):
+            continue
+        idx = np.searchsorted(cycles, arr[:, 0])
+        idx_c = np.minimum(idx, len(cycles) - 1)
+        ok = cycles[idx_c] == arr[:, 0]
+        cols = [COL[f] for f in fields]
+        out[np.ix_(idx_c[ok], cols)] = arr[ok]
+    return out

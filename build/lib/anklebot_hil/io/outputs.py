@@ -1,0 +1,95 @@
+"""Everything that leaves the loop: MCAP log and Zenoh streaming/commands, in one I/O process.
+
+Built before the daemon (it provides the ring, the CAN log and the command inbox the daemon writes
+to), attached to the daemon once it exists (status snapshots and command relay), closed at the end.
+Without a log and without Zenoh it is just an in-process ring (tests, the study).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+from anklebot_hil.core.record import RecordRing
+from anklebot_hil.loop.commands import CommandInbox
+from anklebot_hil.safety import MASK_NAMES
+
+
+class Outputs:
+    def __init__(
+        self,
+        *,
+        device_id: str,
+        log_dir: Path | None = None,
+        metadata: dict[str, str] | None = None,
+        zenoh_config: Path | str | None = None,
+        zenoh: bool = False,
+        batch_ms: float = 10.0,
+        ring_capacity: int = 1 << 16,
+        startup_grace_s: float = 1.5,
+    ) -> None:
+        self.device_id = device_id
+        self.inbox: CommandInbox | None = CommandInbox() if zenoh else None
+        self.io = None
+        self._stop = threading.Event()
+        self._forwarder: threading.Thread | None = None
+        if log_dir is not None or zenoh:
+            from anklebot_hil.io.io_process import IOProcess
+
+            self.io = IOProcess(
+                log={"dir": log_dir, "device_id": device_id, "metadata": metadata or {}} if log_dir else None,
+                zenoh={
+                    "device_id": device_id,
+                    "config": zenoh_config,
+                    "batch_s": batch_ms / 1000.0,
+                    "startup_grace_s": startup_grace_s,
+                }
+                if zenoh
+                else None,
+                flag_names=MASK_NAMES,
+                ring_capacity=ring_capacity,
+            )
+            self.io.start()  # the child imports and opens Zenoh while the daemon is being built
+            self.ring: RecordRing = self.io.ring
+            self.can = self.io.can
+        else:
+            self.ring = RecordRing(ring_capacity)
+            self.can = None
+
+    def attach(self, daemon) -> None:  # noqa: ANN001 - anklebot_hil.loop.daemon.Daemon
+        """Wait for the I/O process; relay commands to the daemon's inbox and send status snapshots."""
+        if self.io is None:
+            return
+        self.io.wait_started()
+        if self.inbox is not None:
+            self.io.serve(self.inbox, daemon.status)
+            self._forwarder = threading.Thread(target=self._forward_audit, name="audit-forward", daemon=True)
+            self._forwarder.start()
+
+    def _forward_audit(self) -> None:
+        assert self.inbox is not None and self.io is not None
+        audit = self.inbox.audit
+        while not self._stop.wait(0.05):
+            while audit:
+                self.io.operator(audit.popleft())
+
+    def readers_behind(self) -> int:
+        """Rows the slowest consumer still has to read (for lockstep back-pressure)."""
+        return self.ring.head - self.ring.consumer_tail if self.io is not None else 0  # type: ignore[attr-defined]
+
+    def wait_caught_up(self, max_behind: int, timeout_s: float = 10.0) -> None:
+        """Lockstep runs faster than real time: let the consumers keep up instead of dropping rows."""
+        deadline = time.monotonic() + timeout_s
+        while self.readers_behind() > max_behind and time.monotonic() < deadline:
+            time.sleep(0.001)
+
+    def close(self) -> dict:
+        """Finish the log, stop streaming; returns {"mcap": path, "mcap_stats": ..., "zenoh": stats}."""
+        self._stop.set()
+        if self._forwarder is not None:
+            self._forwarder.join(1.0)
+            assert self.inbox is not None and self.io is not None
+            while self.inbox.audit:
+                self.io.operator(self.inbox.audit.popleft())
+        return self.io.close() if self.io is not None else {}

@@ -1,0 +1,166 @@
+"""Shared-memory variants of the record ring and the CAN frame log.
+
+They let the MCAP logger run in its own process (its own GIL and core): the loop writes rows and
+frames into preallocated shared memory exactly as into the in-process ring, and the logger process
+attaches by name and drains with its own cursors. The write cursor (``head``) lives in the shared
+block too, and is advanced only after the row is complete.
+"""
+
+from __future__ import annotations
+
+from multiprocessing import shared_memory
+
+import numpy as np
+
+from anklebot_hil.core.record import N_FIELDS, RecordRing
+
+_HEADER = 16  # bytes: int64 head counter (writer) and int64 tail (the consumer's progress)
+
+
+def _attach(name: str) -> shared_memory.SharedMemory:
+    """Attach without taking ownership: the creating process unlinks the block, not this one.
+
+    A ``spawn`` child shares its parent's resource tracker, whose registration is a set: attaching
+    adds nothing and the parent's ``unlink`` unregisters it once. If the parent is killed, the
+    tracker unlinks the block after the last process using it has exited.
+    """
+    return shared_memory.SharedMemory(name=name)
+
+
+class SharedRecordRing(RecordRing):
+    """A :class:`RecordRing` whose rows and head counter are in a named shared-memory block."""
+
+    def __init__(self, capacity: int = 1 << 15, name: str | None = None) -> None:
+        size = _HEADER + capacity * N_FIELDS * 8
+        self._owner = name is None
+        self.shm = shared_memory.SharedMemory(create=True, size=size) if name is None else _attach(name)
+        self.capacity = capacity
+        self._head = np.ndarray((1,), dtype=np.int64, buffer=self.shm.buf, offset=0)
+        self._tail = np.ndarray((1,), dtype=np.int64, buffer=self.shm.buf, offset=8)
+        self.buf = np.ndarray((capacity, N_FIELDS), dtype=np.float64, buffer=self.shm.buf, offset=_HEADER)
+        if self._owner:
+            self._head[0] = 0
+            self._tail[0] = 0
+            self.buf[:] = 0.0
+
+    @property
+    def head(self) -> int:  # type: ignore[override]
+        return int(self._head[0])
+
+    @head.setter
+    def head(self, value: int) -> None:
+        self._head[0] = value
+
+    def slot(self) -> np.ndarray:
+        return self.buf[int(self._head[0]) % self.capacity]
+
+    def commit(self) -> None:
+        self._head[0] += 1
+
+    @property
+    def consumer_tail(self) -> int:
+        """Rows the other process has consumed (it publishes its cursor here)."""
+        return int(self._tail[0])
+
+    @consumer_tail.setter
+    def consumer_tail(self, value: int) -> None:
+        self._tail[0] = value
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    @classmethod
+    def attach(cls, name: str, capacity: int) -> SharedRecordRing:
+        return cls(capacity, name=name)
+
+    def close(self) -> None:
+        del self._head, self._tail, self.buf
+        self.shm.close()
+        if self._owner:
+            self.shm.unlink()
+
+
+class SharedCanLog:
+    """Raw CAN frames (direction, time, id, payload) in a shared ring; same API as ``CanFrameLog``.
+
+    Loop side: :meth:`log_rx` / :meth:`log_tx` (a few numpy stores, no allocation). Logger side:
+    :meth:`drain` returns what is new; frames overwritten before they were read are counted in
+    ``dropped``.
+    """
+
+    def __init__(self, capacity: int = 1 << 16, name: str | None = None) -> None:
+        size = _HEADER + capacity * (8 + 8 + 8)
+        self._owner = name is None
+        self.shm = shared_memory.SharedMemory(create=True, size=size) if name is None else _attach(name)
+        self.capacity = capacity
+        self._head = np.ndarray((1,), dtype=np.int64, buffer=self.shm.buf, offset=0)
+        self._t = np.ndarray((capacity,), dtype=np.float64, buffer=self.shm.buf, offset=_HEADER)
+        # meta: id (bits 0-28) | dlc << 32 | direction (1 = tx) << 40
+        self._meta = np.ndarray(
+            (capacity,), dtype=np.int64, buffer=self.shm.buf, offset=_HEADER + 8 * capacity
+        )
+        self._data = np.ndarray(
+            (capacity, 8), dtype=np.uint8, buffer=self.shm.buf, offset=_HEADER + 16 * capacity
+        )
+        if self._owner:
+            self._head[0] = 0
+        self._tail = int(self._head[0])
+        self.dropped = 0
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    def _log(self, tx: int, t: float, arb_id: int, data: bytes | bytearray) -> None:
+        h = int(self._head[0])
+        i = h % self.capacity
+        n = len(data)
+        if n > 8:
+            n = 8
+        self._t[i] = t
+        self._meta[i] = arb_id | (n << 32) | (tx << 40)
+        self._data[i, :n] = np.frombuffer(data, dtype=np.uint8, count=n)
+        self._head[0] = h + 1
+
+    def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
+        self._log(0, t, arb_id, data)
+
+    def log_tx(self, t: float, arb_id: int, data: bytes) -> None:
+        self._log(1, t, arb_id, data)
+
+    def log_can_frame(self, direction: str, t: float, arb_id: int, data: bytes) -> None:
+        self._log(1 if direction == "tx" else 0, t, arb_id, data)
+
+    def __len__(self) -> int:
+        return int(self._head[0]) - self._tail
+
+    def drain(self, max_frames: int = 1 << 20) -> list[tuple[str, float, int, bytes]]:
+        head = int(self._head[0])
+        behind = head - self._tail
+        if behind > self.capacity - 1:
+            lost = behind - (self.capacity - 1)
+            self.dropped += lost
+            self._tail += lost
+        n = min(head - self._tail, max_frames)
+        out = []
+        for k in range(self._tail, self._tail + n):
+            i = k % self.capacity
+            meta = int(self._meta[i])
+            dlc = (meta >> 32) & 0xFF
+            out.append(
+                (
+                    "tx" if meta >> 40 else "rx",
+                    float(self._t[i]),
+                    meta & 0x1FFFFFFF,
+                    self._data[i, :dlc].tobytes(),
+                )
+            )
+        self._tail += n
+        return out
+
+    def close(self) -> None:
+        del self._head, self._t, self._meta, self._data
+        self.shm.close()
+        if self._owner:
+            self.shm.unlink()

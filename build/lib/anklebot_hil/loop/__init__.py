@@ -1,0 +1,1 @@
+"""The fixed-rate loop: the daemon's cycle, its command inbox, clocks and real-time setup."""

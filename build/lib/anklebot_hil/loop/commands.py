@@ -1,0 +1,355 @@
+"""Operator commands: validated off the loop, applied by the loop, answered to the caller.
+
+Flow: a Zenoh queryable thread calls :meth:`CommandInbox.submit` with the verb and the raw JSON
+payload. Validation (JSON, verb, types, bounds) happens right there, in the caller's thread; a bad
+command is answered with an error and nothing is enqueued. A valid command is put on a deque and the
+caller blocks (with a timeout) until the loop thread takes it in :meth:`CommandInbox.poll` (called
+once per cycle; one ``if not deque`` when empty), applies it through :class:`DaemonControl` and
+hands the reply back. A command the loop did not take before the timeout is withdrawn (never
+applied late) and answered with a timeout error.
+
+Replies are JSON objects ``{"ok": bool, "verb": str, "error": reason?, "result": {...}?}``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import orjson
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from anklebot_hil.device.profile import Mode
+
+#: Observer instances of the default set (algorithm_model).
+OBSERVERS: tuple[str, ...] = ("gmo_int", "kf_int", "kfm_int", "gmo_act", "kf_act", "kfm_act")
+
+#: Tunable parameters per observer algorithm with inclusive bounds (name -> (low, high)).
+#: GMO gain K_I (Eqs. 8-10); KF / KF-M process and measurement noise scale q, r (Eqs. 13-15, 18-20).
+PARAM_BOUNDS: dict[str, dict[str, tuple[float, float]]] = {
+    "gmo": {"K_I": (0.1, 100.0)},
+    "kf": {"q": (1e-9, 10.0), "r": (1e-9, 10.0)},
+    "kfm": {"q": (1e-9, 10.0), "r": (1e-9, 10.0)},
+}
+
+#: Upper bound of an experiment's duration (s).
+MAX_DURATION_S = 3600.0
+MAX_PAYLOAD_BYTES = 4096
+
+
+def observer_algorithm(observer: str) -> str:
+    """``"kfm_int"`` -> ``"kfm"``."""
+    return observer.rsplit("_", 1)[0]
+
+
+class _Cmd(BaseModel):
+    """Strict: no extra keys, no type coercion ("1" is not 1, true is not 1)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class SetMode(_Cmd):
+    mode: Literal["passive", "resistive", "cooperative"]
+
+    @property
+    def mode_enum(self) -> Mode:
+        return Mode[self.mode.upper()]
+
+
+class StartExperiment(_Cmd):
+    experiment: int = Field(ge=1, le=3, description="1 sine, 2 gait passive, 3 gait resistive")
+    user: int | None = Field(default=None, ge=1, le=6)
+    duration_s: float | None = Field(default=None, gt=0.0, le=MAX_DURATION_S, allow_inf_nan=False)
+
+
+class StopExperiment(_Cmd):
+    pass
+
+
+class EnableMotor(_Cmd):
+    pass
+
+
+class DisableMotor(_Cmd):
+    pass
+
+
+class ResetFaults(_Cmd):
+    pass
+
+
+class SetObserverParam(_Cmd):
+    observer: Literal["gmo_int", "kf_int", "kfm_int", "gmo_act", "kf_act", "kfm_act"]
+    param: str
+    value: float = Field(allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _in_table(self) -> SetObserverParam:
+        table = PARAM_BOUNDS[observer_algorithm(self.observer)]
+        if self.param not in table:
+            raise ValueError(
+                f"param {self.param!r} is not tunable on {self.observer} (tunable: {sorted(table)})"
+            )
+        lo, hi = table[self.param]
+        if not (lo <= self.value <= hi) or not math.isfinite(self.value):
+            raise ValueError(f"{self.observer}.{self.param} = {self.value} out of bounds [{lo:g}, {hi:g}]")
+        return self
+
+
+#: verb -> request model.
+VERBS: dict[str, type[_Cmd]] = {
+    "set_mode": SetMode,
+    "start_experiment": StartExperiment,
+    "stop_experiment": StopExperiment,
+    "enable_motor": EnableMotor,
+    "disable_motor": DisableMotor,
+    "reset_faults": ResetFaults,
+    "set_observer_param": SetObserverParam,
+}
+
+
+@runtime_checkable
+class DaemonControl(Protocol):
+    """What the loop implements. Each method runs in the loop thread and returns ``(ok, reason)``.
+
+    A refusal (``ok`` False, e.g. the supervisor refuses ``reset_faults`` while a fault persists)
+    must leave the daemon unchanged.
+    """
+
+    def set_mode(self, mode: Mode) -> tuple[bool, str]: ...
+
+    def start_experiment(
+        self, experiment: int, user: int | None, duration_s: float | None
+    ) -> tuple[bool, str]: ...
+
+    def stop_experiment(self) -> tuple[bool, str]: ...
+
+    def enable_motor(self) -> tuple[bool, str]: ...
+
+    def disable_motor(self) -> tuple[bool, str]: ...
+
+    def reset_faults(self) -> tuple[bool, str]: ...
+
+    def set_observer_param(self, observer: str, param: str, value: float) -> tuple[bool, str]: ...
+
+
+class CommandError(ValueError):
+    """A command rejected before it reached the loop; the message is the reason."""
+
+
+def _format_validation(err: ValidationError) -> str:
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "<payload>"
+        msg = e["msg"].removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}")
+    return "; ".join(parts)
+
+
+def parse_command(verb: str, payload: bytes | bytearray | str | None) -> _Cmd:
+    """Validate one command; raise :class:`CommandError` with the reason. Empty payload = ``{}``."""
+    model = VERBS.get(verb)
+    if model is None:
+        raise CommandError(f"unknown verb {verb!r} (known: {', '.join(VERBS)})")
+    if payload is None or len(payload) == 0:
+        data: Any = {}
+    else:
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise CommandError(f"payload too large ({len(payload)} > {MAX_PAYLOAD_BYTES} bytes)")
+        try:
+            data = orjson.loads(payload)
+        except orjson.JSONDecodeError as exc:
+            raise CommandError(f"bad JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise CommandError(f"payload must be a JSON object, got {type(data).__name__}")
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise CommandError(_format_validation(err)) from None
+
+
+def apply_command(verb: str, cmd: _Cmd, control: DaemonControl) -> tuple[bool, str]:
+    """Dispatch a validated command to the loop's control surface (loop thread)."""
+    if isinstance(cmd, SetMode):
+        return control.set_mode(cmd.mode_enum)
+    if isinstance(cmd, StartExperiment):
+        return control.start_experiment(cmd.experiment, cmd.user, cmd.duration_s)
+    if isinstance(cmd, SetObserverParam):
+        return control.set_observer_param(cmd.observer, cmd.param, cmd.value)
+    return getattr(control, verb)()
+
+
+def reply(verb: str, ok: bool, *, error: str | None = None, result: Any = None) -> dict:
+    out: dict[str, Any] = {"ok": ok, "verb": verb}
+    if error is not None:
+        out["error"] = error
+    if result is not None:
+        out["result"] = result
+    return out
+
+
+class _Pending:
+    __slots__ = ("verb", "cmd", "done", "reply", "state", "lock", "submitted")
+
+    def __init__(self, verb: str, cmd: _Cmd) -> None:
+        self.verb = verb
+        self.cmd = cmd
+        self.done = threading.Event()
+        self.reply: dict | None = None
+        self.state = 0  # 0 queued, 1 taken by the loop, 2 withdrawn by the submitter
+        self.lock = threading.Lock()
+        self.submitted = time.monotonic()
+
+
+class CommandInbox:
+    """Hand-off between the command server thread(s) and the loop thread.
+
+    ``submit`` (any thread, blocking) validates and waits for the loop; ``poll`` (loop thread, once
+    per cycle) applies what is queued. ``audit`` is a bounded deque of applied/refused commands
+    (``(t_s, verb, args, reply)``) that the MCAP logger drains into ``/operator``.
+    """
+
+    def __init__(self, timeout_s: float = 1.0, max_pending: int = 32, audit_len: int = 4096) -> None:
+        self.timeout_s = timeout_s
+        self.max_pending = max_pending
+        self._q: deque[_Pending] = deque()
+        self.audit: deque[tuple[float | None, str, dict, dict]] = deque(maxlen=audit_len)
+        self.counters = {"accepted": 0, "refused": 0, "rejected": 0, "timeouts": 0, "errors": 0}
+        self._count_lock = threading.Lock()
+
+    def _count(self, key: str) -> None:
+        with self._count_lock:
+            self.counters[key] += 1
+
+    # -- command-server side -------------------------------------------------------------------
+    def submit(
+        self, verb: str, payload: bytes | bytearray | str | None, timeout_s: float | None = None
+    ) -> dict:
+        """Validate, enqueue, wait for the loop's reply (dict). Never raises for bad input."""
+        try:
+            cmd = parse_command(verb, payload)
+        except CommandError as exc:
+            self._count("rejected")
+            return reply(verb, False, error=str(exc))
+        if len(self._q) >= self.max_pending:
+            self._count("rejected")
+            return reply(verb, False, error=f"busy: {len(self._q)} commands pending")
+        p = _Pending(verb, cmd)
+        self._q.append(p)
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        if not p.done.wait(timeout):
+            with p.lock:
+                if p.state == 0:
+                    p.state = 2
+                    self._count("timeouts")
+                    return reply(
+                        verb,
+                        False,
+                        error=f"timeout: the loop did not take the command in {timeout:g} s; not applied",
+                    )
+            p.done.wait(max(timeout, 1.0))  # taken: the loop is applying it right now
+        return p.reply or reply(verb, False, error="internal: no reply from the loop")
+
+    def submit_json(
+        self, verb: str, payload: bytes | bytearray | str | None, timeout_s: float | None = None
+    ) -> bytes:
+        return orjson.dumps(self.submit(verb, payload, timeout_s))
+
+    # -- loop side -------------------------------------------------------------------------------
+    def poll(self, control: DaemonControl, t_s: float | None = None) -> int:
+        """Apply queued commands (loop thread, once per cycle). O(1) when empty; returns count applied."""
+        if not self._q:
+            return 0
+        n = 0
+        while self._q:
+            p = self._q.popleft()
+            with p.lock:
+                if p.state != 0:
+                    continue  # withdrawn after a timeout
+                p.state = 1
+            args = p.cmd.model_dump()
+            try:
+                ok, reason = apply_command(p.verb, p.cmd, control)
+            except Exception as exc:  # the loop must survive a buggy handler
+                ok, reason = False, f"internal error applying {p.verb}: {type(exc).__name__}: {exc}"
+                self._count("errors")
+            if ok:
+                p.reply = reply(p.verb, True, result={"args": args, "message": reason})
+                self._count("accepted")
+            else:
+                p.reply = reply(p.verb, False, error=reason or "refused")
+                self._count("refused")
+            self.audit.append((t_s, p.verb, args, p.reply))
+            p.done.set()
+            n += 1
+        return n
+
+    def pending(self) -> int:
+        return len(self._q)
+
+
+def request_schema() -> dict:
+    """JSON Schema (2020-12) of command request payloads, one ``$defs`` entry per verb."""
+    defs: dict[str, Any] = {}
+    for verb, model in VERBS.items():
+        s = model.model_json_schema()
+        s.pop("title", None)
+        s["additionalProperties"] = False
+        for prop in s.get("properties", {}).values():
+            prop.pop("title", None)
+        defs[verb] = s
+    # bounds of set_observer_param.value depend on (observer, param): one if/then per pair
+    rules = []
+    for algo, table in PARAM_BOUNDS.items():
+        obs = [o for o in OBSERVERS if observer_algorithm(o) == algo]
+        rules.append(
+            {
+                "if": {"properties": {"observer": {"enum": obs}}, "required": ["observer"]},
+                "then": {"properties": {"param": {"enum": sorted(table)}}},
+            }
+        )
+        for param, (lo, hi) in table.items():
+            rules.append(
+                {
+                    "if": {
+                        "properties": {"observer": {"enum": obs}, "param": {"const": param}},
+                        "required": ["observer", "param"],
+                    },
+                    "then": {"properties": {"value": {"minimum": lo, "maximum": hi}}},
+                }
+            )
+    defs["set_observer_param"]["allOf"] = rules
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": "https://anklebot-hil/schemas/command_request.json",
+        "title": "anklebot-hil command request payload (query payload of anklebot/<id>/cmd/<verb>)",
+        "description": "Validate with {'$ref': '#/$defs/<verb>'}; an empty payload means {}.",
+        "$defs": defs,
+    }
+
+
+def reply_schema() -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": "https://anklebot-hil/schemas/command_reply.json",
+        "title": "anklebot-hil command reply",
+        "type": "object",
+        "required": ["ok", "verb"],
+        "additionalProperties": False,
+        "properties": {
+            "ok": {"type": "boolean"},
+            "verb": {"type": "string"},
+            "error": {"type": "string", "description": "why the command was rejected/refused"},
+            "result": {
+                "type": "object",
+                "properties": {"args": {"type": "object"}, "message": {"type": "string"}},
+                "required": ["args", "message"],
+            },
+        },
+        "if": {"properties": {"ok": {"const": False}}},
+        "then": {"required": ["error"]},
+        "else": {"required": ["result"]},
+    }

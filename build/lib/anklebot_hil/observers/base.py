@@ -1,0 +1,317 @@
+"""Common observer interface, run-time parameters and the shared Kalman machinery.
+
+An observer is an instance of (algorithm, :class:`~anklebot_hil.core.model.NominalModel`, parameters).
+Pure code: no CAN, Zenoh, files or logging.
+
+Hot path contract (called 6 times per cycle at 2 kHz): :meth:`Observer.update` takes exactly
+``(theta, dtheta, tau_r)`` as floats and returns the disturbance estimate ``d_hat`` in N m, signed
+"positive = torque acting on the robot in +theta". It allocates nothing on the default (fast) path
+and is deterministic: the same inputs, the same model in force at each cycle, the same parameters
+and the same ``ts`` give bit-identical estimates (:func:`run_offline` re-runs a record).
+
+Timing convention (forward Euler, as the paper's ``A_k = I + A_c T_s``, ``B_k = T_s B_c``): the
+sample passed at cycle k is ``(theta_k, dtheta_k, tau_r_k)`` and ``tau_r_k`` is taken as acting
+over ``[k, k+1)``. Each update first corrects with the measurement of cycle k, returns the
+corrected estimate, then predicts to k+1 with the input of cycle k.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import scipy.linalg
+from pydantic import BaseModel, ConfigDict, Field
+
+from anklebot_hil.core.model import NominalModel, eq4
+
+#: The record columns an observer consumes, in the order of :meth:`Observer.update`'s arguments
+#: (names as in :data:`anklebot_hil.core.record.RECORD_FIELDS`). Together with the model in force at each
+#: cycle (record columns ``user`` and ``mode`` + the profile), the :meth:`Observer.describe` dict and
+#: the reset cycles, they are everything needed to replay an observer bit for bit.
+INPUT_FIELDS: tuple[str, str, str] = ("theta_rad", "dtheta_rad_s", "tau_r_nm")
+
+
+class ObserverParams(BaseModel):
+    """Run-time tunable observer parameters with declared bounds (design notes, Section 2.4).
+
+    One object for the whole set; each algorithm reads its own fields. Defaults are the paper's.
+    Changing a Kalman Q/R or ``kfm_a_d`` recomputes the steady-state gains (a DARE per cached
+    model, about a millisecond each): do it with :meth:`Observer.prepare_params` off the loop and
+    swap with :meth:`Observer.apply_params`, or accept one slow cycle with :meth:`Observer.set_params`.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    gmo_k_i: float = Field(
+        default=4.0, gt=0.0, le=200.0, description="GMO gain K_I (1/s), the residual's cut-off (Eq. 10)"
+    )
+    kf_q: float = Field(default=0.1, ge=1e-12, le=1e3, description="KF process noise, Q = kf_q * I")
+    kf_r: float = Field(default=1e-3, ge=1e-12, le=1e3, description="KF measurement noise, R = kf_r * I_2")
+    kfm_q: float = Field(default=1e-4, ge=1e-12, le=1e3, description="KF-M process noise, Q = kfm_q * I_2")
+    kfm_r: float = Field(default=1e-5, ge=1e-12, le=1e3, description="KF-M measurement noise (scalar)")
+    kfm_a_d: float = Field(
+        default=0.0, ge=-100.0, le=0.0, description="KF-M disturbance dynamics A_d (1/s), 0 = random walk"
+    )
+    fast_path: bool = Field(default=True, description="steady-state fixed-gain Kalman update (validated)")
+
+
+@dataclass(frozen=True, slots=True)
+class ModelConsts:
+    """A nominal model flattened to floats for the hot path."""
+
+    inertia: float
+    damping: float
+    stiffness: float
+    gravity_mgx: float
+    static_nm: float
+    coulomb_nm: float
+    viscous: float
+    delta: float
+
+    @classmethod
+    def of(cls, m: NominalModel) -> ModelConsts:
+        f = m.friction
+        return cls(
+            inertia=m.inertia,
+            damping=m.damping,
+            stiffness=m.stiffness,
+            gravity_mgx=m.gravity_mgx,
+            static_nm=f.static_nm,
+            coulomb_nm=f.coulomb_nm,
+            viscous=f.viscous_nms_per_rad,
+            delta=f.stiction_velocity_rad_s,
+        )
+
+
+def share_matrices(kf: Any, plan: Any) -> None:
+    """Point a filterpy KalmanFilter at a plan's F, B, H, Q, R (filterpy only reads them, never in
+    place, so the read-only arrays are shared instead of copied)."""
+    kf.F, kf.B, kf.H, kf.Q, kf.R = plan.F, plan.B, plan.H, plan.Q, plan.R
+
+
+def gravity_friction(c: ModelConsts, theta: float, dtheta: float, tau_r: float) -> tuple[float, float]:
+    """``(G(theta), tau_f(dtheta))`` exactly as :meth:`NominalModel.known_torque` computes them (Eq. 4)."""
+    g = c.gravity_mgx * math.cos(theta) if c.gravity_mgx else 0.0
+    return g, eq4(dtheta, tau_r, c.static_nm, c.coulomb_nm, c.viscous, c.delta)
+
+
+class Observer(ABC):
+    """Base class: (algorithm, nominal model, parameters) with a model cache for cheap switching.
+
+    ``models`` are extra nominal models to precompute at construction (e.g. the active model of
+    every user and mode), so that :meth:`set_model` at run time is a dict lookup plus a few float
+    assignments. A model not precomputed is built on first use (a DARE: slow, avoid in the loop).
+    """
+
+    #: short algorithm name, also the middle part of the record column ``est_<name>_<int|act>_nm``
+    name: ClassVar[str] = ""
+    #: the record columns consumed per cycle (see :data:`INPUT_FIELDS`)
+    inputs_used: ClassVar[tuple[str, ...]] = INPUT_FIELDS
+
+    def __init__(
+        self,
+        model: NominalModel,
+        params: ObserverParams | None = None,
+        ts: float = 5e-4,
+        models: Iterable[NominalModel] | Mapping[Any, NominalModel] = (),
+    ) -> None:
+        if not (ts > 0.0 and math.isfinite(ts)):
+            raise ValueError(f"ts must be a positive finite period, got {ts!r}")
+        self.ts = float(ts)
+        self.params = params if params is not None else ObserverParams()
+        self._check_params(self.params)
+        extra = models.values() if isinstance(models, Mapping) else models
+        self._cache: dict[NominalModel, Any] = {}
+        for m in (model, *extra):
+            self.prepare(m)
+        self._model = model
+        self._plan = self._cache[model]
+        self.d_hat = 0.0
+        self._on_model(None, self._plan)
+        self.reset()
+
+    # ----------------------------------------------------------------------- public API
+    @property
+    def model(self) -> NominalModel:
+        """The nominal model in force."""
+        return self._model
+
+    @property
+    def kind(self) -> str:
+        """``"interaction"`` or ``"active"`` (the model's kind)."""
+        return self._model.kind
+
+    @property
+    def column(self) -> str:
+        """The record column this observer fills, e.g. ``est_kf_act_nm``."""
+        return f"est_{self.name}_{'int' if self._model.kind == 'interaction' else 'act'}_nm"
+
+    def prepare(self, model: NominalModel) -> None:
+        """Precompute everything for ``model`` (idempotent; heavy: call off the hot path)."""
+        if model not in self._cache:
+            self._cache[model] = self._build(model, self.params)
+
+    def set_model(self, model: NominalModel) -> None:
+        """Switch the nominal model (user or mode change). Cheap when ``model`` was prepared.
+
+        The estimator state carries over (bumpless); states in momentum units are rescaled by the
+        inertia ratio. Call it before :meth:`update` of the first cycle the new model is in force.
+        """
+        if model is self._model:
+            return
+        plan = self._cache.get(model)
+        if plan is None:
+            self.prepare(model)
+            plan = self._cache[model]
+        self._model = model
+        if plan is self._plan:  # an equal model: nothing to rebind
+            return
+        old = self._plan
+        self._plan = plan
+        self._on_model(old, plan)
+
+    def prepare_params(self, params: ObserverParams) -> dict[NominalModel, Any]:
+        """Build the caches for ``params`` for every known model (pure; may run off the loop thread)."""
+        self._check_params(params)
+        return {m: self._build(m, params) for m in self._cache}
+
+    def apply_params(self, params: ObserverParams, plans: dict[NominalModel, Any]) -> None:
+        """Swap in caches from :meth:`prepare_params` (cheap). The estimator state carries over."""
+        old = self._plan
+        self.params = params
+        self._cache = dict(plans)
+        self._plan = self._cache[self._model]
+        self._on_model(old, self._plan)
+        self._on_params()
+
+    def set_params(self, params: ObserverParams) -> None:
+        """:meth:`prepare_params` + :meth:`apply_params` in one (slow for the Kalman filters)."""
+        self.apply_params(params, self.prepare_params(params))
+
+    def describe(self) -> dict[str, Any]:
+        """Everything besides the per-cycle inputs that fixes the output (for log metadata)."""
+        m = self._model
+        return {
+            "algorithm": self.name,
+            "column": self.column,
+            "ts_s": self.ts,
+            "params": self.params.model_dump(),
+            "model": {
+                "kind": m.kind,
+                "inertia": m.inertia,
+                "damping": m.damping,
+                "stiffness": m.stiffness,
+                "gravity_mgx": m.gravity_mgx,
+                "friction": m.friction.model_dump(),
+            },
+            "inputs_used": list(self.inputs_used),
+        }
+
+    @abstractmethod
+    def update(self, theta: float, dtheta: float, tau_r: float) -> float:
+        """One cycle: return ``d_hat`` (N m). Non-finite inputs are ignored (last estimate held)."""
+
+    @abstractmethod
+    def reset(self) -> None:
+        """Forget the estimator state; the next update re-initialises from its inputs (``d_hat = 0``)."""
+
+    # ----------------------------------------------------------------------- hooks
+    def _check_params(self, params: ObserverParams) -> None:  # noqa: B027 - optional hook
+        """Reject parameters unusable at this ``ts`` (beyond the pydantic bounds)."""
+
+    @abstractmethod
+    def _build(self, model: NominalModel, params: ObserverParams) -> Any:
+        """The precomputed plan for one model."""
+
+    @abstractmethod
+    def _on_model(self, old: Any, new: Any) -> None:
+        """Bind the plan ``new`` to the hot-path attributes (``old`` is None at construction)."""
+
+    def _on_params(self) -> None:  # noqa: B027 - optional hook
+        """Parameters changed (after the plan was bound)."""
+
+
+# --------------------------------------------------------------------------- Kalman machinery
+def steady_state_gain(
+    F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Steady-state prior covariance ``P`` and gain ``K = P H' (H P H' + R)^-1`` of the filter.
+
+    ``P`` solves the filtering DARE ``P = F P F' - F P H' (H P H' + R)^-1 H P F' + Q`` (the fixed
+    point of filterpy's predict/update recursion). Solved with :func:`scipy.linalg.solve_discrete_are`
+    on the dual system; the residual is checked, and if the solver is inaccurate (e.g. near-repeated
+    unit-circle modes) the Riccati recursion is iterated to convergence instead.
+    """
+    P = None
+    try:
+        P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, R)
+        P = 0.5 * (P + P.T)
+        if _dare_residual(P, F, H, Q, R) > 1e-9 * max(1.0, float(np.abs(P).max())):
+            P = None
+    except (np.linalg.LinAlgError, ValueError):
+        P = None
+    if P is None:
+        P = _iterate_riccati(F, H, Q, R)
+    S = H @ P @ H.T + R
+    K = np.linalg.solve(S.T, (P @ H.T).T).T
+    return P, K
+
+
+def _dare_residual(P: np.ndarray, F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray) -> float:
+    S = H @ P @ H.T + R
+    PHt = P @ H.T
+    nxt = F @ (P - PHt @ np.linalg.solve(S, PHt.T)) @ F.T + Q
+    return float(np.abs(nxt - P).max())
+
+
+def _iterate_riccati(
+    F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray, tol: float = 1e-14
+) -> np.ndarray:
+    """Filtering DARE by the structured doubling algorithm (quadratic convergence; fallback only)."""
+    n = F.shape[0]
+    a = F.T.copy()  # the dual (control) problem: A = F', B = H'
+    g = H.T @ np.linalg.solve(R, H)
+    h = Q.copy()
+    eye = np.eye(n)
+    for _ in range(200):
+        w = eye + g @ h
+        wa = np.linalg.solve(w, a)
+        wg = np.linalg.solve(w, g)
+        h_next = h + a.T @ h @ wa
+        g = g + a @ wg @ a.T
+        a = a @ wa
+        h_next = 0.5 * (h_next + h_next.T)
+        if float(np.abs(h_next - h).max()) <= tol * max(1.0, float(np.abs(h_next).max())):
+            return h_next
+        h = h_next
+    raise RuntimeError("doubling algorithm for the DARE did not converge")
+
+
+def run_offline(
+    observer: Observer,
+    theta: Sequence[float] | np.ndarray,
+    dtheta: Sequence[float] | np.ndarray,
+    tau_r: Sequence[float] | np.ndarray,
+    models: Sequence[NominalModel] | None = None,
+    reset: bool = True,
+) -> np.ndarray:
+    """Re-run ``observer`` over recorded inputs; bit-identical to the loop given the same models.
+
+    ``models[k]`` is the model in force at cycle k (None: keep the current one). The observer is
+    reset first unless ``reset`` is False.
+    """
+    if reset:
+        observer.reset()
+    n = len(theta)
+    out = np.empty(n)
+    upd = observer.update
+    for k in range(n):
+        if models is not None:
+            observer.set_model(models[k])
+        out[k] = upd(float(theta[k]), float(dtheta[k]), float(tau_r[k]))
+    return out

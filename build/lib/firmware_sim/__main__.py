@@ -1,0 +1,108 @@
+"""``python -m firmware_sim``: run the emulated firmware node in real time on any python-can bus.
+
+Example::
+
+    python -m firmware_sim --interface socketcan --channel vcan0 --sim-interface socketcan \\
+        --sim-channel vcan1 --user 1 --rate 2000 --seed 7 --fault drop:encoder@2.0+0.5 --fault estop@10+0.2
+
+Runs until SIGINT/SIGTERM (or ``--duration`` seconds), then prints the counters as JSON on stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import can
+import typer
+
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
+from firmware_sim.faults import FaultPlan, FaultSpecError
+from firmware_sim.firmware import Firmware
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    typer.secho(msg, err=True, fg=typer.colors.RED)
+    raise typer.Exit(code)
+
+
+@app.command()
+def main(
+    interface: Annotated[str, typer.Option(help="python-can interface of the control bus")] = "socketcan",
+    channel: Annotated[str, typer.Option(help="control bus channel")] = "vcan0",
+    sim_interface: Annotated[str | None, typer.Option(help="sim-channel interface (default: none)")] = None,
+    sim_channel: Annotated[
+        str | None, typer.Option(help="sim-channel channel (SIM_TRUTH/SIM_DISPLAY)")
+    ] = None,
+    profile: Annotated[Path, typer.Option(help="device profile (TOML)")] = DEFAULT_PROFILE,
+    user: Annotated[int, typer.Option(min=1, help="user id in the profile")] = 1,
+    rate: Annotated[float, typer.Option(min=1.0, help="firmware tick rate (Hz)")] = 2000.0,
+    seed: Annotated[int, typer.Option(help="seed of parameters, patient, sensors and faults")] = 0,
+    fault: Annotated[list[str] | None, typer.Option(help="fault spec, repeatable (see faults.py)")] = None,
+    mode: Annotated[int, typer.Option(min=0, max=2, help="initial patient mode 0/1/2")] = 0,
+    identification_error: Annotated[
+        float | None, typer.Option(help="true/nominal parameter error (default: profile)")
+    ] = None,
+    spin_us: Annotated[float, typer.Option(min=0.0, help="busy-wait before each deadline (us)")] = 200.0,
+    duration: Annotated[float | None, typer.Option(min=0.0, help="stop after this many seconds")] = None,
+) -> None:
+    """Emulated Anklebot firmware: answers MOTOR_CMD, streams sensors, simulates plant and patient."""
+    try:
+        prof = load_profile(profile)
+    except ProfileError as exc:
+        _fail(f"bad profile:\n{exc}")
+    try:
+        plan = FaultPlan.parse(fault or [], seed=seed)
+    except FaultSpecError as exc:
+        _fail(f"bad --fault: {exc}")
+    if (sim_interface is None) != (sim_channel is None):
+        _fail("--sim-interface and --sim-channel go together")
+    try:
+        bus = can.Bus(interface=interface, channel=channel)
+        sim_bus = can.Bus(interface=sim_interface, channel=sim_channel) if sim_interface else None
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        _fail(f"cannot open CAN bus: {exc}", 3)
+    stop = threading.Event()
+
+    def _stop(_sig: int, _frm: object) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    timer = threading.Timer(duration, stop.set) if duration is not None else None
+    try:
+        try:
+            fw = Firmware(
+                prof, user, bus, sim_bus, seed=seed, rate_hz=rate, faults=plan, mode=Mode(mode),
+                identification_error=identification_error,
+            )  # fmt: skip
+        except (KeyError, ValueError) as exc:
+            _fail(f"cannot start: {exc}")
+        typer.echo(
+            f"firmware_sim: {prof.name} user {user} at {rate:g} Hz on {interface}:{channel}"
+            + (f" (sim {sim_interface}:{sim_channel})" if sim_bus else "")
+            + (f", faults: {'; '.join(plan.specs())}" if plan else ""),
+            err=True,
+        )
+        if timer is not None:
+            timer.start()
+        timing = fw.run_realtime(stop, spin_s=spin_us * 1e-6)
+        out = fw.stats()
+        out["timing"] = timing
+        typer.echo(json.dumps(out, default=str), err=True)
+    finally:
+        if timer is not None:
+            timer.cancel()
+        for s, h in old.items():
+            signal.signal(s, h)
+        bus.shutdown()
+        if sim_bus is not None:
+            sim_bus.shutdown()
+
+
+if __name__ == "__main__":
+    app()
