@@ -1,1 +1,0 @@
-"""Applications: the CLI and what it runs (demo, service, study, monitor, doctor)."""
