@@ -22,6 +22,7 @@ import math
 import numpy as np
 
 from anklebot_hil.device.profile import Profile
+from anklebot_hil.device.units import Units
 from firmware_sim.noise import Gauss
 
 TWO_PI = 2.0 * math.pi
@@ -43,6 +44,7 @@ class Sensors:
         "range_n",
         "_g",
         "_k",
+        "units",
     )
 
     def __init__(
@@ -52,7 +54,8 @@ class Sensors:
         s = profile.emulator.sensors
         self.cpr = profile.encoder.counts_per_rev
         self.zero_offset = profile.encoder.zero_offset_counts
-        self._k = self.cpr / TWO_PI
+        self.units = Units.of(profile)  # the daemon's conversions; the emulator writes their inverses
+        self._k = self.units.counts_per_rad
         self.joint_nm_per_a = profile.actuator.joint_nm_per_a
         e = s.torque_gain_error
         self.torque_gain = float(1.0 + gen.uniform(-e, e)) if e > 0 else 1.0
@@ -69,14 +72,10 @@ class Sensors:
     def encoder_counts(self, theta: float) -> int:
         """Quantised joint angle in counts (round half away from zero), zero offset added, wrapped to one
         signed revolution (``ENCODER.angle_counts`` is int16 = +-pi for 2^16 counts/rev)."""
-        x = theta * self._k
-        c = (int(x + 0.5) if x >= 0.0 else -int(-x + 0.5)) + self.zero_offset
-        half = self.cpr >> 1
-        c = (c + half) % self.cpr - half  # one revolution, signed (int16 on the wire for 2^16)
-        return -32768 if c < -32768 else (32767 if c > 32767 else c)
+        return self.units.counts(theta)
 
     def counts_to_theta(self, counts: int) -> float:
-        return (counts - self.zero_offset) / self._k
+        return self.units.theta(counts)
 
     # --- actuator ----------------------------------------------------------------------------------
     def applied_torque(self, tau_cmd: float) -> float:
@@ -85,12 +84,12 @@ class Sensors:
 
     def motor_current(self, tau_cmd: float) -> float:
         """Reported motor current (A): ``tau_cmd / (k_t N)`` + noise."""
-        return tau_cmd / self.joint_nm_per_a + self.current_noise_a * self._g.next()
+        return self.units.current_of_tau(tau_cmd) + self.current_noise_a * self._g.next()
 
     # --- load cell ---------------------------------------------------------------------------------
     def load_cell(self, tau_int: float) -> tuple[float, bool]:
         """(reported force in N, saturated) for the true interaction torque ``tau_int`` (N m)."""
-        f = tau_int / self.lever_arm / self.scale + self.lc_offset_n + self.lc_noise_n * self._g.next()
+        f = self.units.force_of_tau(tau_int) + self.lc_offset_n + self.lc_noise_n * self._g.next()
         r = self.range_n
         if f > r:
             return r, True

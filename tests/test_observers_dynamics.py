@@ -90,7 +90,7 @@ def test_gmo_gain_is_a_runtime_parameter(profile):
     k = round(0.2 / TS)
     assert r[k] == pytest.approx(-2.0 * (1.0 - math.exp(-10.0 * 0.2)), abs=2e-3)
     with pytest.raises(ValueError):
-        GMO(model, ObserverParams(gmo_k_i=200.0), ts=0.01)  # K_I ts >= 1
+        GMO(model, ObserverParams(gmo_k_i=100.0), ts=0.01)  # K_I ts >= 1
 
 
 # --------------------------------------------------------------------------- KF (sine model)

@@ -12,7 +12,10 @@ import threading
 import numpy as np
 
 #: Column names (units in the names). Order is the on-the-wire / on-disk order; append only.
-RECORD_FIELDS: tuple[str, ...] = (
+#: The six ``est_*`` columns are the observer bank's built-in instances
+#: (:mod:`anklebot_hil.observers.bank`, which checks them at import); observers registered later
+#: get their columns appended at the end (:func:`append_fields`), so no existing column moves.
+BASE_FIELDS: tuple[str, ...] = (
     "cycle",
     "t_s",  # controller time since start (simulated in lockstep, monotonic in realtime)
     "experiment",
@@ -48,9 +51,65 @@ RECORD_FIELDS: tuple[str, ...] = (
     "lateness_s",
     "compute_s",
 )
-COL: dict[str, int] = {name: i for i, name in enumerate(RECORD_FIELDS)}
-N_FIELDS = len(RECORD_FIELDS)
-ESTIMATE_FIELDS: tuple[str, ...] = tuple(f for f in RECORD_FIELDS if f.startswith("est_"))
+#: Columns appended after :data:`BASE_FIELDS` (registered observers' estimates), in order.
+_extra: list[str] = []
+#: Column name -> index. Updated in place by :func:`append_fields` (existing indices never change).
+COL: dict[str, int] = {name: i for i, name in enumerate(BASE_FIELDS)}
+
+
+def record_fields() -> tuple[str, ...]:
+    """All columns in force, in record order (:data:`BASE_FIELDS` + appended ones)."""
+    return BASE_FIELDS + tuple(_extra)
+
+
+def n_fields() -> int:
+    """Width of a record row."""
+    return len(BASE_FIELDS) + len(_extra)
+
+
+def estimate_fields() -> tuple[str, ...]:
+    """The ``est_*`` columns in record order (the observer bank's instances)."""
+    return tuple(f for f in record_fields() if f.startswith("est_"))
+
+
+def append_fields(names: tuple[str, ...] | list[str]) -> None:
+    """Append columns at the end of the record (observer registration). Build rings afterwards."""
+    for name in names:
+        if name in COL:
+            raise ValueError(f"record column {name!r} exists already")
+    for name in names:
+        COL[name] = n_fields()
+        _extra.append(name)
+
+
+def remove_fields(names: tuple[str, ...] | list[str]) -> None:
+    """Undo :func:`append_fields` for the last appended ``names`` (tests that register temporarily)."""
+    if list(names) != _extra[len(_extra) - len(names) :]:
+        raise ValueError(f"only the last appended columns can be removed, not {list(names)}")
+    for name in names:
+        _extra.remove(name)
+        del COL[name]
+
+
+def adopt_fields(fields: tuple[str, ...] | list[str]) -> None:
+    """Make this process's layout equal ``fields`` (the I/O child process adopts its parent's)."""
+    fields = tuple(fields)
+    if fields[: len(BASE_FIELDS)] != BASE_FIELDS:
+        raise ValueError("record layout does not start with BASE_FIELDS")
+    if fields != record_fields():
+        remove_fields(list(_extra))
+        append_fields(fields[len(BASE_FIELDS) :])
+
+
+def __getattr__(name: str) -> object:
+    """``RECORD_FIELDS``, ``N_FIELDS``, ``ESTIMATE_FIELDS``: the layout at the time of the lookup."""
+    if name == "RECORD_FIELDS":
+        return record_fields()
+    if name == "N_FIELDS":
+        return n_fields()
+    if name == "ESTIMATE_FIELDS":
+        return estimate_fields()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class RecordRing:
@@ -58,7 +117,7 @@ class RecordRing:
 
     def __init__(self, capacity: int = 1 << 15) -> None:
         self.capacity = capacity
-        self.buf = np.zeros((capacity, N_FIELDS), dtype=np.float64)
+        self.buf = np.zeros((capacity, n_fields()), dtype=np.float64)
         self.head = 0  # rows written so far (monotonic)
         self._lock = threading.Lock()
 

@@ -21,14 +21,29 @@ import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from .stats import ESTIMATORS, MODES, clean_observations  # noqa: E402
+from .stats import MODES, clean_observations, estimators  # noqa: E402
 
 MAX_PLOT_POINTS = 4000
 DPI = 110
-#: Paper colours: KF red, GMO green, KF-M purple (Fig. 5 caption).
+#: Paper colours: KF red, GMO green, KF-M purple (Fig. 5 caption); registered observers cycle these.
 EST_COLORS = {"KF": "tab:red", "GMO": "tab:green", "KF-M": "tab:purple"}
-#: Time-series column suffix per estimator.
-EST_COLUMNS = {"KF": "kf", "GMO": "gmo", "KF-M": "kfm"}
+_MORE_COLORS = ("tab:blue", "tab:orange", "tab:brown", "tab:pink", "tab:olive")
+
+
+def est_color(display: str) -> str:
+    if display in EST_COLORS:
+        return EST_COLORS[display]
+    extra = [d for d in estimators() if d not in EST_COLORS]
+    return _MORE_COLORS[extra.index(display) % len(_MORE_COLORS)] if display in extra else "tab:gray"
+
+
+def est_columns() -> dict[str, str]:
+    """Display name -> the algorithm's name, the middle of the record column (from the bank)."""
+    from anklebot_hil.observers import bank
+
+    return {a.display: a.name for a in bank.algorithms()}
+
+
 MODE_COLORS = {0: "#e8f0fb", 1: "#fbe9e7", 2: "#eaf6ea"}
 MODE_NAMES = {0: "passive", 1: "resistive", 2: "cooperative"}
 USER_MARKERS = "osD^vP*X"
@@ -90,7 +105,7 @@ def plot_time_response(ts: TimeSeries, path: str | Path, title: str = "") -> Pat
         return v is not None and bool(np.isfinite(v).any())
 
     # a real robot has no true tau_a (NaN column): then no active panel
-    has_active = finite("true_tau_a_nm") and any(finite(f"est_{c}_act_nm") for c in EST_COLUMNS.values())
+    has_active = finite("true_tau_a_nm") and any(finite(f"est_{c}_act_nm") for c in est_columns().values())
     n_panels = 4 if has_active else 3
     fig, axes = plt.subplots(n_panels, 1, figsize=(9.0, 2.3 * n_panels + 0.6), sharex=True)
     for ax in axes:
@@ -113,10 +128,10 @@ def plot_time_response(ts: TimeSeries, path: str | Path, title: str = "") -> Pat
         r = get(ref)
         if r is not None:
             ax.plot(t, r, "k-", lw=1.0, label=ref_label, zorder=3)
-        for est, c in EST_COLUMNS.items():
+        for est, c in est_columns().items():
             v = get(f"est_{c}_{suffix}_nm")
             if v is not None:
-                ax.plot(t, v, color=EST_COLORS[est], lw=0.9, label=rf"$\hat\tau_{{h}}$ {est}")
+                ax.plot(t, v, color=est_color(est), lw=0.9, label=rf"$\hat\tau_{{h}}$ {est}")
         ax.set_ylabel("torque (N m)")
         ax.set_title(panel, fontsize=9, loc="left")
 
@@ -161,8 +176,8 @@ def plot_nrmse_boxes(
     user_color = {u: plt.get_cmap("tab10")(i % 10) for i, u in enumerate(users)}
     for ax, (exp, mode) in zip(axes[0], panels, strict=True):
         cell = sub.loc[(sub["experiment"] == exp) & (sub["mode"] == mode)]
-        data = [cell.loc[cell["estimator"] == e, "nrmse"].to_numpy(dtype=float) for e in ESTIMATORS]
-        pos = np.arange(1, len(ESTIMATORS) + 1)
+        data = [cell.loc[cell["estimator"] == e, "nrmse"].to_numpy(dtype=float) for e in estimators()]
+        pos = np.arange(1, len(estimators()) + 1)
         nonempty = [i for i, d in enumerate(data) if d.size]
         if nonempty:
             bp = ax.boxplot(
@@ -174,9 +189,9 @@ def plot_nrmse_boxes(
                 medianprops={"color": "k"},
             )
             for patch, i in zip(bp["boxes"], nonempty, strict=True):
-                patch.set_facecolor(EST_COLORS[ESTIMATORS[i]])
+                patch.set_facecolor(est_color(estimators()[i]))
                 patch.set_alpha(0.35)
-        for i, est in enumerate(ESTIMATORS):
+        for i, est in enumerate(estimators()):
             rows = cell.loc[cell["estimator"] == est]
             for k, (u, y) in enumerate(zip(rows["user"], rows["nrmse"], strict=True)):
                 jitter = (k - (len(rows) - 1) / 2) * 0.05
@@ -188,7 +203,7 @@ def plot_nrmse_boxes(
                     ms=4,
                     label=f"user {u}" if i == 0 else None,
                 )
-        ax.set_xticks(pos, ESTIMATORS)
+        ax.set_xticks(pos, estimators())
         traj = cell["trajectory"].iloc[0] if len(cell) else ""
         ax.set_title(f"Exp {exp}: {traj} {mode}", fontsize=9)
         ax.set_xlabel("estimator")
@@ -207,9 +222,9 @@ def plot_interaction(df: pd.DataFrame, model: str, path: str | Path, title: str 
     trajectory; one panel per estimator, KF first (the paper's Fig. 10 shows KF)."""
     clean, _ = clean_observations(df)
     sub = clean.loc[(clean["model"] == model) & clean["mode"].isin(("passive", "resistive"))]
-    fig, axes = plt.subplots(1, len(ESTIMATORS), figsize=(10.0, 3.6), sharey=True)
+    fig, axes = plt.subplots(1, len(estimators()), figsize=(10.0, 3.6), sharey=True)
     x = np.arange(2)
-    for ax, est in zip(axes, ESTIMATORS, strict=True):
+    for ax, est in zip(axes, estimators(), strict=True):
         for traj, style in (("sine", "o-"), ("gait", "s--")):
             means, ses = [], []
             for mode in ("passive", "resistive"):
@@ -218,7 +233,7 @@ def plot_interaction(df: pd.DataFrame, model: str, path: str | Path, title: str 
                 ].to_numpy(dtype=float)
                 means.append(v.mean() if v.size else np.nan)
                 ses.append(v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else np.nan)
-            ax.errorbar(x, means, yerr=ses, fmt=style, capsize=3, label=traj, color=EST_COLORS[est])
+            ax.errorbar(x, means, yerr=ses, fmt=style, capsize=3, label=traj, color=est_color(est))
         ax.set_xticks(x, ["passive", "resistive"])
         ax.set_xlim(-0.4, 1.4)
         ax.set_xlabel("operation mode")

@@ -3,10 +3,10 @@
 The observers consume exactly ``theta_rad``, ``dtheta_rad_s``, ``tau_r_nm`` per cycle plus the model
 in force (record columns ``user`` and ``mode`` + the profile), see
 :data:`anklebot_hil.observers.INPUT_FIELDS`. Replay builds the same set the daemon builds
-(:func:`~anklebot_hil.observers.default_observers` with the trajectory's frequencies, the period and
-the parameters from the log's metadata) and per cycle does what :meth:`Daemon.cycle` does: on a change
-of ``mode`` it calls ``set_model(active_model(profile, user, mode))`` on the three active observers,
-then ``update`` on all six. A change of ``user`` or ``experiment`` rebuilds the set (as
+(:func:`anklebot_hil.observers.bank.build` with the trajectory's frequencies, the period and the
+parameters from the log's metadata) and per cycle does what :meth:`Daemon.cycle` does: on a change
+of ``mode`` the set's ``set_mode`` (the active-model observers switch), then ``step`` (every
+observer of the bank). A change of ``user`` or ``experiment`` rebuilds the set (as
 ``start_experiment`` does). With unchanged parameters the estimates equal the recorded ones exactly.
 
 Limits: a parameter changed by an operator command *during* a session is not replayed (the set runs
@@ -24,14 +24,13 @@ from typing import Any
 
 import numpy as np
 import orjson
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
-from anklebot_hil.core.model import active_model
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode, Profile, load_profile
 from anklebot_hil.io.mcap_recover import load_records, read_metadata
-from anklebot_hil.loop.commands import OBSERVERS, SetObserverParam, observer_algorithm
-from anklebot_hil.observers import ESTIMATE_COLUMNS, INPUT_FIELDS, Observer, ObserverParams, default_observers
+from anklebot_hil.loop.commands import SetObserverParam
+from anklebot_hil.observers import INPUT_FIELDS, ObserverParams, ObserverSet, bank
 
 
 class ReplayError(ValueError):
@@ -44,14 +43,14 @@ class ReplaySetup:
 
     profile: Profile
     ts: float
-    params: list[ObserverParams]  # per observer, in ESTIMATE_COLUMNS order
+    params: list[BaseModel]  # per observer, in bank.columns() order
     omegas: dict[int, tuple[float, ...]] = field(default_factory=dict)  # experiment -> KF omegas
     source: str = ""
 
 
 # --------------------------------------------------------------------------------------------- --set
 def parse_set(spec: str) -> tuple[str, str, float]:
-    """``"kf_int.q=0.5"`` -> ``("kf_int", "q", 0.5)``, validated against ``commands.PARAM_BOUNDS``."""
+    """``"kf_int.q=0.5"`` -> ``("kf_int", "q", 0.5)``, validated against the bank's bounds."""
     name, sep, value = spec.partition("=")
     observer, dot, param = name.strip().partition(".")
     if not sep or not dot:
@@ -64,21 +63,19 @@ def parse_set(spec: str) -> tuple[str, str, float]:
         SetObserverParam(observer=observer, param=param.strip(), value=v)
     except ValidationError as exc:
         reasons = "; ".join(e["msg"].removeprefix("Value error, ") for e in exc.errors())
-        raise ReplayError(f"--set {spec!r}: {reasons} (observers: {', '.join(OBSERVERS)})") from None
+        raise ReplayError(f"--set {spec!r}: {reasons} (observers: {', '.join(bank.names())})") from None
     return observer, param.strip(), v
 
 
-def apply_sets(params: Sequence[ObserverParams], sets: Iterable[str]) -> list[ObserverParams]:
-    """Per-observer parameters with the ``--set`` overrides applied (mapped by ``daemon.PARAM_FIELDS``)."""
-    from anklebot_hil.loop.daemon import PARAM_FIELDS
-
+def apply_sets(params: Sequence[BaseModel], sets: Iterable[str]) -> list[BaseModel]:
+    """Per-observer parameters with the ``--set`` overrides applied (fields from the bank)."""
     out = list(params)
     for spec in sets:
         observer, param, value = parse_set(spec)
-        i = OBSERVERS.index(observer)
-        fld = PARAM_FIELDS[observer_algorithm(observer)][param]
+        i = bank.names().index(observer)
+        fld = bank.param_field(observer, param)
         try:
-            out[i] = ObserverParams.model_validate({**out[i].model_dump(), fld: value})
+            out[i] = type(out[i]).model_validate({**out[i].model_dump(), fld: value})
         except ValidationError as exc:
             raise ReplayError(f"--set {spec!r}: {exc.errors()[0]['msg']}") from None
     return out
@@ -130,21 +127,26 @@ def setup_from_log(md: Mapping[str, str], records: np.ndarray, profile: Profile 
         else:
             raise ReplayError("the log has no embedded profile: pass --profile")
     describe = _json(md, "observers")
-    describe = describe if isinstance(describe, list) and len(describe) == len(OBSERVERS) else None
+    names = bank.names()
+    describe = describe if isinstance(describe, list) and len(describe) == len(names) else None
     per_obs = _json(md, "observer_params")
-    if describe:
-        params = [ObserverParams.model_validate(d["params"]) for d in describe]
-    elif isinstance(per_obs, dict) and all(k in per_obs for k in OBSERVERS):
-        params = [ObserverParams.model_validate(per_obs[k]) for k in OBSERVERS]
-    else:
-        cfg = _json(md, "configuration")
-        common = cfg.get("observer_params") if isinstance(cfg, dict) else None
-        params = [ObserverParams.model_validate(common or {})] * len(OBSERVERS)
+    try:
+        if describe:
+            params = bank.coerce_params([d["params"] for d in describe])
+        elif isinstance(per_obs, dict) and all(k in per_obs for k in names):
+            params = bank.coerce_params([per_obs[k] for k in names])
+        else:
+            cfg = _json(md, "configuration")
+            common = cfg.get("observer_params") if isinstance(cfg, dict) else None
+            params = bank.default_params(ObserverParams.model_validate(common or {}))
+    except ValidationError as exc:
+        raise ReplayError(f"the log's observer parameters do not validate: {exc}") from None
     omegas: dict[int, tuple[float, ...]] = {}
-    if describe and "omegas_rad_s" in describe[1]:
+    with_omegas = [d for d in describe or () if "omegas_rad_s" in d]
+    if with_omegas:
         exp = _json(md, "experiment")
         if isinstance(exp, int):
-            omegas[exp] = tuple(float(w) for w in describe[1]["omegas_rad_s"])
+            omegas[exp] = tuple(float(w) for w in with_omegas[0]["omegas_rad_s"])
     return ReplaySetup(profile, session_period(md, records, describe), params, omegas)
 
 
@@ -166,26 +168,20 @@ def _first_mode(experiment: int, fallback: int) -> Mode:
         return Mode(fallback)
 
 
-def build_set(setup: ReplaySetup, user: int, experiment: int, mode0: Mode) -> list[Observer]:
-    """The six observers as the daemon builds them (one ``default_observers`` per distinct parameter set)."""
-    omegas = _omegas(setup, experiment)
-    built: dict[ObserverParams, list[Observer]] = {}
-    out = []
-    for i, p in enumerate(setup.params):
-        if p not in built:
-            try:
-                built[p] = default_observers(setup.profile, user, mode0, omegas, setup.ts, p)
-            except ValueError as exc:
-                raise ReplayError(f"observer parameters rejected: {exc}") from None
-        out.append(built[p][i])
-    return out
+def build_set(setup: ReplaySetup, user: int, experiment: int, mode0: Mode) -> ObserverSet:
+    """The bank's observers as the daemon builds them, each with its own parameters."""
+    try:
+        return bank.build(setup.profile, user, mode0, _omegas(setup, experiment), setup.ts, setup.params)
+    except ValueError as exc:
+        raise ReplayError(f"observer parameters rejected: {exc}") from None
 
 
 # --------------------------------------------------------------------------------------------- run
 def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
-    """Recomputed estimates, ``(n, 6)`` in ``ESTIMATE_COLUMNS`` order, cycle by cycle as the daemon does."""
+    """Recomputed estimates, ``(n, n_observers)`` in ``bank.columns()`` order, cycle by cycle as the
+    daemon does."""
     n = len(records)
-    out = np.empty((n, len(ESTIMATE_COLUMNS)))
+    out = np.empty((n, len(bank.columns())))
     if n == 0:
         return out
     th_c, dth_c, tau_c = (COL[f] for f in INPUT_FIELDS)
@@ -193,8 +189,7 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
     exps = records[:, COL["experiment"]]
     modes = records[:, COL["mode"]]
     key: tuple[float, float] | None = None
-    observers: list[Observer] = []
-    active: dict[Mode, Any] = {}
+    observers = ObserverSet([], {})
     mode = Mode.PASSIVE
     for k in range(n):
         row = records[k]
@@ -204,27 +199,19 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
             uid, exp = int(u), int(e)
             mode = _first_mode(exp, int(modes[k]))
             observers = build_set(setup, uid, exp, mode)
-            active = {m: active_model(setup.profile, uid, m) for m in Mode}
-            upd = [o.update for o in observers]
-            actives = observers[3:]
         m = modes[k]
         if m != mode:
             mode = Mode(int(m))
-            act = active[mode]
-            for obs in actives:
-                obs.set_model(act)
-        theta, dtheta, tau_r = float(row[th_c]), float(row[dth_c]), float(row[tau_c])
-        o = out[k]
-        for j, f in enumerate(upd):
-            o[j] = f(theta, dtheta, tau_r)
+            observers.set_mode(mode)
+        out[k] = observers.step(float(row[th_c]), float(row[dth_c]), float(row[tau_c]))
     return out
 
 
 @dataclass
 class ReplayResult:
     records: np.ndarray  # the input records with the est_* columns recomputed
-    recorded: np.ndarray  # the recorded estimates (n, 6)
-    replayed: np.ndarray  # the recomputed estimates (n, 6)
+    recorded: np.ndarray  # the recorded estimates (n, n_observers)
+    replayed: np.ndarray  # the recomputed estimates (n, n_observers)
     setup: ReplaySetup
     metadata: dict[str, str]
     sets: list[str]
@@ -234,12 +221,12 @@ class ReplayResult:
         """Per estimate column: recomputed == recorded, bit for bit (NaN == NaN)."""
         return {
             c: bool(np.array_equal(self.recorded[:, j], self.replayed[:, j], equal_nan=True))
-            for j, c in enumerate(ESTIMATE_COLUMNS)
+            for j, c in enumerate(bank.columns())
         }
 
     def max_abs_diff(self) -> dict[str, float]:
         d = np.abs(self.recorded - self.replayed)
-        return {c: float(np.nanmax(d[:, j])) if len(d) else 0.0 for j, c in enumerate(ESTIMATE_COLUMNS)}
+        return {c: float(np.nanmax(d[:, j])) if len(d) else 0.0 for j, c in enumerate(bank.columns())}
 
 
 def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | None = None) -> ReplayResult:
@@ -256,7 +243,7 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     setup = setup_from_log(md, records, profile)
     setup.params = apply_sets(setup.params, sets)
     setup.source = str(path)
-    cols = [COL[c] for c in ESTIMATE_COLUMNS]
+    cols = [COL[c] for c in bank.columns()]
     recorded = records[:, cols].copy()
     replayed = replay_records(records, setup)
     new = records.copy()
@@ -307,7 +294,7 @@ def comparison_rows(result: ReplayResult) -> list[dict]:
     from anklebot_hil.evaluation.summary import estimator_table
 
     before = result.records.copy()
-    before[:, [COL[c] for c in ESTIMATE_COLUMNS]] = result.recorded
+    before[:, [COL[c] for c in bank.columns()]] = result.recorded
     b = estimator_table(before, result.setup.ts)
     a = estimator_table(result.records, result.setup.ts)
     rows = []

@@ -23,11 +23,11 @@ from . import paper_values as pv
 from .stats import (
     ALPHA,
     CONDITIONS,
-    ESTIMATORS,
     StudyStats,
     analyze_all,
     clean_observations,
     condition_label,
+    estimators,
     ranking_by_median,
 )
 
@@ -131,7 +131,7 @@ def _lt(a: float, b: float) -> bool | None:
 
 def _kfm_lag_check(df: pd.DataFrame, model: str) -> list[Check]:
     sub = df.loc[(df["model"] == model) & (df["experiment"] == 1)]
-    lag = {e: np.abs(sub.loc[sub["estimator"] == e, "lag_s"].to_numpy(dtype=float)) for e in ESTIMATORS}
+    lag = {e: np.abs(sub.loc[sub["estimator"] == e, "lag_s"].to_numpy(dtype=float)) for e in estimators()}
     lag = {e: v[np.isfinite(v)] for e, v in lag.items()}
     kfm = lag["KF-M"]
     tol = pv.KFM_LAG_TOLERANCE_S
@@ -205,7 +205,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
     worst_count, testable = 0, 0
     for exp, _traj, mode in CONDITIONS:
         r = ranking_by_median(s, st.model, exp, mode)
-        if len(r) == len(ESTIMATORS):
+        if len(r) == len(estimators()):
             testable += 1
             worst_count += r[-1] == "KF-M"
     checks.append(
@@ -219,7 +219,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
     checks += _kfm_lag_check(observations, st.model)
     # variability and mode / trajectory ordering
     iqr = {
-        (e, m): _med(s, 1, m, e, "iqr") for e in ESTIMATORS for m in ("passive", "resistive", "cooperative")
+        (e, m): _med(s, 1, m, e, "iqr") for e in estimators() for m in ("passive", "resistive", "cooperative")
     }
     coop = [
         _all_true(
@@ -228,7 +228,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
                 _lt(iqr[(e, "cooperative")], iqr[(e, "resistive")]),
             ]
         )
-        for e in ESTIMATORS
+        for e in estimators()
     ]
     checks.append(
         Check(
@@ -238,13 +238,13 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
             + ", ".join(
                 f"{e} {_f(iqr[(e, 'cooperative')], 3)} vs "
                 f"{_f(iqr[(e, 'passive')], 3)}/{_f(iqr[(e, 'resistive')], 3)}"
-                for e in ESTIMATORS
+                for e in estimators()
             ),
             _status(_all_true(coop)),
         )
     )
-    res_gt_pas = [_lt(_med(s, 1, "passive", e), _med(s, 1, "resistive", e)) for e in ESTIMATORS] + [
-        _lt(_med(s, 2, "passive", e), _med(s, 3, "resistive", e)) for e in ESTIMATORS
+    res_gt_pas = [_lt(_med(s, 1, "passive", e), _med(s, 1, "resistive", e)) for e in estimators()] + [
+        _lt(_med(s, 2, "passive", e), _med(s, 3, "resistive", e)) for e in estimators()
     ]
     checks.append(
         Check(
@@ -254,7 +254,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
             _status(_all_true(res_gt_pas)),
         )
     )
-    coop_lt_res = [_lt(_med(s, 1, "cooperative", e), _med(s, 1, "resistive", e)) for e in ESTIMATORS]
+    coop_lt_res = [_lt(_med(s, 1, "cooperative", e), _med(s, 1, "resistive", e)) for e in estimators()]
     checks.append(
         Check(
             "Cooperative errors lower than resistive (Exp 1 medians, every estimator)",
@@ -263,8 +263,8 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
             _status(_all_true(coop_lt_res)),
         )
     )
-    sine_lt_gait = [_lt(_med(s, 1, "passive", e), _med(s, 2, "passive", e)) for e in ESTIMATORS] + [
-        _lt(_med(s, 1, "resistive", e), _med(s, 3, "resistive", e)) for e in ESTIMATORS
+    sine_lt_gait = [_lt(_med(s, 1, "passive", e), _med(s, 2, "passive", e)) for e in estimators()] + [
+        _lt(_med(s, 1, "resistive", e), _med(s, 3, "resistive", e)) for e in estimators()
     ]
     checks.append(
         Check(
@@ -311,12 +311,12 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
     )
     # two-way ANOVA
     tw = st.two_way
-    modes = [None if math.isnan(tw[e].mode.p) else tw[e].mode.p < 0.01 for e in ESTIMATORS]
+    modes = [None if math.isnan(tw[e].mode.p) else tw[e].mode.p < 0.01 for e in estimators()]
     checks.append(
         Check(
             "Two-way ANOVA: mode significant (p < 0.01) for every estimator",
             "Sec. 3.3.1",
-            ", ".join(f"{e}: {_peq(tw[e].mode.p)}" for e in ESTIMATORS),
+            ", ".join(f"{e}: {_peq(tw[e].mode.p)}" for e in estimators()),
             _status(_all_true(modes)),
         )
     )
@@ -331,13 +331,13 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
     )
     inter = [
         None if tw[e].interaction.significant is None else not tw[e].interaction.significant
-        for e in ESTIMATORS
+        for e in estimators()
     ]
     checks.append(
         Check(
             "Two-way ANOVA: mode × trajectory interaction not significant for any estimator",
             "Sec. 3.3.1, Table 3",
-            ", ".join(f"{e}: {_peq(tw[e].interaction.p)}" for e in ESTIMATORS),
+            ", ".join(f"{e}: {_peq(tw[e].interaction.p)}" for e in estimators()),
             _status(_all_true(inter)),
         )
     )
@@ -352,7 +352,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
         )
     )
     for pair, expected in pv.DUNN_SIGNIFICANT.items():
-        a, b = sorted(pair, key=ESTIMATORS.index)
+        a, b = sorted(pair, key=estimators().index)
         dp = st.dunn.pair(a, b)
         verb = "differ" if expected else "do not differ"
         if dp is None or dp.significant is None:
@@ -380,7 +380,7 @@ def _nrmse_section(st: StudyStats) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for exp, traj, mode in CONDITIONS:
-        for est in ESTIMATORS:
+        for est in estimators():
             c = _cell(st.summary, exp, mode, est)
             ref = pv.KF_MEDIAN_NRMSE.get((traj, mode)) if est == "KF" else None
             paper = f"{ref.value:g} ({ref.source})" if ref else ""
@@ -410,7 +410,7 @@ def _nrmse_section(st: StudyStats) -> list[str]:
 def _lag_section(st: StudyStats) -> list[str]:
     rows = []
     for exp, traj, mode in CONDITIONS:
-        for est in ESTIMATORS:
+        for est in estimators():
             c = _cell(st.lags, exp, mode, est)
             paper = (
                 f"≈ {pv.KFM_LAG_S.value:g} s ({pv.KFM_LAG_S.source})" if est == "KF-M" and exp == 1 else ""
@@ -466,7 +466,7 @@ def _rm_section(st: StudyStats) -> list[str]:
 
 def _two_way_section(st: StudyStats) -> list[str]:
     rows = []
-    for est in ESTIMATORS:
+    for est in estimators():
         r = st.two_way[est]
         for name, label in (
             ("mode", "mode"),
@@ -481,12 +481,12 @@ def _two_way_section(st: StudyStats) -> list[str]:
     out.append("")
     out.append(
         "Residual Shapiro–Wilk p: "
-        + ", ".join(f"{e} {_p(st.two_way[e].residual_shapiro_p)}" for e in ESTIMATORS)
+        + ", ".join(f"{e} {_p(st.two_way[e].residual_shapiro_p)}" for e in estimators())
         + ". n per estimator: "
-        + ", ".join(f"{e} {st.two_way[e].n}" for e in ESTIMATORS)
+        + ", ".join(f"{e} {st.two_way[e].n}" for e in estimators())
         + "."
     )
-    for e in ESTIMATORS:
+    for e in estimators():
         out += [f"- note ({e}): {n}" for n in st.two_way[e].notes]
     return out
 

@@ -26,7 +26,22 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-ESTIMATORS: tuple[str, ...] = ("KF", "GMO", "KF-M")
+
+def estimators() -> tuple[str, ...]:
+    """Estimator display names in report order, from the observer bank (``("KF", "GMO", "KF-M")``
+    plus any registered observer)."""
+    from anklebot_hil.observers import bank
+
+    return bank.display_names()
+
+
+def __getattr__(name: str) -> object:
+    """``ESTIMATORS``: :func:`estimators` at the time of the lookup."""
+    if name == "ESTIMATORS":
+        return estimators()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 MODES: tuple[str, ...] = ("passive", "resistive", "cooperative")
 MODELS: tuple[str, ...] = ("interaction", "active")
 TRAJECTORIES: tuple[str, ...] = ("sine", "gait")
@@ -83,7 +98,7 @@ def clean_observations(df: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
     if bad.any():
         notes.append(f"{int(bad.sum())} observation(s) with non-finite NRMSE dropped")
         out = out.loc[~bad]
-    for col, known in (("estimator", ESTIMATORS), ("mode", MODES), ("model", MODELS)):
+    for col, known in (("estimator", estimators()), ("mode", MODES), ("model", MODELS)):
         unknown = sorted(set(out[col]) - set(known))
         if unknown:
             notes.append(f"unknown {col} value(s) kept: {', '.join(unknown)}")
@@ -140,7 +155,7 @@ def _summarize(df: pd.DataFrame, column: str, model: str | None) -> pd.DataFrame
         sub = _model_rows(df, mdl)
         for exp, traj, mode in CONDITIONS:
             cond = sub.loc[(sub["experiment"] == exp) & (sub["trajectory"] == traj) & (sub["mode"] == mode)]
-            for est in ESTIMATORS:
+            for est in estimators():
                 vals = cond.loc[cond["estimator"] == est, column].to_numpy(dtype=float)
                 rows.append(
                     {
@@ -174,7 +189,7 @@ def _summarize(df: pd.DataFrame, column: str, model: str | None) -> pd.DataFrame
 def summarize_nrmse(df: pd.DataFrame, model: str | None = None) -> pd.DataFrame:
     """Median, Q1, Q3, IQR (= Q3 − Q1, numpy linear quantiles), mean, SD and n of NRMSE.
 
-    One row per (model, condition, estimator) in ``CONDITIONS`` × ``ESTIMATORS`` order; empty cells
+    One row per (model, condition, estimator) in ``CONDITIONS`` × ``estimators()`` order; empty cells
     have n = 0 and NaN statistics (Figs. 6 and 9 of the paper show the same quantities).
     """
     clean, _ = clean_observations(df)
@@ -229,7 +244,7 @@ def shapiro_by_group(df: pd.DataFrame, model: str) -> list[ShapiroResult]:
     sub = _model_rows(clean, model)
     out: list[ShapiroResult] = []
     for exp, traj, mode in CONDITIONS:
-        for est in ESTIMATORS:
+        for est in estimators():
             sel = (
                 (sub["experiment"] == exp)
                 & (sub["trajectory"] == traj)
@@ -305,7 +320,7 @@ def rm_anova_mode(df: pd.DataFrame, model: str) -> RMAnovaResult:
 
     clean, notes = clean_observations(df)
     sub = _model_rows(clean, model)
-    sub = sub.loc[(sub["experiment"] == 1) & sub["mode"].isin(MODES) & sub["estimator"].isin(ESTIMATORS)]
+    sub = sub.loc[(sub["experiment"] == 1) & sub["mode"].isin(MODES) & sub["estimator"].isin(estimators())]
     names = ("mode", "estimator", "mode:estimator")
     empty = {n: _nan_effect(n) for n in names}
     if sub.empty:
@@ -472,7 +487,7 @@ def _groups(df: pd.DataFrame, model: str) -> tuple[dict[str, np.ndarray], list[s
     sub = _model_rows(clean, model)
     groups = {
         e: sub.loc[sub["estimator"] == e, "nrmse"].to_numpy(dtype=float)
-        for e in ESTIMATORS
+        for e in estimators()
         if (sub["estimator"] == e).any()
     }
     return groups, notes
@@ -574,7 +589,7 @@ def dunn_estimators(
             warnings.simplefilter("ignore")
             p_raw_tab = sp.posthoc_dunn(frame, val_col="nrmse", group_col="estimator")
             p_adj_tab = sp.posthoc_dunn(frame, val_col="nrmse", group_col="estimator", p_adjust=p_adjust)
-    keys = [e for e in ESTIMATORS if e in groups]
+    keys = [e for e in estimators() if e in groups]
     pairs: list[DunnPair] = []
     for i, a in enumerate(keys):
         for b in keys[i + 1 :]:
@@ -621,7 +636,7 @@ def analyze(df: pd.DataFrame, model: str, p_adjust: str = "bonferroni") -> Study
         lags=_summarize(clean, "lag_s", model),
         shapiro=shapiro_by_group(clean, model),
         rm_anova=rm_anova_mode(clean, model),
-        two_way={e: two_way_anova(clean, model, e) for e in ESTIMATORS},
+        two_way={e: two_way_anova(clean, model, e) for e in estimators()},
         kruskal=kruskal_estimators(clean, model),
         dunn=dunn_estimators(clean, model, p_adjust=p_adjust),
         notes=notes,

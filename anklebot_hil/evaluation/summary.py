@@ -9,20 +9,28 @@ import numpy as np
 
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode
+from anklebot_hil.observers import bank
 
 if TYPE_CHECKING:
     from anklebot_hil.device.busload import BusLoad
     from anklebot_hil.loop.daemon import Daemon
 
-#: estimator column -> (algorithm, nominal model, reference column)
-ESTIMATORS: dict[str, tuple[str, str, str]] = {
-    "est_kf_int_nm": ("KF", "interaction", "tau_lc_nm"),
-    "est_gmo_int_nm": ("GMO", "interaction", "tau_lc_nm"),
-    "est_kfm_int_nm": ("KF-M", "interaction", "tau_lc_nm"),
-    "est_kf_act_nm": ("KF", "active", "true_tau_a_nm"),
-    "est_gmo_act_nm": ("GMO", "active", "true_tau_a_nm"),
-    "est_kfm_act_nm": ("KF-M", "active", "true_tau_a_nm"),
-}
+
+def estimators() -> dict[str, tuple[str, str, str]]:
+    """Estimate column -> (display name, nominal model, reference column), from the observer bank:
+    interaction-model instances first, each group in report order (KF, GMO, KF-M, registered ones)."""
+    rank = {a.name: n for n, a in enumerate(bank.algorithms())}
+    insts = sorted(bank.instances(), key=lambda i: (i.kind != "interaction", rank[i.algorithm.name]))
+    return {i.column: (i.algorithm.display, i.kind, i.reference) for i in insts}
+
+
+def __getattr__(name: str) -> object:
+    """``ESTIMATORS``: :func:`estimators` at the time of the lookup."""
+    if name == "ESTIMATORS":
+        return estimators()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 DEFAULT_DROP_S = 2.0
 
 
@@ -82,7 +90,7 @@ def estimator_table(records: np.ndarray, ts: float, drop_s: float = DEFAULT_DROP
     for mode, mask in mode_segments(records, drop_s):
         if mask.sum() < 10:
             continue
-        for col, (alg, model, ref_col) in ESTIMATORS.items():
+        for col, (alg, model, ref_col) in estimators().items():
             ref = records[mask, COL[ref_col]]
             est = records[mask, COL[col]]
             if not np.all(np.isfinite(ref)):

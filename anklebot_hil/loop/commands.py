@@ -23,17 +23,19 @@ import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from anklebot_hil.device.profile import Mode
+from anklebot_hil.observers import bank
 
-#: Observer instances of the default set (algorithm_model).
-OBSERVERS: tuple[str, ...] = ("gmo_int", "kf_int", "kfm_int", "gmo_act", "kf_act", "kfm_act")
 
-#: Tunable parameters per observer algorithm with inclusive bounds (name -> (low, high)).
-#: GMO gain K_I (Eqs. 8-10); KF / KF-M process and measurement noise scale q, r (Eqs. 13-15, 18-20).
-PARAM_BOUNDS: dict[str, dict[str, tuple[float, float]]] = {
-    "gmo": {"K_I": (0.1, 100.0)},
-    "kf": {"q": (1e-9, 10.0), "r": (1e-9, 10.0)},
-    "kfm": {"q": (1e-9, 10.0), "r": (1e-9, 10.0)},
-}
+def __getattr__(name: str) -> object:
+    """``OBSERVERS`` (instance names, algorithm_model) and ``PARAM_BOUNDS`` (algorithm -> parameter
+    -> inclusive (low, high)): read from the observer bank at the time of the lookup. GMO gain K_I
+    (Eqs. 8-10); KF / KF-M process and measurement noise scale q, r (Eqs. 13-15, 18-20)."""
+    if name == "OBSERVERS":
+        return bank.names()
+    if name == "PARAM_BOUNDS":
+        return bank.param_bounds()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 #: Upper bound of an experiment's duration (s).
 MAX_DURATION_S = 3600.0
@@ -82,13 +84,15 @@ class ResetFaults(_Cmd):
 
 
 class SetObserverParam(_Cmd):
-    observer: Literal["gmo_int", "kf_int", "kfm_int", "gmo_act", "kf_act", "kfm_act"]
+    observer: str  # an instance of the observer bank (bank.names()), checked below
     param: str
     value: float = Field(allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _in_table(self) -> SetObserverParam:
-        table = PARAM_BOUNDS[observer_algorithm(self.observer)]
+        if self.observer not in bank.names():
+            raise ValueError(f"unknown observer {self.observer!r} (one of {', '.join(bank.names())})")
+        table = bank.param_bounds()[observer_algorithm(self.observer)]
         if self.param not in table:
             raise ValueError(
                 f"param {self.param!r} is not tunable on {self.observer} (tunable: {sorted(table)})"
@@ -303,8 +307,9 @@ def request_schema() -> dict:
         defs[verb] = s
     # bounds of set_observer_param.value depend on (observer, param): one if/then per pair
     rules = []
-    for algo, table in PARAM_BOUNDS.items():
-        obs = [o for o in OBSERVERS if observer_algorithm(o) == algo]
+    defs["set_observer_param"]["properties"]["observer"]["enum"] = list(bank.names())
+    for algo, table in bank.param_bounds().items():
+        obs = [o for o in bank.names() if observer_algorithm(o) == algo]
         rules.append(
             {
                 "if": {"properties": {"observer": {"enum": obs}}, "required": ["observer"]},

@@ -1,26 +1,26 @@
-"""The fixed-rate daemon cycle: receive, decode, check freshness, estimate, control, supervise, send.
+"""The fixed-rate daemon cycle (paper Fig. 2): receive, sense, schedule, estimate, control, supervise,
+send, record.
 
-Imperative shell around the pure core (controller, observers, supervisor). The hot path allocates
-nothing heavy, does no I/O besides CAN, no logging and no JSON: each cycle's record goes into a
-preallocated :class:`~anklebot_hil.core.record.RecordRing` that the publisher and the logger drain from
-their own threads.
+Imperative shell around the pure core (controller, observer bank, supervisor). Frame freshness lives
+in :mod:`anklebot_hil.loop.frames`, unit conversion in :mod:`anklebot_hil.device.units` (shared with
+the emulator), the observers in :mod:`anklebot_hil.observers.bank`. The hot path allocates nothing
+heavy, does no I/O besides CAN, no logging and no JSON: each cycle's record goes into a preallocated
+:class:`~anklebot_hil.core.record.RecordRing` that the I/O process (MCAP logger, Zenoh publisher)
+reads through shared memory.
 """
 
 from __future__ import annotations
 
 import errno
-import math
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
 from typing import Protocol as TypingProtocol
 
 import can
 
 from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
-from anklebot_hil.core.model import active_model
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.core.timing import LoopTiming
 from anklebot_hil.device.profile import Mode, Profile
@@ -29,23 +29,22 @@ from anklebot_hil.device.protocol import (
     FaultBit,
     MalformedFrame,
     Protocol,
-    seq_delta,
     to_message,
 )
-from anklebot_hil.loop.commands import OBSERVERS, CommandInbox
-from anklebot_hil.observers import ObserverParams, default_observers
+from anklebot_hil.device.units import Units
+from anklebot_hil.loop.commands import CommandInbox, reply
+from anklebot_hil.loop.frames import (
+    CAN_ERR_BUSOFF,
+    CAN_ERR_RESTARTED,
+    SENSORS,
+    UPTIME_WRAP_S,
+    FrameCounters,
+    Freshness,
+)
+from anklebot_hil.observers import ObserverParams, bank
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor
 
-SENSORS = ("encoder", "current", "load_cell")
-#: command parameter name -> ObserverParams field, per algorithm (commands.PARAM_BOUNDS)
-PARAM_FIELDS = {
-    "gmo": {"K_I": "gmo_k_i"},
-    "kf": {"q": "kf_q", "r": "kf_r"},
-    "kfm": {"q": "kfm_q", "r": "kfm_r"},
-}
-UPTIME_WRAP_S = 1 << 16  # FW_STATUS.uptime_s is 16 bits
-CAN_ERR_BUSOFF = 0x40
-CAN_ERR_RESTARTED = 0x100
+__all__ = ["CAN_ERR_BUSOFF", "CAN_ERR_RESTARTED", "SENSORS", "UPTIME_WRAP_S", "Daemon", "FrameCounters"]
 
 
 class CanLog(TypingProtocol):
@@ -69,56 +68,6 @@ class SimLink(TypingProtocol):
 
 
 NAN = float("nan")
-
-
-@dataclass
-class FrameCounters:
-    """Bus-level counters, per direction and per sensor type."""
-
-    received: int = 0
-    sent: int = 0
-    malformed: int = 0
-    send_failures: int = 0
-    encode_failures: int = 0
-    staging_failures: int = 0
-    unknown: int = 0
-    seq_gaps: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SENSORS, 0))
-    lost: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SENSORS, 0))
-    stale_cycles: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SENSORS, 0))
-    duplicates: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SENSORS, 0))
-    out_of_order: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SENSORS, 0))
-
-    def as_dict(self) -> dict:
-        return {
-            "sent": self.sent,
-            "received": self.received,
-            "dropped": sum(self.lost.values()),
-            "malformed": self.malformed,
-            "unknown_id": self.unknown,
-            "send_failures": self.send_failures,
-            "encode_failures": self.encode_failures,
-            "seq_gaps": dict(self.seq_gaps),
-            "lost_by_type": dict(self.lost),
-            "stale_cycles": dict(self.stale_cycles),
-            "duplicates": dict(self.duplicates),
-            "out_of_order": dict(self.out_of_order),
-        }
-
-
-class _SensorSlot:
-    """Latest value of one sensor frame type and its freshness."""
-
-    __slots__ = ("seq", "fresh", "age", "gaps_this_cycle", "ever", "periods", "backwards", "cycle_seq")
-
-    def __init__(self) -> None:
-        self.seq = -1
-        self.fresh = False
-        self.age = 0  # cycles since the last new frame (counts from start-up until the first one)
-        self.gaps_this_cycle = 0
-        self.ever = False
-        self.periods = 1  # firmware ticks between the samples used in the last two cycles
-        self.cycle_seq = -1  # seq of the sample used in the previous cycle
-        self.backwards = 0  # consecutive frames numbered behind the last accepted one
 
 
 class Daemon:
@@ -163,15 +112,11 @@ class Daemon:
         self.supervisor = Supervisor(profile, self.ts, SafetyConfig.model_validate(safety or {}))
         self.sinp = self.supervisor.input
         self.ramp = ShutdownRamp(self.ts, self.supervisor.config.shutdown_ramp_s)
-        self._rad_per_count = 2.0 * math.pi / profile.encoder.counts_per_rev
-        self._zero = profile.encoder.zero_offset_counts
-        self._nm_per_a = profile.actuator.joint_nm_per_a
-        lc = profile.load_cell
-        self._lc_gain = lc.scale * lc.lever_arm_m
-        self._lc_offset = lc.offset_n
+        self.units = Units.of(profile)  # counts -> rad, A -> N m, N -> N m (the emulator writes the inverse)
         self._ramp_s = ramp_s
         # sensor state
-        self._slots = {name: _SensorSlot() for name in SENSORS}
+        self.freshness = Freshness(self.counters)
+        self._slots = self.freshness.slots
         self.theta = 0.0
         self.dtheta = 0.0
         self.current_a = 0.0
@@ -217,6 +162,10 @@ class Daemon:
         # work too slow for the loop (DAREs) is staged on a helper thread and swapped in by the loop
         self._staging = ThreadPoolExecutor(max_workers=1, thread_name_prefix="daemon-staging")
         self._staged: Future | None = None
+        self._staged_what = ""  # the acknowledged command being prepared (for a failure report)
+        self._staging_failed = 0  # failures since the last cycle (SafetyInput.staging_failures)
+        self.staging_last_error: str | None = None
+        self._est_cols: slice | list[int] = slice(0)
         # experiment
         self.experiment: Experiment | None = None
         self.user = user
@@ -255,10 +204,8 @@ class Daemon:
         def build() -> Callable[[], None]:
             trajectory = exp.make_trajectory(self._ramp_s)
             mode0 = exp.segments[0].mode
-            active = {m: active_model(self.profile, user, m) for m in Mode}
-            observers = default_observers(
-                self.profile, user, mode0, trajectory.omegas, self.ts, self.obs_params
-            )
+            observers = bank.build(self.profile, user, mode0, trajectory.omegas, self.ts, self.obs_params)
+            est_cols = _column_index([COL[c] for c in bank.columns()])
 
             def apply() -> None:
                 self.experiment = exp
@@ -266,8 +213,9 @@ class Daemon:
                 self.trajectory = trajectory
                 self.mode_override = None
                 self._mode = mode0
-                self.active = active
+                self.active = observers.active
                 self.observers = observers
+                self._est_cols = est_cols
                 self.exp_t0 = self.t_now
                 self.running = start_now
                 self.finished = False
@@ -276,7 +224,7 @@ class Daemon:
 
         msg = f"experiment {exp.number} for user {user} ({exp.duration_s:.0f} s)"
         if staged:
-            self._staged = self._staging.submit(build)
+            self._stage(build, f"start_experiment {exp.number} user {user}")
             return True, msg + ": preparing observers off the loop, starts within ~0.1 s"
         build()()
         return True, msg
@@ -312,8 +260,8 @@ class Daemon:
     def set_observer_param(self, observer: str, param: str, value: float) -> tuple[bool, str]:
         """Change one observer's parameter; gains are recomputed off the loop, then swapped in."""
         try:
-            idx = OBSERVERS.index(observer)
-            field_name = PARAM_FIELDS[observer.rsplit("_", 1)[0]][param]
+            idx = bank.names().index(observer)
+            field_name = bank.param_field(observer, param)
         except (ValueError, KeyError):
             return False, f"unknown observer parameter {observer}.{param}"
         if self._staged is not None:
@@ -330,17 +278,30 @@ class Daemon:
             plans = obs.prepare_params(params)
             return lambda: obs.apply_params(params, plans)
 
-        self._staged = self._staging.submit(build)
+        self._stage(build, f"set_observer_param {observer}.{param}={value:g}")
         return True, f"{observer}.{param} = {value:g}: gains recomputed off the loop, in effect within ~0.1 s"
 
+    def _stage(self, build: Callable[[], Callable[[], None]], what: str) -> None:
+        self._staged_what = what
+        self._staged = self._staging.submit(build)
+
     def _apply_staged(self) -> None:
+        """Swap in finished staged work. A failure (already acknowledged to the operator) is not
+        silent: counted, a STAGING_FAILED warning this cycle, an operator event and ``status``."""
         fut = self._staged
         if fut is not None and fut.done():
             self._staged = None
             try:
                 fut.result()()
-            except Exception:  # noqa: BLE001 - a failed preparation must not stop the loop
+            except Exception as exc:  # noqa: BLE001 - a failed preparation must not stop the loop
                 self.counters.staging_failures += 1
+                self._staging_failed += 1
+                self.staging_last_error = f"{self._staged_what}: {type(exc).__name__}: {exc}"
+                if self.inbox is not None:  # operator event on the MCAP /operator channel
+                    self.inbox.audit.append(
+                        (self.t_now, "staging_failed", {"command": self._staged_what},
+                         reply("staging_failed", False, error=self.staging_last_error))
+                    )  # fmt: skip
 
     def wait_for_firmware(self, timeout_s: float, poll_s: float = 0.001) -> bool:
         """Before the loop starts: drain the bus until every sensor frame type has arrived (handshake).
@@ -352,9 +313,8 @@ class Daemon:
             self._drain(self.bus, self._decoders, 0.0)
             if self.sim_bus is not None:
                 self._drain(self.sim_bus, self._sim_decoders, 0.0)
-            if all(slot.ever for slot in self._slots.values()):
-                for slot in self._slots.values():
-                    slot.age = 0
+            if self.freshness.all_seen():
+                self.freshness.restart_ages()
                 self.fw_status_age = 0
                 return True
             time.sleep(poll_s)
@@ -406,43 +366,20 @@ class Daemon:
             "loop_timing": self.timing.summary(),
             "bus_load": self.bus_load,
             "frames": self.counters.as_dict(),
+            "staging": {"failures": self.counters.staging_failures, "last_error": self.staging_last_error},
+            "commands": dict(self.inbox.counters) if self.inbox is not None else None,
             "feedforward": {"friction": self.ctrl.friction_on, "gravity": self.ctrl.gravity_on},
             "observers": [o.describe() for o in self.observers],
         }
 
     # ----------------------------------------------------------------- frame handlers
     def _fresh(self, name: str, seq: int) -> bool:
-        """Sequence bookkeeping of a sensor frame; False = do not use its value.
-
-        +1 is the normal case; a forward jump is a gap (the skipped frames are counted as lost); the
-        same number again is a duplicate; a number *behind* the last one is a late frame (e.g. released
-        by a delaying gateway) and is dropped so it cannot overwrite a newer value, unless three come
-        in a row, which means the firmware restarted its counter (reboot): then it resynchronises.
-        """
-        slot = self._slots[name]
-        if slot.ever:
-            d = seq_delta(slot.seq, seq)
-            if d == 0:
-                self.counters.duplicates[name] += 1
-                return False
-            if d >= 128:
-                slot.backwards += 1
-                if slot.backwards < 3:
-                    self.counters.out_of_order[name] += 1
-                    return False
-            elif d != 1:
-                slot.gaps_this_cycle += 1
-                self.counters.seq_gaps[name] += 1
-                self.counters.lost[name] += d - 1
-        slot.backwards = 0
-        slot.ever = True
-        slot.seq = seq
-        slot.fresh = True
-        return True
+        """Sequence bookkeeping of a sensor frame (:meth:`Freshness.accept`); False = do not use it."""
+        return self.freshness.accept(name, seq)
 
     def _on_encoder(self, s: dict) -> None:
         if self._fresh("encoder", s["seq"]):
-            self.theta = (s["angle_counts"] - self._zero) * self._rad_per_count
+            self.theta = self.units.theta(s["angle_counts"])
 
     def _on_current(self, s: dict) -> None:
         if self._fresh("current", s["seq"]):
@@ -494,7 +431,6 @@ class Daemon:
                 log.log_rx(t, msg.arbitration_id, msg.data)
             if msg.is_error_frame:
                 self.sinp.can_error_frames += 1
-                # SocketCAN error classes (linux/can/error.h): CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
                 if msg.arbitration_id & CAN_ERR_BUSOFF:
                     self.sinp.can_bus_off = True
                 elif msg.arbitration_id & CAN_ERR_RESTARTED:
@@ -537,16 +473,65 @@ class Daemon:
             self.can_log.log_tx(t, frame_id, data)
         return True
 
-    # ----------------------------------------------------------------- the cycle
+    # ----------------------------------------------------------------- the cycle (paper Fig. 2)
     def cycle(self, t: float, lateness: float = 0.0) -> None:
         """One control period at controller time ``t`` (s)."""
         c0 = time.perf_counter()
         self.t_now = t
         if self._staged is not None:
             self._apply_staged()
-        for slot in self._slots.values():
-            slot.fresh = False
-            slot.gaps_this_cycle = 0
+        self._receive(t)  # CAN in: decode, sequence numbers, freshness
+        theta, dtheta, tau_r, tau_lc = self._sense()  # encoder, velocity filter, current, load cell
+        mode, kv, bv, theta_ref, dtheta_ref = self._schedule(t)  # protocol segment and reference
+        ests = self.observers.step(theta, dtheta, tau_r)  # observers (never fed back into control)
+        if self.running:  # impedance controller + feed-forward (Eq. 1)
+            tau_req, tau_ff = self.ctrl.torque(theta_ref, dtheta_ref, theta, dtheta, kv, bv)
+        else:
+            tau_req = tau_ff = 0.0
+        if self.ramp.state:  # faded to zero by the shutdown ramp after SIGTERM
+            tau_req = self.ramp.step(tau_req)
+        dec = self._supervise(t, theta, dtheta, tau_req, ests)  # before the command is sent
+        enable = dec.motor_enable and self.enable_requested and self.running and self.ramp.motor_enable
+        tau_cmd = dec.tau_out if enable else 0.0
+        self.tau_cmd = tau_cmd
+        self._transmit(t, tau_cmd, enable, theta_ref, mode)  # CAN out: command, heartbeat, display
+        row = self.ring.slot()
+        row[COL["cycle"]] = self.cycle_no
+        row[COL["t_s"]] = t
+        row[COL["experiment"]] = self.experiment.number if self.experiment is not None else 0
+        row[COL["user"]] = self.user
+        row[COL["mode"]] = int(mode)
+        row[COL["theta_ref_rad"]] = theta_ref
+        row[COL["dtheta_ref_rad_s"]] = dtheta_ref
+        row[COL["theta_rad"]] = theta
+        row[COL["dtheta_rad_s"]] = dtheta
+        row[COL["tau_r_nm"]] = tau_r
+        row[COL["tau_cmd_nm"]] = tau_cmd
+        row[COL["tau_ff_nm"]] = tau_ff
+        row[COL["tau_lc_nm"]] = tau_lc
+        row[COL["motor_enabled"]] = 1.0 if enable else 0.0
+        row[COL["kv_nm_per_rad"]] = kv
+        row[COL["bv_nms_per_rad"]] = bv
+        row[self._est_cols] = ests
+        row[COL["true_theta_rad"] : COL["true_tau_a_nm"] + 1] = self.truth
+        row[COL["flags"]] = dec.flags
+        row[COL["severity"]] = dec.severity
+        row[COL["seq_enc"]] = self._slots["encoder"].seq
+        row[COL["seq_cur"]] = self._slots["current"].seq
+        row[COL["seq_lc"]] = self._slots["load_cell"].seq
+        row[COL["seq_cmd"]] = self.cmd_seq
+        row[COL["lateness_s"]] = lateness
+        compute = time.perf_counter() - c0
+        row[COL["compute_s"]] = compute
+        self.ring.commit()
+        self.cycle_no += 1
+        if self.inbox is not None:
+            self.inbox.poll(self, t)
+        self.timing.add(self.sinp.dt, lateness, compute)
+
+    def _receive(self, t: float) -> None:
+        """Drain both buses; then every sensor's freshness for this cycle."""
+        self.freshness.begin_cycle()
         self._drain(self.bus, self._decoders, t)
         if self.sim_bus is not None:
             self._drain(self.sim_bus, self._sim_decoders, t)
@@ -555,26 +540,23 @@ class Daemon:
             truth = self.truth
             truth[0], truth[1], truth[2], truth[3] = tr.theta, tr.dtheta, tr.tau_int, tr.tau_a
         self.fw_status_age += 1
-        for name, slot in self._slots.items():
-            if slot.fresh:
-                # ticks the new sample is after the previous cycle's (several if the daemon stalled
-                # and drained a backlog, or frames were lost): what theta differences span
-                slot.periods = seq_delta(slot.cycle_seq, slot.seq) if slot.cycle_seq >= 0 else 1
-                slot.cycle_seq = slot.seq
-                slot.age = 0
-            else:
-                slot.age += 1
-                if slot.ever:
-                    self.counters.stale_cycles[name] += 1
+        self.freshness.end_drain()
 
+    def _sense(self) -> tuple[float, float, float, float]:
+        """``(theta, dtheta, tau_r, tau_lc)`` in rad, rad/s, N m, N m from the latest samples."""
         theta = self.theta
         enc = self._slots["encoder"]
         dtheta = self.vel.update(theta, enc.periods) if enc.fresh else self.vel.value
         self.dtheta = dtheta
-        tau_r = self.current_a * self._nm_per_a
-        tau_lc = (self.lc_force - self._lc_offset) * self._lc_gain
+        u = self.units
+        return theta, dtheta, u.tau_of_current(self.current_a), u.tau_of_force(self.lc_force)
 
-        # experiment schedule
+    def _schedule(self, t: float) -> tuple[Mode, float, float, float, float]:
+        """``(mode, kv, bv, theta_ref, dtheta_ref)`` of the experiment at ``t``; ends it when due.
+
+        A mode change switches the active-model observers before this cycle's update (the bank's
+        :meth:`~anklebot_hil.observers.bank.ObserverSet.set_mode`).
+        """
         exp = self.experiment
         if self.running and exp is not None:
             te = t - self.exp_t0
@@ -592,24 +574,14 @@ class Daemon:
             theta_ref = dtheta_ref = 0.0
         if mode != self._mode:
             self._mode = mode
-            act = self.active[mode]
-            for obs in self.observers[3:]:
-                obs.set_model(act)
+            self.observers.set_mode(mode)
+        return mode, kv, bv, theta_ref, dtheta_ref
 
-        # observers (never fed back into control)
-        ests = [obs.update(theta, dtheta, tau_r) for obs in self.observers]
-
-        # controller (faded to zero by the shutdown ramp after SIGTERM)
-        if self.running:
-            tau_req, tau_ff = self.ctrl.torque(theta_ref, dtheta_ref, theta, dtheta, kv, bv)
-        else:
-            tau_req = tau_ff = 0.0
-        ramp = self.ramp
-        if ramp.state:
-            tau_req = ramp.step(tau_req)
-
-        # supervisor (before the command is sent)
+    def _supervise(self, t: float, theta: float, dtheta: float, tau_req: float, ests: list[float]):  # noqa: ANN202
+        """Fill the supervisor's input from this cycle's state and evaluate it (a ``Decision``)."""
         si = self.sinp
+        slots = self._slots
+        enc, cur, lc = slots["encoder"], slots["current"], slots["load_cell"]
         si.t = t
         si.theta = theta
         si.dtheta = dtheta
@@ -617,12 +589,10 @@ class Daemon:
         si.tau_previous = self.tau_cmd
         si.load_cell_force_n = self.lc_force
         si.load_cell_saturated = self.lc_saturated
-        si.age_encoder = self._slots["encoder"].age
-        si.age_current = self._slots["current"].age
-        si.age_load_cell = self._slots["load_cell"].age
-        si.gaps_encoder = self._slots["encoder"].gaps_this_cycle
-        si.gaps_current = self._slots["current"].gaps_this_cycle
-        si.gaps_load_cell = self._slots["load_cell"].gaps_this_cycle
+        si.age_encoder, si.age_current, si.age_load_cell = enc.age, cur.age, lc.age
+        si.gaps_encoder, si.gaps_current, si.gaps_load_cell = (
+            enc.gaps_this_cycle, cur.gaps_this_cycle, lc.gaps_this_cycle
+        )  # fmt: skip
         si.fw_fault_word = self.fw_status_word
         si.fw_estop = self.fw_estop
         si.fw_state = self.fw_state
@@ -630,20 +600,17 @@ class Daemon:
         si.fw_reboots = self.fw_reboots
         si.estimates = ests
         si.overrun_streak = self.timing.overrun_streak
+        si.staging_failures = self._staging_failed
         si.dt = (t - self._last_t) if self._last_t is not None else self.ts
         self._last_t = t
         dec = self.supervisor.evaluate(si)
-        si.can_error_frames = 0
-        si.can_send_failures = 0
-        si.can_tx_queue_full = 0
-        si.malformed_frames = 0
-        tau_cmd = dec.tau_out
-        enable = dec.motor_enable and self.enable_requested and self.running and ramp.motor_enable
-        if not enable:
-            tau_cmd = 0.0
-        self.tau_cmd = tau_cmd
+        # per-cycle deltas, counted since the last evaluation
+        si.can_error_frames = si.can_send_failures = si.can_tx_queue_full = si.malformed_frames = 0
+        si.staging_failures = self._staging_failed = 0
+        return dec
 
-        # send
+    def _transmit(self, t: float, tau_cmd: float, enable: bool, theta_ref: float, mode: Mode) -> None:
+        """MOTOR_CMD every cycle, DAEMON_HEARTBEAT at 10 Hz, the emulator's display."""
         self.cmd_seq = (self.cmd_seq + 1) & 0xFF
         reset = self.reset_pending
         self.reset_pending = False
@@ -661,37 +628,9 @@ class Daemon:
         elif self.sim_link is not None:
             self.sim_link.display(theta_ref, int(mode))
 
-        # record
-        row = self.ring.slot()
-        row[COL["cycle"]] = self.cycle_no
-        row[COL["t_s"]] = t
-        row[COL["experiment"]] = exp.number if exp is not None else 0
-        row[COL["user"]] = self.user
-        row[COL["mode"]] = int(mode)
-        row[COL["theta_ref_rad"]] = theta_ref
-        row[COL["dtheta_ref_rad_s"]] = dtheta_ref
-        row[COL["theta_rad"]] = theta
-        row[COL["dtheta_rad_s"]] = dtheta
-        row[COL["tau_r_nm"]] = tau_r
-        row[COL["tau_cmd_nm"]] = tau_cmd
-        row[COL["tau_ff_nm"]] = tau_ff
-        row[COL["tau_lc_nm"]] = tau_lc
-        row[COL["motor_enabled"]] = 1.0 if enable else 0.0
-        row[COL["kv_nm_per_rad"]] = kv
-        row[COL["bv_nms_per_rad"]] = bv
-        row[COL["est_gmo_int_nm"] : COL["est_kfm_act_nm"] + 1] = ests
-        row[COL["true_theta_rad"] : COL["true_tau_a_nm"] + 1] = self.truth
-        row[COL["flags"]] = dec.flags
-        row[COL["severity"]] = dec.severity
-        row[COL["seq_enc"]] = self._slots["encoder"].seq
-        row[COL["seq_cur"]] = self._slots["current"].seq
-        row[COL["seq_lc"]] = self._slots["load_cell"].seq
-        row[COL["seq_cmd"]] = self.cmd_seq
-        row[COL["lateness_s"]] = lateness
-        compute = time.perf_counter() - c0
-        row[COL["compute_s"]] = compute
-        self.ring.commit()
-        self.cycle_no += 1
-        if self.inbox is not None:
-            self.inbox.poll(self, t)
-        self.timing.add(si.dt, lateness, compute)
+
+def _column_index(cols: list[int]) -> slice | list[int]:
+    """A slice when the estimate columns are contiguous (the built-in six), else the index list."""
+    if cols and cols == list(range(cols[0], cols[0] + len(cols))):
+        return slice(cols[0], cols[0] + len(cols))
+    return cols

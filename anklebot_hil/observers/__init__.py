@@ -1,16 +1,18 @@
 """Disturbance observers (paper Section 2.4): GMO, KF (sinusoidal model) and KF-M.
 
-The default set (:func:`default_observers`) runs the three algorithms on the two nominal models
-(interaction and active, design notes "Observers"), in the order of the record's estimate columns.
+Which observers run, on which nominal model, in which order, with which tunable parameters: the
+observer bank (:mod:`anklebot_hil.observers.bank`, where a new observer is registered in one call).
+:func:`default_observers` is the bank's full set.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-from anklebot_hil.core.model import NominalModel, active_model, interaction_model
-from anklebot_hil.core.record import ESTIMATE_FIELDS
+from anklebot_hil.core.model import active_model
 from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.observers import bank
+from anklebot_hil.observers.bank import ObserverSet, all_active_models
 from anklebot_hil.observers.base import (
     INPUT_FIELDS,
     Observer,
@@ -30,7 +32,9 @@ __all__ = [
     "KFSine",
     "Observer",
     "ObserverParams",
+    "ObserverSet",
     "all_active_models",
+    "bank",
     "default_observers",
     "disturbance_companion",
     "kf_momentum_matrices",
@@ -40,13 +44,12 @@ __all__ = [
     "steady_state_gain",
 ]
 
-#: Record columns filled by :func:`default_observers`, in its order (see ``record.ESTIMATE_FIELDS``).
-ESTIMATE_COLUMNS: tuple[str, ...] = ESTIMATE_FIELDS
 
-
-def all_active_models(profile: Profile) -> dict[tuple[str, Mode], NominalModel]:
-    """The active model of every user and mode of ``profile`` (to precompute for cheap switching)."""
-    return {(uid, mode): active_model(profile, uid, mode) for uid in profile.users for mode in Mode}
+def __getattr__(name: str) -> object:
+    """``ESTIMATE_COLUMNS``: the bank's record columns, in its order, at the time of the lookup."""
+    if name == "ESTIMATE_COLUMNS":
+        return bank.columns()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def default_observers(
@@ -56,27 +59,10 @@ def default_observers(
     omegas: Sequence[float],
     ts: float,
     params: ObserverParams | None = None,
-) -> list[Observer]:
-    """GMO, KF, KF-M on the interaction model, then on the active model of ``user_id`` in ``mode``.
-
-    The order matches :data:`ESTIMATE_COLUMNS`. ``omegas`` are the trajectory's angular frequencies
-    (rad/s, ``2 pi f_n`` of Table 1) for the KF's disturbance model. The active observers
-    precompute every user's and mode's model, so :func:`set_user_mode` is cheap at run time.
-    Construction costs a DARE per model (tens of ms in all): build the set before the loop starts.
-    """
-    params = params if params is not None else ObserverParams()
-    m_int = interaction_model(profile)
-    actives = all_active_models(profile)
-    m_act = active_model(profile, user_id, Mode(mode))
-    extra = list(actives.values())
-    return [
-        GMO(m_int, params, ts),
-        KFSine(m_int, params, ts, omegas),
-        KFMomentum(m_int, params, ts),
-        GMO(m_act, params, ts, models=extra),
-        KFSine(m_act, params, ts, omegas, models=extra),
-        KFMomentum(m_act, params, ts, models=extra),
-    ]
+) -> ObserverSet:
+    """Every observer of the bank (:func:`bank.build`): GMO, KF, KF-M on the interaction model,
+    then on the active model of ``user_id`` in ``mode``, then any registered ones."""
+    return bank.build(profile, user_id, mode, omegas, ts, params)
 
 
 def set_user_mode(observers: Sequence[Observer], profile: Profile, user_id: int | str, mode: Mode) -> None:

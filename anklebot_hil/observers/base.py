@@ -39,6 +39,10 @@ INPUT_FIELDS: tuple[str, str, str] = ("theta_rad", "dtheta_rad_s", "tau_r_nm")
 class ObserverParams(BaseModel):
     """Run-time tunable observer parameters with declared bounds (design notes, Section 2.4).
 
+    These field bounds are the only ones: the operator's ``set_observer_param`` and replay's ``--set``
+    read them through :func:`anklebot_hil.observers.bank.param_bounds`; an algorithm may add a check
+    that depends on ``ts`` (the GMO's ``K_I ts < 1``).
+
     One object for the whole set; each algorithm reads its own fields. Defaults are the paper's.
     Changing a Kalman Q/R or ``kfm_a_d`` recomputes the steady-state gains (a DARE per cached
     model, about a millisecond each): do it with :meth:`Observer.prepare_params` off the loop and
@@ -48,12 +52,12 @@ class ObserverParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     gmo_k_i: float = Field(
-        default=4.0, gt=0.0, le=200.0, description="GMO gain K_I (1/s), the residual's cut-off (Eq. 10)"
+        default=4.0, ge=0.1, le=100.0, description="GMO gain K_I (1/s), the residual's cut-off (Eq. 10)"
     )
-    kf_q: float = Field(default=0.1, ge=1e-12, le=1e3, description="KF process noise, Q = kf_q * I")
-    kf_r: float = Field(default=1e-3, ge=1e-12, le=1e3, description="KF measurement noise, R = kf_r * I_2")
-    kfm_q: float = Field(default=1e-4, ge=1e-12, le=1e3, description="KF-M process noise, Q = kfm_q * I_2")
-    kfm_r: float = Field(default=1e-5, ge=1e-12, le=1e3, description="KF-M measurement noise (scalar)")
+    kf_q: float = Field(default=0.1, ge=1e-9, le=10.0, description="KF process noise, Q = kf_q * I")
+    kf_r: float = Field(default=1e-3, ge=1e-9, le=10.0, description="KF measurement noise, R = kf_r * I_2")
+    kfm_q: float = Field(default=1e-4, ge=1e-9, le=10.0, description="KF-M process noise, Q = kfm_q * I_2")
+    kfm_r: float = Field(default=1e-5, ge=1e-9, le=10.0, description="KF-M measurement noise (scalar)")
     kfm_a_d: float = Field(
         default=0.0, ge=-100.0, le=0.0, description="KF-M disturbance dynamics A_d (1/s), 0 = random walk"
     )

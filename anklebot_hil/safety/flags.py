@@ -115,6 +115,10 @@ FLAGS: tuple[FlagSpec, ...] = (
     FlagSpec(34, "CLOCK_BACKWARDS", S, True, "cycle dt <= 0 or not finite (event)", _STOP),
     FlagSpec(35, "CLOCK_JUMP", S, True, "cycle dt > {clock_jump} periods (event)", _STOP),
     FlagSpec(36, "MALFORMED_FRAME", W, False, "malformed frames this cycle (counted)", "publish, log, count"),
+    # --- daemon --------------------------------------------------------------------------------
+    FlagSpec(37, "STAGING_FAILED", W, False,
+             "an acknowledged experiment/parameter change failed while being prepared (event, counted)",
+             "publish, log, operator event; the previous set keeps running"),
 )  # fmt: skip
 
 N_FLAGS = len(FLAGS)
@@ -196,6 +200,7 @@ OVERRUN_STREAK = MASK["OVERRUN_STREAK"]
 CLOCK_BACKWARDS = MASK["CLOCK_BACKWARDS"]
 CLOCK_JUMP = MASK["CLOCK_JUMP"]
 MALFORMED_FRAME = MASK["MALFORMED_FRAME"]
+STAGING_FAILED = MASK["STAGING_FAILED"]
 
 
 def flag_names(mask: int) -> list[str]:

@@ -72,6 +72,7 @@ class SafetyInput:
     can_tx_queue_full: int = 0
     can_bus_off: bool = False
     malformed_frames: int = 0
+    staging_failures: int = 0  # acknowledged staged changes that failed this cycle (delta)
     # firmware: latest FW_STATUS fault word and state; E-stop pressed now (MOTOR_CURRENT.estop)
     fw_fault_word: int = 0
     fw_state: int = 1  # protocol.FwState.READY
@@ -337,6 +338,8 @@ class Supervisor:
         if inp.malformed_frames > 0:
             act |= F.MALFORMED_FRAME
             self.malformed_total += inp.malformed_frames
+        if inp.staging_failures > 0:
+            act |= F.STAGING_FAILED
 
         # --- firmware
         w = inp.fw_fault_word

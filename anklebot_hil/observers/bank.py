@@ -1,0 +1,305 @@
+"""The observer bank: the one place that knows which disturbance observers run (paper Sec. 2.4).
+
+An *algorithm* (GMO, KF, KF-M, ...) runs on one or both nominal models (interaction, active; design
+notes "Observers"); each (algorithm, model) pair is an *instance* with a name (``gmo_int``), a record
+column (``est_gmo_int_nm``) and a reference column for its NRMSE (load cell for the interaction
+model, the emulator's true active torque for the active one). Everything else reads the bank: record
+columns, MCAP / Zenoh schemas, the summary, stats and figures, replay, commands and the daemon.
+
+Adding an observer is one call (a fourth real one, or a test's trivial one)::
+
+    from anklebot_hil.observers.bank import register
+
+    register(MyObserver, display="My-O", params={"gain": "gain"}, params_model=MyParams)
+
+``MyObserver`` subclasses :class:`~anklebot_hil.observers.base.Observer` (``name = "myo"`` gives
+the columns ``est_myo_int_nm`` and ``est_myo_act_nm``, appended at the end of the record). ``params``
+maps the operator's parameter name (``set_observer_param myo_act gain 0.5``) to a field of
+``params_model``; the field's pydantic bounds are the only bounds (commands, replay ``--set`` and
+the daemon all read them from here). Register before building rings, loggers or the daemon.
+
+Pure code: no CAN, Zenoh, files or logging.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from pydantic import BaseModel
+
+from anklebot_hil.core import record
+from anklebot_hil.core.model import NominalModel, active_model, interaction_model
+from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.observers.base import Observer, ObserverParams
+from anklebot_hil.observers.gmo import GMO
+from anklebot_hil.observers.kf_momentum import KFMomentum
+from anklebot_hil.observers.kf_sine import KFSine
+
+#: model kind -> (instance suffix, reference column for the estimator's NRMSE, reference label)
+KINDS: dict[str, tuple[str, str, str]] = {
+    "interaction": ("int", "tau_lc_nm", "load cell"),
+    "active": ("act", "true_tau_a_nm", "true active torque"),
+}
+
+#: ``factory(model, params, ts, omegas, models) -> Observer``
+Factory = Callable[[NominalModel, Any, float, Sequence[float], Sequence[NominalModel]], Observer]
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One observer algorithm as the bank knows it."""
+
+    name: str  # short name, the middle of the record column est_<name>_<int|act>_nm
+    display: str  # label in tables and figures ("KF-M")
+    factory: Factory
+    params: Mapping[str, str]  # operator parameter name -> field of params_model
+    params_model: type[BaseModel] = ObserverParams
+    kinds: tuple[str, ...] = ("interaction", "active")
+    rank: int = 100  # position in report tables (paper order: KF, GMO, KF-M)
+
+    def bounds(self) -> dict[str, tuple[float, float]]:
+        """Inclusive bounds per operator parameter, from ``params_model``'s field constraints."""
+        return {p: field_bounds(self.params_model, f) for p, f in self.params.items()}
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One (algorithm, nominal model) pair: one estimate per cycle, one record column."""
+
+    algorithm: Algorithm
+    kind: str  # "interaction" | "active"
+    name: str = field(init=False)
+    column: str = field(init=False)
+    reference: str = field(init=False)
+    reference_label: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        suffix, ref, label = KINDS[self.kind]
+        object.__setattr__(self, "name", f"{self.algorithm.name}_{suffix}")
+        object.__setattr__(self, "column", f"est_{self.algorithm.name}_{suffix}_nm")
+        object.__setattr__(self, "reference", ref)
+        object.__setattr__(self, "reference_label", label)
+
+
+_algorithms: dict[str, Algorithm] = {}
+_instances: list[Instance] = []
+
+
+def field_bounds(model: type[BaseModel], name: str) -> tuple[float, float]:
+    """``(low, high)`` of a pydantic float field from its ``ge``/``gt``/``le``/``lt`` metadata."""
+    lo, hi = -math.inf, math.inf
+    for m in model.model_fields[name].metadata:
+        for attr in ("ge", "gt"):
+            if getattr(m, attr, None) is not None:
+                lo = float(getattr(m, attr))
+        for attr in ("le", "lt"):
+            if getattr(m, attr, None) is not None:
+                hi = float(getattr(m, attr))
+    return lo, hi
+
+
+def _class_factory(cls: type[Observer]) -> Factory:
+    def make(
+        model: NominalModel, params: Any, ts: float, omegas: Sequence[float], models: Sequence[NominalModel]
+    ):  # noqa: ANN202
+        return cls(model, params, ts, models=models)
+
+    return make
+
+
+def register(
+    cls: type[Observer],
+    display: str,
+    *,
+    params: Mapping[str, str] | None = None,
+    params_model: type[BaseModel] = ObserverParams,
+    kinds: tuple[str, ...] = ("interaction", "active"),
+    factory: Factory | None = None,
+    rank: int = 100,
+) -> Algorithm:
+    """Add an observer algorithm; its instances' columns are appended to the record.
+
+    ``factory`` builds one instance (default: ``cls(model, params, ts, models=models)``; pass one
+    when the constructor needs the trajectory's ``omegas``, as the KF does).
+    """
+    name = cls.name
+    if not name or not name.isidentifier() or name in _algorithms:
+        raise ValueError(f"observer name {name!r} is empty, not an identifier or registered already")
+    for kind in kinds:
+        if kind not in KINDS:
+            raise ValueError(f"{name}: unknown model kind {kind!r} (one of {', '.join(KINDS)})")
+    params = dict(params or {})
+    for p, f in params.items():
+        if f not in params_model.model_fields:
+            raise ValueError(f"{name}: parameter {p!r} maps to {f!r}, not a field of {params_model.__name__}")
+    alg = Algorithm(name, display, factory or _class_factory(cls), params, params_model, kinds, rank)
+    new = [Instance(alg, k) for k in kinds]
+    record.append_fields([i.column for i in new])
+    _algorithms[name] = alg
+    _instances.extend(new)
+    return alg
+
+
+def unregister(name: str) -> None:
+    """Remove the last registered algorithm ``name`` (tests that register one temporarily)."""
+    cols = [i.column for i in _instances if i.algorithm.name == name]
+    record.remove_fields(cols)
+    _instances[:] = [i for i in _instances if i.algorithm.name != name]
+    del _algorithms[name]
+
+
+# ------------------------------------------------------------------------------------------- queries
+def instances() -> tuple[Instance, ...]:
+    """Every instance in estimate order (= the order of the record's ``est_*`` columns)."""
+    return tuple(_instances)
+
+
+def names() -> tuple[str, ...]:
+    """Instance names (``gmo_int``, ...), the ``observer`` of ``set_observer_param``."""
+    return tuple(i.name for i in _instances)
+
+
+def columns() -> tuple[str, ...]:
+    return tuple(i.column for i in _instances)
+
+
+def algorithms() -> tuple[Algorithm, ...]:
+    """Algorithms in report order (rank, then registration)."""
+    return tuple(sorted(_algorithms.values(), key=lambda a: a.rank))
+
+
+def display_names() -> tuple[str, ...]:
+    """Display names in report order (``("KF", "GMO", "KF-M", ...)``)."""
+    return tuple(a.display for a in algorithms())
+
+
+def instance(name: str) -> Instance:
+    """The instance called ``name``; KeyError names the known ones."""
+    for i in _instances:
+        if i.name == name:
+            return i
+    raise KeyError(f"unknown observer {name!r} (one of {', '.join(names())})")
+
+
+def param_bounds() -> dict[str, dict[str, tuple[float, float]]]:
+    """algorithm -> operator parameter -> inclusive (low, high): the one set of bounds."""
+    return {a.name: a.bounds() for a in _algorithms.values()}
+
+
+def param_field(observer: str, param: str) -> str:
+    """The params-model field behind ``observer.param`` (KeyError if there is none)."""
+    alg = instance(observer).algorithm
+    if param not in alg.params:
+        raise KeyError(f"{observer} has no parameter {param!r} (has: {', '.join(alg.params) or 'none'})")
+    return alg.params[param]
+
+
+# ------------------------------------------------------------------------------------------ building
+def all_active_models(profile: Profile) -> dict[tuple[str, Mode], NominalModel]:
+    """The active model of every user and mode of ``profile`` (to precompute for cheap switching)."""
+    return {(uid, mode): active_model(profile, uid, mode) for uid in profile.users for mode in Mode}
+
+
+def default_params(params: ObserverParams | None = None) -> list[BaseModel]:
+    """Per-instance parameters: ``params`` for the ObserverParams-based ones, defaults for the others."""
+    common = params if params is not None else ObserverParams()
+    return [
+        common if i.algorithm.params_model is ObserverParams else i.algorithm.params_model()
+        for i in _instances
+    ]
+
+
+def coerce_params(per_instance: Sequence[Mapping[str, Any] | BaseModel]) -> list[BaseModel]:
+    """Validate one parameter dict per instance against its algorithm's model."""
+    out: list[BaseModel] = []
+    for inst, p in zip(_instances, per_instance, strict=True):
+        model = inst.algorithm.params_model
+        out.append(
+            p
+            if isinstance(p, model)
+            else model.model_validate(dict(p) if isinstance(p, Mapping) else p.model_dump())
+        )
+    return out
+
+
+class ObserverSet(list[Observer]):
+    """The running instances (a list in estimate order) and how they switch models.
+
+    :meth:`set_mode` is the model switch on a mode change (the active-model instances get the
+    user's model for the new mode); the interaction-model instances never switch.
+    """
+
+    def __init__(self, observers: Iterable[Observer], active: Mapping[Mode, NominalModel]) -> None:
+        super().__init__(observers)
+        self.active = dict(active)
+        self.switching: list[Observer] = [o for o in self if o.kind == "active"]
+
+    def set_mode(self, mode: Mode) -> None:
+        """Switch the active-model observers to ``mode`` (call before the cycle's :meth:`step`)."""
+        act = self.active[mode]
+        for obs in self.switching:
+            obs.set_model(act)
+
+    def step(self, theta: float, dtheta: float, tau_r: float) -> list[float]:
+        """One cycle of every observer (Fig. 2 "observers"): the estimates in column order."""
+        return [obs.update(theta, dtheta, tau_r) for obs in self]
+
+    def describe(self) -> list[dict[str, Any]]:
+        return [o.describe() for o in self]
+
+
+def build(
+    profile: Profile,
+    user_id: int | str,
+    mode: Mode,
+    omegas: Sequence[float],
+    ts: float,
+    params: ObserverParams | Sequence[BaseModel] | None = None,
+) -> ObserverSet:
+    """Every instance, on the interaction model or the active model of ``user_id`` in ``mode``.
+
+    ``params``: one ObserverParams for all (others get their defaults) or one per instance.
+    ``omegas`` are the trajectory's angular frequencies (rad/s, Table 1) for the KF. The active
+    instances precompute every user's and mode's model, so switching is cheap at run time.
+    Construction costs a DARE per Kalman model (tens of ms in all): build before the loop starts.
+    """
+    per = default_params(params) if params is None or isinstance(params, ObserverParams) else list(params)
+    if len(per) != len(_instances):
+        raise ValueError(f"{len(per)} parameter sets for {len(_instances)} observers")
+    m_int = interaction_model(profile)
+    extra = list(all_active_models(profile).values())
+    active = {m: active_model(profile, user_id, m) for m in Mode}
+    m_act = active[Mode(mode)]
+    obs = []
+    for inst, p in zip(_instances, per, strict=True):
+        if inst.kind == "interaction":
+            obs.append(inst.algorithm.factory(m_int, p, ts, omegas, ()))
+        else:
+            obs.append(inst.algorithm.factory(m_act, p, ts, omegas, extra))
+    return ObserverSet(obs, active)
+
+
+# ------------------------------------------------------------------------------------------ built-ins
+def _kf_factory(
+    model: NominalModel, params: Any, ts: float, omegas: Sequence[float], models: Sequence[NominalModel]
+) -> Observer:
+    return KFSine(model, params, ts, omegas, models=models)
+
+
+def _register_builtins() -> None:
+    gmo = Algorithm("gmo", "GMO", _class_factory(GMO), {"K_I": "gmo_k_i"}, rank=1)
+    kf = Algorithm("kf", "KF", _kf_factory, {"q": "kf_q", "r": "kf_r"}, rank=0)
+    kfm = Algorithm("kfm", "KF-M", _class_factory(KFMomentum), {"q": "kfm_q", "r": "kfm_r"}, rank=2)
+    for a in (gmo, kf, kfm):
+        _algorithms[a.name] = a
+    # the record's built-in order: the three algorithms on the interaction model, then on the active one
+    _instances.extend(Instance(a, k) for k in ("interaction", "active") for a in (gmo, kf, kfm))
+    cols = [i.column for i in _instances]
+    if tuple(cols) != tuple(f for f in record.BASE_FIELDS if f.startswith("est_")):
+        raise RuntimeError("record.BASE_FIELDS est_* columns differ from the bank's built-in instances")
+
+
+_register_builtins()
