@@ -19,7 +19,7 @@ import numpy as np
 import orjson
 import zenoh
 
-from anklebot_hil.core.record import ESTIMATE_FIELDS
+from anklebot_hil.core.record import estimate_fields
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.session import client_config
 
@@ -89,7 +89,7 @@ class MonitorState:
                         self.latest[k] = _f(v[-1])
                 self.latest["cycle"] = float(msg["seq_first"] + msg["count"] - 1)
                 if kind == "estimates":
-                    cols = [msg[e] for e in ESTIMATE_FIELDS] + [msg[_ref_of(e)] for e in ESTIMATE_FIELDS]
+                    cols = [msg[e] for e in estimate_fields()] + [msg[_ref_of(e)] for e in estimate_fields()]
                     self._est_window.append(np.array(cols, dtype=np.float64).T)
             elif kind == "safety":
                 self.safety = msg
@@ -111,12 +111,12 @@ class MonitorState:
 
     def estimate_errors(self, rows: int = 2000) -> dict[str, tuple[float, float]]:
         """estimate -> (latest value, RMS error against its reference over the last ``rows`` cycles)."""
-        n = len(ESTIMATE_FIELDS)
+        n = len(estimate_fields())
         if not self._est_window:
-            return {e: (math.nan, math.nan) for e in ESTIMATE_FIELDS}
+            return {e: (math.nan, math.nan) for e in estimate_fields()}
         block = np.concatenate(list(self._est_window))[-rows:]
         out = {}
-        for i, e in enumerate(ESTIMATE_FIELDS):
+        for i, e in enumerate(estimate_fields()):
             err = block[:, i] - block[:, n + i]
             err = err[np.isfinite(err)]
             rms = float(np.sqrt(np.mean(err**2))) if len(err) else math.nan

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import can
 import numpy as np
 
-from anklebot_hil.core.record import RECORD_FIELDS, RecordRing, RingReader
+from anklebot_hil.core.record import RecordRing, RingReader, n_fields
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
@@ -43,7 +43,7 @@ class Collector:
     def records(self) -> np.ndarray:
         self.drain()
         if not self.chunks:
-            return np.zeros((0, len(RECORD_FIELDS)))
+            return np.zeros((0, n_fields()))
         return np.concatenate(self.chunks)
 
     @property

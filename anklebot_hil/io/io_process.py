@@ -37,6 +37,12 @@ from anklebot_hil.loop.commands import CommandError, CommandInbox, parse_command
 _CTX = mp.get_context("spawn")  # never fork a process that runs zenoh / python-can threads
 
 
+def _registered_observers() -> list:
+    from anklebot_hil.observers import bank
+
+    return bank.export()
+
+
 class _AuditSink:
     """Stands in for ``CommandInbox`` for the logger in the child: only its ``audit`` deque is read."""
 
@@ -100,7 +106,12 @@ def _child(
     status_q: Any,
     cmd_q: Any,
     cmd_reply_q: Any,
+    observers: list | None = None,
 ) -> None:
+    if observers:  # observers registered in the parent: the same record layout, names and bounds
+        from anklebot_hil.observers import bank
+
+        bank.adopt(observers)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent; it stops us in order
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     parent = os.getppid()
@@ -230,6 +241,7 @@ class IOProcess:
                 self._status,
                 self._cmd,
                 self._cmd_reply,
+                _registered_observers(),
             ),
             name="anklebot-io",
             daemon=False,

@@ -38,12 +38,12 @@ import numpy as np
 import orjson
 from mcap.writer import CompressionType, Writer
 
-from anklebot_hil.core.record import COL, RECORD_FIELDS, RecordRing
+from anklebot_hil.core.record import COL, RecordRing, record_fields
 from anklebot_hil.io.streaming.fields import (
-    MCAP_ROW_TOPICS,
     TRUTH_FIELDS,
     columns_json,
     flag_names_of,
+    mcap_row_topics,
     severity_name,
 )
 from anklebot_hil.io.streaming.schema import build_schemas
@@ -136,7 +136,7 @@ def build_session_metadata(
         "mcap_version": _pkg_version("mcap"),
         "zenoh_version": _pkg_version("eclipse-zenoh"),
         "host": platform.node(),
-        "record_fields": ",".join(RECORD_FIELDS),
+        "record_fields": ",".join(record_fields()),
         "start_utc": datetime.now(UTC).isoformat(),
         "time_base": "log_time = controller time t_s in ns (simulated time in lockstep)",
     }
@@ -270,7 +270,8 @@ class McapLogger:
             self._ch[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self.counts[topic] = 0
 
-        for topic in MCAP_ROW_TOPICS:
+        self._topics = mcap_row_topics()  # the record layout at open (incl. registered observers)
+        for topic in self._topics:
             channel(topic, f"mcap_{topic.strip('/')}.json")
         channel("/safety", "safety.json")
         channel("/can/rx", "mcap_can.json")
@@ -378,7 +379,7 @@ class McapLogger:
         truth_rows = np.isfinite(rows[:, _TRUTH_IDX]).any(axis=1)
         for start in range(0, len(rows), 200):  # slices: give the loop thread the GIL in between
             sl = slice(start, start + 200)
-            for topic, fields in MCAP_ROW_TOPICS.items():
+            for topic, fields in self._topics.items():
                 sub, ns, cyc = rows[sl], all_ns[sl], cycles[sl]
                 if topic == "/truth":
                     m = truth_rows[sl]

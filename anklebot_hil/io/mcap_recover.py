@@ -19,9 +19,9 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from anklebot_hil.core.record import COL, N_FIELDS
+from anklebot_hil.core.record import COL, n_fields
 from anklebot_hil.io.mcap_log import pick_compression
-from anklebot_hil.io.streaming.fields import MCAP_ROW_TOPICS
+from anklebot_hil.io.streaming.fields import mcap_row_topics
 
 
 @dataclass
@@ -150,12 +150,13 @@ def load_records(path: str | Path) -> np.ndarray:
     Rows are the cycles present on ``/state`` (sorted by cycle); columns of other channels that are
     missing for a cycle (e.g. ``/truth`` on a real robot, or the torn tail of a killed file) are NaN.
     """
-    info = read_session_info(path, topics=set(MCAP_ROW_TOPICS))
+    topics = mcap_row_topics()
+    info = read_session_info(path, topics=set(topics))
     state = info.topics.get("/state", [])
     if not state:
-        return np.empty((0, N_FIELDS))
+        return np.empty((0, n_fields()))
     tables: dict[str, np.ndarray] = {}
-    for topic, fields in MCAP_ROW_TOPICS.items():
+    for topic, fields in topics.items():
         msgs = info.topics.get(topic, [])
         arr = np.array([[m.get(f) for f in fields] for m in msgs], dtype=np.float64)
         tables[topic] = arr.reshape(len(msgs), len(fields))
@@ -163,8 +164,8 @@ def load_records(path: str | Path) -> np.ndarray:
     order = np.argsort(st[:, 0], kind="stable")
     st = st[order]
     cycles = st[:, 0]
-    out = np.full((len(st), N_FIELDS), np.nan)
-    for topic, fields in MCAP_ROW_TOPICS.items():
+    out = np.full((len(st), n_fields()), np.nan)
+    for topic, fields in topics.items():
         arr = st if topic == "/state" else tables[topic]
         if not len(arr):
             continue

@@ -10,7 +10,7 @@ Extra ``session`` metadata keys written here (JSON strings):
 
 - ``observers``: the six observers' :meth:`~anklebot_hil.observers.Observer.describe` (algorithm,
   column, ``ts_s``, parameters, model at start, KF ``omegas_rad_s``), in ``ESTIMATE_COLUMNS`` order;
-- ``observer_params``: ``{observer name (commands.OBSERVERS): ObserverParams fields}``;
+- ``observer_params``: ``{observer name (bank.names()): ObserverParams fields}``;
 - ``ts_s``, ``rate_hz``, ``summary`` (the session summary), ``profile_path``, ``writer``.
 """
 
@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from anklebot_hil.core.record import COL, N_FIELDS, RecordRing
+from anklebot_hil.core.record import COL, RecordRing, n_fields
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.io.mcap_log import McapLogger, build_session_metadata
-from anklebot_hil.loop.commands import OBSERVERS
+from anklebot_hil.observers import bank
 
 #: Rows handed to the logger per block (bounded memory for the ring, whatever the session length).
 BLOCK_ROWS = 1 << 14
@@ -86,8 +86,8 @@ def write_records_mcap(
     """
     path = Path(path)
     records = np.asarray(records, dtype=np.float64)
-    if records.ndim != 2 or records.shape[1] != N_FIELDS:
-        raise ValueError(f"records must have shape (n, {N_FIELDS}), got {records.shape}")
+    if records.ndim != 2 or records.shape[1] != n_fields():
+        raise ValueError(f"records must have shape (n, {n_fields()}), got {records.shape}")
     rate_hz = float(summary.get("rate_hz") or 2000.0)
     ts = 1.0 / rate_hz
     user = int(summary.get("user") or _first_int(records, "user", 1))
@@ -101,7 +101,7 @@ def write_records_mcap(
         "ts_s": repr(ts),
         "rate_hz": repr(rate_hz),
         "observers": describe,
-        "observer_params": {name: d.get("params", {}) for name, d in zip(OBSERVERS, describe, strict=False)},
+        "observer_params": {name: d.get("params", {}) for name, d in zip(bank.names(), describe, strict=False)},
         "summary": dict(summary),
         "profile_path": "" if profile_path is None else str(profile_path),
     }

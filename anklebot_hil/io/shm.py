@@ -12,7 +12,7 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-from anklebot_hil.core.record import N_FIELDS, RecordRing
+from anklebot_hil.core.record import RecordRing, n_fields
 
 _HEADER = 16  # bytes: int64 head counter (writer) and int64 tail (the consumer's progress)
 
@@ -31,13 +31,14 @@ class SharedRecordRing(RecordRing):
     """A :class:`RecordRing` whose rows and head counter are in a named shared-memory block."""
 
     def __init__(self, capacity: int = 1 << 15, name: str | None = None) -> None:
-        size = _HEADER + capacity * N_FIELDS * 8
+        width = n_fields()  # the layout in force (a child adopts its parent's first)
+        size = _HEADER + capacity * width * 8
         self._owner = name is None
         self.shm = shared_memory.SharedMemory(create=True, size=size) if name is None else _attach(name)
         self.capacity = capacity
         self._head = np.ndarray((1,), dtype=np.int64, buffer=self.shm.buf, offset=0)
         self._tail = np.ndarray((1,), dtype=np.int64, buffer=self.shm.buf, offset=8)
-        self.buf = np.ndarray((capacity, N_FIELDS), dtype=np.float64, buffer=self.shm.buf, offset=_HEADER)
+        self.buf = np.ndarray((capacity, width), dtype=np.float64, buffer=self.shm.buf, offset=_HEADER)
         if self._owner:
             self._head[0] = 0
             self._tail[0] = 0

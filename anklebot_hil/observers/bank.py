@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field, create_model
 
 from anklebot_hil.core import record
 from anklebot_hil.core.model import NominalModel, active_model, interaction_model
@@ -149,6 +149,45 @@ def unregister(name: str) -> None:
     record.remove_fields(cols)
     _instances[:] = [i for i in _instances if i.algorithm.name != name]
     del _algorithms[name]
+
+
+def export() -> list[dict[str, Any]]:
+    """The registered (non built-in) algorithms as plain data, for :func:`adopt` in another process."""
+    return [
+        {
+            "name": a.name,
+            "display": a.display,
+            "kinds": list(a.kinds),
+            "rank": a.rank,
+            "params": dict(a.params),
+            "bounds": {p: list(b) for p, b in a.bounds().items()},
+        }
+        for a in _algorithms.values()
+        if a.name not in _BUILTIN
+    ]
+
+
+def adopt(exported: list[dict[str, Any]]) -> None:
+    """Know the algorithms of :func:`export` (the I/O process: columns, names and bounds for
+    validation); they cannot be built here (their classes may live in the parent's ``__main__``)."""
+    for d in exported:
+        if d["name"] in _algorithms:
+            continue
+
+        def unbuildable(*_: Any, _n: str = d["name"]) -> Observer:
+            raise RuntimeError(f"observer {_n!r} was adopted from another process and cannot be built here")
+
+        fields: dict[str, Any] = {
+            d["params"][p]: (float, Field(default=lo, ge=lo, le=hi)) for p, (lo, hi) in d["bounds"].items()
+        }
+        model = create_model(f"{d['name']}_params", **fields)
+        alg = Algorithm(
+            d["name"], d["display"], unbuildable, d["params"], model, tuple(d["kinds"]), d["rank"]
+        )
+        new = [Instance(alg, k) for k in alg.kinds]
+        record.append_fields([i.column for i in new])
+        _algorithms[alg.name] = alg
+        _instances.extend(new)
 
 
 # ------------------------------------------------------------------------------------------- queries
@@ -303,3 +342,4 @@ def _register_builtins() -> None:
 
 
 _register_builtins()
+_BUILTIN = frozenset(_algorithms)

@@ -1,45 +1,63 @@
 """How the per-cycle record (``record.RECORD_FIELDS``) is split into messages.
 
 Shared by the Zenoh publisher (column batches) and the MCAP logger (one message per cycle and
-channel). Fields appended to ``RECORD_FIELDS`` later land in ``/state`` automatically.
+channel). Fields appended to the record later land in ``/state`` automatically, an observer's
+``est_*`` columns (appended by the observer bank) in the estimates. The layout-dependent tuples are
+functions (the layout at call time); the old constant names still resolve, to the layout at lookup.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from anklebot_hil.core.record import COL, ESTIMATE_FIELDS, RECORD_FIELDS
+from anklebot_hil.core.record import BASE_FIELDS, COL, estimate_fields, record_fields
 
 #: Integer-valued columns (sent as JSON integers when finite).
 INT_FIELDS: frozenset[str] = frozenset(
     {"cycle", "experiment", "user", "mode", "motor_enabled", "flags", "severity"}
-    | {f for f in RECORD_FIELDS if f.startswith("seq_")}
+    | {f for f in BASE_FIELDS if f.startswith("seq_")}
 )
 
 SEVERITY_NAMES: tuple[str, ...] = ("ok", "warn", "limit", "stop")
 
 # -- Zenoh batches (column-oriented; cycle of row i = seq_first + i) -----------------------------------
 REFERENCE_FIELDS: tuple[str, ...] = ("tau_lc_nm", "true_tau_int_nm", "true_tau_a_nm")
-STATE_BATCH_FIELDS: tuple[str, ...] = tuple(
-    f for f in RECORD_FIELDS if f != "cycle" and not f.startswith("est_")
-)
-ESTIMATES_BATCH_FIELDS: tuple[str, ...] = ("t_s", *ESTIMATE_FIELDS, *REFERENCE_FIELDS)
+
+
+def state_batch_fields() -> tuple[str, ...]:
+    return tuple(f for f in record_fields() if f != "cycle" and not f.startswith("est_"))
+
+
+def estimates_batch_fields() -> tuple[str, ...]:
+    return ("t_s", *estimate_fields(), *REFERENCE_FIELDS)
+
 
 # -- MCAP channels (one message per cycle; each starts with cycle, t_s) ---------------------------------
 _KEY = ("cycle", "t_s")
-MCAP_ROW_TOPICS: dict[str, tuple[str, ...]] = {
-    "/estimates": (*_KEY, *ESTIMATE_FIELDS),
-    "/commands": (*_KEY, "tau_cmd_nm", "tau_ff_nm"),
-    "/timing": (*_KEY, *(f for f in RECORD_FIELDS if f.startswith("seq_")), "lateness_s", "compute_s"),
-    "/truth": (*_KEY, *(f for f in RECORD_FIELDS if f.startswith("true_"))),
-}
-_assigned = {f for fields in MCAP_ROW_TOPICS.values() for f in fields}
-MCAP_ROW_TOPICS = {
-    "/state": (*_KEY, *(f for f in RECORD_FIELDS if f not in _assigned)),
-    **MCAP_ROW_TOPICS,
-}
-del _assigned
-TRUTH_FIELDS: tuple[str, ...] = MCAP_ROW_TOPICS["/truth"][2:]
+TRUTH_FIELDS: tuple[str, ...] = tuple(f for f in BASE_FIELDS if f.startswith("true_"))
+
+
+def mcap_row_topics() -> dict[str, tuple[str, ...]]:
+    """MCAP topic -> the record columns of its messages (``/state`` takes every unassigned one)."""
+    fields = record_fields()
+    topics: dict[str, tuple[str, ...]] = {
+        "/estimates": (*_KEY, *estimate_fields()),
+        "/commands": (*_KEY, "tau_cmd_nm", "tau_ff_nm"),
+        "/timing": (*_KEY, *(f for f in fields if f.startswith("seq_")), "lateness_s", "compute_s"),
+        "/truth": (*_KEY, *TRUTH_FIELDS),
+    }
+    assigned = {f for fs in topics.values() for f in fs}
+    return {"/state": (*_KEY, *(f for f in fields if f not in assigned)), **topics}
+
+
+def __getattr__(name: str) -> object:
+    if name == "STATE_BATCH_FIELDS":
+        return state_batch_fields()
+    if name == "ESTIMATES_BATCH_FIELDS":
+        return estimates_batch_fields()
+    if name == "MCAP_ROW_TOPICS":
+        return mcap_row_topics()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def columns_json(rows: np.ndarray, fields: tuple[str, ...]) -> list[list]:

@@ -27,11 +27,11 @@ import zenoh
 
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.io.streaming.fields import (
-    ESTIMATES_BATCH_FIELDS,
-    STATE_BATCH_FIELDS,
     columns_json,
+    estimates_batch_fields,
     flag_names_of,
     severity_name,
+    state_batch_fields,
 )
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.queryables import QueryServer, command_handler, status_handler
@@ -102,6 +102,8 @@ class Publisher:
         else:
             self._latched = latched or (lambda: None)
         self._stop = threading.Event()
+        self._state_fields = state_batch_fields()  # the record layout now (incl. registered observers)
+        self._est_fields = estimates_batch_fields()
         self._thread: threading.Thread | None = None
         self._servers: list[QueryServer] = []
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -224,8 +226,8 @@ class Publisher:
             for seg in np.split(rows, breaks) if len(breaks) else (rows,):
                 for i in range(0, len(seg), self.max_batch_rows):
                     piece = seg[i : i + self.max_batch_rows]
-                    self._put_batch("state", piece, STATE_BATCH_FIELDS)
-                    self._put_batch("estimates", piece, ESTIMATES_BATCH_FIELDS)
+                    self._put_batch("state", piece, self._state_fields)
+                    self._put_batch("estimates", piece, self._est_fields)
                     time.sleep(0)  # let the loop thread take the GIL between batches
             self._safety_changes(rows)
         if self._last_safety is not None and time.monotonic() - self._last_safety_pub >= self.safety_period_s:

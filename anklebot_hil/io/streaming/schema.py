@@ -15,11 +15,11 @@ from typing import Any
 import jsonschema
 
 from anklebot_hil.io.streaming.fields import (
-    ESTIMATES_BATCH_FIELDS,
     INT_FIELDS,
-    MCAP_ROW_TOPICS,
     SEVERITY_NAMES,
-    STATE_BATCH_FIELDS,
+    estimates_batch_fields,
+    mcap_row_topics,
+    state_batch_fields,
 )
 from anklebot_hil.loop.commands import reply_schema, request_schema
 
@@ -196,12 +196,12 @@ def build_schemas() -> dict[str, dict]:
     """file name -> schema."""
     out = {
         "state_batch.json": _batch(
-            "state_batch", STATE_BATCH_FIELDS, "anklebot/<id>/state: column batch of per-cycle state."
+            "state_batch", state_batch_fields(), "anklebot/<id>/state: column batch of per-cycle state."
         ),
         "estimates_batch.json": _batch(
             "estimates_batch",
-            ESTIMATES_BATCH_FIELDS,
-            "anklebot/<id>/estimates: column batch of the six estimates and their references.",
+            estimates_batch_fields(),
+            "anklebot/<id>/estimates: column batch of the observer estimates and their references.",
         ),
         "safety.json": _safety(),
         "status.json": _status(),
@@ -210,7 +210,7 @@ def build_schemas() -> dict[str, dict]:
         "mcap_can.json": _mcap_can(),
         "mcap_operator.json": _mcap_operator(),
     }
-    for topic, fields in MCAP_ROW_TOPICS.items():
+    for topic, fields in mcap_row_topics().items():
         out[f"mcap_{topic.strip('/')}.json"] = _mcap_row(topic, fields)
     return out
 
