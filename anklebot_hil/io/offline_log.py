@@ -101,7 +101,9 @@ def write_records_mcap(
         "ts_s": repr(ts),
         "rate_hz": repr(rate_hz),
         "observers": describe,
-        "observer_params": {name: d.get("params", {}) for name, d in zip(bank.names(), describe, strict=False)},
+        "observer_params": {
+            name: d.get("params", {}) for name, d in zip(bank.names(), describe, strict=False)
+        },
         "summary": dict(summary),
         "profile_path": "" if profile_path is None else str(profile_path),
     }
