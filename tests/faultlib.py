@@ -31,7 +31,6 @@ import can
 import numpy as np
 import orjson
 
-import anklebot_hil.loop.daemon as daemon_mod
 from anklebot_hil.app.session import Collector, virtual_buses
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.device.profile import Profile, load_profile
@@ -40,7 +39,7 @@ from anklebot_hil.io.mcap_log import McapLogger, build_session_metadata
 from anklebot_hil.io.mcap_recover import read_session
 from anklebot_hil.io.streaming.publisher import Publisher
 from anklebot_hil.loop.daemon import Daemon
-from anklebot_hil.observers import default_observers
+from anklebot_hil.observers import bank
 from anklebot_hil.safety import MASK, MASK_NAMES, STOP_MASK, flag_names
 from firmware_sim.faults import FaultPlan
 from firmware_sim.firmware import Firmware
@@ -54,13 +53,14 @@ DEVICE = "faultbench"
 TABLE_PATH = Path(__file__).resolve().parents[1] / "README.md"
 
 _OBS_CACHE: dict[tuple, list] = {}
+_BUILD = bank.build
 
 
 def _cached_observers(profile, user_id, mode, omegas, ts, params=None):  # noqa: ANN001, ANN202
-    """Memoised :func:`default_observers` (the DAREs cost ~0.2-1 s per daemon): a deep copy per daemon."""
+    """Memoised :func:`bank.build` (the DAREs cost ~0.2-1 s per daemon): a deep copy per daemon."""
     key = (id(profile), user_id, int(mode), tuple(omegas), ts, params.model_dump_json() if params else "")
     if key not in _OBS_CACHE:
-        _OBS_CACHE[key] = default_observers(profile, user_id, mode, omegas, ts, params)
+        _OBS_CACHE[key] = _BUILD(profile, user_id, mode, omegas, ts, params)
     return copy.deepcopy(_OBS_CACHE[key])
 
 
@@ -103,7 +103,7 @@ class Rig:
             PROFILE, 1, self.f_bus, seed=seed, rate_hz=RATE_HZ, faults=self.plan, **(fw_kwargs or {})
         )
         self.ring = RecordRing(1 << 15)
-        with mock.patch.object(daemon_mod, "default_observers", _cached_observers):
+        with mock.patch.object(bank, "build", _cached_observers):
             self.daemon = Daemon(
                 PROFILE,
                 self.d_bus,
