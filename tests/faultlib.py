@@ -50,7 +50,7 @@ PROFILE: Profile = load_profile()
 PROTO = Protocol()
 ID = PROTO.id
 DEVICE = "faultbench"
-TABLE_PATH = Path(__file__).resolve().parents[1] / "README.md"
+TABLE_PATH = Path(__file__).resolve().parents[1] / "docs" / "faults.md"
 
 _OBS_CACHE: dict[tuple, list] = {}
 _BUILD = bank.build

@@ -1,6 +1,6 @@
 """Acceptance (short): a realtime demo streams every cycle to a separate subscriber while the monitor runs.
 
-The full 60 s run is done by hand (README, "Acceptance"); this is the same setup for ~5 s:
+The full 60 s run is done by hand (docs/results.md, "Acceptance runs"); this is the same setup for ~5 s:
 ``anklebot-hil demo --realtime --zenoh`` on a free loopback port, ``examples/subscriber.py --validate``
 and ``anklebot-hil monitor --plain`` in their own processes. The subscriber must see every cycle:
 contiguous sequence numbers, no lost batch, rows == the demo's cycles, every message schema-valid.

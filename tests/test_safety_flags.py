@@ -27,7 +27,7 @@ from anklebot_hil.safety import (
     severity_of,
 )
 
-DOC = Path(__file__).resolve().parent.parent / "README.md"
+DOC = Path(__file__).resolve().parent.parent / "docs" / "safety.md"
 
 
 def test_bits_dense_unique_and_fit_float64() -> None:
@@ -131,7 +131,7 @@ def test_describe_lists_every_flag_and_readme_is_in_sync() -> None:
     for f in FLAGS:
         assert f"`{f.name}`" in text
     assert "measured detection latency (cycles)" in text
-    assert text in DOC.read_text(), "README.md safety flag table is out of date: paste describe()"
+    assert text in DOC.read_text(), "docs/safety.md safety flag table is out of date: paste describe()"
 
 
 def test_defaults_match_the_protocol() -> None:

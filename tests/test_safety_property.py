@@ -46,6 +46,7 @@ FIELD_STRATEGIES = {
     "can_tx_queue_full": small_int,
     "can_bus_off": boolean,
     "malformed_frames": small_int,
+    "staging_failures": small_int,
     "fw_fault_word": small_int,
     "fw_state": small_int,
     "fw_estop": boolean,

@@ -1,7 +1,8 @@
 """The per-cycle record and the preallocated ring that hands it off the hot loop.
 
-The loop writes one row of float64 per cycle into a preallocated ring (no allocation); the
-publisher and the logger each drain it from their own thread with their own read cursor. A reader
+The loop writes one row of float64 per cycle into a preallocated ring (no allocation); in the
+service the ring is in shared memory (``io.shm.SharedRecordRing``) and the I/O process's MCAP logger
+and Zenoh publisher read it, each with its own read cursor. A reader
 that falls more than ``capacity`` rows behind loses rows: they are counted, never silent.
 """
 

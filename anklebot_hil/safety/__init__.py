@@ -1,6 +1,6 @@
 """Safety supervisor: pure, table-driven checks run by the loop every cycle before MOTOR_CMD.
 
-See the README section "Safety supervisor" for the flag table, the reset semantics and the shutdown ramp.
+See docs/safety.md for the flag table, the reset semantics and the shutdown ramp.
 """
 
 from __future__ import annotations

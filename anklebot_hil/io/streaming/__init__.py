@@ -1,6 +1,6 @@
-"""Zenoh streaming of the per-cycle record: publisher thread, queryables, liveliness.
+"""Zenoh streaming of the per-cycle record: publisher (a thread of the I/O process), queryables, liveliness.
 
-See the README section "Streaming, commands and session logs" for key expressions, payloads and schemas.
+See docs/streaming.md for key expressions, payloads and schemas.
 """
 
 from anklebot_hil.io.streaming.keys import Keys
