@@ -24,6 +24,7 @@ from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon
+from anklebot_hil.loop.driver import drive
 
 log = logging.getLogger("anklebot_hil")
 
@@ -145,9 +146,9 @@ def run_service(
         n_max = int(round(duration_s * rate)) if duration_s is not None else None
         wall0 = time.perf_counter()
         next_status = 0
-        while True:
-            t, late = clock.wait_next()
-            daemon.cycle(t, late)
+
+        def after_cycle(_: int) -> bool:  # the service's hook of the one loop driver (loop.driver)
+            nonlocal next_status
             k = daemon.cycle_no
             if stop["signal"] is not None or (n_max is not None and k >= n_max):
                 if not daemon.ramp.active:
@@ -155,12 +156,15 @@ def run_service(
                     notifier.stopping("ramping torque to zero")
                     daemon.begin_shutdown()
                 elif daemon.shutdown_done:
-                    break
+                    return True
             if collector is not None and k % 1000 == 0:
                 collector.drain()
             if k >= next_status:
                 next_status = k + int(rate)
                 notifier.status(_status_line(daemon))
+            return False
+
+        drive(daemon, clock, after_cycle=after_cycle)
         if isinstance(clock, RealtimeClock):
             daemon.timing.skipped_deadlines = clock.skipped
         wall = time.perf_counter() - wall0

@@ -23,6 +23,7 @@ from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon
+from anklebot_hil.loop.driver import drive
 
 if TYPE_CHECKING:
     from firmware_sim.firmware import Firmware
@@ -170,12 +171,7 @@ def run_lockstep(
 ) -> None:
     """Deterministic simulated time: per period the firmware ticks once, then the daemon cycles once."""
     clock = LockstepClock(daemon.ts)
-    for k in range(n_cycles):
-        fw.tick()
-        t, late = clock.wait_next()
-        daemon.cycle(t, late)
-        if every_block is not None and k % block == block - 1:
-            every_block(t)
+    drive(daemon, clock, n_cycles=n_cycles, tick=fw.tick, every=block, on_every=every_block)
     if every_block is not None:
         every_block(clock.now())
 
@@ -224,11 +220,13 @@ def _run_realtime(
     total = daemon.experiment.duration_s
     every = max(1, int(daemon.rate_hz))
     try:
-        for k in range(n_cycles):
-            t, late = clock.wait_next()
-            daemon.cycle(t, late)
-            if progress is not None and k % every == 0:
-                progress(t, total)
+        drive(
+            daemon,
+            clock,
+            n_cycles=n_cycles,
+            every=every,
+            on_every=(lambda t: progress(t, total)) if progress else None,
+        )
     finally:
         daemon.timing.skipped_deadlines = clock.skipped
         stop.set()
