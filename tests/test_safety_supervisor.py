@@ -110,6 +110,7 @@ CASES: dict[str, Case] = {
     "CLOCK_BACKWARDS": Case(_set(dt=-1e-4)),
     "CLOCK_JUMP": Case(_set(dt=(SafetyConfig().clock_jump_periods + 1) * TS)),
     "MALFORMED_FRAME": Case(_set(malformed_frames=2)),
+    "STAGING_FAILED": Case(_set(staging_failures=1)),
 }
 
 
