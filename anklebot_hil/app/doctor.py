@@ -681,9 +681,9 @@ def check_log_dir(host: Host, s: Settings) -> Check:
         )
     free = host.disk_free(d)
     try:
-        from anklebot_hil.core.record import RECORD_FIELDS
+        from anklebot_hil.core.record import record_fields
 
-        per_hour = len(RECORD_FIELDS) * 8 * s.rate_hz * 3600
+        per_hour = len(record_fields()) * 8 * s.rate_hz * 3600
     except ImportError:  # pragma: no cover
         per_hour = 30 * 8 * s.rate_hz * 3600
     hours = free / per_hour
