@@ -1,11 +1,13 @@
-"""The anklebot CAN protocol: one DBC (``device_profiles/anklebot.dbc``) and a thin codec over cantools.
+"""The anklebot CAN protocol: one DBC (``device_profiles/anklebot.dbc``), codecs compiled from it.
 
 The DBC is the single source of truth. It is loaded once with cantools, and :class:`Protocol` caches the
 cantools :class:`~cantools.database.can.Message` of every frame by name and by frame id. Encoding is
 ``Message.encode(signals, strict=True)`` (scaling on; strict checks the signal names and the DBC
 [min|max] ranges); decoding is ``Message.decode(data, decode_choices=False)`` (scaling on, enum signals
-stay ints) followed by a precomputed [min|max] check. Pure: no bus I/O besides constructing
-:class:`can.Message`.
+stay ints) followed by a precomputed [min|max] check. On the hot path (positional packers, bytes
+payloads) the same work is done by per-message functions generated from the DBC at start-up
+(:mod:`anklebot_hil.device.codec`; tested byte-for-byte against cantools). Pure: no bus I/O besides
+constructing :class:`can.Message`.
 
 Error contract for the real-time loop:
 - :meth:`Protocol.decode` raises only :class:`MalformedFrame` (``.kind`` is a :class:`MalformedKind`)
@@ -30,6 +32,8 @@ import can
 import cantools
 from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
+
+from anklebot_hil.device.codec import CodecRangeError, CompiledCodec, compile_codec
 
 DEFAULT_DBC = Path(__file__).resolve().parents[2] / "device_profiles" / "anklebot.dbc"
 
@@ -181,20 +185,28 @@ def _all_bounds(msg: DbcMessage) -> tuple[tuple[float, float], ...]:
     return tuple(_signal_bounds(s)[:2] for s in msg.signals)
 
 
-def _make_packer(msg: DbcMessage) -> Callable[..., bytes]:
-    """``pack(*signals, **signals) -> bytes`` over the cached cantools message (wire-order positionals).
+def _make_packer(msg: DbcMessage, codec: CompiledCodec | None) -> Callable[..., bytes]:
+    """``pack(*signals, **signals) -> bytes`` (wire-order positionals, or keywords).
 
-    Positional calls (the hot path) check every value against its precomputed DBC range, then let
-    cantools encode with ``strict=False`` (its strict check is ~3.4 µs of a ~5 µs encode and checks the
-    same ranges). Keyword calls use cantools' strict encode, which also validates the names.
+    Positional calls (the hot path) go to the codec compiled from the DBC (:mod:`.codec`: same range
+    checks, same scaling and rounding as cantools, ~10x cheaper); without one, every value is checked
+    against its precomputed DBC range and cantools encodes with ``strict=False``. Keyword calls use
+    cantools' strict encode, which also validates the names.
     """
     names = tuple(s.name for s in msg.signals)
     bounds = tuple(zip(names, _all_bounds(msg), strict=True))
     n = len(names)
     encode = msg.encode
     frame = msg.name
+    fast = codec.pack if codec is not None else None
 
     def pack(*args: float | int, **kwargs: float | int) -> bytes:
+        if fast is not None and not kwargs and len(args) == n:
+            try:
+                return fast(*args)
+            except CodecRangeError as exc:
+                name, v, lo, hi = exc.args
+                raise EncodeFailed(f"{frame}: {name} = {v!r} outside [{lo:g}, {hi:g}] or not a number") from None
         if len(args) + len(kwargs) != n:
             raise EncodeFailed(f"{frame}: expected {n} signals {names}, got {len(args) + len(kwargs)}")
         if not kwargs:
@@ -218,6 +230,9 @@ def _make_packer(msg: DbcMessage) -> Callable[..., bytes]:
     return pack
 
 
+_BYTES_TYPES = (bytes, bytearray, memoryview)  # payloads the compiled codecs read; others go to cantools
+
+
 def to_message(frame_id: int, data: bytes, timestamp: float = 0.0) -> can.Message:
     """Wrap a packed payload into a classic 11-bit :class:`can.Message`."""
     return can.Message(timestamp=timestamp, arbitration_id=frame_id, data=data, is_extended_id=False)
@@ -234,7 +249,9 @@ class Protocol:
         self.db: Database = db if db is not None else load_dbc(path)
         ids: dict[str, int] = {}
         self._packers: dict[str, Callable[..., bytes]] = {}
-        self._by_id: dict[int, tuple[str, int, Callable[..., Any], tuple[tuple[str, float, float], ...]]] = {}
+        self._by_id: dict[int, tuple[str, int, Callable[..., Any], Any, tuple[tuple[str, float, float], ...]]] = {}
+        self.codecs: dict[str, CompiledCodec | None] = {}
+        """The codecs compiled from the DBC (None: that frame stays on cantools)."""
         lengths: dict[str, int] = {}
         periods: dict[str, float | None] = {}
         for msg in self.db.messages:
@@ -245,8 +262,11 @@ class Protocol:
             ids[msg.name] = msg.frame_id
             lengths[msg.name] = msg.length
             periods[msg.name] = msg.cycle_time / 1000.0 if msg.cycle_time else None
-            self._packers[msg.name] = _make_packer(msg)
-            self._by_id[msg.frame_id] = (msg.name, msg.length, msg.decode, _range_checks(msg))
+            codec = compile_codec(msg, _all_bounds(msg))
+            self.codecs[msg.name] = codec
+            self._packers[msg.name] = _make_packer(msg, codec)
+            unpack = codec.unpack if codec is not None else None
+            self._by_id[msg.frame_id] = (msg.name, msg.length, msg.decode, unpack, _range_checks(msg))
         for name, wanted in FRAMES.items():
             if name not in ids:
                 raise ProtocolError(f"DBC lacks frame {name}")
@@ -302,7 +322,7 @@ class Protocol:
         else:
             frame_id = msg_or_id
         try:
-            name, length, decode, checks = self._by_id[frame_id]
+            name, length, decode, unpack, checks = self._by_id[frame_id]
         except (KeyError, TypeError):
             fid = frame_id if isinstance(frame_id, int) else None
             raise MalformedFrame(MalformedKind.UNKNOWN_ID, f"unknown frame id {frame_id!r}", fid) from None
@@ -316,12 +336,15 @@ class Protocol:
             raise MalformedFrame(
                 MalformedKind.DLC, f"{name} (0x{frame_id:03X}): DLC {n} != {length}", frame_id
             )
-        try:
-            sig = decode(data, False)  # decode_choices=False, scaling=True
-        except Exception as exc:  # any cantools/bitstruct error: not a payload we can trust
-            if isinstance(data, memoryview):  # cantools cannot reverse a memoryview: copy (off the hot path)
-                return self.decode(frame_id, bytes(data))
-            raise MalformedFrame(MalformedKind.PAYLOAD, f"{name}: bad payload: {exc}", frame_id) from None
+        if unpack is not None and type(data) in _BYTES_TYPES:
+            sig = unpack(data)  # compiled from the DBC: equal to cantools' decode (tests)
+        else:
+            try:
+                sig = decode(data, False)  # decode_choices=False, scaling=True
+            except Exception as exc:  # any cantools/bitstruct error: not a payload we can trust
+                if isinstance(data, memoryview):  # cantools cannot reverse a memoryview: copy
+                    return self.decode(frame_id, bytes(data))
+                raise MalformedFrame(MalformedKind.PAYLOAD, f"{name}: bad payload: {exc}", frame_id) from None
         for key, lo, hi in checks:
             v = sig[key]
             if not lo <= v <= hi:
