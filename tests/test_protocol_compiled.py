@@ -44,7 +44,7 @@ def test_limits_encode_byte_identical_and_decode_equal(name):
         for v in _limits(sig):
             values = [0 if (s.minimum or 0) <= 0 <= (s.maximum or 0) else s.minimum for s in msg.signals]
             values[i] = v
-            ref = msg.encode(dict(zip(codec.signals, values)), True, False, True)
+            ref = msg.encode(dict(zip(codec.signals, values, strict=True)), True, False, True)
             assert codec.pack(*values) == ref == PROTO.packer(name)(*values)
             _same(codec.unpack(ref), msg.decode(ref, False))
 
@@ -70,7 +70,7 @@ def in_range(draw, name):
 def test_random_values_encode_byte_identical(name, data):
     msg, codec = MESSAGES[name], PROTO.codecs[name]
     values = data.draw(in_range(name))
-    ref = msg.encode(dict(zip(codec.signals, values)), True, False, True)
+    ref = msg.encode(dict(zip(codec.signals, values, strict=True)), True, False, True)
     assert codec.pack(*values) == ref
     _same(codec.unpack(ref), msg.decode(ref, False))
 
@@ -105,7 +105,7 @@ def test_out_of_range_rejected_exactly_as_before(name, data):
     base[i] = v
     ref = None
     if all(lo <= x <= hi for (lo, hi), x in zip(_all_bounds(msg), base, strict=True)):
-        ref = msg.encode(dict(zip([x.name for x in msg.signals], base)), True, False, False)
+        ref = msg.encode(dict(zip([x.name for x in msg.signals], base, strict=True)), True, False, False)
     try:
         got = PROTO.packer(name)(*base)
     except EncodeFailed:

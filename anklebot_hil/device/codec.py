@@ -105,7 +105,8 @@ def compile_codec(
             f"        raise _Err(N{k}, {v}, LO{k}, HI{k})",
         ]
         words.append(f"(r{k} & {mask:#x}) << {start}" if start else f"(r{k} & {mask:#x})")
-        unpack_lines.append(f"    r{k} = (w >> {start}) & {mask:#x}" if start else f"    r{k} = w & {mask:#x}")
+        shifted = f"(w >> {start})" if start else "w"
+        unpack_lines.append(f"    r{k} = {shifted} & {mask:#x}")
         if s.is_signed:
             unpack_lines.append(f"    if r{k} > {rmax}: r{k} -= {1 << n}")
         scaled = f"r{k}" if type(conv) is IdentityConversion else f"r{k} * SC{k} + OFF{k}"

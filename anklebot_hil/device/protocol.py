@@ -206,7 +206,8 @@ def _make_packer(msg: DbcMessage, codec: CompiledCodec | None) -> Callable[..., 
                 return fast(*args)
             except CodecRangeError as exc:
                 name, v, lo, hi = exc.args
-                raise EncodeFailed(f"{frame}: {name} = {v!r} outside [{lo:g}, {hi:g}] or not a number") from None
+                why = f"{frame}: {name} = {v!r} outside [{lo:g}, {hi:g}] or not a number"
+                raise EncodeFailed(why) from None
         if len(args) + len(kwargs) != n:
             raise EncodeFailed(f"{frame}: expected {n} signals {names}, got {len(args) + len(kwargs)}")
         if not kwargs:
@@ -249,7 +250,8 @@ class Protocol:
         self.db: Database = db if db is not None else load_dbc(path)
         ids: dict[str, int] = {}
         self._packers: dict[str, Callable[..., bytes]] = {}
-        self._by_id: dict[int, tuple[str, int, Callable[..., Any], Any, tuple[tuple[str, float, float], ...]]] = {}
+        self._by_id: dict[int, tuple[str, int, Callable[..., Any], Any, tuple[tuple[str, float, float], ...]]]
+        self._by_id = {}
         self.codecs: dict[str, CompiledCodec | None] = {}
         """The codecs compiled from the DBC (None: that frame stays on cantools)."""
         lengths: dict[str, int] = {}
