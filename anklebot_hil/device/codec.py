@@ -74,9 +74,7 @@ def _int_raw(value: float, offset: int, scale: int) -> int:
     return round(quotient if remainder == 0 else raw / scale)
 
 
-def compile_codec(
-    msg: DbcMessage, bounds: tuple[tuple[float, float], ...]
-) -> CompiledCodec | None:
+def compile_codec(msg: DbcMessage, bounds: tuple[tuple[float, float], ...]) -> CompiledCodec | None:
     """Generate ``pack``/``unpack`` for ``msg``; ``bounds`` = (lo, hi) per signal in wire order (encode
     checks). Returns ``None`` for layouts left to cantools."""
     if not _supported(msg):
