@@ -71,6 +71,28 @@ def virtual_buses(tag: str | None = None) -> tuple[can.BusABC, can.BusABC, can.B
     )
 
 
+BusKind = str  # "inproc" (zero-copy, lockstep) | "virtual" (python-can, thread-safe copies)
+
+
+def make_bus_pair(kind: BusKind = "inproc", tag: str | None = None) -> tuple[can.BusABC, ...]:
+    """The one seam choosing the in-process transport: ``(d_bus, f_bus, d_sim, f_sim, channel)``.
+
+    ``inproc`` hands frames by reference (:mod:`anklebot_hil.device.inproc_bus`; lockstep orders the two
+    sides), ``virtual`` is python-can's copying, thread-safe bus.
+    """
+    if kind == "virtual":
+        return virtual_buses(tag)
+    if kind != "inproc":
+        raise ValueError(f"bus kind {kind!r}: expected 'inproc' or 'virtual'")
+    from anklebot_hil.device.inproc_bus import inproc_pair
+
+    tag = tag or uuid.uuid4().hex[:8]
+    ctl, sim = f"anklebot-{tag}", f"anklebot-{tag}-sim"
+    d_bus, f_bus = inproc_pair(ctl)
+    d_sim, f_sim = inproc_pair(sim)
+    return d_bus, f_bus, d_sim, f_sim, ctl
+
+
 def run_emulated(
     profile: Profile,
     *,
@@ -98,7 +120,7 @@ def run_emulated(
     from firmware_sim.faults import FaultPlan
     from firmware_sim.firmware import Firmware
 
-    d_bus, f_bus, d_sim, f_sim, channel = virtual_buses()
+    d_bus, f_bus, d_sim, f_sim, channel = make_bus_pair("virtual" if realtime else "inproc")
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     plan = FaultPlan.parse(faults or [])
     fw = Firmware(
