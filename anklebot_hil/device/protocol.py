@@ -246,7 +246,10 @@ class Protocol:
     once) or ``proto.encode("MOTOR_CMD", ...)`` (returns a can.Message); ``name, sig = proto.decode(msg)``.
     """
 
-    def __init__(self, db: Database | None = None, path: Path | str = DEFAULT_DBC) -> None:
+    def __init__(
+        self, db: Database | None = None, path: Path | str = DEFAULT_DBC, *, compiled: bool = True
+    ) -> None:
+        """``compiled=False`` keeps every frame on cantools (the reference, for tests and benchmarks)."""
         self.db: Database = db if db is not None else load_dbc(path)
         ids: dict[str, int] = {}
         self._packers: dict[str, Callable[..., bytes]] = {}
@@ -264,7 +267,7 @@ class Protocol:
             ids[msg.name] = msg.frame_id
             lengths[msg.name] = msg.length
             periods[msg.name] = msg.cycle_time / 1000.0 if msg.cycle_time else None
-            codec = compile_codec(msg, _all_bounds(msg))
+            codec = compile_codec(msg, _all_bounds(msg)) if compiled else None
             self.codecs[msg.name] = codec
             self._packers[msg.name] = _make_packer(msg, codec)
             unpack = codec.unpack if codec is not None else None

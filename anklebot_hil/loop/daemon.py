@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import math
+import struct
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -21,7 +22,7 @@ import can
 from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
 from anklebot_hil.core.model import active_model
-from anklebot_hil.core.record import COL, RecordRing
+from anklebot_hil.core.record import RECORD_FIELDS, RecordRing
 from anklebot_hil.core.timing import LoopTiming
 from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.device.protocol import (
@@ -69,6 +70,9 @@ class SimLink(TypingProtocol):
 
 
 NAN = float("nan")
+#: the record columns Daemon.cycle writes, in RECORD_FIELDS order, as one packed row of float64
+_ROW_FIELDS = RECORD_FIELDS[: RECORD_FIELDS.index("compute_s") + 1]
+_ROW = struct.Struct(f"={len(_ROW_FIELDS)}d")
 
 
 @dataclass
@@ -674,35 +678,20 @@ class Daemon:
         elif self.sim_link is not None:
             self.sim_link.display(theta_ref, int(mode))
 
-        # record
-        row = self.ring.slot()
-        row[COL["cycle"]] = self.cycle_no
-        row[COL["t_s"]] = t
-        row[COL["experiment"]] = exp.number if exp is not None else 0
-        row[COL["user"]] = self.user
-        row[COL["mode"]] = int(mode)
-        row[COL["theta_ref_rad"]] = theta_ref
-        row[COL["dtheta_ref_rad_s"]] = dtheta_ref
-        row[COL["theta_rad"]] = theta
-        row[COL["dtheta_rad_s"]] = dtheta
-        row[COL["tau_r_nm"]] = tau_r
-        row[COL["tau_cmd_nm"]] = tau_cmd
-        row[COL["tau_ff_nm"]] = tau_ff
-        row[COL["tau_lc_nm"]] = tau_lc
-        row[COL["motor_enabled"]] = 1.0 if enable else 0.0
-        row[COL["kv_nm_per_rad"]] = kv
-        row[COL["bv_nms_per_rad"]] = bv
-        row[COL["est_gmo_int_nm"] : COL["est_kfm_act_nm"] + 1] = ests
-        row[COL["true_theta_rad"] : COL["true_tau_a_nm"] + 1] = self.truth
-        row[COL["flags"]] = dec.flags
-        row[COL["severity"]] = dec.severity
-        row[COL["seq_enc"]] = self._slots["encoder"].seq
-        row[COL["seq_cur"]] = self._slots["current"].seq
-        row[COL["seq_lc"]] = self._slots["load_cell"].seq
-        row[COL["seq_cmd"]] = self.cmd_seq
-        row[COL["lateness_s"]] = lateness
+        # record: one struct.pack_into of the whole row into the ring's slot (26 numpy stores cost ~10x more)
+        e0, e1, e2, e3, e4, e5 = ests
+        tr = self.truth
         compute = time.perf_counter() - c0
-        row[COL["compute_s"]] = compute
+        _ROW.pack_into(
+            self.ring.slot(), 0,
+            self.cycle_no, t, exp.number if exp is not None else 0, self.user, int(mode),
+            theta_ref, dtheta_ref, theta, dtheta, tau_r, tau_cmd, tau_ff, tau_lc,
+            1.0 if enable else 0.0, kv, bv,
+            e0, e1, e2, e3, e4, e5, tr[0], tr[1], tr[2], tr[3], dec.flags, dec.severity,
+            self._slots["encoder"].seq, self._slots["current"].seq, self._slots["load_cell"].seq,
+            self.cmd_seq,
+            lateness, compute,
+        )  # fmt: skip
         self.ring.commit()
         self.cycle_no += 1
         if self.inbox is not None:

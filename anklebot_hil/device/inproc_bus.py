@@ -1,0 +1,95 @@
+"""A zero-copy in-process CAN link: two python-can buses joined back to back (emulator <-> daemon).
+
+python-can's ``virtual`` interface deep-copies every :class:`can.Message` per receiver and passes it
+through a locked :class:`queue.Queue`: ~10 µs per frame on a slow host, 4-5 frames per 500 µs cycle.
+:class:`InprocBus` hands the sender's ``Message`` object itself to the peer's :class:`collections.deque`
+(``append``/``popleft`` are atomic under the GIL, so no lock). It is a :class:`can.BusABC`, so the same
+``Daemon`` and ``Firmware`` code runs on it, on ``virtual`` and on ``socketcan``.
+
+Contract (why zero-copy is safe here): a receiver must not modify a received message, and a sender
+that reuses a ``Message`` object must not change it before the peer has read it. In lockstep the
+clock orders the two sides (the firmware drains the bus every tick, before the daemon sends again);
+the daemon rotates a small pool of preallocated messages (see ``Daemon._send``), so a peer may lag
+a few frames. Unlike ``virtual``, ``timestamp``/``channel``/``is_rx`` of a message are not rewritten
+(nothing in the loop reads them). A bounded receive queue turns a peer that stopped reading into a
+``CanOperationError`` on send (counted by the daemon), not unbounded memory.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any
+
+import can
+
+DEFAULT_RX_CAPACITY = 4096
+
+
+class InprocBus(can.BusABC):
+    """One end of an in-process link; create both ends with :func:`inproc_pair`."""
+
+    def __init__(
+        self,
+        channel: str = "inproc",
+        can_filters: can.typechecking.CanFilters | None = None,
+        rx_capacity: int = DEFAULT_RX_CAPACITY,
+        **kwargs: Any,
+    ) -> None:
+        self.channel_info = f"inproc {channel}"
+        self.channel = channel
+        self.rx: deque[can.Message] = deque()
+        self.rx_capacity = rx_capacity
+        self._peer_rx: deque[can.Message] | None = None
+        self._open = True
+        super().__init__(channel, can_filters=can_filters, **kwargs)
+
+    def connect(self, peer: InprocBus) -> None:
+        """Frames sent on this end are received by ``peer`` (and only by it)."""
+        self._peer_rx = peer.rx
+        self._peer_capacity = peer.rx_capacity
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        rx = self._peer_rx
+        if not self._open or rx is None:
+            raise can.CanOperationError(f"{self.channel_info}: bus closed or not connected")
+        if len(rx) >= self._peer_capacity:
+            raise can.CanOperationError(f"{self.channel_info}: peer receive queue full")
+        rx.append(msg)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Non-blocking for ``timeout=0`` (the loop's case); otherwise polls until ``timeout``."""
+        rx = self.rx
+        filters = self._filters
+        if rx and not filters:  # the hot path: one popleft, no lock, no copy
+            return rx.popleft()
+        if not self._open:
+            raise can.CanOperationError(f"{self.channel_info}: bus closed")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            while rx:
+                msg = rx.popleft()
+                if not filters or self._matches_filters(msg):
+                    return msg
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+            time.sleep(0.0002)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), True
+
+    def shutdown(self) -> None:
+        self._open = False
+        self.rx.clear()
+        super().shutdown()
+
+
+def inproc_pair(
+    channel: str = "inproc", rx_capacity: int = DEFAULT_RX_CAPACITY
+) -> tuple[InprocBus, InprocBus]:
+    """Two connected ends ``(a, b)``: what ``a`` sends ``b`` receives, and back."""
+    a = InprocBus(f"{channel}:a", rx_capacity=rx_capacity)
+    b = InprocBus(f"{channel}:b", rx_capacity=rx_capacity)
+    a.connect(b)
+    b.connect(a)
+    return a, b
