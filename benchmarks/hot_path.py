@@ -137,19 +137,15 @@ def main() -> None:
             f"{old / lu * 1e6:7.1f} {new / lu * 1e6:7.1f} µlu   {old / PERIOD_S:6.1%} {new / PERIOD_S:6.1%}"
         )
 
-    print(
-        f"loop unit (10^6-iteration loop): {lu:.3f} s (min {min(lus):.3f}, max {max(lus):.3f}); {n} cycles, {r} rounds"
-    )
-    print(
-        f"{'per cycle':28s} {'old':>12s} {'new':>12s}   speedup   {'old':>7s} {'new':>7s}       of 500 µs period"
-    )
+    spread = f"min {min(lus):.3f}, max {max(lus):.3f}"
+    print(f"loop unit (10^6-iteration loop): {lu:.3f} s ({spread}); {n} cycles, {r} rounds")
+    head = f"{'old':>12s} {'new':>12s}   speedup   {'old':>7s} {'new':>7s}"
+    print(f"{'per cycle':28s} {head}       of 500 µs period")
     row("codec (cantools -> compiled)", med(c_old), med(c_new))
     row("bus (virtual -> inproc)", med(b_old), med(b_new))
     row("daemon compute p50", med(x[0] for x in s_old), med(x[0] for x in s_new))
     row("whole period (daemon + fw)", med(x[1] for x in s_old), med(x[1] for x in s_new))  # mean per period
-    print(
-        "µlu = 1e-6 loop units; 'old' runs the new daemon with the old transport and codec (virtual + cantools)"
-    )
+    print("µlu = 1e-6 loop units; 'old' = the new daemon on the old transport and codec (virtual + cantools)")
 
 
 if __name__ == "__main__":
