@@ -111,7 +111,10 @@ def run_emulated(
     sim_channel: bool = False,
     rt_priority: int | None = None,
 ) -> SessionResult:
-    """Emulator + daemon on in-process python-can ``virtual`` buses; returns all records and the summary.
+    """Emulator + daemon on in-process buses; returns all records and the summary.
+
+    Lockstep runs on the zero-copy :class:`~anklebot_hil.device.inproc_bus.InprocBus`, the threaded
+    realtime demo on python-can ``virtual`` (thread-safe copies); see :func:`make_bus_pair`.
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
