@@ -59,7 +59,11 @@ class SessionResult:
     extras: dict = field(default_factory=dict)
 
 
-def virtual_buses(tag: str | None = None) -> tuple[can.BusABC, can.BusABC, can.BusABC, can.BusABC, str]:
+#: ``(daemon bus, firmware bus, daemon sim bus, firmware sim bus, control channel name)``
+BusPair = tuple[can.BusABC, can.BusABC, can.BusABC, can.BusABC, str]
+
+
+def virtual_buses(tag: str | None = None) -> BusPair:
     """Two python-can ``virtual`` channels (control + sim), each with a daemon and a firmware end."""
     tag = tag or uuid.uuid4().hex[:8]
     ctl, sim = f"anklebot-{tag}", f"anklebot-{tag}-sim"
@@ -70,6 +74,28 @@ def virtual_buses(tag: str | None = None) -> tuple[can.BusABC, can.BusABC, can.B
         can.Bus(interface="virtual", channel=sim),
         ctl,
     )
+
+
+BusKind = str  # "inproc" (zero-copy, lockstep) | "virtual" (python-can, thread-safe copies)
+
+
+def make_bus_pair(kind: BusKind = "inproc", tag: str | None = None) -> BusPair:
+    """The one seam choosing the in-process transport: ``(d_bus, f_bus, d_sim, f_sim, channel)``.
+
+    ``inproc`` hands frames by reference (:mod:`anklebot_hil.device.inproc_bus`; lockstep orders the two
+    sides), ``virtual`` is python-can's copying, thread-safe bus.
+    """
+    if kind == "virtual":
+        return virtual_buses(tag)
+    if kind != "inproc":
+        raise ValueError(f"bus kind {kind!r}: expected 'inproc' or 'virtual'")
+    from anklebot_hil.device.inproc_bus import inproc_pair
+
+    tag = tag or uuid.uuid4().hex[:8]
+    ctl, sim = f"anklebot-{tag}", f"anklebot-{tag}-sim"
+    d_bus, f_bus = inproc_pair(ctl)
+    d_sim, f_sim = inproc_pair(sim)
+    return d_bus, f_bus, d_sim, f_sim, ctl
 
 
 def run_emulated(
@@ -90,7 +116,10 @@ def run_emulated(
     sim_channel: bool = False,
     rt_priority: int | None = None,
 ) -> SessionResult:
-    """Emulator + daemon on in-process python-can ``virtual`` buses; returns all records and the summary.
+    """Emulator + daemon on in-process buses; returns all records and the summary.
+
+    Lockstep runs on the zero-copy :class:`~anklebot_hil.device.inproc_bus.InprocBus`, the threaded
+    realtime demo on python-can ``virtual`` (thread-safe copies); see :func:`make_bus_pair`.
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
@@ -99,7 +128,7 @@ def run_emulated(
     from firmware_sim.faults import FaultPlan
     from firmware_sim.firmware import Firmware
 
-    d_bus, f_bus, d_sim, f_sim, channel = virtual_buses()
+    d_bus, f_bus, d_sim, f_sim, channel = make_bus_pair("virtual" if realtime else "inproc")
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     plan = FaultPlan.parse(faults or [])
     fw = Firmware(
