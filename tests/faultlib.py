@@ -52,6 +52,10 @@ PROTO = Protocol()
 ID = PROTO.id
 DEVICE = "faultbench"
 TABLE_PATH = Path(__file__).resolve().parents[1] / "README.md"
+#: docs pages that hold further rows of the same generated table -> the fault classes they document
+EXTRA_TABLE_PATHS: dict[Path, tuple[str, ...]] = {
+    Path(__file__).resolve().parents[1] / "docs" / "safety-plausibility.md": ("frozen sensor, live seq",),
+}
 
 _OBS_CACHE: dict[tuple, list] = {}
 

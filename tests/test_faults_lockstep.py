@@ -21,7 +21,7 @@ import can
 import orjson
 import pytest
 import zenoh
-from faultlib import PROFILE, TABLE_PATH, TS, Measured, Rig, onset_cycle
+from faultlib import EXTRA_TABLE_PATHS, PROFILE, TABLE_PATH, TS, Measured, Rig, onset_cycle
 
 from anklebot_hil.core.experiments import Experiment, Segment
 from anklebot_hil.core.record import COL
@@ -30,7 +30,7 @@ from anklebot_hil.device.profile import Mode
 from anklebot_hil.io.streaming import Keys, Publisher, client_config, load_config
 from anklebot_hil.io.streaming.session import free_loopback_port
 from anklebot_hil.loop.daemon import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
-from anklebot_hil.safety import MASK, MASK_NAMES, STOP_MASK, SafetyConfig, Severity, Supervisor
+from anklebot_hil.safety import MASK, MASK_NAMES, STOP_MASK, SafetyConfig, Severity, Supervisor, mask_of
 from anklebot_hil.safety.flags import BY_NAME
 
 T0 = 0.5  # fault onset (s) in every emulator test
@@ -231,28 +231,77 @@ def test_stuck_encoder_jump(tmp_path):
     finish(rig, [("VELOCITY", k_v), ("OVERSPEED", k_o)])
 
 
-def test_frozen_encoder_is_not_detected_while_frozen(tmp_path):
-    """Known gap: a frozen value with a live sequence counter passes every check (no plausibility check)."""
-    rig = Rig(tmp_path, [f"freeze:encoder@{T0}+0.3"])
-    rig.step(K0 + 600)
-    frozen = {rig.row(k)[COL["theta_rad"]] for k in range(K0 + 1, K0 + 600)}
-    assert len(frozen) == 1
-    true_move = abs(rig.fw.truth.theta - frozen.pop())
-    assert not (rig.flags()[: K0 + 600] & STOP_MASK).any(), "detected: update the table and this test"
-    rig.step(40)  # release: the value jumps back to the true angle
-    k = rig.first_cycle_with("OVERSPEED", K0 + 600)
-    TABLE["frozen sensor|-"] = Measured(
-        "frozen sensor",
-        f"`freeze:encoder@{T0}+0.3`",
-        "- (none while frozen)",
-        "-",
-        "none: the frozen angle is used for control",
-        None,
-        None,
-        f"not detected (true angle moved {true_move:.3f} rad); OVERSPEED "
-        + (f"{k - K0 - 600} cycles after the release jump" if k else "not raised at release"),
-    )
-    finish(rig, [])
+FROZEN = {  # sensor -> (flag, record column that must stay bit-identical, experiment, onset s)
+    "encoder": ("ENC_FROZEN", "theta_rad", 2, 2.0),  # mid-stride in the gait protocol: the joint is driven
+    "current": ("CUR_FROZEN", "tau_r_nm", 1, T0),
+    "load_cell": ("LC_FROZEN", "tau_lc_nm", 1, T0),
+}
+
+
+@pytest.mark.parametrize("sensor", list(FROZEN))
+def test_frozen_sensor_with_live_sequence(tmp_path, sensor):
+    """A value frozen while its frame counter keeps running (no gap, no stale frame): stop-level, latched,
+    within the documented bound (safety/plausibility.py); reset refused while frozen, recovery after."""
+    flag, col, exp, t0 = FROZEN[sensor]
+    k0 = onset_cycle(t0)
+    spec = f"freeze:{sensor}@{t0:g}+0.3"
+    rig = Rig(tmp_path, [spec], experiment=exp)
+    rig.step(k0 + 300)
+    seq = {"encoder": "seq_enc", "current": "seq_cur", "load_cell": "seq_lc"}[sensor]
+    seqs = [rig.row(k)[COL[seq]] for k in range(k0, k0 + 300)]
+    assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:], strict=False))  # live counter
+    gap_stale = mask_of(*(f"{p}_{w}" for p in ("ENC", "CUR", "LC") for w in ("GAP", "STALE", "MISSING")))
+    assert not (rig.flags()[k0 : k0 + 300] & gap_stale).any()
+    k_det = rig.first_cycle_with(flag)
+    assert k_det is not None, f"{flag} never raised"
+    frozen = {rig.row(k)[COL[col]] for k in range(k0, k_det + 1)}
+    assert len(frozen) == 1, frozen  # the daemon saw one value from the onset to the detection
+    cfg = rig.daemon.supervisor.config
+    inj = f"`{spec}`" + (f" (experiment {exp})" if exp != 1 else "")
+    if sensor == "encoder":
+        # onset of the evidence: the first frozen frame from which |tau_r + tau_lc| stayed beyond the bound
+        # until detection; the count bound then holds frozen_encoder_frames frames later
+        bound = rig.daemon.supervisor.frozen.torque_bound_nm
+        k_ev = k_det
+        while (
+            k_ev > k0 + 1
+            and abs(rig.row(k_ev - 1)[COL["tau_r_nm"]] + rig.row(k_ev - 1)[COL["tau_lc_nm"]]) > bound
+        ):
+            k_ev -= 1
+        n = cfg.frozen_encoder_frames
+        true_move = abs(rig.row(k_det)[COL["true_theta_rad"]] - frozen.pop())
+        assert true_move > 2 * math.pi / 65536  # the joint really left the frozen count
+        note = (
+            f"{n} repeated counts with |tau_r + tau_lc| > {bound:.2f} N m; true angle off by "
+            f"{true_move:.3f} rad at detection; a slowly moving joint within the friction band is "
+            "not detected"
+        )
+        k = measure(
+            rig, "frozen sensor, live seq", inj, flag, k0, k_cond=k_ev + n - 1, max_latency=100, note=note
+        )
+    else:
+        n = cfg.frozen_identical_frames
+        k = measure(
+            rig,
+            "frozen sensor, live seq",
+            inj,
+            flag,
+            k0,
+            k_cond=k0 + n - 2,
+            max_latency=n,
+            note=f"{n} bit-identical frames (the first is the last healthy one before the onset)",
+        )
+    # latched: still stopped while frozen, and a reset is refused while the value stays frozen
+    for kk in range(k, k0 + 300):
+        rig.assert_stopped_in(kk)
+    ok, why = rig.daemon.reset_faults()
+    if (
+        sensor == "load_cell"
+    ):  # (current: the drive is off now; encoder: no torque evidence with the motor off)
+        assert not ok and flag in why
+    rig.step(k0 + 620 - rig.k)  # the freeze ends at k0 + 600
+    rig.recover(flag)
+    finish(rig, [(flag, k)])
 
 
 def test_noise_burst_on_load_cell(tmp_path):
@@ -676,6 +725,15 @@ def test_zz_readme_table_matches_measurements():
         TABLE_PATH.write_text(text)
     documented = text.split(BEGIN, 1)[1].split(END, 1)[0] if BEGIN in text else ""
     doc_rows = set(documented.strip().splitlines()[2:])
+    for extra, classes in EXTRA_TABLE_PATHS.items():  # rows documented on a docs/ page (same generator)
+        more = extra.read_text() if extra.exists() else ""
+        if os.environ.get("ANKLEBOT_WRITE_FAULT_TABLE") == "1" and BEGIN in more and END in more:
+            sub = render_table([m for m in order if m.fault in classes])
+            head, rest = more.split(BEGIN, 1)
+            more = head + BEGIN + "\n" + sub + "\n" + END + rest.split(END, 1)[1]
+            extra.write_text(more)
+        if BEGIN in more:
+            doc_rows |= set(more.split(BEGIN, 1)[1].split(END, 1)[0].strip().splitlines()[2:])
     for line in table.splitlines()[2:]:
         assert line in doc_rows, (
             f"README.md fault table is out of date (rerun with ANKLEBOT_WRITE_FAULT_TABLE=1):\n{line}"

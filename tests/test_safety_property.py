@@ -35,6 +35,8 @@ FIELD_STRATEGIES = {
     "tau_previous": near(-15.0, 15.0),
     "load_cell_force_n": near(-60.0, 60.0),
     "load_cell_saturated": boolean,
+    "motor_current_a": near(-10.0, 10.0),
+    "motor_enabled_fw": boolean,
     "age_encoder": small_int,
     "age_current": small_int,
     "age_load_cell": small_int,

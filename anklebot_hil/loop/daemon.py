@@ -617,6 +617,8 @@ class Daemon:
         si.tau_previous = self.tau_cmd
         si.load_cell_force_n = self.lc_force
         si.load_cell_saturated = self.lc_saturated
+        si.motor_current_a = self.current_a
+        si.motor_enabled_fw = self.motor_enabled_fw
         si.age_encoder = self._slots["encoder"].age
         si.age_current = self._slots["current"].age
         si.age_load_cell = self._slots["load_cell"].age

@@ -61,6 +61,35 @@ class SafetyConfig(BaseModel):
     fw_status_timeout_cycles: int = Field(
         default=100, ge=2, le=20_000, description="FW_STATUS_LOST after this many cycles without FW_STATUS"
     )
+    # frozen sensors with a live sequence counter (safety/plausibility.py, docs/safety-plausibility.md)
+    frozen_identical_frames: int = Field(
+        default=20,
+        ge=3,
+        le=20_000,
+        description="CUR_FROZEN / LC_FROZEN after this many consecutive new frames with bit-identical values "
+        "(emulator noise/quantum = 15: a healthy sensor repeats 20 times with probability ~1e-30)",
+    )
+    frozen_encoder_frames: int = Field(
+        default=10,
+        ge=2,
+        le=20_000,
+        description="ENC_FROZEN after this many new ENCODER frames repeating the count while the torque "
+        "balance excludes rest",
+    )
+    frozen_encoder_friction_factor: float = Field(
+        default=1.15,
+        ge=1.0,
+        le=5.0,
+        description="bound on the true static friction as a multiple of the profile's static_nm (the "
+        "friction identification uncertainty; the emulator draws +-15 %)",
+    )
+    frozen_encoder_margin_nm: float = Field(
+        default=0.35,
+        ge=0.0,
+        le=50.0,
+        description="N m beyond friction_factor x static friction: torque-gain error (3 % of up to 6 N m), "
+        "load-cell tare (0.06 N m) and noise, robot inertia x acceleration while within one count",
+    )
     # CAN
     send_fail_stop_cycles: int = Field(default=10, ge=1, le=10_000)
     # firmware

@@ -115,6 +115,17 @@ FLAGS: tuple[FlagSpec, ...] = (
     FlagSpec(34, "CLOCK_BACKWARDS", S, True, "cycle dt <= 0 or not finite (event)", _STOP),
     FlagSpec(35, "CLOCK_JUMP", S, True, "cycle dt > {clock_jump} periods (event)", _STOP),
     FlagSpec(36, "MALFORMED_FRAME", W, False, "malformed frames this cycle (counted)", "publish, log, count"),
+    # --- sensor plausibility: frozen value, live sequence counter (safety/plausibility.py) -------
+    FlagSpec(37, "ENC_FROZEN", S, True,
+             "ENCODER count unchanged over {frozen_enc} new frames while |tau_r + tau_lc| > "
+             "{frozen_tau:.2f} N m (beyond static friction: the joint cannot be at rest)", _STOP,
+             0, "raised on the frame that reaches the count"),
+    FlagSpec(38, "CUR_FROZEN", S, True,
+             "{frozen_n} consecutive new MOTOR_CURRENT frames bit-identical while the drive is enabled",
+             _STOP, 0, "raised on the frame that reaches the count"),
+    FlagSpec(39, "LC_FROZEN", S, True,
+             "{frozen_n} consecutive new LOAD_CELL frames bit-identical (not saturated)", _STOP,
+             0, "raised on the frame that reaches the count"),
 )  # fmt: skip
 
 N_FLAGS = len(FLAGS)
@@ -196,6 +207,9 @@ OVERRUN_STREAK = MASK["OVERRUN_STREAK"]
 CLOCK_BACKWARDS = MASK["CLOCK_BACKWARDS"]
 CLOCK_JUMP = MASK["CLOCK_JUMP"]
 MALFORMED_FRAME = MASK["MALFORMED_FRAME"]
+ENC_FROZEN = MASK["ENC_FROZEN"]
+CUR_FROZEN = MASK["CUR_FROZEN"]
+LC_FROZEN = MASK["LC_FROZEN"]
 
 
 def flag_names(mask: int) -> list[str]:

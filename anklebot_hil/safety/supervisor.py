@@ -34,6 +34,7 @@ from anklebot_hil.device.profile import Profile
 from anklebot_hil.safety import flags as F
 from anklebot_hil.safety.config import SafetyConfig
 from anklebot_hil.safety.flags import FLAGS, LATCH_MASK, LIMIT_MASK, N_FLAGS, STOP_MASK, WARN_MASK
+from anklebot_hil.safety.plausibility import FrozenSensorCheck
 
 _U64 = (1 << 64) - 1
 #: Flags whose cause the firmware latches until MOTOR_CMD.reset_faults (reset deferred, see request_reset).
@@ -58,6 +59,9 @@ class SafetyInput:
     # load cell: reported force (N, before tare), the frame's saturation bit
     load_cell_force_n: float = 0.0
     load_cell_saturated: bool = False
+    # motor current (A, as reported) and the drive's "enabled" bit (MOTOR_CURRENT.enabled)
+    motor_current_a: float = 0.0
+    motor_enabled_fw: bool = False
     # freshness: cycles since the last NEW frame of the type (0 = a new frame this cycle)
     age_encoder: int = 0
     age_current: int = 0
@@ -140,6 +144,7 @@ class Supervisor:
         self._obs_bound = cfg.observer_bound_nm
         self._overrun_stop = cfg.overrun_stop_cycles
         self._dt_jump = cfg.clock_jump_periods * self.ts
+        self.frozen = FrozenSensorCheck(profile, cfg)
 
         self.decision = Decision()
         self.raise_counts: list[int] = [0] * N_FLAGS  # times each flag was newly raised
@@ -192,6 +197,9 @@ class Supervisor:
             "obs_bound": self._obs_bound,
             "overrun_stop": self._overrun_stop,
             "clock_jump": self.config.clock_jump_periods,
+            "frozen_n": self.frozen.n_identical,
+            "frozen_enc": self.frozen.n_encoder,
+            "frozen_tau": self.frozen.torque_bound_nm,
         }
 
     def describe(self) -> str:
@@ -319,6 +327,18 @@ class Supervisor:
             act |= F.CUR_GAP
         if inp.gaps_load_cell > 0:
             act |= F.LC_GAP
+
+        # --- frozen values with a live sequence counter (plausibility.py)
+        act |= self.frozen.update(
+            inp.age_encoder,
+            theta,
+            inp.age_current,
+            inp.motor_current_a,
+            inp.motor_enabled_fw,
+            inp.age_load_cell,
+            force,
+            inp.load_cell_saturated,
+        )
 
         # --- CAN
         if inp.can_send_failures > 0:

@@ -1,0 +1,129 @@
+"""Frozen-sensor plausibility checks: a value that stops changing while its frame counter keeps running.
+
+Pure and allocation-free per cycle (floats, ints). Called by :meth:`Supervisor.evaluate`; the flags
+(``ENC_FROZEN``, ``CUR_FROZEN``, ``LC_FROZEN``) are stop-level and latched. Bounds and their
+justification: ``docs/safety-plausibility.md``.
+
+* **Motor current, load cell** (noisy, quantised): ``n`` consecutive *new* frames with bit-identical
+  values. A healthy sensor with white noise ``sigma`` and quantum ``q`` repeats its value ``n`` times
+  with probability about ``(q / (sqrt(2 pi) sigma))**(n-1) / sqrt(n)`` (see :func:`repeat_probability`).
+  The current is only judged while the firmware reports the motor enabled (a disabled drive may report
+  a clean 0 A); the load cell not while saturated (a saturated cell legitimately reports its range).
+* **Encoder** (noise-free: a joint at rest, e.g. held by friction, has a constant count): an unchanged
+  count is evidence of a fault only when the robot-side torque balance says the joint cannot be at rest.
+  At rest the robot-side equation (``I_r th'' + B_r th' + tau_f + tau_stop = tau_r + tau_int``,
+  ``firmware_sim/plant.py``; paper Eq. 3 split at the load cell) reduces to ``tau_f = tau_r + tau_int``
+  with ``|tau_f| <= tau_s`` (static friction, Eq. 4) inside the hard range. So ``n`` consecutive new
+  ENCODER frames with the same count while ``|tau_r + tau_lc| > friction_factor * tau_s + margin``
+  in every one of them -> ``ENC_FROZEN``. Departure from a pure "no change" test: the torque evidence
+  is required because the encoder has no noise to lose.
+"""
+
+from __future__ import annotations
+
+import math
+
+from anklebot_hil.device.profile import Profile
+from anklebot_hil.safety import flags as F
+from anklebot_hil.safety.config import SafetyConfig
+
+
+def repeat_probability(sigma: float, quantum: float, n: int) -> float:
+    """Probability that ``n`` independent samples of ``N(mu, sigma^2)``, quantised to ``quantum``, all
+    fall in the same bin (worst case over ``mu``; valid for ``quantum << sigma``):
+    ``sum_b p_b^n ~= q^(n-1) / ((2 pi sigma^2)^((n-1)/2) sqrt(n))``."""
+    if sigma <= 0.0:
+        return 1.0
+    return (quantum / (math.sqrt(2.0 * math.pi) * sigma)) ** (n - 1) / math.sqrt(n)
+
+
+class FrozenSensorCheck:
+    """Per-sensor repeat counters; :meth:`update` returns the frozen-sensor flag bits for one cycle."""
+
+    __slots__ = (
+        "n_identical",
+        "n_encoder",
+        "torque_bound_nm",
+        "_nm_per_a",
+        "_lc_gain",
+        "_lc_offset",
+        "_lc_range",
+        "_enc_last",
+        "_enc_n",
+        "_cur_last",
+        "_cur_n",
+        "_lc_last",
+        "_lc_n",
+    )
+
+    def __init__(self, profile: Profile, cfg: SafetyConfig) -> None:
+        self.n_identical = cfg.frozen_identical_frames
+        self.n_encoder = cfg.frozen_encoder_frames
+        self.torque_bound_nm = (
+            cfg.frozen_encoder_friction_factor * profile.friction.static_nm + cfg.frozen_encoder_margin_nm
+        )
+        self._nm_per_a = profile.actuator.joint_nm_per_a
+        lc = profile.load_cell
+        self._lc_gain = lc.scale * lc.lever_arm_m
+        self._lc_offset = lc.offset_n
+        self._lc_range = lc.range_n
+        self.reset()
+
+    def reset(self) -> None:
+        nan = math.nan
+        self._enc_last = nan
+        self._enc_n = 0  # consecutive new ENCODER frames: same angle and torque beyond the bound
+        self._cur_last = nan
+        self._cur_n = 0  # consecutive new MOTOR_CURRENT frames equal to the previous one
+        self._lc_last = nan
+        self._lc_n = 0
+
+    @property
+    def counts(self) -> tuple[int, int, int]:
+        """(encoder, current, load cell) evidence counters (for tests and status)."""
+        return self._enc_n, self._cur_n, self._lc_n
+
+    def update(
+        self,
+        age_encoder: int,
+        theta: float,
+        age_current: int,
+        current_a: float,
+        motor_enabled_fw: bool,
+        age_load_cell: int,
+        force_n: float,
+        saturated: bool,
+    ) -> int:
+        """Advance the counters on the new frames of this cycle (``age == 0``); returns the active bits."""
+        out = 0
+        lc_ok = not saturated and -self._lc_range < force_n < self._lc_range
+        # --- load cell: bit-identical repeats
+        if age_load_cell == 0:
+            if lc_ok and force_n == self._lc_last:
+                self._lc_n += 1
+            else:
+                self._lc_n = 0
+            self._lc_last = force_n
+        if self._lc_n >= self.n_identical - 1:
+            out |= F.LC_FROZEN
+        # --- motor current: bit-identical repeats while the drive is enabled
+        if age_current == 0:
+            if motor_enabled_fw and current_a == self._cur_last:
+                self._cur_n += 1
+            else:
+                self._cur_n = 0
+            self._cur_last = current_a
+        if self._cur_n >= self.n_identical - 1:
+            out |= F.CUR_FROZEN
+        # --- encoder: unchanged count while the torque balance excludes rest
+        if age_encoder == 0:
+            r = current_a * self._nm_per_a + (force_n - self._lc_offset) * self._lc_gain
+            b = self.torque_bound_nm
+            if theta == self._enc_last and lc_ok and (r > b or r < -b):
+                self._enc_n += 1
+            else:
+                self._enc_n = 0
+            self._enc_last = theta
+        if self._enc_n >= self.n_encoder:
+            out |= F.ENC_FROZEN
+        return out
