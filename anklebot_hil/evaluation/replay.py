@@ -9,9 +9,11 @@ of ``mode`` it calls ``set_model(active_model(profile, user, mode))`` on the thr
 then ``update`` on all six. A change of ``user`` or ``experiment`` rebuilds the set (as
 ``start_experiment`` does). With unchanged parameters the estimates equal the recorded ones exactly.
 
-Limits: a parameter changed by an operator command *during* a session is not replayed (the set runs
-with the parameters in the metadata, default ones when the log has none); neither is a restart of the
-same experiment for the same user.
+Parameters: the observers' ``describe()`` in the metadata (the logger writes the first
+``observers_in_force`` as an ``observers`` metadata record), else the configuration's
+``observer_params``/``observers``; a ``set_observer_param`` change logged on ``/operator``
+(``observer_param_applied``, loop/param_log.py) is applied at the cycle it took effect in the daemon.
+Limit: a restart of the same experiment for the same user is not replayed (no rebuild of the set).
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ from pydantic import ValidationError
 from anklebot_hil.core.model import active_model
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode, Profile, load_profile
-from anklebot_hil.io.mcap_recover import load_records, read_metadata
+from anklebot_hil.io.mcap_recover import load_records, read_session_info
+from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import OBSERVERS, SetObserverParam, observer_algorithm
 from anklebot_hil.observers import ESTIMATE_COLUMNS, INPUT_FIELDS, Observer, ObserverParams, default_observers
 
@@ -47,6 +50,8 @@ class ReplaySetup:
     params: list[ObserverParams]  # per observer, in ESTIMATE_COLUMNS order
     omegas: dict[int, tuple[float, ...]] = field(default_factory=dict)  # experiment -> KF omegas
     source: str = ""
+    # logged set_observer_param changes (loop/param_log.py): (cycle in effect, observer index, field, value)
+    changes: list[tuple[int, int, str, float]] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------------------------- --set
@@ -138,7 +143,8 @@ def setup_from_log(md: Mapping[str, str], records: np.ndarray, profile: Profile 
         params = [ObserverParams.model_validate(per_obs[k]) for k in OBSERVERS]
     else:
         cfg = _json(md, "configuration")
-        common = cfg.get("observer_params") if isinstance(cfg, dict) else None
+        # the service writes DaemonConfig.observers; older demo/session configs observer_params
+        common = (cfg.get("observer_params") or cfg.get("observers")) if isinstance(cfg, dict) else None
         params = [ObserverParams.model_validate(common or {})] * len(OBSERVERS)
     omegas: dict[int, tuple[float, ...]] = {}
     if describe and "omegas_rad_s" in describe[1]:
@@ -196,6 +202,9 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
     observers: list[Observer] = []
     active: dict[Mode, Any] = {}
     mode = Mode.PASSIVE
+    changes = sorted(setup.changes)
+    nxt = 0  # next change to apply
+    cycles = records[:, COL["cycle"]]
     for k in range(n):
         row = records[k]
         u, e = users[k], exps[k]
@@ -207,6 +216,10 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
             active = {m: active_model(setup.profile, uid, m) for m in Mode}
             upd = [o.update for o in observers]
             actives = observers[3:]
+        while nxt < len(changes) and changes[nxt][0] <= cycles[k]:  # as Daemon._apply_staged: before update
+            _apply_change(observers, changes[nxt])
+            upd = [o.update for o in observers]  # (an observer may swap its update for the new gains)
+            nxt += 1
         m = modes[k]
         if m != mode:
             mode = Mode(int(m))
@@ -217,6 +230,25 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
         o = out[k]
         for j, f in enumerate(upd):
             o[j] = f(theta, dtheta, tau_r)
+    return out
+
+
+def _apply_change(observers: Sequence[Observer], change: tuple[int, int, str, float]) -> None:
+    """One logged ``set_observer_param``, computed exactly as ``Daemon.set_observer_param`` does."""
+    _, i, fld, value = change
+    obs = observers[i]
+    params = obs.params.model_copy(update={fld: value})
+    params = type(obs.params).model_validate(params.model_dump())
+    obs.apply_params(params, obs.prepare_params(params))
+
+
+def changes_from_log(operator: Iterable[Mapping[str, Any]]) -> list[tuple[int, int, str, float]]:
+    """The ``observer_param_applied`` entries of a session's ``/operator`` channel (loop/param_log.py)."""
+    out = []
+    for m in operator:
+        a = m.get("args") or {}
+        if m.get("verb") == param_log.APPLIED and a.get("observer") in OBSERVERS:
+            out.append((int(a["cycle"]), OBSERVERS.index(a["observer"]), str(a["field"]), float(a["value"])))
     return out
 
 
@@ -246,7 +278,11 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after."""
     path = Path(path)
     sets = list(sets)
-    md = read_metadata(path).get("session", {})
+    info = read_session_info(path, topics={"/operator"})
+    md = dict(info.metadata.get("session", {}))
+    obs_md = info.metadata.get("observers", {})
+    if not md.get("observers") and obs_md.get("observers"):  # written by the logger (loop/param_log.py)
+        md["observers"] = obs_md["observers"]
     records = load_records(path)
     if not len(records):
         raise ReplayError(f"{path}: no records on /state")
@@ -255,6 +291,7 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
             raise ReplayError(f"{path}: column {f} is missing")
     setup = setup_from_log(md, records, profile)
     setup.params = apply_sets(setup.params, sets)
+    setup.changes = changes_from_log(info.topics.get("/operator", []))
     setup.source = str(path)
     cols = [COL[c] for c in ESTIMATE_COLUMNS]
     recorded = records[:, cols].copy()

@@ -48,6 +48,7 @@ from anklebot_hil.io.streaming.fields import (
 )
 from anklebot_hil.io.streaming.schema import build_schemas
 from anklebot_hil.loop.commands import CommandInbox
+from anklebot_hil.loop.param_log import IN_FORCE
 
 log = logging.getLogger(__name__)
 
@@ -237,6 +238,7 @@ class McapLogger:
         self._last_flush = 0.0
         self._last_log_ns = 0
         self._last_safety: tuple[int, int] | None = None
+        self._observers_md = False
         self.counts: dict[str, int] = {}
         self.rows = 0
         self.flushes = 0
@@ -442,3 +444,7 @@ class McapLogger:
             ns = _ns(t_s) if t_s is not None else self._last_log_ns
             msg = {"t_s": t_s, "verb": verb, "args": args, "reply": rep}
             self._add("/operator", ns, orjson.dumps(msg, default=str), self.counts["/operator"])
+            if verb == IN_FORCE and not self._observers_md:  # the observers' describe() (loop/param_log.py)
+                self._observers_md = True
+                obs_md = {"cycle": str(args.get("cycle")), "observers": _to_str(args.get("observers"))}
+                self._writer.add_metadata("observers", obs_md)

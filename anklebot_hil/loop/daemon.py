@@ -32,6 +32,7 @@ from anklebot_hil.device.protocol import (
     seq_delta,
     to_message,
 )
+from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import OBSERVERS, CommandInbox
 from anklebot_hil.observers import ObserverParams, default_observers
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor
@@ -271,6 +272,7 @@ class Daemon:
                 self.exp_t0 = self.t_now
                 self.running = start_now
                 self.finished = False
+                self._log_param_event(param_log.in_force_entry(self.t_now, self.cycle_no, observers))
 
             return apply
 
@@ -328,10 +330,21 @@ class Daemon:
 
         def build() -> Callable[[], None]:
             plans = obs.prepare_params(params)
-            return lambda: obs.apply_params(params, plans)
+
+            def apply() -> None:
+                obs.apply_params(params, plans)
+                entry = param_log.applied_entry(self.t_now, self.cycle_no, observer, param, field_name, value)
+                self._log_param_event(entry)
+
+            return apply
 
         self._staged = self._staging.submit(build)
         return True, f"{observer}.{param} = {value:g}: gains recomputed off the loop, in effect within ~0.1 s"
+
+    def _log_param_event(self, entry: param_log.AuditEntry) -> None:
+        """Observer parameters in force / changed, for replay (loop/param_log.py); needs the inbox's audit."""
+        if self.inbox is not None:
+            self.inbox.audit.append(entry)
 
     def _apply_staged(self) -> None:
         fut = self._staged
