@@ -32,6 +32,7 @@ from anklebot_hil.device.protocol import (
     to_message,
 )
 from anklebot_hil.device.units import Units
+from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import CommandInbox, reply
 from anklebot_hil.loop.frames import (
     CAN_ERR_BUSOFF,
@@ -224,6 +225,7 @@ class Daemon:
                 self.exp_t0 = self.t_now
                 self.running = start_now
                 self.finished = False
+                self._log_param_event(param_log.in_force_entry(self.t_now, self.cycle_no, observers))
 
             return apply
 
@@ -281,7 +283,13 @@ class Daemon:
 
         def build() -> Callable[[], None]:
             plans = obs.prepare_params(params)
-            return lambda: obs.apply_params(params, plans)
+
+            def apply() -> None:
+                obs.apply_params(params, plans)
+                entry = param_log.applied_entry(self.t_now, self.cycle_no, observer, param, field_name, value)
+                self._log_param_event(entry)
+
+            return apply
 
         self._stage(build, f"set_observer_param {observer}.{param}={value:g}")
         return True, f"{observer}.{param} = {value:g}: gains recomputed off the loop, in effect within ~0.1 s"
@@ -289,6 +297,11 @@ class Daemon:
     def _stage(self, build: Callable[[], Callable[[], None]], what: str) -> None:
         self._staged_what = what
         self._staged = self._staging.submit(build)
+
+    def _log_param_event(self, entry: param_log.AuditEntry) -> None:
+        """Observer parameters in force / changed, for replay (loop/param_log.py); needs the inbox's audit."""
+        if self.inbox is not None:
+            self.inbox.audit.append(entry)
 
     def _apply_staged(self) -> None:
         """Swap in finished staged work. A failure (already acknowledged to the operator) is not
@@ -603,6 +616,8 @@ class Daemon:
         si.tau_previous = self.tau_cmd
         si.load_cell_force_n = self.lc_force
         si.load_cell_saturated = self.lc_saturated
+        si.motor_current_a = self.current_a
+        si.motor_enabled_fw = self.motor_enabled_fw
         si.age_encoder, si.age_current, si.age_load_cell = enc.age, cur.age, lc.age
         si.gaps_encoder, si.gaps_current, si.gaps_load_cell = (
             enc.gaps_this_cycle, cur.gaps_this_cycle, lc.gaps_this_cycle
