@@ -8,9 +8,10 @@ processes stalled the loop (priority inversion; the GIL has no priority inherita
 
 What crosses the process boundary besides the rings:
 - status: the parent sends a snapshot twice a second; the ``status`` queryable serves the latest;
-- commands: the ``cmd/<verb>`` queryable validates in the child (bad input is answered at once);
-  valid ones go to the parent's :class:`~anklebot_hil.loop.commands.CommandInbox`, which the loop polls,
-  and the loop's reply comes back (a rejected command changes nothing);
+- commands: the :class:`~anklebot_hil.io.command_gate.CommandGate` in the child validates, rate-limits
+  and audits them and gives each a deadline; valid ones go (stop-class verbs on their own queue) to the
+  parent's :class:`~anklebot_hil.loop.commands.CommandInbox`, which the loop polls and which never
+  applies a command after its deadline; the loop's reply comes back (a rejected command changes nothing);
 - operator audit entries for the MCAP ``/operator`` channel.
 
 The child finishes the MCAP file (summary + index) and undeclares its liveliness token when asked,
@@ -21,7 +22,6 @@ written). Chunks are flushed at least every 0.5 s, so killing both processes los
 from __future__ import annotations
 
 import contextlib
-import itertools
 import multiprocessing as mp
 import os
 import signal
@@ -32,58 +32,18 @@ from pathlib import Path
 from typing import Any
 
 from anklebot_hil.io.shm import SharedCanLog, SharedRecordRing
-from anklebot_hil.loop.commands import CommandError, CommandInbox, parse_command, reply
+from anklebot_hil.loop.commands import CommandInbox
 
 _CTX = mp.get_context("spawn")  # never fork a process that runs zenoh / python-can threads
 
 
 class _AuditSink:
-    """Stands in for ``CommandInbox`` for the logger in the child: only its ``audit`` deque is read."""
+    """Stands in for ``CommandInbox`` for the logger in the child: only its ``audit`` deques are read
+    (``audit``: the loop's /operator entries; ``command_audit``: the command gate's records)."""
 
     def __init__(self) -> None:
         self.audit: deque = deque()
-
-
-class _RemoteInbox:
-    """The child's side of the parent's CommandInbox (same ``submit`` and ``counters``)."""
-
-    def __init__(self, cmd_q: Any, timeout_s: float = 2.0) -> None:
-        self._q = cmd_q
-        self._ids = itertools.count()
-        self._waiting: dict[int, tuple[threading.Event, list]] = {}
-        self._lock = threading.Lock()
-        self.timeout_s = timeout_s
-        self.counters = {"rejected": 0, "forwarded": 0, "timeouts": 0}
-
-    def submit(
-        self, verb: str, payload: bytes | bytearray | str | None, timeout_s: float | None = None
-    ) -> dict:
-        try:
-            parse_command(verb, payload)  # reject bad input here; the parent validates again
-        except CommandError as exc:
-            self.counters["rejected"] += 1
-            return reply(verb, False, error=str(exc))
-        k = next(self._ids)
-        box: list = []
-        ev = threading.Event()
-        with self._lock:
-            self._waiting[k] = (ev, box)
-        self.counters["forwarded"] += 1
-        raw = bytes(payload) if isinstance(payload, bytes | bytearray) else (payload or "").encode()
-        self._q.put((k, verb, raw))
-        timeout = self.timeout_s if timeout_s is None else timeout_s
-        if not ev.wait(timeout + 1.0):
-            self.counters["timeouts"] += 1
-        with self._lock:
-            self._waiting.pop(k, None)
-        return box[0] if box else reply(verb, False, error="timeout: no reply from the daemon")
-
-    def deliver(self, k: int, rep: dict) -> None:
-        with self._lock:
-            waiting = self._waiting.get(k)
-        if waiting is not None:
-            waiting[1].append(rep)
-            waiting[0].set()
+        self.command_audit: deque = deque(maxlen=1 << 16)
 
 
 def _child(
@@ -100,6 +60,7 @@ def _child(
     status_q: Any,
     cmd_q: Any,
     cmd_reply_q: Any,
+    cmd_stop_q: Any = None,
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent; it stops us in order
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -110,11 +71,14 @@ def _child(
     if zen is not None:  # listen first: dashboards connect while the logger and the daemon start up
         import zenoh
 
+        from anklebot_hil.io.security.credentials import command_users, secure_daemon_config
         from anklebot_hil.io.streaming.session import as_config
 
-        session = zenoh.open(as_config(zen["config"]))
+        zcfg = secure_daemon_config(as_config(zen["config"]), zen.get("credentials_dir"))
+        session = zenoh.open(zcfg)
         t_listen = time.monotonic()
     readers = []
+    sink = None
     if log is not None:
         from anklebot_hil.io.mcap_log import McapLogger
 
@@ -133,10 +97,25 @@ def _child(
 
         threading.Thread(target=pump_audit, daemon=True).start()
     status: dict = {"starting": True}
+    gate_stop = threading.Event()
+    cmd_server = None
     if zen is not None:
+        from anklebot_hil.io.command_gate import CommandGate, journal
+        from anklebot_hil.io.streaming.command_server import CommandServer
+        from anklebot_hil.io.streaming.keys import Keys
         from anklebot_hil.io.streaming.publisher import Publisher
 
-        inbox = _RemoteInbox(cmd_q)
+        def forward(k: int, verb: str, payload: bytes, apply_by: float, urgent: bool) -> None:
+            (cmd_stop_q if urgent and cmd_stop_q is not None else cmd_q).put((k, verb, payload, apply_by))
+
+        audit_sink = sink
+        gate = CommandGate(
+            forward,
+            audit=journal(audit_sink.command_audit if audit_sink is not None else None),
+            budget_s=zen.get("command_timeout_s", 1.0),
+            rate_per_s=zen.get("command_rate_per_s", 20.0),
+            burst=zen.get("command_burst", 20.0),
+        )
 
         def pump_status() -> None:
             while (item := status_q.get()) is not None:
@@ -145,7 +124,7 @@ def _child(
 
         def pump_replies() -> None:
             while (item := cmd_reply_q.get()) is not None:
-                inbox.deliver(*item)
+                gate.deliver(*item)
 
         threading.Thread(target=pump_status, daemon=True).start()
         threading.Thread(target=pump_replies, daemon=True).start()
@@ -153,15 +132,19 @@ def _child(
             ring,
             zen["device_id"],
             session=session,
-            status=lambda: dict(status),
+            status=lambda: {**status, "command_gate": gate.stats()},
             latched=lambda: status.get("latched"),
-            inbox=inbox,
             batch_period_s=zen["batch_s"],
             flag_names=flag_names,
         )
         publisher.reader.tail = 0
         publisher.start()
         readers.append(publisher.reader)
+        users = command_users(zcfg)
+        cmd_server = CommandServer(
+            session, Keys(zen["device_id"]), gate, default_user=",".join(users) if users else None
+        )
+        gate.run_expiry(gate_stop)
     # subscribers that were waiting for the listener need a moment to connect and declare their
     # interest before the first batch, or they miss it (Zenoh keeps no history for them)
     time.sleep(max(0.0, (zen or {}).get("startup_grace_s", 0.0) - (time.monotonic() - t_listen)))
@@ -171,6 +154,10 @@ def _child(
         if os.getppid() != parent:  # parent died (SIGKILL): finish what is in shared memory
             break
     out: dict = {}
+    gate_stop.set()
+    if cmd_server is not None:
+        cmd_server.close()
+        out["command_gate"] = gate.stats()
     if publisher is not None:
         publisher.close()
         out["zenoh"] = publisher.stats()
@@ -204,6 +191,7 @@ class IOProcess:
         self._status = _CTX.Queue()
         self._cmd = _CTX.Queue()
         self._cmd_reply = _CTX.Queue()
+        self._cmd_stop = _CTX.Queue()  # stop-class commands: their own queue and relay thread
         self.mcap_path: Path | None = None
         self.result: dict = {}
         self._started = False
@@ -230,6 +218,7 @@ class IOProcess:
                 self._status,
                 self._cmd,
                 self._cmd_reply,
+                self._cmd_stop,
             ),
             name="anklebot-io",
             daemon=False,
@@ -254,20 +243,25 @@ class IOProcess:
     def serve(self, inbox: CommandInbox, status: Any, status_period_s: float = 0.5) -> None:
         """Parent side: relay commands to ``inbox`` (the loop polls it) and send ``status()`` snapshots."""
 
-        def relay() -> None:
-            while (item := self._cmd.get()) is not None:
-                k, verb, payload = item
+        def relay(q: Any = self._cmd) -> None:
+            while (item := q.get()) is not None:
+                k, verb, payload, apply_by = item  # apply_by: the gate's deadline (io/command_gate.py)
                 threading.Thread(
-                    target=lambda k=k, v=verb, p=payload: self._cmd_reply.put((k, inbox.submit(v, p))),
+                    target=lambda k=k, v=verb, p=payload, d=apply_by: self._cmd_reply.put(
+                        (k, inbox.submit(v, p, deadline=d))
+                    ),
                     daemon=True,
                 ).start()
+
+        def relay_stop() -> None:
+            relay(self._cmd_stop)
 
         def snapshots() -> None:
             while not self._quit.wait(status_period_s):
                 with contextlib.suppress(Exception):  # a status failure must not stop the relay
                     self._status.put(status())
 
-        for fn, name in ((relay, "io-commands"), (snapshots, "io-status")):
+        for fn, name in ((relay, "io-commands"), (relay_stop, "io-stop-commands"), (snapshots, "io-status")):
             th = threading.Thread(target=fn, name=name, daemon=True)
             th.start()
             self._threads.append(th)
@@ -290,7 +284,7 @@ class IOProcess:
                     self.result = msg[1]
             except Exception:  # noqa: BLE001 - report below
                 self.result = {"error": "I/O process did not report closing"}
-            for q in (self._audit, self._status, self._cmd, self._cmd_reply):
+            for q in (self._audit, self._status, self._cmd, self._cmd_reply, self._cmd_stop):
                 q.put(None)
             self.proc.join(timeout_s)
             if self.proc.is_alive():

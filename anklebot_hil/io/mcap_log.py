@@ -8,7 +8,9 @@ uses ``json`` messages with a ``jsonschema`` schema, so Foxglove shows typed fie
   column of ``RECORD_FIELDS`` (joined on ``cycle``, see :func:`anklebot_hil.io.mcap_recover.load_records`);
 - ``/safety``: one message per change of (flags, severity);
 - ``/can/rx``, ``/can/tx``: raw frames queued by the loop via :meth:`CanFrameLog.log_can_frame`;
-- ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`).
+- ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`);
+- ``/command_audit``: every command the daemon's gate saw, with identity and outcome (io/command_gate.py;
+  not ``/commands``, which is the per-cycle torque command).
 
 Log time = publish time = the cycle's controller time ``t_s`` in ns (simulated time in lockstep).
 One metadata record ``session`` (profile, user, experiment, configuration, software version,
@@ -276,6 +278,8 @@ class McapLogger:
         channel("/can/rx", "mcap_can.json")
         channel("/can/tx", "mcap_can.json")
         channel("/operator", "mcap_operator.json")
+        if getattr(self.inbox, "command_audit", None) is not None:
+            channel("/command_audit", "mcap_command_audit.json")
         w.add_metadata("session", self.metadata)
         self._writer = w
         self._flush()
@@ -364,6 +368,8 @@ class McapLogger:
             self._write_can(self.can.drain())
         if self.inbox is not None and self.inbox.audit:
             self._write_operator()
+        if getattr(self.inbox, "command_audit", None):
+            self._write_command_audit()
         return n
 
     def _add(self, topic: str, log_ns: int, data: bytes, seq: int = 0) -> None:
@@ -442,3 +448,11 @@ class McapLogger:
             ns = _ns(t_s) if t_s is not None else self._last_log_ns
             msg = {"t_s": t_s, "verb": verb, "args": args, "reply": rep}
             self._add("/operator", ns, orjson.dumps(msg, default=str), self.counts["/operator"])
+
+    def _write_command_audit(self) -> None:
+        """The command gate's records (io/command_gate.py), stamped with the last logged cycle's time."""
+        audit = self.inbox.command_audit
+        while audit:
+            rec = audit.popleft()
+            data = orjson.dumps(rec, default=str)
+            self._add("/command_audit", self._last_log_ns, data, self.counts["/command_audit"])

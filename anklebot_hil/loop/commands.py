@@ -35,6 +35,9 @@ PARAM_BOUNDS: dict[str, dict[str, tuple[float, float]]] = {
     "kfm": {"q": (1e-9, 10.0), "r": (1e-9, 10.0)},
 }
 
+#: Stop-class verbs: a priority lane in the inbox, their own queryable (never behind other commands).
+STOP_VERBS: frozenset[str] = frozenset({"disable_motor", "stop_experiment"})
+
 #: Upper bound of an experiment's duration (s).
 MAX_DURATION_S = 3600.0
 MAX_PAYLOAD_BYTES = 4096
@@ -192,9 +195,9 @@ def reply(verb: str, ok: bool, *, error: str | None = None, result: Any = None) 
 
 
 class _Pending:
-    __slots__ = ("verb", "cmd", "done", "reply", "state", "lock", "submitted")
+    __slots__ = ("verb", "cmd", "done", "reply", "state", "lock", "submitted", "deadline")
 
-    def __init__(self, verb: str, cmd: _Cmd) -> None:
+    def __init__(self, verb: str, cmd: _Cmd, deadline: float | None = None) -> None:
         self.verb = verb
         self.cmd = cmd
         self.done = threading.Event()
@@ -202,6 +205,7 @@ class _Pending:
         self.state = 0  # 0 queued, 1 taken by the loop, 2 withdrawn by the submitter
         self.lock = threading.Lock()
         self.submitted = time.monotonic()
+        self.deadline = deadline  # time.monotonic() after which the loop must not apply it
 
 
 class CommandInbox:
@@ -216,8 +220,9 @@ class CommandInbox:
         self.timeout_s = timeout_s
         self.max_pending = max_pending
         self._q: deque[_Pending] = deque()
+        self._urgent: deque[_Pending] = deque()  # STOP_VERBS: polled first, never "busy"
         self.audit: deque[tuple[float | None, str, dict, dict]] = deque(maxlen=audit_len)
-        self.counters = {"accepted": 0, "refused": 0, "rejected": 0, "timeouts": 0, "errors": 0}
+        self.counters = {"accepted": 0, "refused": 0, "rejected": 0, "timeouts": 0, "errors": 0, "expired": 0}
         self._count_lock = threading.Lock()
 
     def _count(self, key: str) -> None:
@@ -226,25 +231,38 @@ class CommandInbox:
 
     # -- command-server side -------------------------------------------------------------------
     def submit(
-        self, verb: str, payload: bytes | bytearray | str | None, timeout_s: float | None = None
+        self,
+        verb: str,
+        payload: bytes | bytearray | str | None,
+        timeout_s: float | None = None,
+        deadline: float | None = None,
     ) -> dict:
-        """Validate, enqueue, wait for the loop's reply (dict). Never raises for bad input."""
+        """Validate, enqueue, wait for the loop's reply (dict). Never raises for bad input.
+
+        ``deadline`` (``time.monotonic()``): the loop never applies the command after it; it is
+        dropped, counted ``expired`` and answered "expired" (see io/command_gate.py)."""
         try:
             cmd = parse_command(verb, payload)
         except CommandError as exc:
             self._count("rejected")
             return reply(verb, False, error=str(exc))
-        if len(self._q) >= self.max_pending:
+        urgent = verb in STOP_VERBS
+        if not urgent and len(self._q) >= self.max_pending:
             self._count("rejected")
             return reply(verb, False, error=f"busy: {len(self._q)} commands pending")
-        p = _Pending(verb, cmd)
-        self._q.append(p)
         timeout = self.timeout_s if timeout_s is None else timeout_s
+        if deadline is not None:
+            timeout = min(timeout, deadline - time.monotonic())
+            if timeout <= 0:
+                self._count("expired")
+                return reply(verb, False, error="expired: its deadline passed before it reached the loop")
+        p = _Pending(verb, cmd, deadline)
+        (self._urgent if urgent else self._q).append(p)
         if not p.done.wait(timeout):
             with p.lock:
                 if p.state == 0:
                     p.state = 2
-                    self._count("timeouts")
+                    self._count("timeouts" if deadline is None else "expired")
                     return reply(
                         verb,
                         False,
@@ -261,14 +279,20 @@ class CommandInbox:
     # -- loop side -------------------------------------------------------------------------------
     def poll(self, control: DaemonControl, t_s: float | None = None) -> int:
         """Apply queued commands (loop thread, once per cycle). O(1) when empty; returns count applied."""
-        if not self._q:
+        if not self._q and not self._urgent:
             return 0
         n = 0
-        while self._q:
-            p = self._q.popleft()
+        while self._urgent or self._q:
+            p = self._urgent.popleft() if self._urgent else self._q.popleft()
             with p.lock:
                 if p.state != 0:
                     continue  # withdrawn after a timeout
+                if p.deadline is not None and time.monotonic() > p.deadline:
+                    p.state = 2  # its sender can no longer get the reply: never apply it late
+                    self._count("expired")
+                    p.reply = reply(p.verb, False, error="expired: the loop took it after its deadline")
+                    p.done.set()
+                    continue
                 p.state = 1
             args = p.cmd.model_dump()
             try:
@@ -288,7 +312,7 @@ class CommandInbox:
         return n
 
     def pending(self) -> int:
-        return len(self._q)
+        return len(self._q) + len(self._urgent)
 
 
 def request_schema() -> dict:

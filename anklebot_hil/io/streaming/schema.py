@@ -192,6 +192,12 @@ def _mcap_operator() -> dict:
     }
 
 
+def _mcap_command_audit() -> dict:
+    from anklebot_hil.io.command_gate import audit_schema  # io -> loop.commands only; no cycle
+
+    return audit_schema()
+
+
 def build_schemas() -> dict[str, dict]:
     """file name -> schema."""
     out = {
@@ -209,6 +215,7 @@ def build_schemas() -> dict[str, dict]:
         "command_reply.json": reply_schema(),
         "mcap_can.json": _mcap_can(),
         "mcap_operator.json": _mcap_operator(),
+        "mcap_command_audit.json": _mcap_command_audit(),
     }
     for topic, fields in MCAP_ROW_TOPICS.items():
         out[f"mcap_{topic.strip('/')}.json"] = _mcap_row(topic, fields)
