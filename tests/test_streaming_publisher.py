@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import threading
 import time
+from pathlib import Path
 from collections.abc import Iterator
 
 import jsonschema
@@ -21,7 +22,7 @@ from anklebot_hil.core.record import COL, N_FIELDS, RecordRing
 from anklebot_hil.io.streaming import Keys, Publisher, client_config, load_config, load_schema
 from anklebot_hil.io.streaming.fields import ESTIMATES_BATCH_FIELDS, STATE_BATCH_FIELDS
 from anklebot_hil.io.streaming.schema import build_schemas, validator
-from anklebot_hil.io.streaming.session import free_loopback_port
+from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
 from anklebot_hil.loop.commands import CommandInbox
 
 DT = 5e-4  # 2 kHz
@@ -90,7 +91,7 @@ class Rx:
 
 
 @pytest.fixture
-def rig() -> Iterator[tuple[RecordRing, Publisher, Rx, CommandInbox]]:
+def rig(tmp_path: Path) -> Iterator[tuple[RecordRing, Publisher, Rx, CommandInbox]]:
     port = free_loopback_port()
     ring = RecordRing(1 << 14)
     inbox = CommandInbox(timeout_s=2.0)
@@ -108,7 +109,9 @@ def rig() -> Iterator[tuple[RecordRing, Publisher, Rx, CommandInbox]]:
     pub = Publisher(
         ring,
         "bench1",
-        config=load_config(listen=[f"tcp/127.0.0.1:{port}"]),
+        # the Publisher's own command path, without the default config's access control (tested with
+        # credentials in tests/test_security_zenoh.py)
+        config=write_loopback_config(tmp_path / "zenoh.json5", port),
         status=lambda: dict(status),
         inbox=inbox,
         flag_names={1: "soft_limit", 2: "stale_sensor"},

@@ -7,8 +7,8 @@ second layer, in front of :class:`~anklebot_hil.loop.commands.CommandInbox`:
   whichever comes first of the loop's answer and the deadline. Nothing waits in line behind a
   command that waits for the loop (the old server answered one command at a time).
 - **deadline from hand-over**: ``t0`` = when Zenoh handed the query over. The budget is the
-  daemon's ``budget_s``, shortened to the sender's ``timeout_s`` when its attachment says so
-  (Zenoh does not carry the querier's timeout). The loop may apply the command only before
+  daemon's ``budget_s``, shortened to what the sender still waits when its attachment says so
+  (``timeout_s``, ``deadline_unix_s``: Zenoh does not carry the querier's timeout). The loop may apply the command only before
   ``t0 + APPLY_FRACTION * budget``; at ``t0 + REPLY_FRACTION * budget`` the gate answers "expired".
   So a command is never applied after its "expired" reply went out, and the sender (who waits
   ``budget``) still receives that reply.
@@ -39,7 +39,7 @@ from anklebot_hil.loop.commands import STOP_VERBS, CommandError, parse_command, 
 
 log = logging.getLogger("anklebot_hil.commands")
 
-APPLY_FRACTION = 0.7
+APPLY_FRACTION = 0.5
 REPLY_FRACTION = 0.9
 OUTCOMES = ("applied", "refused", "rejected", "expired")
 
@@ -157,7 +157,7 @@ class CommandGate:
         self._lock = threading.Lock()
         self._waiting: dict[int, _Waiting] = {}
         self._next = 0
-        self.counters = dict.fromkeys(("received", *OUTCOMES, "rate_limited", "late_replies"), 0)
+        self.counters = dict.fromkeys(("received", *OUTCOMES, "rate_limited", "late_replies", "late_applied"), 0)
 
     # -- admission (query threads) ---------------------------------------------------------------------
     def admit(
@@ -207,10 +207,12 @@ class CommandGate:
         """The loop's reply for command ``k`` (pump thread)."""
         with self._lock:
             w = self._waiting.pop(k, None)
-            if w is None:
-                self.counters["late_replies"] += 1  # already answered "expired"
+            if w is None:  # already answered "expired"; normally the loop's own "expired" drop
+                self.counters["late_replies"] += 1
+                if rep.get("ok"):  # applied before apply_by, but its reply was slower than the margin
+                    self.counters["late_applied"] += 1
         if w is None:
-            if rep.get("ok"):  # applied before apply_by, but the reply was slower than the margin
+            if rep.get("ok"):
                 log.error("command %d (%s) applied but its reply came after the deadline", k, rep.get("verb"))
             return
         self._finish(w.respond, w.verb, w.args, w.identity, rep, w.dl.t0)
@@ -223,8 +225,8 @@ class CommandGate:
             items = [self._waiting.pop(k) for k in due]
         for w in items:
             err = (
-                f"expired: not applied within {w.dl.apply_by - w.dl.t0:.3g} s of arrival "
-                "(the loop did not take it); never applied later"
+                f"expired: no answer from the loop within {w.dl.reply_by - w.dl.t0:.3g} s of arrival; "
+                f"never applied later than {w.dl.apply_by - w.dl.t0:.3g} s after arrival"
             )
             self._finish(
                 w.respond, w.verb, w.args, w.identity, reply(w.verb, False, error=err), w.dl.t0, "expired"

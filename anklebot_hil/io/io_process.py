@@ -244,14 +244,12 @@ class IOProcess:
         """Parent side: relay commands to ``inbox`` (the loop polls it) and send ``status()`` snapshots."""
 
         def relay(q: Any = self._cmd) -> None:
+            put = self._cmd_reply.put
             while (item := q.get()) is not None:
                 k, verb, payload, apply_by = item  # apply_by: the gate's deadline (io/command_gate.py)
-                threading.Thread(
-                    target=lambda k=k, v=verb, p=payload, d=apply_by: self._cmd_reply.put(
-                        (k, inbox.submit(v, p, deadline=d))
-                    ),
-                    daemon=True,
-                ).start()
+                now = inbox.submit_async(verb, payload, apply_by, lambda rep, k=k: put((k, rep)))
+                if now is not None:  # rejected or expired before it reached the loop
+                    put((k, now))
 
         def relay_stop() -> None:
             relay(self._cmd_stop)

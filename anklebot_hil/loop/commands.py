@@ -17,6 +17,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import orjson
@@ -195,9 +196,15 @@ def reply(verb: str, ok: bool, *, error: str | None = None, result: Any = None) 
 
 
 class _Pending:
-    __slots__ = ("verb", "cmd", "done", "reply", "state", "lock", "submitted", "deadline")
+    __slots__ = ("verb", "cmd", "done", "reply", "state", "lock", "submitted", "deadline", "callback")
 
-    def __init__(self, verb: str, cmd: _Cmd, deadline: float | None = None) -> None:
+    def __init__(
+        self,
+        verb: str,
+        cmd: _Cmd,
+        deadline: float | None = None,
+        callback: Callable[[dict], None] | None = None,
+    ) -> None:
         self.verb = verb
         self.cmd = cmd
         self.done = threading.Event()
@@ -206,6 +213,7 @@ class _Pending:
         self.lock = threading.Lock()
         self.submitted = time.monotonic()
         self.deadline = deadline  # time.monotonic() after which the loop must not apply it
+        self.callback = callback  # submit_async: called with the reply (loop thread)
 
 
 class CommandInbox:
@@ -271,6 +279,30 @@ class CommandInbox:
             p.done.wait(max(timeout, 1.0))  # taken: the loop is applying it right now
         return p.reply or reply(verb, False, error="internal: no reply from the loop")
 
+    def submit_async(
+        self,
+        verb: str,
+        payload: bytes | bytearray | str | None,
+        deadline: float,
+        callback: Callable[[dict], None],
+    ) -> dict | None:
+        """Like :meth:`submit` without waiting: returns the reply of a command rejected at once, else
+        None and the loop calls ``callback(reply)`` when it applies, refuses or drops it (expired)."""
+        try:
+            cmd = parse_command(verb, payload)
+        except CommandError as exc:
+            self._count("rejected")
+            return reply(verb, False, error=str(exc))
+        urgent = verb in STOP_VERBS
+        if not urgent and len(self._q) >= self.max_pending:
+            self._count("rejected")
+            return reply(verb, False, error=f"busy: {len(self._q)} commands pending")
+        if deadline <= time.monotonic():
+            self._count("expired")
+            return reply(verb, False, error="expired: its deadline passed before it reached the loop")
+        (self._urgent if urgent else self._q).append(_Pending(verb, cmd, deadline, callback))
+        return None
+
     def submit_json(
         self, verb: str, payload: bytes | bytearray | str | None, timeout_s: float | None = None
     ) -> bytes:
@@ -292,6 +324,8 @@ class CommandInbox:
                     self._count("expired")
                     p.reply = reply(p.verb, False, error="expired: the loop took it after its deadline")
                     p.done.set()
+                    if p.callback is not None:
+                        p.callback(p.reply)
                     continue
                 p.state = 1
             args = p.cmd.model_dump()
@@ -308,6 +342,8 @@ class CommandInbox:
                 self._count("refused")
             self.audit.append((t_s, p.verb, args, p.reply))
             p.done.set()
+            if p.callback is not None:
+                p.callback(p.reply)
             n += 1
         return n
 

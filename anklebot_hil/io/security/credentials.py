@@ -132,7 +132,7 @@ def secure_daemon_config(cfg: zenoh.Config, directory: str | Path | None = None)
     acl = orjson.loads(cfg.get_json("access_control"))
     if not acl or not acl.get("enabled"):
         return cfg
-    uses_usrpwd = any(s.get("usernames") for s in acl.get("subjects", []))
+    uses_usrpwd = any(s.get("usernames") for s in acl.get("subjects") or [])
     has_dict = orjson.loads(cfg.get_json("transport/auth/usrpwd/dictionary_file"))
     if uses_usrpwd and not has_dict:
         d = init_credentials(directory)
@@ -147,12 +147,12 @@ def command_users(cfg: zenoh.Config) -> list[str]:
     acl = orjson.loads(cfg.get_json("access_control"))
     if not acl or not acl.get("enabled"):
         return []
-    rules = {r["id"] for r in acl.get("rules", []) if any("/cmd" in k for k in r.get("key_exprs", []))}
-    subjects = {s["id"]: s for s in acl.get("subjects", [])}
+    rules = {r["id"] for r in acl.get("rules") or [] if any("/cmd" in k for k in r.get("key_exprs") or [])}
+    subjects = {s["id"]: s for s in acl.get("subjects") or []}
     out: list[str] = []
-    for pol in acl.get("policies", []):
-        if rules & set(pol.get("rules", [])):
-            for sid in pol.get("subjects", []):
+    for pol in acl.get("policies") or []:
+        if rules & set(pol.get("rules") or []):
+            for sid in pol.get("subjects") or []:
                 s = subjects.get(sid, {})
-                out += [*s.get("usernames", []), *s.get("cert_common_names", [])]
+                out += [*(s.get("usernames") or []), *(s.get("cert_common_names") or [])]
     return sorted(set(out))

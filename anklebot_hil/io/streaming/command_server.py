@@ -5,7 +5,7 @@ those queries go without a reply), so a stop never waits behind other commands. 
 from whichever thread completes them (the gate's reply pump or its expiry timer).
 
 Identity: the sender's Zenoh id comes from the query's source info or, failing that, from its
-attachment (``{"zid", "user", "timeout_s"}``, see :func:`send_command`); it is *verified* when it is
+attachment (``{"zid", "user", "timeout_s", "deadline_unix_s"}``, see :func:`send_command`); it is *verified* when it is
 a peer with an open link to the daemon. The user is the link's authenticated identifier (mTLS
 certificate CN) or, with usrpwd, the one user name the ACL lets reach ``cmd/**`` (``default_user``).
 """
@@ -62,6 +62,20 @@ def _attachment(query: zenoh.Query) -> dict:
     return {}
 
 
+def _sender_budget(att: dict) -> float | None:
+    """Seconds the sender still waits: its ``timeout_s`` and, tighter when its query waited in Zenoh's
+    queues, its ``deadline_unix_s`` (same host, or NTP-synchronised lab clocks)."""
+    out: float | None = None
+    t = att.get("timeout_s")
+    if isinstance(t, int | float) and not isinstance(t, bool) and t > 0:
+        out = float(t)
+    d = att.get("deadline_unix_s")
+    if isinstance(d, int | float) and not isinstance(d, bool):
+        left = float(d) - time.time()
+        out = left if out is None else min(out, left)
+    return out
+
+
 class CommandServer:
     """Serves ``cmd/<verb>`` for ``keys`` through ``gate``; :meth:`close` undeclares everything."""
 
@@ -115,8 +129,7 @@ class CommandServer:
             verified=verified,
             claimed=str(claimed) if claimed is not None else None,
         )
-        timeout = att.get("timeout_s")
-        sender_timeout = float(timeout) if isinstance(timeout, int | float) and timeout > 0 else None
+        sender_timeout = _sender_budget(att)
         p = query.payload
         payload = p.to_bytes() if p is not None else b""
 
@@ -147,7 +160,12 @@ def send_command(
 ) -> dict:
     """Send one command and wait for its reply (operator tools). No reply (e.g. refused by access
     control: the daemon's queryable is invisible to an observer) -> ``{"ok": False, "error": ...}``."""
-    att = {"zid": str(session.zid()), "timeout_s": timeout_s, "user": user}
+    att = {
+        "zid": str(session.zid()),
+        "timeout_s": timeout_s,
+        "deadline_unix_s": time.time() + timeout_s,
+        "user": user,
+    }
     replies = session.get(
         Keys(device_id).cmd(verb),
         payload=orjson.dumps(args or {}),

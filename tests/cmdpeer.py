@@ -1,0 +1,120 @@
+"""A second process on the daemon's Zenoh endpoint (tests): connects as one role, sends commands,
+prints one JSON object with what it saw.
+
+    python tests/cmdpeer.py '{"connect": "tcp/127.0.0.1:P", "device": "sec", "role": "observer",
+                              "creds": DIR, "tls": {...}?, "send": [[verb, args], ...],
+                              "flood": {"verb", "args" | "args_i", "rate", "n", "timeout"}?}'
+
+``role``: "operator" / "observer" (usrpwd from ``creds``), "none" (no credentials), "wrong" (a
+wrong password), "tls" (the ``tls`` dict is the client's transport/link/tls section).
+``args_i``: per-command arguments, ``{i}`` -> the command's index, ``{v}`` -> ``1 + i/100``.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import orjson
+import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from anklebot_hil.io.security.credentials import role_zenoh_config  # noqa: E402
+from anklebot_hil.io.streaming.command_server import send_command  # noqa: E402
+from anklebot_hil.io.streaming.keys import Keys  # noqa: E402
+
+_OFF = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+
+
+def config(spec: dict) -> zenoh.Config:
+    role, ep = spec["role"], spec["connect"]
+    if role in ("operator", "observer"):
+        return role_zenoh_config(role, ep, spec["creds"])
+    cfg: dict = {"mode": "client", "connect": {"endpoints": [ep]}, "scouting": _OFF}
+    if role == "wrong":
+        cfg["transport"] = {"auth": {"usrpwd": {"user": "operator", "password": "not-the-password"}}}
+    if role == "tls":
+        cfg["transport"] = {"link": {"tls": spec["tls"]}}
+    return zenoh.Config.from_json5(orjson.dumps(cfg).decode())
+
+
+def flood(session: zenoh.Session, spec: dict, device: str) -> dict:
+    """``n`` commands at ``rate``/s, each with its own timeout; replies collected by callbacks."""
+    f = spec
+    key = Keys(device).cmd(f["verb"])
+    lock = threading.Lock()
+    sent: list[float] = []
+    replies: dict[int, tuple[float, dict]] = {}
+    done = threading.Semaphore(0)
+    zid = str(session.zid())
+
+    def on_reply(i: int):  # noqa: ANN202
+        def cb(r: zenoh.Reply) -> None:
+            body = r.ok.payload.to_bytes() if r.ok is not None else r.err.payload.to_bytes()
+            with lock:
+                replies.setdefault(i, (time.monotonic(), orjson.loads(body)))
+
+        return cb
+
+    def on_done() -> None:
+        done.release()
+
+    period = 1.0 / f["rate"]
+    t_next = time.monotonic()
+    for i in range(f["n"]):
+        if "args_i" in f:
+            args = orjson.loads(f["args_i"].replace("{i}", str(i)).replace("{v}", f"{1 + i / 100:.2f}"))
+        else:
+            args = f.get("args", {})
+        now = time.monotonic()
+        if t_next > now:
+            time.sleep(t_next - now)
+        t_next += period
+        sent.append(time.monotonic())
+        att = {"zid": zid, "timeout_s": f["timeout"], "deadline_unix_s": time.time() + f["timeout"]}
+        session.get(
+            key,
+            handler=zenoh.handlers.Callback(on_reply(i), on_done),
+            payload=orjson.dumps(args),
+            attachment=orjson.dumps(att),
+            timeout=f["timeout"],
+        )
+    for _ in range(f["n"]):
+        done.acquire(timeout=f["timeout"] + 10)
+    with lock:
+        return {
+            "sent_t": sent,
+            "replies": {str(i): {"t": t, "reply": rep} for i, (t, rep) in replies.items()},
+        }
+
+
+def main() -> None:
+    spec = orjson.loads(sys.argv[1])
+    out: dict = {"role": spec["role"]}
+    try:
+        session = zenoh.open(config(spec))
+    except zenoh.ZError as exc:
+        out["open_error"] = str(exc)
+        print(orjson.dumps(out).decode(), flush=True)
+        return
+    out["zid"] = str(session.zid())
+    time.sleep(spec.get("settle_s", 0.3))  # let declarations (queryables) propagate
+    try:
+        st = list(session.get(Keys(spec["device"]).status, timeout=2.0))
+        out["status_replies"] = len([r for r in st if r.ok is not None])
+        out["sent"] = [
+            [verb, send_command(session, spec["device"], verb, args, timeout_s=spec.get("timeout", 2.0))]
+            for verb, args in spec.get("send", [])
+        ]
+        if "flood" in spec:
+            out["flood"] = flood(session, spec["flood"], spec["device"])
+    finally:
+        session.close()
+    print(orjson.dumps(out).decode(), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,222 @@
+"""Only the operator may move the motor (issue 15), on real Zenoh sessions over loopback.
+
+Three processes: this test (the daemon's loop: emulator + daemon in lockstep, and its command inbox),
+the daemon's I/O child (the Zenoh session with the shipped config: usrpwd + access control, or the
+lab's mTLS variant; the command gate; the MCAP audit) and a peer (tests/cmdpeer.py) connecting as a
+role. Counts and cycles are asserted, never wall-clock durations.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import orjson
+import pytest
+from faultlib import DEVICE, PROFILE, Rig
+from mcap.reader import make_reader
+
+from anklebot_hil.io.io_process import IOProcess
+from anklebot_hil.io.mcap_log import build_session_metadata
+from anklebot_hil.io.security.certs import Issued, create_ca, create_lab_pki, issue
+from anklebot_hil.io.streaming.session import free_loopback_port
+from anklebot_hil.loop.commands import VERBS, CommandInbox
+
+ROOT = Path(__file__).resolve().parents[1]
+PEER = Path(__file__).with_name("cmdpeer.py")
+DEFAULT_CFG = ROOT / "config" / "zenoh-default.json5"
+LAB_CFG = ROOT / "deploy" / "zenoh-lab.json5"
+
+#: one valid payload per verb (every verb an attacker could try)
+ATTACK = [
+    ["set_mode", {"mode": "resistive"}],
+    ["set_observer_param", {"observer": "kf_int", "param": "q", "value": 10.0}],
+    ["disable_motor", {}],
+    ["enable_motor", {}],
+    ["start_experiment", {"experiment": 3, "user": 6, "duration_s": 3600.0}],
+    ["stop_experiment", {}],
+    ["reset_faults", {}],
+]
+assert {v for v, _ in ATTACK} == set(VERBS)
+
+#: status fields that move by themselves (time, counters): everything else must not change
+MOVING = {"t_s", "experiment_t_s", "uptime_s", "cycles", "loop_timing", "bus_load", "frames", "firmware"}
+
+
+def peer(spec: dict, timeout_s: float = 90.0) -> dict:
+    out = subprocess.run(
+        [sys.executable, str(PEER), orjson.dumps(spec).decode()],
+        capture_output=True,
+        timeout=timeout_s,
+        check=True,
+    )
+    return orjson.loads(out.stdout.strip().splitlines()[-1])
+
+
+def still(status: dict) -> dict:
+    return {k: v for k, v in status.items() if k not in MOVING}
+
+
+class SecureDaemon:
+    """Lockstep rig whose inbox is fed by a real I/O process on a free loopback port."""
+
+    def __init__(
+        self,
+        tmp_path: Path,
+        *,
+        config_text: str | None = None,
+        zen: dict | None = None,
+        inbox: CommandInbox | None = None,
+    ) -> None:
+        self.port = free_loopback_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.creds = tmp_path / "creds"
+        cfg = tmp_path / "zenoh.json5"
+        text = config_text or DEFAULT_CFG.read_text()
+        cfg.write_text(text.replace("tcp/127.0.0.1:7447", self.endpoint))
+        self.inbox = inbox or CommandInbox()
+        self.rig = Rig(tmp_path / "rig", daemon_kwargs={"inbox": self.inbox})
+        self.rig.step(2000)  # running, motor enabled, torque on the wire
+        md = build_session_metadata(PROFILE, user=1, experiment=1, device_id=DEVICE)
+        self.io = IOProcess(
+            log={"dir": tmp_path / "io", "device_id": DEVICE, "metadata": md},
+            zenoh={
+                "device_id": DEVICE,
+                "config": cfg,
+                "batch_s": 0.05,
+                "credentials_dir": str(self.creds),
+                **(zen or {}),
+            },
+        )
+        self.io.start()
+        self.io.wait_started()
+        self.io.serve(self.inbox, self.rig.daemon.status)
+        self.result: dict = {}
+
+    def spec(self, role: str, **kw: object) -> dict:
+        return {"connect": self.endpoint, "device": DEVICE, "role": role, "creds": str(self.creds), **kw}
+
+    @contextlib.contextmanager
+    def stepping(self, per_step_sleep_s: float = 0.0005) -> Iterator[None]:
+        """Step the lockstep loop in a thread (commands need a loop that polls the inbox)."""
+        stop = threading.Event()
+
+        def run() -> None:
+            while not stop.is_set():
+                self.rig.step(1)
+                time.sleep(per_step_sleep_s)
+
+        th = threading.Thread(target=run, daemon=True)
+        th.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            th.join(10)
+
+    def close(self) -> list[dict]:
+        """Stop everything; the command audit records of the I/O process's MCAP file."""
+        self.result = self.io.close()
+        self.rig.close()
+        with open(self.result["mcap"], "rb") as fh:
+            return [
+                orjson.loads(m.data)
+                for _, ch, m in make_reader(fh).iter_messages()
+                if ch.topic == "/command_audit"
+            ]
+
+
+@pytest.fixture
+def daemon(tmp_path: Path) -> Iterator[SecureDaemon]:
+    d = SecureDaemon(tmp_path)
+    yield d
+    if not d.result:
+        d.close()
+
+
+def test_only_the_operator_commands(daemon: SecureDaemon) -> None:
+    d = daemon
+    # the credentials were created on the daemon's first start, readable by its user only
+    assert (d.creds / "operator.json").stat().st_mode & 0o777 == 0o600
+    assert (d.creds / "zenoh-users.txt").stat().st_mode & 0o777 == 0o600
+    before = still(d.rig.daemon.status())
+    counters = dict(d.inbox.counters)
+    outsiders = [peer(d.spec(role, send=ATTACK, timeout=1.0)) for role in ("none", "wrong", "observer")]
+    assert "open_error" in outsiders[0] and "open_error" in outsiders[1]  # refused at the handshake
+    obs = outsiders[2]
+    assert "open_error" not in obs and obs["status_replies"] == 1  # observers may watch ...
+    assert [v for v, _ in obs["sent"]] == [v for v, _ in ATTACK]
+    assert all(not r["ok"] and r["error"].startswith("no reply") for _, r in obs["sent"])  # ... not command
+    assert still(d.rig.daemon.status()) == before
+    assert d.inbox.counters == counters  # nothing reached the loop
+
+    with d.stepping():
+        op = peer(d.spec("operator", send=[["set_mode", {"mode": "resistive"}], ["disable_motor", {}]]))
+    assert [r["ok"] for _, r in op["sent"]] == [True, True], op
+    st = d.rig.daemon.status()
+    assert st["mode"] == "resistive" and st["motor_enable_requested"] is False
+    audit = d.close()
+    # access control kept the observer's commands away from the daemon's Python: no record, nothing applied
+    assert [(a["verb"], a["outcome"]) for a in audit] == [("set_mode", "applied"), ("disable_motor", "applied")]
+    for a in audit:
+        assert a["identity"] == {"user": "operator", "zid": op["zid"], "verified": True, "claimed": None}
+        assert a["reply"]["ok"] is True
+    assert a["args"] == {} and audit[0]["args"] == {"mode": "resistive"}
+
+
+def test_never_late_and_counters_add_up(tmp_path: Path) -> None:
+    """2 000 commands queued at once with 0.6 s timeouts, a loop that spends ~1 ms per command."""
+    applied: list[tuple[float, int]] = []
+    inbox = CommandInbox(max_pending=5000)
+    d = SecureDaemon(tmp_path, zen={"command_rate_per_s": 1e9, "command_burst": 1e9}, inbox=inbox)
+
+    def slow_param(observer: str, param: str, value: float) -> tuple[bool, str]:
+        """The loop's side of set_observer_param as a recorder that takes 1 ms (the daemon's own
+        gain recomputation refuses a change while the previous one is pending: not under test here)."""
+        applied.append((time.monotonic(), round((value - 1.0) * 100)))
+        time.sleep(0.001)
+        return True, f"{observer}.{param} = {value}"
+
+    d.rig.daemon.set_observer_param = slow_param  # type: ignore[method-assign]
+    n, timeout = 2000, 0.6
+    flood = {
+        "verb": "set_observer_param",
+        "args_i": '{"observer": "gmo_int", "param": "K_I", "value": {v}}',
+        "rate": 1e6,  # as fast as the peer can send
+        "n": n,
+        "timeout": timeout,
+    }
+    with d.stepping():
+        out = peer(d.spec("operator", flood=flood), timeout_s=120)
+    audit = d.close()
+    gate = d.result["command_gate"]
+    sent_t = out["flood"]["sent_t"]
+    replies = out["flood"]["replies"]
+    ok_ids = {int(i) for i, r in replies.items() if r["reply"]["ok"]}
+    applied_ids = [i for _, i in applied]
+    assert len(applied_ids) == len(set(applied_ids))
+    by_id = {round((a["args"]["value"] - 1.0) * 100): a for a in audit}
+    assert len(by_id) == n
+    told_applied = {i for i, a in by_id.items() if a["outcome"] == "applied"}
+    assert told_applied <= set(applied_ids)
+    # applied in time, but the loop's reply reached the gate after it had answered "expired" (counted)
+    assert len(set(applied_ids) - told_applied) == gate["late_applied"]
+    assert ok_ids <= set(applied_ids)  # nobody was told "ok" for a command that was not applied
+    for t_apply, i in applied:  # CLOCK_MONOTONIC is system-wide: comparable across processes
+        assert t_apply < sent_t[i] + timeout, (i, t_apply - sent_t[i])  # never after the sender gave up
+    assert gate["received"] == n
+    assert gate["applied"] + gate["refused"] + gate["rejected"] + gate["expired"] == n
+    assert gate["applied"] + gate["late_applied"] == len(applied)
+    print(f"never-late: {gate}")
+    assert 0 < gate["applied"] < n and gate["expired"] > 0, gate  # the backlog really expired
+    assert d.inbox.counters["accepted"] == len(applied)
+    not_ok = [r["reply"] for r in replies.values() if not r["reply"]["ok"]]
+    assert all(r["error"].startswith(("expired", "busy", "observer")) for r in not_ok), not_ok[:3]
+    print(f"never-late: {len(replies)} of {n} replies reached the (overloaded) sender in time")
+    assert len(audit) == n and {a["outcome"] for a in audit} <= {"applied", "expired", "rejected", "refused"}
