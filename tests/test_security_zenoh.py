@@ -14,19 +14,22 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import orjson
 import pytest
+import zenoh
 from faultlib import DEVICE, PROFILE, Rig
 from mcap.reader import make_reader
 
 from anklebot_hil.io.io_process import IOProcess
 from anklebot_hil.io.mcap_log import build_session_metadata
-from anklebot_hil.io.security.certs import Issued, create_ca, create_lab_pki, issue
+from anklebot_hil.io.security.certs import create_ca, create_lab_pki, issue
+from anklebot_hil.io.security.credentials import operator_zenoh_config
+from anklebot_hil.io.streaming.command_server import send_command
 from anklebot_hil.io.streaming.session import free_loopback_port
-from anklebot_hil.loop.commands import VERBS, CommandInbox
+from anklebot_hil.loop.commands import STOP_VERBS, VERBS, CommandInbox
 
 ROOT = Path(__file__).resolve().parents[1]
 PEER = Path(__file__).with_name("cmdpeer.py")
@@ -220,3 +223,76 @@ def test_never_late_and_counters_add_up(tmp_path: Path) -> None:
     assert all(r["error"].startswith(("expired", "busy", "observer")) for r in not_ok), not_ok[:3]
     print(f"never-late: {len(replies)} of {n} replies reached the (overloaded) sender in time")
     assert len(audit) == n and {a["outcome"] for a in audit} <= {"applied", "expired", "rejected", "refused"}
+
+
+class _ArrivalInbox(CommandInbox):
+    """Records the loop cycle at which each stop-class command reached the inbox."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cycle_of: Callable[[], int] = lambda: -1
+        self.stop_arrivals: list[tuple[str, int]] = []
+
+    def submit_async(self, verb, payload, deadline, callback):  # noqa: ANN001, ANN201
+        if verb in STOP_VERBS:
+            self.stop_arrivals.append((verb, self.cycle_of()))
+        return super().submit_async(verb, payload, deadline, callback)
+
+
+def test_flood_is_rate_limited_and_stop_gets_through(tmp_path: Path) -> None:
+    """1 000 valid set_mode/s for 5 s from one operator source; the operator's disable_motor in the
+    middle is answered and puts zero torque on the wire within 100 cycles of reaching the loop."""
+    inbox = _ArrivalInbox()
+    d = SecureDaemon(tmp_path, inbox=inbox)
+    inbox.cycle_of = lambda: d.rig.k
+    rate, seconds = 1000, 5.0
+    flood = {"verb": "set_mode", "args": {"mode": "cooperative"}, "rate": rate, "n": int(rate * seconds)}
+    proc = subprocess.Popen(
+        [sys.executable, str(PEER), orjson.dumps(d.spec("operator", flood={**flood, "timeout": 1.0})).decode()],
+        stdout=subprocess.PIPE,
+    )
+    stop_reply: dict = {}
+
+    def operator_stop() -> None:
+        session = zenoh.open(operator_zenoh_config(d.endpoint, d.creds))
+        try:
+            time.sleep(2.5)  # in the middle of the flood
+            stop_reply.update(send_command(session, DEVICE, "disable_motor", timeout_s=2.0))
+        finally:
+            session.close()
+
+    op = threading.Thread(target=operator_stop)
+    op.start()
+    k0 = d.rig.k
+    while proc.poll() is None:  # the loop, in lockstep, paced like a 2 kHz loop that sleeps
+        d.rig.step(1)
+        time.sleep(0.0005)
+    op.join(10)
+    d.rig.step(10)
+    out = orjson.loads(proc.stdout.read().strip().splitlines()[-1])
+    k1 = d.rig.k
+    audit = d.close()
+    gate = d.result["command_gate"]
+    print(f"flood: {k1 - k0} cycles, gate {gate}, stop arrivals {inbox.stop_arrivals}")
+    # the loop kept its rate: one command frame per cycle, no cycle skipped
+    assert all(k in d.rig.cmds for k in range(k0, k1)), "a cycle sent no MOTOR_CMD"
+    # the stop: answered, applied the next cycle, zero torque and enable 0 on the wire
+    assert stop_reply.get("ok") is True, stop_reply
+    [(verb, k_arr)] = inbox.stop_arrivals
+    k_zero = next(k for k in range(k_arr, k1) if d.rig.cmds[k]["enable"] == 0)
+    assert k_zero - k_arr <= 100, (k_arr, k_zero)
+    assert d.rig.cmds[k_zero]["torque_setpoint_nm"] == 0.0
+    assert d.rig.cmds[k_arr - 1]["enable"] == 1  # it was the stop that did it
+    # the flood: all answered; at most rate limit x duration + burst applied; the rest rejected, counted
+    sent = flood["n"]
+    replies = out["flood"]["replies"]
+    flood_gate = gate["received"] - 1  # minus the operator's stop
+    assert flood_gate == sent
+    assert gate["applied"] + gate["refused"] + gate["rejected"] + gate["expired"] == gate["received"]
+    assert gate["applied"] - 1 <= 20 * (seconds + 2) + 20  # 20/s (+ burst), the stop exempt
+    assert gate["rate_limited"] >= sent - (20 * (seconds + 2) + 20)
+    limited = [r for r in replies.values() if r["reply"].get("error", "").startswith("rate limit")]
+    assert len(limited) >= 0.9 * gate["rate_limited"]  # the senders were told why
+    assert sum(a["outcome"] == "rejected" for a in audit) == gate["rejected"]
+    [stop_audit] = [a for a in audit if a["verb"] == "disable_motor"]
+    assert stop_audit["outcome"] == "applied" and stop_audit["identity"]["user"] == "operator"
