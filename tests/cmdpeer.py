@@ -54,8 +54,12 @@ def flood(session: zenoh.Session, spec: dict, device: str) -> dict:
     def on_reply(i: int):  # noqa: ANN202
         def cb(r: zenoh.Reply) -> None:
             body = r.ok.payload.to_bytes() if r.ok is not None else r.err.payload.to_bytes()
+            try:
+                rep = orjson.loads(body)
+            except orjson.JSONDecodeError:  # Zenoh's own error reply, e.g. "Timeout"
+                rep = {"ok": False, "error": f"zenoh: {body.decode('utf-8', 'replace')}"}
             with lock:
-                replies.setdefault(i, (time.monotonic(), orjson.loads(body)))
+                replies.setdefault(i, (time.monotonic(), rep))
 
         return cb
 

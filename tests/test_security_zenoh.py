@@ -166,7 +166,10 @@ def test_only_the_operator_commands(daemon: SecureDaemon) -> None:
     assert st["mode"] == "resistive" and st["motor_enable_requested"] is False
     audit = d.close()
     # access control kept the observer's commands away from the daemon's Python: no record, nothing applied
-    assert [(a["verb"], a["outcome"]) for a in audit] == [("set_mode", "applied"), ("disable_motor", "applied")]
+    assert [(a["verb"], a["outcome"]) for a in audit] == [
+        ("set_mode", "applied"),
+        ("disable_motor", "applied"),
+    ]
     for a in audit:
         assert a["identity"] == {"user": "operator", "zid": op["zid"], "verified": True, "claimed": None}
         assert a["reply"]["ok"] is True
@@ -248,7 +251,11 @@ def test_flood_is_rate_limited_and_stop_gets_through(tmp_path: Path) -> None:
     rate, seconds = 1000, 5.0
     flood = {"verb": "set_mode", "args": {"mode": "cooperative"}, "rate": rate, "n": int(rate * seconds)}
     proc = subprocess.Popen(
-        [sys.executable, str(PEER), orjson.dumps(d.spec("operator", flood={**flood, "timeout": 1.0})).decode()],
+        [
+            sys.executable,
+            str(PEER),
+            orjson.dumps(d.spec("operator", flood={**flood, "timeout": 1.0})).decode(),
+        ],
         stdout=subprocess.PIPE,
     )
     stop_reply: dict = {}
@@ -296,3 +303,45 @@ def test_flood_is_rate_limited_and_stop_gets_through(tmp_path: Path) -> None:
     assert sum(a["outcome"] == "rejected" for a in audit) == gate["rejected"]
     [stop_audit] = [a for a in audit if a["verb"] == "disable_motor"]
     assert stop_audit["outcome"] == "applied" and stop_audit["identity"]["user"] == "operator"
+
+
+def test_lab_mtls_roles_by_certificate(tmp_path: Path) -> None:
+    """deploy/zenoh-lab.json5 as shipped (paths and addresses moved to the test's): the operator's
+    certificate commands; observer, foreign-CA and expired certificates do not."""
+    pki = tmp_path / "tls"
+    create_lab_pki(pki)
+    other = create_ca(tmp_path / "other")
+    foreign = issue(other, "operator", tmp_path / "other")
+    ca = type(foreign)(pki / "ca.pem", pki / "ca-key.pem")
+    old = issue(
+        ca, "operator", tmp_path / "old", days=1, not_before=dt.datetime.now(dt.UTC) - dt.timedelta(days=3)
+    )
+    tls_port = free_loopback_port()
+    text = LAB_CFG.read_text().replace("/etc/anklebot-hil/tls", str(pki))
+    text = text.replace("tls/192.0.2.20:7447", f"tls/127.0.0.1:{tls_port}")
+    d = SecureDaemon(tmp_path, config_text=text)
+
+    def tls_peer(cert: Path, key: Path) -> dict:
+        tls = {
+            "root_ca_certificate": str(pki / "ca.pem"),
+            "enable_mtls": True,
+            "connect_certificate": str(cert),
+            "connect_private_key": str(key),
+        }
+        spec = d.spec("tls", tls=tls, send=[["set_mode", {"mode": "resistive"}]], timeout=1.0)
+        return peer({**spec, "connect": f"tls/127.0.0.1:{tls_port}"})
+
+    assert "open_error" in tls_peer(foreign.cert, foreign.key)  # another CA: refused
+    assert "open_error" in tls_peer(old.cert, old.key)  # expired: refused
+    obs = tls_peer(pki / "observer.pem", pki / "observer-key.pem")
+    assert obs["status_replies"] == 1 and obs["sent"][0][1]["error"].startswith("no reply")
+    local = peer(d.spec("none", send=[["set_mode", {"mode": "resistive"}]], timeout=1.0))  # loopback tcp
+    assert local["status_replies"] == 1 and local["sent"][0][1]["error"].startswith("no reply")
+    assert d.rig.daemon.status()["mode"] != "resistive"
+    with d.stepping():
+        op = tls_peer(pki / "operator.pem", pki / "operator-key.pem")
+    assert op["sent"][0][1]["ok"] is True, op
+    audit = d.close()
+    [rec] = audit
+    assert rec["identity"]["user"] == "operator" and rec["identity"]["zid"] == op["zid"]  # the cert's CN
+    assert rec["outcome"] == "applied"

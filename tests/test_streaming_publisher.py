@@ -8,8 +8,8 @@ from __future__ import annotations
 import io
 import threading
 import time
-from pathlib import Path
 from collections.abc import Iterator
+from pathlib import Path
 
 import jsonschema
 import numpy as np

@@ -18,6 +18,10 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+from anklebot_hil.app.credentials import credentials_app  # noqa: E402
+
+app.add_typer(credentials_app, name="credentials")
+
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
 
 

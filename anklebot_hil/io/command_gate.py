@@ -8,8 +8,8 @@ second layer, in front of :class:`~anklebot_hil.loop.commands.CommandInbox`:
   command that waits for the loop (the old server answered one command at a time).
 - **deadline from hand-over**: ``t0`` = when Zenoh handed the query over. The budget is the
   daemon's ``budget_s``, shortened to what the sender still waits when its attachment says so
-  (``timeout_s``, ``deadline_unix_s``: Zenoh does not carry the querier's timeout). The loop may apply the command only before
-  ``t0 + APPLY_FRACTION * budget``; at ``t0 + REPLY_FRACTION * budget`` the gate answers "expired".
+  (``timeout_s``, ``deadline_unix_s``: Zenoh does not carry the querier's timeout). The loop may
+  apply the command only before ``t0 + APPLY_FRACTION * budget``; at ``t0 + REPLY_FRACTION * budget`` the gate answers "expired".
   So a command is never applied after its "expired" reply went out, and the sender (who waits
   ``budget``) still receives that reply.
 - **stop lane**: stop-class verbs (:data:`STOP_VERBS`) have their own queryable and thread here, their
@@ -157,7 +157,9 @@ class CommandGate:
         self._lock = threading.Lock()
         self._waiting: dict[int, _Waiting] = {}
         self._next = 0
-        self.counters = dict.fromkeys(("received", *OUTCOMES, "rate_limited", "late_replies", "late_applied"), 0)
+        self.counters = dict.fromkeys(
+            ("received", *OUTCOMES, "rate_limited", "late_replies", "late_applied"), 0
+        )
 
     # -- admission (query threads) ---------------------------------------------------------------------
     def admit(

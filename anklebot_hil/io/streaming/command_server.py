@@ -7,7 +7,7 @@ from whichever thread completes them (the gate's reply pump or its expiry timer)
 Identity: the sender's Zenoh id comes from the query's source info or, failing that, from its
 attachment (``{"zid", "user", "timeout_s", "deadline_unix_s"}``, see :func:`send_command`); it is *verified* when it is
 a peer with an open link to the daemon. The user is the link's authenticated identifier (mTLS
-certificate CN) or, with usrpwd, the one user name the ACL lets reach ``cmd/**`` (``default_user``).
+certificate CN) or, with usrpwd, the user name(s) the ACL lets reach ``cmd/**`` (``default_user``).
 """
 
 from __future__ import annotations
@@ -173,7 +173,9 @@ def send_command(
         timeout=timeout_s,
     )
     for r in replies:
-        if r.ok is not None:
-            return orjson.loads(r.ok.payload.to_bytes())
-        return orjson.loads(r.err.payload.to_bytes())
+        body = r.ok.payload.to_bytes() if r.ok is not None else r.err.payload.to_bytes()
+        try:
+            return orjson.loads(body)
+        except orjson.JSONDecodeError:  # Zenoh's own error reply, e.g. "Timeout"
+            return {"ok": False, "verb": verb, "error": f"zenoh: {body.decode('utf-8', 'replace')}"}
     return {"ok": False, "verb": verb, "error": "no reply (not authorised, daemon not reachable, or timeout)"}
