@@ -33,22 +33,18 @@ def init(
 @credentials_app.command("certs")
 def certs(
     directory: Annotated[Path, typer.Argument(help="output directory, e.g. /etc/anklebot-hil/tls")],
-    daemon_host: Annotated[list[str], typer.Option(help="address/name clients connect to (repeatable)")] = [
-        "localhost",
-        "127.0.0.1",
-    ],  # noqa: B006 - typer needs a literal default
-    operator: Annotated[list[str], typer.Option(help="operator certificate CN (repeatable)")] = [  # noqa: B006
-        "operator"
-    ],
-    observer: Annotated[list[str], typer.Option(help="observer certificate CN (repeatable)")] = [  # noqa: B006
-        "observer"
-    ],
+    daemon_host: Annotated[list[str] | None, typer.Option(help="address/name clients connect to")] = None,
+    operator: Annotated[list[str] | None, typer.Option(help="operator certificate CN (repeatable)")] = None,
+    observer: Annotated[list[str] | None, typer.Option(help="observer certificate CN (repeatable)")] = None,
 ) -> None:
     """A lab CA + daemon/operator/observer certificates for deploy/zenoh-lab.json5 (mTLS)."""
     from anklebot_hil.io.security.certs import create_lab_pki
 
     out = create_lab_pki(
-        directory, operators=tuple(operator), observers=tuple(observer), daemon_hosts=tuple(daemon_host)
+        directory,
+        operators=tuple(operator or ["operator"]),
+        observers=tuple(observer or ["observer"]),
+        daemon_hosts=tuple(daemon_host or ["localhost", "127.0.0.1"]),
     )
     for name, issued in out.items():
         typer.echo(f"{name}: {issued.cert} {issued.key} ({issued.key.stat().st_mode & 0o777:o})")

@@ -9,7 +9,8 @@ second layer, in front of :class:`~anklebot_hil.loop.commands.CommandInbox`:
 - **deadline from hand-over**: ``t0`` = when Zenoh handed the query over. The budget is the
   daemon's ``budget_s``, shortened to what the sender still waits when its attachment says so
   (``timeout_s``, ``deadline_unix_s``: Zenoh does not carry the querier's timeout). The loop may
-  apply the command only before ``t0 + APPLY_FRACTION * budget``; at ``t0 + REPLY_FRACTION * budget`` the gate answers "expired".
+  apply the command only before ``t0 + APPLY_FRACTION * budget``; at ``t0 + REPLY_FRACTION *
+  budget`` the gate answers "expired".
   So a command is never applied after its "expired" reply went out, and the sender (who waits
   ``budget``) still receives that reply.
 - **stop lane**: stop-class verbs (:data:`STOP_VERBS`) have their own queryable and thread here, their
