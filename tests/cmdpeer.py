@@ -86,8 +86,10 @@ def flood(session: zenoh.Session, spec: dict, device: str) -> dict:
             attachment=orjson.dumps(att),
             timeout=f["timeout"],
         )
+    end = time.monotonic() + f["timeout"] + 10  # one deadline for all, not one per query
     for _ in range(f["n"]):
-        done.acquire(timeout=f["timeout"] + 10)
+        if not done.acquire(timeout=max(0.0, end - time.monotonic())):
+            break
     with lock:
         return {
             "sent_t": sent,
