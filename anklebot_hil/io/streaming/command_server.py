@@ -7,7 +7,8 @@ from whichever thread completes them (the gate's reply pump or its expiry timer)
 Identity: the sender's Zenoh id comes from the query's source info or, failing that, from its
 attachment (``{"zid", "user", "timeout_s", "deadline_unix_s"}``, see :func:`send_command`); it is
 *verified* when it is a peer with an open link to the daemon. The user is the link's authenticated
-identifier (mTLS certificate CN) or, with usrpwd, the user name(s) the ACL lets reach ``cmd/**`` (``default_user``).
+identifier (mTLS certificate CN) or, with usrpwd, the user name(s) the ACL lets reach ``cmd/**``
+(``default_user``).
 """
 
 from __future__ import annotations
