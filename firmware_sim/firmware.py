@@ -36,6 +36,7 @@ import math
 import threading
 import time
 from collections import deque
+from dataclasses import replace as dc_replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -105,6 +106,7 @@ class Firmware:
         gravity: bool = True,
         end_stops: bool = True,
         heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
+        foot_attached: bool = True,
     ) -> None:
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError("rate_hz must be a positive finite number")
@@ -123,6 +125,10 @@ class Firmware:
         self.faults = faults
         r_plant, r_patient, r_sensors = child_rngs(seed, 3)
         self.params: PlantParams = true_parameters(prof, user_id, r_plant, identification_error)
+        if not foot_attached:  # unloaded robot (friction identification): no foot, no gravity, no patient
+            self.params = dc_replace(
+                self.params, foot_inertia=0.0, impedance={m: (0.0, 0.0) for m in Mode}, gravity_mgx=0.0
+            )
         self.plant = Plant(
             self.params,
             prof.emulator.substeps,
@@ -133,6 +139,8 @@ class Firmware:
             end_stops=end_stops,
         )
         pp = patient_params if patient_params is not None else PatientParams.from_profile(prof)
+        if not foot_attached:
+            pp = dc_replace(pp, effort_noise_nm=0.0)
         self.patient = Patient(pp, self.params, self.dt, r_patient, mode=mode)
         self.sensors = Sensors(prof, r_sensors)
         act = prof.actuator

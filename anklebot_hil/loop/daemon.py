@@ -71,6 +71,19 @@ class SimLink(TypingProtocol):
 NAN = float("nan")
 
 
+class CommandSource(TypingProtocol):
+    """Optional hook the cycle consults after the impedance controller (identification, app/identify.py).
+
+    ``command(te, theta, dtheta, tau_req, tau_ff) -> (tau_req, tau_ff)``: replace the controller's request
+    (open-loop torque mode) or add to it (perturbation); float-only, no allocation. The result still goes
+    through the shutdown ramp and the safety supervisor like any request.
+    """
+
+    def command(
+        self, te: float, theta: float, dtheta: float, tau_req: float, tau_ff: float
+    ) -> tuple[float, float]: ...
+
+
 @dataclass
 class FrameCounters:
     """Bus-level counters, per direction and per sensor type."""
@@ -144,8 +157,10 @@ class Daemon:
         sim_link: SimLink | None = None,
         realtime: bool = False,
         inbox: CommandInbox | None = None,
+        command_source: CommandSource | None = None,
     ) -> None:
         self.profile = profile
+        self.command_source = command_source
         self.bus = bus
         self.sim_bus = sim_bus
         self.sim_link = sim_link
@@ -604,6 +619,9 @@ class Daemon:
             tau_req, tau_ff = self.ctrl.torque(theta_ref, dtheta_ref, theta, dtheta, kv, bv)
         else:
             tau_req = tau_ff = 0.0
+        src = self.command_source
+        if src is not None and self.running:  # identification hook (see CommandSource)
+            tau_req, tau_ff = src.command(te, theta, dtheta, tau_req, tau_ff)
         ramp = self.ramp
         if ramp.state:
             tau_req = ramp.step(tau_req)

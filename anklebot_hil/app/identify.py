@@ -1,0 +1,434 @@
+"""Identification experiments (paper Section 2.3 Eq. 5 and Section 2.3.1 Eq. 6) through the lab's own stack.
+
+Each run is a normal lockstep session: firmware emulator <-> CAN protocol <-> daemon (controller, safety
+supervisor) with one MCAP log per run; the experiment is a :mod:`~anklebot_hil.loop.command_sources`
+source the daemon consults after its controller. The fits (:mod:`anklebot_hil.identification`) only see
+what the daemon sees (encoder angle, motor current, its own commands); the emulator's truth
+(``Firmware.params``, the patient model) is read here only for the report's "truth" columns.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from anklebot_hil.core.experiments import Experiment, Segment
+from anklebot_hil.core.record import COL
+from anklebot_hil.core.trajectory import SineComponent
+from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.identification import frf as frfmod
+from anklebot_hil.identification.frf import FitFailed
+from anklebot_hil.identification.friction import FrictionEstimate, Ramp, direct_estimate, paper_estimate
+from anklebot_hil.loop.clock import LockstepClock
+from anklebot_hil.loop.command_sources import RandomTorque, TorqueRamps
+from anklebot_hil.loop.daemon import Daemon
+
+PAPER_THETA_MAX = 0.5236  # rad (30 deg), paper Section 2.3
+SOFT_MARGIN = 0.05  # rad inside the soft range when that is smaller
+DEFAULT_SLOPES = (1.0, 2.0)  # N m/s; each direction well under 60 s
+AMPLITUDE = 7.7  # N m, paper Section 2.3.1
+BANDWIDTH = 100.0  # Hz
+KV, BV = 5.0, 0.0
+FRICTION_EXP, IMPEDANCE_EXP = 90, 91  # experiment numbers in the record/log
+Progress = Callable[[float, float], None]
+
+
+class IdentifyError(ValueError):
+    """A request refused before anything moved; the message says why."""
+
+
+# ----------------------------------------------------------------------------------------- refusals
+def theta_max_for(profile: Profile, requested: float | None = None) -> tuple[float, str]:
+    """The ramp's end angle and a sentence saying where it came from."""
+    rom = profile.range_of_motion
+    if requested is not None:
+        if not (0.0 < requested < min(rom.hard_max_rad, -rom.hard_min_rad)):
+            raise IdentifyError(
+                f"theta_max {requested} rad outside the hard range ({rom.hard_min_rad}, {rom.hard_max_rad}) rad"
+            )
+    want = PAPER_THETA_MAX if requested is None else requested
+    soft = min(rom.soft_max_rad, -rom.soft_min_rad) - SOFT_MARGIN
+    if want > soft:
+        return soft, (
+            f"theta_max = {soft:.4f} rad: the profile's soft range [{rom.soft_min_rad}, {rom.soft_max_rad}] rad "
+            f"minus a {SOFT_MARGIN} rad margin (requested {want:.4f} rad); the supervisor stays on"
+        )
+    return want, f"theta_max = {want:.4f} rad" + (" (paper Section 2.3)" if requested is None else "")
+
+
+def predicted_ramp_end(profile: Profile, slope: float, distance: float) -> tuple[float, float]:
+    """(torque, velocity) when a ramp of ``slope`` has moved ``distance`` (nominal Eq. 4, inertia neglected)."""
+    f = profile.friction
+    cv = f.viscous_nms_per_rad + profile.robot.damping_nms_per_rad
+    tb = f.static_nm / slope
+    # (h / 2cv)(t^2 - tb^2) - (tau_c / cv)(t - tb) = D
+    a, b = slope / (2 * cv), -f.coulomb_nm / cv
+    c = -(a * tb * tb + b * tb) - distance
+    t = (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)
+    return slope * t, (slope * t - f.coulomb_nm) / cv
+
+
+def check_slopes(profile: Profile, slopes: list[float], theta_max: float) -> None:
+    lim = profile.actuator.torque_limit_nm
+    vlim = profile.range_of_motion.velocity_limit_rad_s
+    if profile.friction.static_nm >= lim:
+        raise IdentifyError(f"nominal static friction {profile.friction.static_nm} N m >= torque limit {lim} N m")
+    for h in slopes:
+        if not (h > 0 and math.isfinite(h)):
+            raise IdentifyError(f"ramp slope {h} N m/s must be > 0")
+        tau, v = predicted_ramp_end(profile, h, 2 * theta_max)
+        if tau >= lim:
+            raise IdentifyError(f"ramp slope {h} N m/s too steep: torque limit {lim} N m reached before theta_max")
+        if v >= 0.8 * vlim:
+            raise IdentifyError(
+                f"ramp slope {h} N m/s too steep: predicted {v:.2f} rad/s at theta_max, over 80 % of the "
+                f"velocity limit {vlim} rad/s"
+            )
+
+
+def check_impedance(profile: Profile, user: int | str, mode: str, amplitude: float) -> Mode:
+    if str(user) not in profile.users:
+        raise IdentifyError(f"unknown user {user!r} (profile {profile.name!r} has {sorted(profile.users)})")
+    if mode not in ("passive", "resistive"):
+        raise IdentifyError(f"mode {mode!r}: impedance identification runs passive or resistive (cooperative = their mean)")
+    lim = profile.actuator.torque_limit_nm
+    if not (0 < amplitude <= lim):
+        raise IdentifyError(f"perturbation amplitude {amplitude} N m must be in (0, torque limit {lim}] N m")
+    return Mode.PASSIVE if mode == "passive" else Mode.RESISTIVE
+
+
+def refuse_if_latched(latched: list[str]) -> None:
+    if latched:
+        raise IdentifyError(f"safety flags latched ({', '.join(latched)}): reset them before identifying")
+
+
+# ----------------------------------------------------------------------------------------- one run
+@dataclass
+class Run:
+    name: str
+    records: np.ndarray
+    daemon: Daemon
+    fw: object
+    source: object
+    mcap: str | None = None
+    stopped: str = ""  # names of the stop-level flags that aborted the run ("" = none)
+    cleared: bool = True
+    wall_s: float = 0.0
+
+
+def run_session(
+    profile: Profile,
+    source: TorqueRamps | RandomTorque,
+    *,
+    user: int | str,
+    mode: Mode,
+    kv: float,
+    duration_s: float,
+    name: str,
+    seed: int = 0,
+    foot_attached: bool = True,
+    log_dir: Path | None = None,
+    progress: Progress | None = None,
+    rate_hz: float = 2000.0,
+    faults: list[str] | None = None,
+) -> Run:
+    """One identification run in lockstep; a stop-level safety flag aborts it (ramp to zero, log kept)."""
+    from firmware_sim.faults import FaultPlan
+    from firmware_sim.firmware import Firmware
+
+    from anklebot_hil.app.session import Collector, virtual_buses
+    from anklebot_hil.io.outputs import Outputs
+    from anklebot_hil.safety import STOP_MASK
+
+    exp = Experiment(
+        FRICTION_EXP if isinstance(source, TorqueRamps) else IMPEDANCE_EXP,
+        name,
+        (SineComponent(0.0, 0.25),),
+        duration_s,
+        (Segment(0.0, mode, kv, BV),),
+    )
+    d_bus, f_bus, d_sim, f_sim, _ = virtual_buses()
+    outputs = Outputs(device_id=f"identify-{name}", log_dir=log_dir, metadata={"identification": name})
+    fw = Firmware(
+        profile, user, f_bus, seed=seed, rate_hz=rate_hz, mode=mode, foot_attached=foot_attached,
+        faults=FaultPlan.parse(faults or []),
+    )
+    daemon = Daemon(
+        profile, d_bus, rate_hz=rate_hz, sim_link=fw, experiment=exp, user=user, ring=outputs.ring,
+        can_log=outputs.can, command_source=source,
+    )
+    refuse_if_latched(daemon.supervisor.flag_names(daemon.supervisor.latched))
+    outputs.attach(daemon)
+    collector = Collector(outputs.ring)
+    clock = LockstepClock(daemon.ts)
+    n = int(round(duration_s * rate_hz))
+    run = Run(name, np.zeros((0, 0)), daemon, fw, source)
+    wall0 = time.perf_counter()
+    ramp_left = -1
+    try:
+        for k in range(n + int(2 * rate_hz)):
+            fw.tick()
+            t, late = clock.wait_next()
+            daemon.cycle(t, late)
+            if k % 1000 == 999:
+                collector.drain()
+                outputs.wait_caught_up(outputs.ring.capacity // 2)
+                if progress is not None:
+                    progress(min(t, duration_s), duration_s)
+            if ramp_left < 0:
+                flags = daemon.supervisor.decision.flags
+                if flags & STOP_MASK:
+                    run.stopped = ", ".join(daemon.supervisor.flag_names(flags & STOP_MASK))
+                    daemon.begin_shutdown()
+                    ramp_left = int(rate_hz * (daemon.supervisor.config.shutdown_ramp_s + 0.2))
+                elif getattr(source, "done", False) or k >= n:
+                    break
+            else:
+                ramp_left -= 1
+                if ramp_left == 0 or daemon.shutdown_done:
+                    break
+        if run.stopped:
+            ok, _ = daemon.reset_faults()
+            run.cleared = ok and not daemon.supervisor.latched
+        run.records = collector.records()
+    finally:
+        run.wall_s = time.perf_counter() - wall0
+        daemon.close()
+        res = outputs.close()
+        run.mcap = res.get("mcap")
+        for b in (d_bus, f_bus, d_sim, f_sim):
+            b.shutdown()
+    return run
+
+
+# ----------------------------------------------------------------------------------------- friction
+@dataclass
+class FrictionResult:
+    paper: FrictionEstimate | None
+    direct: FrictionEstimate | None
+    ramps: list[Ramp]
+    theta_max: float
+    theta_note: str
+    run: Run
+    truth: dict[str, float]
+    error: str = ""
+
+
+def friction_schedule(slopes: list[float]) -> list[tuple[float, int]]:
+    return [(h, d) for h in slopes for d in (1, -1)]
+
+
+def identify_friction(
+    profile: Profile,
+    *,
+    slopes: list[float] | None = None,
+    theta_max: float | None = None,
+    seed: int = 0,
+    user: int | str = 1,
+    log_dir: Path | None = None,
+    progress: Progress | None = None,
+) -> FrictionResult:
+    """Eq. 5 ramps on the unloaded robot (open-loop torque mode), both directions, each slope."""
+    slopes = list(DEFAULT_SLOPES if slopes is None else slopes)
+    th_max, note = theta_max_for(profile, theta_max)
+    check_slopes(profile, slopes, th_max)
+    sched = friction_schedule(slopes)
+    lim = profile.actuator.torque_limit_nm
+    src = TorqueRamps(sched, th_max, lim * 0.95)
+    dur = TorqueRamps.duration_bound(sched, lim, src.hold_s)
+    run = run_session(
+        profile, src, user=user, mode=Mode.PASSIVE, kv=0.0, duration_s=dur, name="friction", seed=seed,
+        foot_attached=False, log_dir=log_dir, progress=progress,
+    )
+    p = run.fw.params  # type: ignore[attr-defined]
+    truth = {
+        "static_nm": p.static_friction,
+        "coulomb_nm": p.coulomb_friction,
+        "viscous_nms_per_rad": p.viscous_friction,
+        "robot_damping": p.robot_damping,
+    }
+    ramps = ramps_from_records(run.records, src.events, run.daemon.exp_t0)
+    res = FrictionResult(None, None, ramps, th_max, note, run, truth)
+    if run.stopped:
+        res.error = f"friction run aborted by a safety stop ({run.stopped})"
+        return res
+    cpr = profile.encoder.counts_per_rev
+    errs = []
+    for kind in ("paper", "direct"):
+        fn = paper_estimate if kind == "paper" else direct_estimate
+        try:
+            setattr(res, kind, fn(ramps, cpr, profile.robot.inertia_kgm2))
+        except FitFailed as exc:
+            errs.append(f"{kind}: {exc}")
+    res.error = "; ".join(errs)
+    return res
+
+
+def ramps_from_records(records: np.ndarray, events: list, t0: float) -> list[Ramp]:
+    t = records[:, COL["t_s"]] - t0
+    out = []
+    for ta, tb, h, d in events:
+        sel = (t >= ta) & (t < tb)
+        if sel.sum() < 10:
+            continue
+        out.append(
+            Ramp(t[sel] - ta, records[sel, COL["theta_rad"]].copy(), records[sel, COL["tau_r_nm"]].copy(), h, d)
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------------------- impedance
+@dataclass
+class ImpedanceResult:
+    user: str
+    mode: Mode
+    fit: frfmod.SecondOrderFit | None
+    frf: frfmod.Frf | None
+    values: dict[str, float]  # I_hr, B_hr, K_hr (robot + foot) identified
+    ci95: dict[str, float]
+    truth: dict[str, float]  # plant constants of robot + foot
+    effective: dict[str, float] | None  # resistive: foot + linearised delayed patient resistance
+    run: Run
+    error: str = ""
+
+
+def identify_impedance(
+    profile: Profile,
+    user: int | str,
+    mode: str,
+    *,
+    coulomb_nm: float | None = None,
+    viscous_nms: float | None = None,
+    duration_s: float = 60.0,
+    amplitude: float = AMPLITUDE,
+    seed: int = 0,
+    log_dir: Path | None = None,
+    progress: Progress | None = None,
+    faults: list[str] | None = None,
+) -> ImpedanceResult:
+    """Random torque perturbation at theta_ref = 0 (K_v 5, B_v 0, gravity + Coulomb compensated), Eq. 6 fit.
+
+    ``coulomb_nm``/``viscous_nms``: the (identified) friction used for compensation and, for the viscous
+    part (left uncompensated), subtracted from the fitted damping; default: the profile's.
+    """
+    m = check_impedance(profile, user, mode, amplitude)
+    if duration_s < 8.0:
+        raise IdentifyError(f"duration {duration_s} s too short for the FRF (need >= 8 s)")
+    fc = profile.friction.coulomb_nm if coulomb_nm is None else coulomb_nm
+    fv = profile.friction.viscous_nms_per_rad if viscous_nms is None else viscous_nms
+    fs = 2000.0
+    rate_limit = 0.5 * profile.actuator.torque_rate_limit_nm_per_s
+    u = frfmod.random_perturbation(duration_s, fs, amplitude, BANDWIDTH, seed + 1000 * int(user) + int(m), rate_limit)
+    src = RandomTorque(u, fs, fc)
+    run = run_session(
+        profile, src, user=user, mode=m, kv=KV, duration_s=duration_s, name=f"user{user}-{mode}",
+        seed=seed, log_dir=log_dir, progress=progress,
+    )
+    truth, effective = impedance_truth(run, m)
+    res = ImpedanceResult(str(user), m, None, None, {}, {}, truth, effective, run)
+    if run.stopped:
+        res.error = f"run aborted by a safety stop ({run.stopped})"
+        return res
+    rec = run.records
+    te = rec[:, COL["t_s"]] - run.daemon.exp_t0
+    k = np.round(te * fs).astype(int)
+    sel = (k >= int(0.5 * fs)) & (k < len(u))
+    x, y = u[k[sel]], rec[sel, COL["theta_rad"]]
+    try:
+        frf, fit = frfmod.identify_eq6(x, y, fs, delay_s=0.5 / fs)
+    except FitFailed as exc:
+        res.error = str(exc)
+        return res
+    res.frf, res.fit = frf, fit
+    vals = {"I_hr": fit.inertia, "B_hr": fit.damping - BV - fv, "K_hr": fit.stiffness - KV}
+    if vals["B_hr"] <= 0 or vals["K_hr"] <= 0:
+        res.error = f"non-physical result B_hr {vals['B_hr']:.3g}, K_hr {vals['K_hr']:.3g}"
+        return res
+    res.values = vals
+    res.ci95 = {
+        "I_hr": fit.ci95.get("inertia", float("nan")),
+        "B_hr": fit.ci95.get("damping", float("nan")),
+        "K_hr": fit.ci95.get("stiffness", float("nan")),
+    }
+    if effective is not None:
+        effective.update(_effective_fit(run, m, fit.band_hz))
+    return res
+
+
+def impedance_truth(run: Run, mode: Mode) -> tuple[dict[str, float], dict[str, float] | None]:
+    p = run.fw.params  # type: ignore[attr-defined]
+    b_h, k_h = p.impedance[mode]
+    truth = {"I_hr": p.total_inertia, "B_hr": p.robot_damping + b_h, "K_hr": k_h}
+    return truth, ({} if mode == Mode.RESISTIVE else None)
+
+
+def _effective_fit(run: Run, mode: Mode, band: tuple[float, float]) -> dict[str, float]:
+    """Foot + the patient's delayed resistance ``(k_r + b_r s) e^{-s tau}``, best 2nd-order fit over ``band``."""
+    fw = run.fw
+    truth, _ = impedance_truth(run, mode)
+    pat = fw.patient  # type: ignore[attr-defined]
+    tau = pat.delay_samples * fw.dt  # type: ignore[attr-defined]
+    kr, br = pat._kr, pat.pp.resist_damping_nms
+    f = np.linspace(band[0], band[1], 400)
+    s = 2j * np.pi * f
+    z = truth["I_hr"] * s**2 + truth["B_hr"] * s + truth["K_hr"] + (kr + br * s) * np.exp(-s * tau)
+    i, b, k = frfmod.best_second_order(f, z, 1.0 / np.abs(z))
+    return {"I_hr": i, "B_hr": b, "K_hr": k}
+
+
+# ----------------------------------------------------------------------------------------- whole protocol
+@dataclass
+class Protocol:
+    friction: FrictionResult | None = None
+    impedance: list[ImpedanceResult] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+
+
+def identify_all(
+    profile: Profile,
+    out_dir: Path,
+    *,
+    users: list[str] | None = None,
+    duration_s: float = 60.0,
+    seed: int = 0,
+    slopes: list[float] | None = None,
+    progress: Callable[[str, float, float], None] | None = None,
+) -> Protocol:
+    """Friction once, then every user x passive, resistive; a stop that does not clear ends the protocol."""
+    users = sorted(profile.users) if users is None else [str(u) for u in users]
+    for u in users:
+        check_impedance(profile, u, "passive", AMPLITUDE)
+    logs = out_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    proto = Protocol()
+
+    def prog(name: str) -> Progress | None:
+        return None if progress is None else (lambda t, total: progress(name, t, total))
+
+    fr = identify_friction(profile, slopes=slopes, seed=seed, log_dir=logs, progress=prog("friction"))
+    proto.friction = fr
+    halted = fr.run.stopped and not fr.run.cleared
+    fc = fr.paper.coulomb_nm if fr.paper else None
+    fv = fr.paper.viscous_total_nms - profile.robot.damping_nms_per_rad if fr.paper else None
+    for u in users:
+        for mode in ("passive", "resistive"):
+            name = f"user{u}-{mode}"
+            if halted:
+                proto.skipped.append(f"{name}: skipped, an earlier safety stop did not clear")
+                continue
+            r = identify_impedance(
+                profile, u, mode, coulomb_nm=fc, viscous_nms=fv, duration_s=duration_s, seed=seed,
+                log_dir=logs, progress=prog(name),
+            )
+            proto.impedance.append(r)
+            if r.run.stopped and not r.run.cleared:
+                halted = True
+    proto.wall_s = time.perf_counter() - t0
+    return proto
