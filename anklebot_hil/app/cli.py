@@ -20,6 +20,10 @@ app = typer.Typer(
 
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
 
+from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
+
+app.add_typer(identify_app, name="identify")
+
 
 def _fail(msg: str, code: int = 2) -> None:
     typer.secho(msg, err=True, fg=typer.colors.RED)

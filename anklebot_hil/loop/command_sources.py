@@ -74,21 +74,26 @@ class TorqueRamps:
 class RandomTorque:
     """``tau_req + u[k] + tau_c,hat * c(theta', u)`` with ``u`` a precomputed perturbation at the loop rate.
 
-    Friction compensation ``c``: ``tanh(theta'/v_s)`` while moving; while (nearly) at rest, the sign of
-    the torque being commanded, so the joint breaks away at ~``tau_s - tau_c`` instead of ``tau_s`` (the
-    daemon cannot see the foot's spring torque; the command is its best guess of the net torque).
+    Friction compensation ``c``: the sign of the latest encoder step (one period old; the low-passed
+    velocity lags ~5 ms, and a Coulomb compensation pushing the old way after each reversal of a 100 Hz
+    perturbation is a large non-linearity); when the encoder has not moved for ``still_periods``, the
+    sign of the torque being commanded, so a stuck joint breaks away at ~``tau_s - tau_c`` instead of
+    ``tau_s`` (the daemon cannot see the foot's spring torque; the command is its best guess).
     Viscous friction is left uncompensated (it lumps with the damping; the identification subtracts it).
     """
 
     def __init__(
-        self, u: np.ndarray, rate_hz: float, coulomb_nm: float, sign_velocity_rad_s: float = 0.05
+        self, u: np.ndarray, rate_hz: float, coulomb_nm: float, still_periods: int = 10
     ) -> None:
         self.u = np.ascontiguousarray(u, dtype=float)
         self._ul = self.u.tolist()  # plain floats for the hot loop
         self.n = len(self._ul)
         self.fs = rate_hz
         self.fc = coulomb_nm
-        self.vs = sign_velocity_rad_s
+        self.still_periods = still_periods
+        self._prev = 0.0
+        self._sign = 0.0
+        self._still = still_periods
         self.done = False
 
     def command(
@@ -100,13 +105,20 @@ class RandomTorque:
             return tau_req, tau_ff
         u = self._ul[k]
         tau = tau_req + u
+        step = theta - self._prev
+        self._prev = theta
+        if step != 0.0:
+            self._sign = 1.0 if step > 0.0 else -1.0
+            self._still = 0
+        elif self._still < self.still_periods:
+            self._still += 1
         if self.fc:
-            x = dtheta / self.vs
-            m = math.tanh(x)
-            rest = 1.0 - abs(m)
-            cmd = tau - tau_ff
-            s = 1.0 if cmd > 0.0 else (-1.0 if cmd < 0.0 else 0.0)
-            comp = self.fc * (m + rest * s)
+            if self._still >= self.still_periods:
+                cmd = tau - tau_ff
+                sgn = 1.0 if cmd > 0.0 else (-1.0 if cmd < 0.0 else 0.0)
+            else:
+                sgn = self._sign
+            comp = self.fc * sgn
             tau += comp
             tau_ff += comp
         return tau, tau_ff

@@ -1,0 +1,122 @@
+"""``anklebot-hil identify friction | impedance | all`` (typer sub-app, registered in cli.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
+
+identify_app = typer.Typer(help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True)
+ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
+OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory")]
+
+
+def _profile(path: Path):  # noqa: ANN202
+    try:
+        return load_profile(path)
+    except ProfileError as exc:
+        typer.secho(f"bad profile:\n{exc}", err=True, fg=typer.colors.RED)
+        raise typer.Exit(2) from None
+
+
+def _bar():  # noqa: ANN202
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                    TimeElapsedColumn())
+
+
+def _refused(exc: Exception) -> None:
+    typer.secho(f"refused (nothing moved): {exc}", err=True, fg=typer.colors.RED)
+    raise typer.Exit(2)
+
+
+@identify_app.command()
+def friction(
+    profile: ProfileOpt = DEFAULT_PROFILE,
+    slope: Annotated[list[float] | None, typer.Option(help="ramp slope h, N m/s (repeat)")] = None,
+    theta_max: Annotated[float | None, typer.Option(help="ramp end angle, rad")] = None,
+    seed: int = 0,
+    output: OutOpt = Path("identification"),
+) -> None:
+    """Eq. 5 torque ramps in open-loop torque mode, both directions, each slope."""
+    from anklebot_hil.app.identify import IdentifyError, Protocol, identify_friction
+    from anklebot_hil.app.identify_report import write_outputs
+
+    prof = _profile(profile)
+    with _bar() as bar:
+        task = bar.add_task("friction", total=1.0)
+        try:
+            fr = identify_friction(prof, slopes=slope, theta_max=theta_max, seed=seed, log_dir=output / "logs",
+                                   progress=lambda t, tot: bar.update(task, completed=t / tot))
+        except IdentifyError as exc:
+            _refused(exc)
+    written = write_outputs(Protocol(friction=fr), prof, output, 0)
+    typer.echo(f"{fr.theta_note}\nreport: {written['report']}")
+    if fr.error:
+        typer.secho(fr.error, err=True, fg=typer.colors.YELLOW)
+        raise typer.Exit(1)
+
+
+@identify_app.command()
+def impedance(
+    user: Annotated[str, typer.Option("--user")],
+    mode: Annotated[str, typer.Option("--mode", help="passive | resistive")],
+    profile: ProfileOpt = DEFAULT_PROFILE,
+    duration: Annotated[float, typer.Option(help="perturbation length, s")] = 60.0,
+    amplitude: Annotated[float, typer.Option(help="perturbation peak, N m")] = 7.7,
+    seed: int = 0,
+    output: OutOpt = Path("identification"),
+) -> None:
+    """Random-torque perturbation at theta_ref = 0 and the Eq. 6 fit (uses the profile's friction)."""
+    from anklebot_hil.app.identify import IdentifyError, Protocol, identify_impedance
+    from anklebot_hil.app.identify_report import write_outputs
+
+    prof = _profile(profile)
+    with _bar() as bar:
+        task = bar.add_task(f"user {user} {mode}", total=1.0)
+        try:
+            r = identify_impedance(prof, user, mode, duration_s=duration, amplitude=amplitude, seed=seed,
+                                   log_dir=output / "logs",
+                                   progress=lambda t, tot: bar.update(task, completed=t / tot))
+        except IdentifyError as exc:
+            _refused(exc)
+    written = write_outputs(Protocol(impedance=[r]), prof, output, duration)
+    typer.echo(f"report: {written['report']}")
+    if r.error:
+        typer.secho(r.error, err=True, fg=typer.colors.YELLOW)
+        raise typer.Exit(1)
+
+
+@identify_app.command(name="all")
+def all_(
+    profile: ProfileOpt = DEFAULT_PROFILE,
+    output: OutOpt = Path("identification"),
+    duration: Annotated[float, typer.Option(help="perturbation length per run, s (paper: 60)")] = 60.0,
+    user: Annotated[list[str] | None, typer.Option(help="users (default: all in the profile)")] = None,
+    seed: int = 0,
+) -> None:
+    """Friction once, then every user x passive, resistive; writes identified.toml + report.md."""
+    from anklebot_hil.app.identify import IdentifyError, identify_all
+    from anklebot_hil.app.identify_report import write_outputs
+
+    prof = _profile(profile)
+    tasks: dict[str, int] = {}
+    with _bar() as bar:
+
+        def progress(name: str, t: float, total: float) -> None:
+            if name not in tasks:
+                tasks[name] = bar.add_task(name, total=1.0)
+            bar.update(tasks[name], completed=t / total)
+
+        try:
+            proto = identify_all(prof, output, users=user, duration_s=duration, seed=seed, progress=progress)
+        except IdentifyError as exc:
+            _refused(exc)
+    written = write_outputs(proto, prof, output, duration)
+    typer.echo(f"wall time {proto.wall_s:.0f} s; " + ", ".join(f"{k}: {v}" for k, v in written.items()))
+    if "profile" not in written:
+        raise typer.Exit(1)
