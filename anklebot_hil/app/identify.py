@@ -24,6 +24,7 @@ from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.identification import frf as frfmod
 from anklebot_hil.identification.frf import FitFailed
 from anklebot_hil.identification.friction import FrictionEstimate, Ramp, direct_estimate, paper_estimate
+from anklebot_hil.identification.robot_side import RobotSide, robot_side_ls
 from anklebot_hil.loop.clock import LockstepClock
 from anklebot_hil.loop.command_sources import RandomTorque, TorqueRamps
 from anklebot_hil.loop.daemon import Daemon
@@ -295,6 +296,11 @@ class ImpedanceResult:
     effective: dict[str, float] | None  # resistive: foot + linearised delayed patient resistance
     run: Run
     error: str = ""
+    closed_loop: dict[str, float] = field(default_factory=dict)  # paper's Eq. 6 on theta/tau_rand
+    closed_loop_error: str = ""
+    foot_frf: frfmod.Frf | None = None
+    foot_fit: frfmod.SecondOrderFit | None = None
+    robot: RobotSide | None = None
 
 
 def identify_impedance(
@@ -339,24 +345,30 @@ def identify_impedance(
     k = np.round(te * fs).astype(int)
     sel = (k >= int(0.5 * fs)) & (k < len(u))
     x, y = u[k[sel]], rec[sel, COL["theta_rad"]]
+    tau_lc, tau_r = rec[sel, COL["tau_lc_nm"]], rec[sel, COL["tau_r_nm"]]
     try:
+        # paper's Eq. 6 on the closed loop (kept for Fig. 4; the joint friction distorts it)
         frf, fit = frfmod.identify_eq6(x, y, fs, delay_s=0.5 / fs)
+        res.frf, res.fit = frf, fit
+        res.closed_loop = {"I_hr": fit.inertia, "B_hr": fit.damping - BV - fv, "K_hr": fit.stiffness - KV}
+    except FitFailed as exc:
+        res.closed_loop_error = str(exc)
+    try:
+        foot_frf, foot = frfmod.identify_ratio(x, y, -tau_lc, fs)
+        robot = robot_side_ls(y, tau_r, tau_lc, fs)
     except FitFailed as exc:
         res.error = str(exc)
         return res
-    res.frf, res.fit = frf, fit
-    vals = {"I_hr": fit.inertia, "B_hr": fit.damping - BV - fv, "K_hr": fit.stiffness - KV}
-    if vals["B_hr"] <= 0 or vals["K_hr"] <= 0:
-        res.error = f"non-physical result B_hr {vals['B_hr']:.3g}, K_hr {vals['K_hr']:.3g}"
-        return res
-    res.values = vals
+    res.foot_frf, res.foot_fit, res.robot = foot_frf, foot, robot
+    br = profile.robot.damping_nms_per_rad
+    res.values = {"I_hr": foot.inertia + robot.inertia, "B_hr": foot.damping + br, "K_hr": foot.stiffness}
     res.ci95 = {
-        "I_hr": fit.ci95.get("inertia", float("nan")),
-        "B_hr": fit.ci95.get("damping", float("nan")),
-        "K_hr": fit.ci95.get("stiffness", float("nan")),
+        "I_hr": foot.ci95.get("inertia", float("nan")),
+        "B_hr": foot.ci95.get("damping", float("nan")),
+        "K_hr": foot.ci95.get("stiffness", float("nan")),
     }
     if effective is not None:
-        effective.update(_effective_fit(run, m, fit.band_hz))
+        effective.update(_effective_fit(run, m, foot_frf, foot))
     return res
 
 
@@ -367,17 +379,22 @@ def impedance_truth(run: Run, mode: Mode) -> tuple[dict[str, float], dict[str, f
     return truth, ({} if mode == Mode.RESISTIVE else None)
 
 
-def _effective_fit(run: Run, mode: Mode, band: tuple[float, float]) -> dict[str, float]:
-    """Foot + the patient's delayed resistance ``(k_r + b_r s) e^{-s tau}``, best 2nd-order fit over ``band``."""
+def _effective_fit(
+    run: Run, mode: Mode, frf: frfmod.Frf, fit: frfmod.SecondOrderFit
+) -> dict[str, float]:
+    """Foot + the patient's delayed resistance ``(k_r + b_r s) e^{-s tau}`` (+ the robot's true I_r, B_r),
+    best second-order fit on the identification's own frequency bins and weights."""
     fw = run.fw
     truth, _ = impedance_truth(run, mode)
     pat = fw.patient  # type: ignore[attr-defined]
     tau = pat.delay_samples * fw.dt  # type: ignore[attr-defined]
     kr, br = pat._kr, pat.pp.resist_damping_nms
-    f = np.linspace(band[0], band[1], 400)
+    sel = frfmod.band_selection(frf, fit.band_hz, 0.8)
+    f = frf.f[sel]
     s = 2j * np.pi * f
     z = truth["I_hr"] * s**2 + truth["B_hr"] * s + truth["K_hr"] + (kr + br * s) * np.exp(-s * tau)
-    i, b, k = frfmod.best_second_order(f, z, 1.0 / np.abs(z))
+    g = np.clip(frf.coherence[sel], 0.0, 0.999)
+    i, b, k = frfmod.best_second_order(f, z, np.sqrt(g / (1.0 - g)) * np.abs(frf.h[sel]))
     return {"I_hr": i, "B_hr": b, "K_hr": k}
 
 

@@ -191,6 +191,12 @@ def random_perturbation(
     sos = signal.butter(4, bandwidth_hz, fs=fs, output="sos")
     u = signal.sosfiltfilt(sos, rng.standard_normal(n + 2000))[1000 : 1000 + n]
     u *= amplitude_nm / np.max(np.abs(u))
+    # fade in/out over 0.25 s so the torque starts and ends at zero
+    m = min(n // 4, int(0.25 * fs))
+    if m > 0:
+        w = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, m))
+        u[:m] *= w
+        u[-m:] *= w[::-1]
     if rate_limit_nm_per_s is not None:
         step = rate_limit_nm_per_s / fs
         out = np.empty_like(u)
@@ -199,10 +205,56 @@ def random_perturbation(
             prev = prev + min(max(v - prev, -step), step)
             out[i] = prev
         u = out
-    # fade in/out over 0.25 s so the torque starts and ends at zero
-    m = min(n // 4, int(0.25 * fs))
-    if m > 0:
-        w = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, m))
-        u[:m] *= w
-        u[-m:] *= w[::-1]
     return u
+
+
+def instrumented_ratio(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, fs: float, nperseg: int = 8192
+) -> Frf:
+    """``y/z`` through the instrument ``x`` (closed-loop identification): ``(P_xy/P_xx) / (P_xz/P_xx)``.
+
+    Unbiased when the noise on ``y`` and ``z`` is uncorrelated with ``x`` even though ``z`` depends on
+    ``y`` through feedback. Coherence: the smaller of ``x->y`` and ``x->z``.
+    """
+    hy = h1_estimate(x, y, fs, nperseg)
+    hz = h1_estimate(x, z, fs, nperseg)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = hy.h / hz.h
+    return Frf(hy.f, h, np.minimum(hy.coherence, hz.coherence))
+
+
+def identify_ratio(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    fs: float,
+    *,
+    nperseg: int = 8192,
+    band_hz: tuple[float, float] = (1.0, 30.0),
+    min_coherence: float = 0.8,
+    n_split: int = 4,
+) -> tuple[Frf, SecondOrderFit]:
+    """:func:`instrumented_ratio` + second-order fit, 95 % CIs from ``n_split`` segments."""
+    frf = instrumented_ratio(x, y, z, fs, nperseg)
+    fit = fit_second_order(frf, band_hz, min_coherence)
+    parts = []
+    seg_len = len(x) // max(n_split, 1)
+    if n_split >= 2 and seg_len >= nperseg // 2:
+        for j in range(n_split):
+            sl = slice(j * seg_len, (j + 1) * seg_len)
+            try:
+                seg = instrumented_ratio(x[sl], y[sl], z[sl], fs, min(nperseg, seg_len // 2))
+                p = fit_second_order(seg, band_hz, min_coherence)
+            except FitFailed:
+                continue
+            parts.append((p.inertia, p.damping, p.stiffness))
+    return frf, SecondOrderFit(fit.inertia, fit.damping, fit.stiffness, fit.band_hz, fit.n_bins, _ci(parts))
+
+
+def _ci(parts: list[tuple[float, float, float]]) -> dict[str, float]:
+    if len(parts) < 2:
+        return {}
+    arr = np.array(parts)
+    tq = float(stats.t.ppf(0.975, len(parts) - 1))
+    half = tq * arr.std(axis=0, ddof=1) / np.sqrt(len(parts))
+    return {"inertia": float(half[0]), "damping": float(half[1]), "stiffness": float(half[2])}
