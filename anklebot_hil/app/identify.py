@@ -94,7 +94,7 @@ def check_slopes(profile: Profile, slopes: list[float], theta_max: float) -> Non
 
 def check_impedance(profile: Profile, user: int | str, mode: str, amplitude: float) -> Mode:
     if str(user) not in profile.users:
-        raise IdentifyError(f"unknown user {user!r} (profile {profile.name!r} has {sorted(profile.users)})")
+        raise IdentifyError(f"unknown user {str(user)!r} (profile {profile.name!r} has {sorted(profile.users)})")
     if mode not in ("passive", "resistive"):
         raise IdentifyError(f"mode {mode!r}: impedance identification runs passive or resistive (cooperative = their mean)")
     lim = profile.actuator.torque_limit_nm
@@ -153,17 +153,40 @@ def run_session(
         duration_s,
         (Segment(0.0, mode, kv, BV),),
     )
+    from anklebot_hil.io.mcap_log import build_session_metadata
+
+    ramps = isinstance(source, TorqueRamps)
+    meta = build_session_metadata(
+        profile, user=user, experiment=exp.number, device_id=f"identify-{name}",
+        friction_feedforward=not ramps,  # the perturbation's Coulomb compensation; none on the ramps
+        gravity_feedforward=profile.controller.gravity_feedforward and not ramps,
+        extra={"identification": name, "foot_attached": str(foot_attached)},
+    )
+    outputs = Outputs(device_id=f"identify-{name}", log_dir=log_dir, metadata=meta)
     d_bus, f_bus, d_sim, f_sim, _ = virtual_buses()
-    outputs = Outputs(device_id=f"identify-{name}", log_dir=log_dir, metadata={"identification": name})
-    fw = Firmware(
-        profile, user, f_bus, seed=seed, rate_hz=rate_hz, mode=mode, foot_attached=foot_attached,
-        faults=FaultPlan.parse(faults or []),
-    )
-    daemon = Daemon(
-        profile, d_bus, rate_hz=rate_hz, sim_link=fw, experiment=exp, user=user, ring=outputs.ring,
-        can_log=outputs.can, command_source=source,
-    )
-    refuse_if_latched(daemon.supervisor.flag_names(daemon.supervisor.latched))
+    buses = (d_bus, f_bus, d_sim, f_sim)
+    try:
+        fw = Firmware(
+            profile, user, f_bus, seed=seed, rate_hz=rate_hz, mode=mode, foot_attached=foot_attached,
+            faults=FaultPlan.parse(faults or []),
+        )
+        daemon = Daemon(
+            profile, d_bus, rate_hz=rate_hz, sim_link=fw, experiment=exp, user=user, ring=outputs.ring,
+            can_log=outputs.can, command_source=source,
+        )
+    except BaseException:
+        outputs.close()
+        for b in buses:
+            b.shutdown()
+        raise
+    try:
+        refuse_if_latched(daemon.supervisor.flag_names(daemon.supervisor.latched))
+    except IdentifyError:
+        daemon.close()
+        outputs.close()
+        for b in buses:
+            b.shutdown()
+        raise
     outputs.attach(daemon)
     collector = Collector(outputs.ring)
     clock = LockstepClock(daemon.ts)
@@ -193,8 +216,12 @@ def run_session(
                 ramp_left -= 1
                 if ramp_left == 0 or daemon.shutdown_done:
                     break
-        if run.stopped:
+        if run.stopped:  # torque is held at zero by the finished ramp; try to clear, as an operator would
             ok, _ = daemon.reset_faults()
+            for _ in range(int(0.5 * rate_hz)):  # firmware-latched flags clear once the firmware has reset
+                fw.tick()
+                t, late = clock.wait_next()
+                daemon.cycle(t, late)
             run.cleared = ok and not daemon.supervisor.latched
         run.records = collector.records()
     finally:
