@@ -26,8 +26,15 @@ def profile():
 def test_safety_stop_aborts_the_run_ramps_to_zero_and_keeps_the_log(profile, tmp_path):
     u = F.random_perturbation(3.0, 2000.0, 7.7, 100.0, seed=1, rate_limit_nm_per_s=1000.0)
     run = ident.run_session(
-        profile, RandomTorque(u, 2000.0, 3.6), user=1, mode=Mode.PASSIVE, kv=ident.KV, duration_s=3.0,
-        name="estop", faults=["estop@1.0+0.2"], log_dir=tmp_path,
+        profile,
+        RandomTorque(u, 2000.0, 3.6),
+        user=1,
+        mode=Mode.PASSIVE,
+        kv=ident.KV,
+        duration_s=3.0,
+        name="estop",
+        faults=["estop@1.0+0.2"],
+        log_dir=tmp_path,
     )
     assert "ESTOP" in run.stopped
     t = run.records[:, COL["t_s"]] - run.daemon.exp_t0

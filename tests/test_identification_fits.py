@@ -20,7 +20,9 @@ def _zoh_response(
 
 
 @pytest.mark.parametrize(("inertia", "damping", "stiffness"), [(0.026, 0.8, 25.0), (0.032, 2.4, 80.0)])
-def test_frf_fit_recovers_second_order_system_within_1_percent(inertia: float, damping: float, stiffness: float):
+def test_frf_fit_recovers_second_order_system_within_1_percent(
+    inertia: float, damping: float, stiffness: float
+):
     u = F.random_perturbation(30.0, FS, 7.7, 100.0, seed=3)
     y = _zoh_response(u, inertia, damping, stiffness)
     y += np.random.default_rng(0).normal(0.0, 1e-5, len(y))
@@ -32,7 +34,7 @@ def test_frf_fit_recovers_second_order_system_within_1_percent(inertia: float, d
 
 
 def test_instrumented_ratio_removes_the_feedback_loop():
-    """theta / tau_in through the instrument u, with tau_in = u - K_v theta (closed loop): the open-loop plant."""
+    """theta / tau_in through the instrument u, tau_in = u - K_v theta (closed loop): the open-loop plant."""
     u = F.random_perturbation(30.0, FS, 7.7, 100.0, seed=4)
     inertia, damping, stiffness, kv = 0.016, 0.6, 20.0, 5.0
     theta = _zoh_response(u, inertia, damping, stiffness + kv, method="bilinear")  # no sampling lag

@@ -64,7 +64,9 @@ def test_latched_safety_flag_refused():
 
 
 def test_cli_refusal_says_nothing_moved(tmp_path: Path):
-    res = CliRunner().invoke(app, ["identify", "impedance", "--user", "9", "--mode", "passive", "-o", str(tmp_path)])
+    res = CliRunner().invoke(
+        app, ["identify", "impedance", "--user", "9", "--mode", "passive", "-o", str(tmp_path)]
+    )
     assert res.exit_code == 2
     assert "refused (nothing moved)" in res.output and "unknown user" in res.output
     assert not (tmp_path / "logs").exists()  # no run started, no log

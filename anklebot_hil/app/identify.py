@@ -47,23 +47,25 @@ class IdentifyError(ValueError):
 def theta_max_for(profile: Profile, requested: float | None = None) -> tuple[float, str]:
     """The ramp's end angle and a sentence saying where it came from."""
     rom = profile.range_of_motion
-    if requested is not None:
-        if not (0.0 < requested < min(rom.hard_max_rad, -rom.hard_min_rad)):
-            raise IdentifyError(
-                f"theta_max {requested} rad outside the hard range ({rom.hard_min_rad}, {rom.hard_max_rad}) rad"
-            )
+    if requested is not None and not (0.0 < requested < min(rom.hard_max_rad, -rom.hard_min_rad)):
+        raise IdentifyError(
+            f"theta_max {requested} rad outside the hard range ({rom.hard_min_rad}, {rom.hard_max_rad}) rad"
+        )
     want = PAPER_THETA_MAX if requested is None else requested
     soft = min(rom.soft_max_rad, -rom.soft_min_rad) - SOFT_MARGIN
     if want > soft:
         return soft, (
-            f"theta_max = {soft:.4f} rad: the profile's soft range [{rom.soft_min_rad}, {rom.soft_max_rad}] rad "
+            f"theta_max = {soft:.4f} rad: the profile's soft range "
+            f"[{rom.soft_min_rad}, {rom.soft_max_rad}] rad "
             f"minus a {SOFT_MARGIN} rad margin (requested {want:.4f} rad); the supervisor stays on"
         )
     return want, f"theta_max = {want:.4f} rad" + (" (paper Section 2.3)" if requested is None else "")
 
 
 def predicted_ramp_end(profile: Profile, slope: float, distance: float) -> tuple[float, float]:
-    """(torque, velocity) when a ramp of ``slope`` has moved ``distance`` (nominal Eq. 4, inertia neglected)."""
+    """(torque, velocity) when a ramp of ``slope`` has moved ``distance``.
+
+    Nominal Eq. 4, inertia neglected."""
     f = profile.friction
     cv = f.viscous_nms_per_rad + profile.robot.damping_nms_per_rad
     tb = f.static_nm / slope
@@ -78,13 +80,17 @@ def check_slopes(profile: Profile, slopes: list[float], theta_max: float) -> Non
     lim = profile.actuator.torque_limit_nm
     vlim = profile.range_of_motion.velocity_limit_rad_s
     if profile.friction.static_nm >= lim:
-        raise IdentifyError(f"nominal static friction {profile.friction.static_nm} N m >= torque limit {lim} N m")
+        raise IdentifyError(
+            f"nominal static friction {profile.friction.static_nm} N m >= torque limit {lim} N m"
+        )
     for h in slopes:
         if not (h > 0 and math.isfinite(h)):
             raise IdentifyError(f"ramp slope {h} N m/s must be > 0")
         tau, v = predicted_ramp_end(profile, h, 2 * theta_max)
         if tau >= lim:
-            raise IdentifyError(f"ramp slope {h} N m/s too steep: torque limit {lim} N m reached before theta_max")
+            raise IdentifyError(
+                f"ramp slope {h} N m/s too steep: torque limit {lim} N m reached before theta_max"
+            )
         if v >= 0.8 * vlim:
             raise IdentifyError(
                 f"ramp slope {h} N m/s too steep: predicted {v:.2f} rad/s at theta_max, over 80 % of the "
@@ -94,9 +100,13 @@ def check_slopes(profile: Profile, slopes: list[float], theta_max: float) -> Non
 
 def check_impedance(profile: Profile, user: int | str, mode: str, amplitude: float) -> Mode:
     if str(user) not in profile.users:
-        raise IdentifyError(f"unknown user {str(user)!r} (profile {profile.name!r} has {sorted(profile.users)})")
+        raise IdentifyError(
+            f"unknown user {str(user)!r} (profile {profile.name!r} has {sorted(profile.users)})"
+        )
     if mode not in ("passive", "resistive"):
-        raise IdentifyError(f"mode {mode!r}: impedance identification runs passive or resistive (cooperative = their mean)")
+        raise IdentifyError(
+            f"mode {mode!r}: impedance identification runs passive or resistive (cooperative = their mean)"
+        )
     lim = profile.actuator.torque_limit_nm
     if not (0 < amplitude <= lim):
         raise IdentifyError(f"perturbation amplitude {amplitude} N m must be in (0, torque limit {lim}] N m")
@@ -139,12 +149,11 @@ def run_session(
     faults: list[str] | None = None,
 ) -> Run:
     """One identification run in lockstep; a stop-level safety flag aborts it (ramp to zero, log kept)."""
-    from firmware_sim.faults import FaultPlan
-    from firmware_sim.firmware import Firmware
-
     from anklebot_hil.app.session import Collector, virtual_buses
     from anklebot_hil.io.outputs import Outputs
     from anklebot_hil.safety import STOP_MASK
+    from firmware_sim.faults import FaultPlan
+    from firmware_sim.firmware import Firmware
 
     exp = Experiment(
         FRICTION_EXP if isinstance(source, TorqueRamps) else IMPEDANCE_EXP,
@@ -157,7 +166,10 @@ def run_session(
 
     ramps = isinstance(source, TorqueRamps)
     meta = build_session_metadata(
-        profile, user=user, experiment=exp.number, device_id=f"identify-{name}",
+        profile,
+        user=user,
+        experiment=exp.number,
+        device_id=f"identify-{name}",
         friction_feedforward=not ramps,  # the perturbation's Coulomb compensation; none on the ramps
         gravity_feedforward=profile.controller.gravity_feedforward and not ramps,
         extra={"identification": name, "foot_attached": str(foot_attached)},
@@ -167,12 +179,25 @@ def run_session(
     buses = (d_bus, f_bus, d_sim, f_sim)
     try:
         fw = Firmware(
-            profile, user, f_bus, seed=seed, rate_hz=rate_hz, mode=mode, foot_attached=foot_attached,
+            profile,
+            user,
+            f_bus,
+            seed=seed,
+            rate_hz=rate_hz,
+            mode=mode,
+            foot_attached=foot_attached,
             faults=FaultPlan.parse(faults or []),
         )
         daemon = Daemon(
-            profile, d_bus, rate_hz=rate_hz, sim_link=fw, experiment=exp, user=user, ring=outputs.ring,
-            can_log=outputs.can, command_source=source,
+            profile,
+            d_bus,
+            rate_hz=rate_hz,
+            sim_link=fw,
+            experiment=exp,
+            user=int(user),
+            ring=outputs.ring,
+            can_log=outputs.can,
+            command_source=source,
         )
     except BaseException:
         outputs.close()
@@ -270,8 +295,17 @@ def identify_friction(
     src = TorqueRamps(sched, th_max, lim * 0.95)
     dur = TorqueRamps.duration_bound(sched, lim, src.hold_s)
     run = run_session(
-        profile, src, user=user, mode=Mode.PASSIVE, kv=0.0, duration_s=dur, name="friction", seed=seed,
-        foot_attached=False, log_dir=log_dir, progress=progress,
+        profile,
+        src,
+        user=user,
+        mode=Mode.PASSIVE,
+        kv=0.0,
+        duration_s=dur,
+        name="friction",
+        seed=seed,
+        foot_attached=False,
+        log_dir=log_dir,
+        progress=progress,
     )
     p = run.fw.params  # type: ignore[attr-defined]
     truth = {
@@ -305,7 +339,9 @@ def ramps_from_records(records: np.ndarray, events: list, t0: float) -> list[Ram
         if sel.sum() < 10:
             continue
         out.append(
-            Ramp(t[sel] - ta, records[sel, COL["theta_rad"]].copy(), records[sel, COL["tau_r_nm"]].copy(), h, d)
+            Ramp(
+                t[sel] - ta, records[sel, COL["theta_rad"]].copy(), records[sel, COL["tau_r_nm"]].copy(), h, d
+            )
         )
     return out
 
@@ -356,11 +392,21 @@ def identify_impedance(
     fv = profile.friction.viscous_nms_per_rad if viscous_nms is None else viscous_nms
     fs = 2000.0
     rate_limit = 0.5 * profile.actuator.torque_rate_limit_nm_per_s
-    u = frfmod.random_perturbation(duration_s, fs, amplitude, BANDWIDTH, seed + 1000 * int(user) + int(m), rate_limit)
+    u = frfmod.random_perturbation(
+        duration_s, fs, amplitude, BANDWIDTH, seed + 1000 * int(user) + int(m), rate_limit
+    )
     src = RandomTorque(u, fs, fc)
     run = run_session(
-        profile, src, user=user, mode=m, kv=KV, duration_s=duration_s, name=f"user{user}-{mode}",
-        seed=seed, log_dir=log_dir, progress=progress,
+        profile,
+        src,
+        user=user,
+        mode=m,
+        kv=KV,
+        duration_s=duration_s,
+        name=f"user{user}-{mode}",
+        seed=seed,
+        log_dir=log_dir,
+        progress=progress,
     )
     truth, effective = impedance_truth(run, m)
     res = ImpedanceResult(str(user), m, None, None, {}, {}, truth, effective, run)
@@ -406,9 +452,7 @@ def impedance_truth(run: Run, mode: Mode) -> tuple[dict[str, float], dict[str, f
     return truth, ({} if mode == Mode.RESISTIVE else None)
 
 
-def _effective_fit(
-    run: Run, mode: Mode, frf: frfmod.Frf, fit: frfmod.SecondOrderFit
-) -> dict[str, float]:
+def _effective_fit(run: Run, mode: Mode, frf: frfmod.Frf, fit: frfmod.SecondOrderFit) -> dict[str, float]:
     """Foot + the patient's delayed resistance ``(k_r + b_r s) e^{-s tau}`` (+ the robot's true I_r, B_r),
     best second-order fit on the identification's own frequency bins and weights."""
     fw = run.fw
@@ -468,8 +512,15 @@ def identify_all(
                 proto.skipped.append(f"{name}: skipped, an earlier safety stop did not clear")
                 continue
             r = identify_impedance(
-                profile, u, mode, coulomb_nm=fc, viscous_nms=fv, duration_s=duration_s, seed=seed,
-                log_dir=logs, progress=prog(name),
+                profile,
+                u,
+                mode,
+                coulomb_nm=fc,
+                viscous_nms=fv,
+                duration_s=duration_s,
+                seed=seed,
+                log_dir=logs,
+                progress=prog(name),
             )
             proto.impedance.append(r)
             if r.run.stopped and not r.run.cleared:

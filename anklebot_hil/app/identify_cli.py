@@ -25,8 +25,12 @@ def _profile(path: Path):  # noqa: ANN202
 def _bar():  # noqa: ANN202
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                    TimeElapsedColumn())
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(),
+    )
 
 
 def _refused(exc: Exception) -> None:
@@ -50,8 +54,14 @@ def friction(
     with _bar() as bar:
         task = bar.add_task("friction", total=1.0)
         try:
-            fr = identify_friction(prof, slopes=slope, theta_max=theta_max, seed=seed, log_dir=output / "logs",
-                                   progress=lambda t, tot: bar.update(task, completed=t / tot))
+            fr = identify_friction(
+                prof,
+                slopes=slope,
+                theta_max=theta_max,
+                seed=seed,
+                log_dir=output / "logs",
+                progress=lambda t, tot: bar.update(task, completed=t / tot),
+            )
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(Protocol(friction=fr), prof, output, 0)
@@ -79,9 +89,16 @@ def impedance(
     with _bar() as bar:
         task = bar.add_task(f"user {user} {mode}", total=1.0)
         try:
-            r = identify_impedance(prof, user, mode, duration_s=duration, amplitude=amplitude, seed=seed,
-                                   log_dir=output / "logs",
-                                   progress=lambda t, tot: bar.update(task, completed=t / tot))
+            r = identify_impedance(
+                prof,
+                user,
+                mode,
+                duration_s=duration,
+                amplitude=amplitude,
+                seed=seed,
+                log_dir=output / "logs",
+                progress=lambda t, tot: bar.update(task, completed=t / tot),
+            )
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(Protocol(impedance=[r]), prof, output, duration)

@@ -22,10 +22,15 @@ def friction_section(fr: FrictionResult, profile: Profile) -> list[str]:
         out.append(f"**Run aborted by a safety stop ({fr.run.stopped})**; log kept: {fr.run.mcap}")
     if fr.error:
         out.append(f"Fit failures: {fr.error} (no value written).")
-    out += ["| parameter | paper method | direct LS | emulator truth | error (paper) | error (direct) |",
-            "|---|---|---|---|---|---|"]
-    rows = (("tau_s (N m)", "static_nm", "static_nm"), ("tau_c (N m)", "coulomb_nm", "coulomb_nm"),
-            ("tau_v (N m s/rad)", "viscous_total_nms", "viscous_nms_per_rad"))
+    out += [
+        "| parameter | paper method | direct LS | emulator truth | error (paper) | error (direct) |",
+        "|---|---|---|---|---|---|",
+    ]
+    rows = (
+        ("tau_s (N m)", "static_nm", "static_nm"),
+        ("tau_c (N m)", "coulomb_nm", "coulomb_nm"),
+        ("tau_v (N m s/rad)", "viscous_total_nms", "viscous_nms_per_rad"),
+    )
     for label, key, tkey in rows:
         vals = []
         for est in (fr.paper, fr.direct):
@@ -35,18 +40,30 @@ def friction_section(fr: FrictionResult, profile: Profile) -> list[str]:
                 v = getattr(est, key)
                 vals.append(v - br if key == "viscous_total_nms" else v)
         t = fr.truth[tkey]
-        out.append(f"| {label} | {vals[0]:.4f} | {vals[1]:.4f} | {t:.4f} | {_rel(vals[0], t)} | {_rel(vals[1], t)} |")
-    out += ["", f"tau_v = c_v - B_r with the input profile's B_r = {br} N m s/rad (not separable on a ramp); "
-            "delta taken from the input profile (below the encoder's velocity resolution).", ""]
+        out.append(
+            f"| {label} | {vals[0]:.4f} | {vals[1]:.4f} | {t:.4f} | {_rel(vals[0], t)} | {_rel(vals[1], t)} |"
+        )
+    out += [
+        "",
+        f"tau_v = c_v - B_r with the input profile's B_r = {br} N m s/rad (not separable on a ramp); "
+        "delta taken from the input profile (below the encoder's velocity resolution).",
+        "",
+    ]
     return out
 
 
 def impedance_section(results: list[ImpedanceResult]) -> list[str]:
-    out = ["## Impedance (Section 2.3.1, Eq. 6; Table 2-like)", "",
-           "I_hr kg m^2, B_hr N m s/rad, K_hr N m/rad = robot + foot. Resistive 'effective' truth = foot + the "
-           "simulated patient's delayed resistance (k_r + b_r s) e^{-s tau}, best second-order fit over the fitted band.",
-           "", "| user | mode | param | identified | 95 % CI | truth (plant) | error | effective truth | error vs effective |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "## Impedance (Section 2.3.1, Eq. 6; Table 2-like)",
+        "",
+        "I_hr kg m^2, B_hr N m s/rad, K_hr N m/rad = robot + foot. Resistive 'effective' truth = "
+        "foot + the simulated patient's delayed resistance (k_r + b_r s) e^{-s tau}, best second-order "
+        "fit over the fitted band.",
+        "",
+        "| user | mode | param | identified | 95 % CI | truth (plant) | error | effective truth "
+        "| error vs effective |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in results:
         if r.error:
             out.append(f"| {r.user} | {r.mode.name.lower()} | - | **failed: {r.error}** | | | | | |")
@@ -56,8 +73,10 @@ def impedance_section(results: list[ImpedanceResult]) -> list[str]:
             eff = r.effective.get(p) if r.effective else None
             e_s = f"{eff:.4g}" if eff is not None else "-"
             e_err = _rel(v, eff) if eff is not None else "-"
-            out.append(f"| {r.user} | {r.mode.name.lower()} | {p} | {v:.4g} | ±{r.ci95[p]:.2g} | {t:.4g} | "
-                       f"{_rel(v, t)} | {e_s} | {e_err} |")
+            out.append(
+                f"| {r.user} | {r.mode.name.lower()} | {p} | {v:.4g} | ±{r.ci95[p]:.2g} | {t:.4g} | "
+                f"{_rel(v, t)} | {e_s} | {e_err} |"
+            )
     return out + [""]
 
 
@@ -121,17 +140,23 @@ def write_outputs(proto: Protocol, profile: Profile, out_dir: Path, duration_s: 
     """report.md, fig3.png, fig4.png and (only if complete) identified.toml; returns what was written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, str] = {}
-    lines = ["# Identification report", "",
-             f"Profile in: `{profile.name}`. Perturbation runs: {duration_s:g} s each (paper: 60 s). "
-             f"Protocol wall time: {proto.wall_s:.0f} s.", ""]
+    lines = [
+        "# Identification report",
+        "",
+        f"Profile in: `{profile.name}`. Perturbation runs: {duration_s:g} s each (paper: 60 s). "
+        f"Protocol wall time: {proto.wall_s:.0f} s.",
+        "",
+    ]
     fr = proto.friction
     if fr is not None:
         lines += friction_section(fr, profile)
         fig3(fr, out_dir / "fig3_friction.png")
         written["fig3"] = str(out_dir / "fig3_friction.png")
     lines += impedance_section(proto.impedance)
-    fig4([r for r in proto.impedance if r.user == proto.impedance[0].user] if proto.impedance else [],
-         out_dir / "fig4_frf.png")
+    fig4(
+        [r for r in proto.impedance if r.user == proto.impedance[0].user] if proto.impedance else [],
+        out_dir / "fig4_frf.png",
+    )
     for s in proto.skipped:
         lines.append(f"- {s}")
     runs = ([fr.run] if fr else []) + [r.run for r in proto.impedance]
@@ -139,8 +164,11 @@ def write_outputs(proto: Protocol, profile: Profile, out_dir: Path, duration_s: 
     lines += [f"| {r.name} | {r.stopped or '-'} | {r.cleared} | {r.mcap} |" for r in runs]
     fric = None
     if fr is not None and fr.paper is not None:
-        fric = {"static_nm": fr.paper.static_nm, "coulomb_nm": fr.paper.coulomb_nm,
-                "viscous_total_nms": fr.paper.viscous_total_nms}
+        fric = {
+            "static_nm": fr.paper.static_nm,
+            "coulomb_nm": fr.paper.coulomb_nm,
+            "viscous_total_nms": fr.paper.viscous_total_nms,
+        }
     users: dict[str, dict[str, dict[str, float]]] = {}
     for r in proto.impedance:
         if r.values:

@@ -51,9 +51,7 @@ class SecondOrderFit:
         return 1.0 / (self.inertia * s**2 + self.damping * s + self.stiffness)
 
 
-def h1_estimate(
-    x: np.ndarray, y: np.ndarray, fs: float, nperseg: int = 4096, delay_s: float = 0.0
-) -> Frf:
+def h1_estimate(x: np.ndarray, y: np.ndarray, fs: float, nperseg: int = 4096, delay_s: float = 0.0) -> Frf:
     """H1 = P_xy / P_xx and coherence (Hann window, 50 % overlap, as ``tfestimate``'s default).
 
     ``delay_s``: a known transport delay of the sampled loop removed from the estimate
@@ -106,7 +104,8 @@ def fit_second_order(
     n = int(sel.sum())
     if n < min_bins:
         raise FitFailed(
-            f"coherence too low: {n} bins >= {min_coherence} in {band_hz[0]}-{band_hz[1]} Hz (need {min_bins})"
+            f"coherence too low: {n} bins >= {min_coherence} in {band_hz[0]}-{band_hz[1]} Hz "
+            f"(need {min_bins})"
         )
     i, b, k = _solve(frf, sel)
     _check_physical(i, b, k)
@@ -162,7 +161,9 @@ def identify_eq6(
 def best_second_order(
     f: np.ndarray, z: np.ndarray, weights: np.ndarray | None = None
 ) -> tuple[float, float, float]:
-    """Least-squares (I, B, K) of ``I s^2 + B s + K`` to a known impedance ``z(j 2 pi f)`` (effective truth)."""
+    """Least-squares (I, B, K) of ``I s^2 + B s + K`` to a known impedance ``z(j 2 pi f)``.
+
+    Used for the report's "effective truth"."""
     w = 2.0 * np.pi * np.asarray(f)
     wt = np.ones_like(w) if weights is None else np.asarray(weights)
     a = np.zeros((2 * len(w), 3))
@@ -208,9 +209,7 @@ def random_perturbation(
     return u
 
 
-def instrumented_ratio(
-    x: np.ndarray, y: np.ndarray, z: np.ndarray, fs: float, nperseg: int = 8192
-) -> Frf:
+def instrumented_ratio(x: np.ndarray, y: np.ndarray, z: np.ndarray, fs: float, nperseg: int = 8192) -> Frf:
     """``y/z`` through the instrument ``x`` (closed-loop identification): ``(P_xy/P_xx) / (P_xz/P_xx)``.
 
     Unbiased when the noise on ``y`` and ``z`` is uncorrelated with ``x`` even though ``z`` depends on

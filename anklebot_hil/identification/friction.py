@@ -15,8 +15,7 @@ the two cannot be told apart from a ramp). Two estimators on the same data:
 
 delta (Eq. 4's boundary-lubrication velocity) is not resolvable from the encoder: one count per control
 period is 0.19 rad/s >> 0.05 rad/s, and the plant stops within a fraction of a period once inside the band.
-:func:`stiction_velocity` returns None then and the caller takes delta from the input profile (said so in
-the report).
+The caller takes delta from the input profile (said so in the report and the provenance).
 """
 
 from __future__ import annotations
@@ -109,7 +108,9 @@ def paper_ramp(ramp: Ramp, counts_per_rev: int, robot_inertia: float, min_slidin
     t0 = -p1 / a  # b/a: where the velocity line crosses the time axis
     h = ramp.slope
     coulomb = h * t0 - robot_inertia * a
-    return RampResult(float(t[0] * 0 + ramp.t[kb]), static, float(a), float(t0), float(coulomb), float(h / a), n)
+    return RampResult(
+        float(ramp.t[kb]), static, float(a), float(t0), float(coulomb), float(h / a), n
+    )
 
 
 def paper_estimate(ramps: list[Ramp], counts_per_rev: int, robot_inertia: float) -> FrictionEstimate:
@@ -170,12 +171,6 @@ def direct_estimate(
     return est
 
 
-def stiction_velocity(ramps: list[Ramp], counts_per_rev: int, dt: float) -> float | None:
-    """delta is below the encoder's velocity resolution here (see module docstring): None."""
-    resolution = 2.0 * np.pi / counts_per_rev / dt
-    return None if resolution > 0.05 else None
-
-
 def synthetic_ramp(
     slope: float,
     direction: int,
@@ -190,7 +185,7 @@ def synthetic_ramp(
     theta0: float = 0.0,
     substeps: int = 8,
 ) -> Ramp:
-    """Eq. 5 ramp on an Eq. 4 joint (Karnopp stick-slip), quantised encoder: for tests without the emulator."""
+    """Eq. 5 ramp on an Eq. 4 joint (Karnopp stick-slip), quantised encoder (tests without the emulator)."""
     h = 1.0 / fs / substeps
     q = 2.0 * np.pi / counts_per_rev
     th, v, t = theta0, 0.0, 0.0

@@ -34,7 +34,9 @@ def identified_profile(
             if not users.get(u, {}).get(mode):
                 missing.append(f"users.{u}.{mode}")
     if missing:
-        raise IncompleteIdentification("not identified: " + ", ".join(missing) + " (no identified.toml written)")
+        raise IncompleteIdentification(
+            "not identified: " + ", ".join(missing) + " (no identified.toml written)"
+        )
     assert friction is not None
     d = base.model_dump(exclude={"source"})
     ir, br = base.robot.inertia_kgm2, base.robot.damping_nms_per_rad

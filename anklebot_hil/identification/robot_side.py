@@ -25,14 +25,19 @@ class RobotSide:
 
 
 def robot_side_ls(
-    theta: np.ndarray, tau_r: np.ndarray, tau_int: np.ndarray, fs: float, window: int = 15, min_speed: float = 0.3
+    theta: np.ndarray,
+    tau_r: np.ndarray,
+    tau_int: np.ndarray,
+    fs: float,
+    window: int = 15,
+    min_speed: float = 0.3,
 ) -> RobotSide:
     dt = 1.0 / fs
     v = savgol_filter(theta, window, 3, deriv=1, delta=dt)
     a = savgol_filter(theta, window, 3, deriv=2, delta=dt)
     tau = savgol_filter(tau_r + tau_int, window, 3)
     sel = np.abs(v) > min_speed
-    sel[: window] = sel[-window:] = False
+    sel[:window] = sel[-window:] = False
     n = int(sel.sum())
     if n < 1000:
         raise FitFailed(f"too few sliding samples ({n} < 1000) for the robot-side fit")

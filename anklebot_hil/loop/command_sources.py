@@ -82,9 +82,7 @@ class RandomTorque:
     Viscous friction is left uncompensated (it lumps with the damping; the identification subtracts it).
     """
 
-    def __init__(
-        self, u: np.ndarray, rate_hz: float, coulomb_nm: float, still_periods: int = 10
-    ) -> None:
+    def __init__(self, u: np.ndarray, rate_hz: float, coulomb_nm: float, still_periods: int = 10) -> None:
         self.u = np.ascontiguousarray(u, dtype=float)
         self._ul = self.u.tolist()  # plain floats for the hot loop
         self.n = len(self._ul)
