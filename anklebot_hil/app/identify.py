@@ -382,6 +382,14 @@ def identify_impedance(
 ) -> ImpedanceResult:
     """Random torque perturbation at theta_ref = 0 (K_v 5, B_v 0, gravity + Coulomb compensated), Eq. 6 fit.
 
+    Departure from the paper (which fits Eq. 6 to theta/tau_rand): with the emulator's Eq. 4 friction
+    (tau_s ~ tau_c ~ half the perturbation's peak) the joint sticks and slips at every velocity reversal
+    and the closed-loop fit is off by tens of percent even with friction compensation (measured; kept in
+    the report and Fig. 4). The identified values therefore come from the two sides of the AFO load
+    cell: the foot ``theta / (-tau_int)`` through the instrument tau_rand (friction-free: the foot side
+    has no friction) and the robot's inertia from the robot-side equation by least squares; I_hr = both
+    inertias, B_hr = foot damping + the input profile's B_r, K_hr = foot stiffness.
+
     ``coulomb_nm``/``viscous_nms``: the (identified) friction used for compensation and, for the viscous
     part (left uncompensated), subtracted from the fitted damping; default: the profile's.
     """

@@ -77,6 +77,35 @@ def impedance_section(results: list[ImpedanceResult]) -> list[str]:
                 f"| {r.user} | {r.mode.name.lower()} | {p} | {v:.4g} | ±{r.ci95[p]:.2g} | {t:.4g} | "
                 f"{_rel(v, t)} | {e_s} | {e_err} |"
             )
+    out += [
+        "",
+        "Paper's closed-loop Eq. 6 fit of theta/tau_rand (shown in Fig. 4; distorted by the joint's "
+        "stick-slip friction, so not used for the profile):",
+        "",
+        "| user | mode | I_hr | B_hr | K_hr | errors vs reference |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        if not r.closed_loop:
+            out.append(
+                f"| {r.user} | {r.mode.name.lower()} | failed: {r.closed_loop_error or r.error} | | | |"
+            )
+            continue
+        ref = r.effective if r.effective else r.truth
+        c = r.closed_loop
+        errs = ", ".join(f"{p} {_rel(c[p], ref[p])}" for p in ("I_hr", "B_hr", "K_hr"))
+        out.append(
+            f"| {r.user} | {r.mode.name.lower()} | {c['I_hr']:.4g} | {c['B_hr']:.4g} "
+            f"| {c['K_hr']:.4g} | {errs} |"
+        )
+    out += ["", "Robot-side least squares (I_r, c_v, tau_c from tau_r + tau_int while sliding):", ""]
+    for r in results:
+        if r.robot is not None:
+            out.append(
+                f"- user {r.user} {r.mode.name.lower()}: I_r {r.robot.inertia:.4g} kg m^2, "
+                f"c_v {r.robot.viscous_total:.3g} N m s/rad, tau_c {r.robot.coulomb:.3g} N m "
+                f"({r.robot.n_samples} samples)"
+            )
     return out + [""]
 
 
