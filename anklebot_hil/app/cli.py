@@ -167,6 +167,10 @@ def study(
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
     rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
+    emulator_profile: Annotated[
+        Path | None,
+        typer.Option(help="profile the emulator's true plant derives from (default: --profile)"),
+    ] = None,
 ) -> None:
     """The paper's protocol (users x Experiments 1-3) on the emulator in lockstep, then the report."""
     import time
@@ -205,6 +209,7 @@ def study(
                 workers=workers,
                 write_logs=logs,
                 progress=progress,
+                emulator_profile_path=emulator_profile,
             )
         except (ValueError, KeyError) as exc:
             _fail(f"study: {exc}")

@@ -88,8 +88,12 @@ def run_emulated(
     ring_capacity: int = 1 << 16,
     sim_channel: bool = False,
     rt_priority: int | None = None,
+    emulator_profile: Profile | None = None,
 ) -> SessionResult:
     """Emulator + daemon on in-process python-can ``virtual`` buses; returns all records and the summary.
+
+    ``emulator_profile``: the profile the emulator derives its true plant from (default: ``profile``); a
+    daemon running an identified profile against the lab's original robot passes the original here.
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
@@ -102,7 +106,13 @@ def run_emulated(
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     plan = FaultPlan.parse(faults or [])
     fw = Firmware(
-        profile, user, f_bus, sim_bus=f_sim if sim_channel else None, seed=seed, rate_hz=rate_hz, faults=plan
+        emulator_profile or profile,
+        user,
+        f_bus,
+        sim_bus=f_sim if sim_channel else None,
+        seed=seed,
+        rate_hz=rate_hz,
+        faults=plan,
     )
     daemon = Daemon(
         profile,

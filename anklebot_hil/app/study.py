@@ -84,7 +84,12 @@ def figure_frame(records: np.ndarray, stride: int = 10) -> pd.DataFrame:
 
 
 def run_session(
-    profile_path: str, spec: SessionSpec, rate_hz: float, drop_s: float, log_dir: str | None
+    profile_path: str,
+    spec: SessionSpec,
+    rate_hz: float,
+    drop_s: float,
+    log_dir: str | None,
+    emulator_profile_path: str | None = None,
 ) -> dict:
     """One study session (in a worker process)."""
     from anklebot_hil.app.session import run_emulated
@@ -92,6 +97,7 @@ def run_session(
     profile = load_profile(profile_path)
     res = run_emulated(
         profile,
+        emulator_profile=load_profile(emulator_profile_path) if emulator_profile_path else None,
         experiment=spec.experiment,
         user=spec.user,
         duration_s=spec.duration_s,
@@ -140,6 +146,7 @@ def run_study(
     drop_s: float = DEFAULT_DROP_S,
     write_logs: bool = True,
     progress: Callable[[int, int, str], None] | None = None,
+    emulator_profile_path: Path | None = None,
 ) -> Path:
     """Run the sessions, write ``out_dir/report.md`` (+ figures, observations.csv, logs/)."""
     from anklebot_hil.evaluation.report import write_report
@@ -158,7 +165,15 @@ def run_study(
     results: list[dict] = []
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futs = [
-            pool.submit(run_session, str(profile_path), s, rate_hz, drop_s, str(log_dir) if log_dir else None)
+            pool.submit(
+                run_session,
+                str(profile_path),
+                s,
+                rate_hz,
+                drop_s,
+                str(log_dir) if log_dir else None,
+                str(emulator_profile_path) if emulator_profile_path else None,
+            )
             for s in specs
         ]
         for i, fut in enumerate(as_completed(futs), 1):
@@ -175,6 +190,7 @@ def run_study(
         "synthetic_users": True,
         "title": "anklebot-hil study: the paper's protocol on the emulator",
         "profile": str(profile_path),
+        "emulator_profile": str(emulator_profile_path or profile_path),
         "seed": seed,
         "sessions": len(results),
         "rate_hz": rate_hz,
