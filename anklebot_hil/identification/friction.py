@@ -108,9 +108,7 @@ def paper_ramp(ramp: Ramp, counts_per_rev: int, robot_inertia: float, min_slidin
     t0 = -p1 / a  # b/a: where the velocity line crosses the time axis
     h = ramp.slope
     coulomb = h * t0 - robot_inertia * a
-    return RampResult(
-        float(ramp.t[kb]), static, float(a), float(t0), float(coulomb), float(h / a), n
-    )
+    return RampResult(float(ramp.t[kb]), static, float(a), float(t0), float(coulomb), float(h / a), n)
 
 
 def paper_estimate(ramps: list[Ramp], counts_per_rev: int, robot_inertia: float) -> FrictionEstimate:
