@@ -24,6 +24,10 @@ app.add_typer(credentials_app, name="credentials")
 
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
 
+from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
+
+app.add_typer(identify_app, name="identify")
+
 
 def _fail(msg: str, code: int = 2) -> NoReturn:
     typer.secho(msg, err=True, fg=typer.colors.RED)
@@ -167,6 +171,10 @@ def study(
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
     rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
+    emulator_profile: Annotated[
+        Path | None,
+        typer.Option(help="profile the emulator's true plant derives from (default: --profile)"),
+    ] = None,
 ) -> None:
     """The paper's protocol (users x Experiments 1-3) on the emulator in lockstep, then the report."""
     import time
@@ -205,6 +213,7 @@ def study(
                 workers=workers,
                 write_logs=logs,
                 progress=progress,
+                emulator_profile_path=emulator_profile,
             )
         except (ValueError, KeyError) as exc:
             _fail(f"study: {exc}")

@@ -261,6 +261,7 @@ class IOProcess:
             put = self._cmd_reply.put
             while (item := q.get()) is not None:
                 k, verb, payload, apply_by = item  # apply_by: the gate's deadline (io/command_gate.py)
+
                 def answer(rep: dict, k: Any = k) -> None:
                     put((k, rep))
 

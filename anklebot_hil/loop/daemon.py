@@ -69,7 +69,19 @@ class SimLink(TypingProtocol):
 
 
 NAN = float("nan")
-#: the record columns Daemon.cycle writes, in RECORD_FIELDS order, as one packed row of float64
+
+
+class CommandSource(TypingProtocol):
+    """Optional hook the cycle consults after the impedance controller (identification, app/identify.py).
+
+    ``command(te, theta, dtheta, tau_req, tau_ff) -> (tau_req, tau_ff)``: replace the controller's request
+    (open-loop torque mode) or add to it (perturbation); float-only, no allocation. The result still goes
+    through the shutdown ramp and the safety supervisor like any request.
+    """
+
+    def command(
+        self, te: float, theta: float, dtheta: float, tau_req: float, tau_ff: float
+    ) -> tuple[float, float]: ...
 
 
 class Daemon:
@@ -95,8 +107,10 @@ class Daemon:
         sim_link: SimLink | None = None,
         realtime: bool = False,
         inbox: CommandInbox | None = None,
+        command_source: CommandSource | None = None,
     ) -> None:
         self.profile = profile
+        self.command_source = command_source
         self.bus = bus
         self.sim_bus = sim_bus
         self.sim_link = sim_link
@@ -515,6 +529,9 @@ class Daemon:
             tau_req, tau_ff = self.ctrl.torque(theta_ref, dtheta_ref, theta, dtheta, kv, bv)
         else:
             tau_req = tau_ff = 0.0
+        src = self.command_source
+        if src is not None and self.running:  # identification hook (CommandSource), still supervised
+            tau_req, tau_ff = src.command(t - self.exp_t0, theta, dtheta, tau_req, tau_ff)
         if self.ramp.state:  # faded to zero by the shutdown ramp after SIGTERM
             tau_req = self.ramp.step(tau_req)
         dec = self._supervise(t, theta, dtheta, tau_req, ests)  # before the command is sent
