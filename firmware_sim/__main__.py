@@ -11,7 +11,6 @@ Runs until SIGINT/SIGTERM (or ``--duration`` seconds), then prints the counters 
 from __future__ import annotations
 
 import json
-import signal
 import threading
 from pathlib import Path
 from typing import Annotated
@@ -20,6 +19,7 @@ import can
 import typer
 
 from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
+from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 from firmware_sim.faults import FaultPlan, FaultSpecError
 from firmware_sim.firmware import Firmware
 
@@ -67,12 +67,10 @@ def main(
         sim_bus = can.Bus(interface=sim_interface, channel=sim_channel) if sim_interface else None
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         _fail(f"cannot open CAN bus: {exc}", 3)
-    stop = threading.Event()
-
-    def _stop(_sig: int, _frm: object) -> None:
-        stop.set()
-
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    # SIGTERM/SIGINT (to this PID or its group) only set the flag (no lock, safe in a handler);
+    # run_realtime polls it every tick, then the counters are printed and the process exits 0.
+    stop = StopFlag()
+    restore_handlers = install_stop_handlers(stop)
     timer = threading.Timer(duration, stop.set) if duration is not None else None
     try:
         try:
@@ -97,11 +95,10 @@ def main(
     finally:
         if timer is not None:
             timer.cancel()
-        for s, h in old.items():
-            signal.signal(s, h)
         bus.shutdown()
         if sim_bus is not None:
             sim_bus.shutdown()
+        restore_handlers()
 
 
 if __name__ == "__main__":

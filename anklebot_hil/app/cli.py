@@ -86,6 +86,10 @@ def demo(
             orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY).decode()
         )
         sys.stdout.write("\n")
+    if "error" in summary:  # the I/O process did not finish the log in time (docs/shutdown-and-errors.md)
+        from anklebot_hil.app.service import EXIT_IO
+
+        raise typer.Exit(EXIT_IO)
 
 
 @app.command()

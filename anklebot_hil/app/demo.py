@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import signal
-import threading
 from pathlib import Path
 
 import orjson
@@ -14,28 +12,7 @@ from rich.table import Table
 from anklebot_hil.app.session import run_emulated
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.io.outputs import Outputs
-
-
-class _Stopped(KeyboardInterrupt):
-    """Raised in the main thread by SIGTERM/SIGINT: unwinds the run, then outputs are closed."""
-
-    def __init__(self, signame: str) -> None:
-        super().__init__(signame)
-        self.signame = signame
-
-
-def _install_stop_handlers() -> dict[int, object]:
-    """SIGTERM/SIGINT stop the run early (once; a repeat during shutdown is ignored)."""
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-    fired: list[int] = []
-
-    def on_signal(signum: int, _frame: object) -> None:
-        if not fired:
-            fired.append(signum)
-            raise _Stopped(signal.Signals(signum).name)
-
-    return {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 
 
 def run_demo(
@@ -58,6 +35,10 @@ def run_demo(
     rt_priority: int | None = None,
 ) -> dict:
     console = Console(stderr=True, quiet=quiet)
+    # SIGTERM/SIGINT (to this PID or the whole group) only set the flag; the loop then ramps the
+    # torque to zero, the MCAP file is finished, and the summary says "interrupted".
+    stop = StopFlag()
+    restore_handlers = install_stop_handlers(stop)
     output.mkdir(parents=True, exist_ok=True)
     metadata = None
     if log:
@@ -86,8 +67,6 @@ def run_demo(
         zenoh_config=zenoh_config,
     )
     closed: dict = {}
-    interrupted: str | None = None
-    old_handlers = _install_stop_handlers()
     with Progress(
         TextColumn("[bold]simulating" if not realtime else "[bold]realtime"),
         BarColumn(),
@@ -115,16 +94,22 @@ def run_demo(
                 progress=progress,
                 outputs=outputs,
                 rt_priority=rt_priority,
+                stop=stop.is_set,
             )
-        except _Stopped as exc:  # SIGTERM/SIGINT: stop early; the MCAP file is finished below
-            interrupted = exc.signame
         finally:
-            closed = outputs.close()
-            for sig, handler in old_handlers.items():
-                signal.signal(sig, handler)
+            closed = outputs.close()  # bounded (io_process.CLOSE_TIMEOUT_S)
+            restore_handlers()
+    interrupted = stop.name
+    if "error" in closed:
+        console.print(f"[red]{closed['error']}")
     if interrupted is not None:
-        summary = {"interrupted": interrupted, "outputs": {k: v for k, v in closed.items() if k in ("mcap",)}}
-        for k in ("mcap_stats", "zenoh"):
+        summary = {
+            "interrupted": interrupted,
+            "cycles": result.extras["daemon"].cycle_no,
+            "motor_disabled": result.extras["daemon"].shutdown_done,
+            "outputs": {k: v for k, v in closed.items() if k in ("mcap",)},
+        }
+        for k in ("mcap_stats", "zenoh", "error"):
             if k in closed:
                 summary[k] = closed[k]
         (output / "summary.json").write_bytes(orjson.dumps(summary, option=orjson.OPT_INDENT_2))
@@ -132,6 +117,8 @@ def run_demo(
         return summary
     summary = result.summary
     summary["outputs"] = {k: v for k, v in closed.items() if k in ("mcap",)}
+    if "error" in closed:
+        summary["error"] = closed["error"]
     if "zenoh" in closed:
         summary["zenoh"] = closed["zenoh"]
     (output / "summary.json").write_bytes(

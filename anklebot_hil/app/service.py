@@ -3,7 +3,10 @@
 Bus, profile, Zenoh and logs come from the config. Start-up order: bus-load check (refuse above
 the profile's limit), buses, logger process, firmware handshake (every sensor frame type seen),
 Zenoh, then READY=1 to systemd, real-time scheduling for the loop thread, and the loop itself.
-SIGTERM/SIGINT ramp the torque to zero, disable the motor, finish the MCAP file and exit 0.
+SIGTERM/SIGINT ramp the torque to zero, disable the motor, finish the MCAP file and exit 0
+(before the loop runs: stop waiting, exit 0). The handler only sets a flag
+(:mod:`anklebot_hil.loop.signals`); if the I/O process does not report closing within
+``io_process.CLOSE_TIMEOUT_S`` the daemon says so and exits :data:`EXIT_IO` (log recoverable).
 """
 
 from __future__ import annotations
@@ -24,11 +27,14 @@ from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon
+from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 
 log = logging.getLogger("anklebot_hil")
 
 #: Exit codes (systemd Restart=on-failure restarts on non-zero).
 EXIT_OK, EXIT_CONFIG, EXIT_BUS, EXIT_HANDSHAKE = 0, 2, 3, 4
+#: The I/O process did not finish in time at shutdown: the MCAP file needs recovery.
+EXIT_IO = 5
 
 
 def open_bus(cfg: BusConfig, profile: Profile) -> can.BusABC:
@@ -50,6 +56,8 @@ def run_service(
     from anklebot_hil.loop.rt import setup_realtime, tune_can_socket
 
     configure_logging()
+    stop = StopFlag()  # SIGTERM/SIGINT set it (no lock: safe in a handler); the loop polls it
+    install_stop_handlers(stop)
     rate = cfg.loop.rate_hz
     try:
         load = check_profile_bus_load(profile.can, rate, bitrate=cfg.bus.bitrate, fd=cfg.bus.fd)
@@ -107,19 +115,15 @@ def run_service(
     )
     daemon.bus_load = bus_load_dict(load)
     collector = Collector(daemon.ring) if (as_json and duration_s is not None) else None
-    stop = {"signal": None}
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop["signal"] = signum
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
     notifier = ServiceNotifier(LoopHealth(lambda: daemon.cycle_no, max_age_s=0.25))
     code = EXIT_OK
     try:
         notifier.extend_timeout(120)
         log.info("waiting for the firmware on %s/%s", cfg.bus.interface, cfg.bus.channel)
-        if not daemon.wait_for_firmware(timeout_s=120.0):
+        if not daemon.wait_for_firmware(timeout_s=120.0, stop=stop.is_set):
+            if stop.is_set():
+                log.info("stopped (%s) before the firmware handshake", stop.name)
+                return EXIT_OK
             log.error("no sensor frames from the firmware within 120 s: is it powered and on the bus?")
             return EXIT_HANDSHAKE
         outputs.attach(daemon)
@@ -149,9 +153,9 @@ def run_service(
             t, late = clock.wait_next()
             daemon.cycle(t, late)
             k = daemon.cycle_no
-            if stop["signal"] is not None or (n_max is not None and k >= n_max):
+            if stop.signum is not None or (n_max is not None and k >= n_max):
                 if not daemon.ramp.active:
-                    log.info("stopping (%s): ramping torque to zero", _why(stop["signal"]))
+                    log.info("stopping (%s): ramping torque to zero", _why(stop.signum))
                     notifier.stopping("ramping torque to zero")
                     daemon.begin_shutdown()
                 elif daemon.shutdown_done:
@@ -167,7 +171,10 @@ def run_service(
     finally:
         notifier.stop()
         records = collector.records() if collector is not None else None
-        closed = outputs.close()
+        closed = outputs.close()  # bounded: io_process.CLOSE_TIMEOUT_S
+        if "error" in closed:
+            log.error("%s", closed["error"])
+            code = EXIT_IO
         daemon.close()
         for b in (bus, sim_bus):
             if b is not None:

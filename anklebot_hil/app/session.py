@@ -88,12 +88,15 @@ def run_emulated(
     ring_capacity: int = 1 << 16,
     sim_channel: bool = False,
     rt_priority: int | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> SessionResult:
     """Emulator + daemon on in-process python-can ``virtual`` buses; returns all records and the summary.
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
     :class:`~anklebot_hil.loop.daemon.SimLink`, which saves three frames per cycle (the same data).
+    ``stop()`` (e.g. a :class:`~anklebot_hil.loop.signals.StopFlag` set by SIGTERM) ends the run
+    early: the torque is ramped to zero and the motor disabled first.
     """
     from firmware_sim.faults import FaultPlan
     from firmware_sim.firmware import Firmware
@@ -130,7 +133,7 @@ def run_emulated(
     wall0 = time.perf_counter()
     try:
         if realtime:
-            _run_realtime(daemon, fw, collector, n_cycles, progress, rt_priority)
+            _run_realtime(daemon, fw, collector, n_cycles, progress, rt_priority, stop)
         else:
 
             def every_block(t: float) -> None:
@@ -140,7 +143,7 @@ def run_emulated(
                 if progress is not None:
                     progress(t, total)
 
-            run_lockstep(daemon, fw, n_cycles, every_block)
+            run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
         records = collector.records()
     finally:
@@ -167,6 +170,7 @@ def run_lockstep(
     n_cycles: int,
     every_block: Callable[[float], None] | None = None,
     block: int = 1000,
+    stop: Callable[[], bool] | None = None,
 ) -> None:
     """Deterministic simulated time: per period the firmware ticks once, then the daemon cycles once."""
     clock = LockstepClock(daemon.ts)
@@ -176,6 +180,9 @@ def run_lockstep(
         daemon.cycle(t, late)
         if every_block is not None and k % block == block - 1:
             every_block(t)
+        if stop is not None and stop():
+            ramp_down(daemon, fw.tick, clock)
+            break
     if every_block is not None:
         every_block(clock.now())
 
@@ -187,6 +194,7 @@ def _run_realtime(
     n_cycles: int,
     progress: Callable[[float, float], None] | None,
     rt_priority: int | None = None,
+    stop_run: Callable[[], bool] | None = None,
 ) -> None:
     """Emulator thread with its own deadlines + daemon loop on this thread, sharing the GIL.
 
@@ -229,6 +237,9 @@ def _run_realtime(
             daemon.cycle(t, late)
             if progress is not None and k % every == 0:
                 progress(t, total)
+            if stop_run is not None and stop_run():
+                ramp_down(daemon, None, clock)
+                break
     finally:
         daemon.timing.skipped_deadlines = clock.skipped
         stop.set()
@@ -238,6 +249,17 @@ def _run_realtime(
         sys.setswitchinterval(old_switch)
         if rt_priority is not None:
             os.sched_setscheduler(0, *old_policy)
+
+
+def ramp_down(daemon: Daemon, tick: Callable[[], None] | None, clock: LockstepClock | RealtimeClock) -> None:
+    """Stop requested (SIGTERM/SIGINT): keep cycling while the torque ramps to zero and the motor is
+    disabled (:class:`~anklebot_hil.safety.ramp.ShutdownRamp`); ``tick`` steps a lockstep firmware."""
+    daemon.begin_shutdown()
+    while not daemon.shutdown_done:
+        if tick is not None:
+            tick()
+        t, late = clock.wait_next()
+        daemon.cycle(t, late)
 
 
 def _try_fifo(priority: int) -> None:

@@ -24,7 +24,6 @@ import contextlib
 import itertools
 import multiprocessing as mp
 import os
-import signal
 import threading
 import time
 from collections import deque
@@ -33,8 +32,12 @@ from typing import Any
 
 from anklebot_hil.io.shm import SharedCanLog, SharedRecordRing
 from anklebot_hil.loop.commands import CommandError, CommandInbox, parse_command, reply
+from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
 
 _CTX = mp.get_context("spawn")  # never fork a process that runs zenoh / python-can threads
+#: Bound on the wait for the child to finish the MCAP file at shutdown (s); systemd's
+#: TimeoutStopSec=10s covers the shutdown ramp (0.5 s) plus this.
+CLOSE_TIMEOUT_S = 8.0
 
 
 class _AuditSink:
@@ -101,8 +104,10 @@ def _child(
     cmd_q: Any,
     cmd_reply_q: Any,
 ) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent; it stops us in order
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    # SIGTERM/SIGINT to the process group (systemd, Ctrl-C, `timeout`) reach us too: ignored, the
+    # parent stops us in order through ``stop`` once its loop has ramped down. Never set a
+    # multiprocessing primitive from a signal handler (issue #16: it deadlocked on the Event's lock).
+    ignore_stop_signals()
     parent = os.getppid()
     ring = SharedRecordRing.attach(ring_name, ring_cap)
     logger = publisher = session = None
@@ -237,7 +242,8 @@ class IOProcess:
 
     def start(self) -> None:
         """Launch the child (its imports take a second or two); :meth:`wait_started` before the loop."""
-        self.proc.start()
+        with stop_signals_blocked():  # the child inherits the mask until it ignores them itself
+            self.proc.start()
 
     def wait_started(self, timeout_s: float = 60.0) -> Path | None:
         if self._started:
@@ -277,24 +283,31 @@ class IOProcess:
         """Forward one command audit entry (t_s, verb, args, reply) to the MCAP /operator channel."""
         self._audit.put(event)
 
-    def close(self, timeout_s: float = 30.0) -> dict:
-        """Ask the child to finish (publisher stats, MCAP file); wait; release shared memory."""
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> dict:
+        """Ask the child to finish (publisher stats, MCAP file); wait at most ``timeout_s``; release
+        shared memory. If the child does not report closing in time it is killed (it ignores SIGTERM)
+        and ``result["error"]`` says so: the MCAP file is then unfinished but recoverable."""
         self._quit.set()
         if self.proc.is_alive():
             self._stop.set()
+            deadline = time.monotonic() + timeout_s
             try:
                 msg = self._replies.get(timeout=timeout_s)
                 if msg[0] == "started":
-                    msg = self._replies.get(timeout=timeout_s)
+                    msg = self._replies.get(timeout=max(0.1, deadline - time.monotonic()))
                 if msg[0] == "closed":
                     self.result = msg[1]
             except Exception:  # noqa: BLE001 - report below
-                self.result = {"error": "I/O process did not report closing"}
+                self.result = {
+                    "error": f"I/O process did not report closing within {timeout_s:g} s; stopped without it"
+                    + (f" (log {self.mcap_path} is unfinished: recover it)" if self.mcap_path else "")
+                }
             for q in (self._audit, self._status, self._cmd, self._cmd_reply):
                 q.put(None)
-            self.proc.join(timeout_s)
+            self.proc.join(max(0.5, deadline - time.monotonic()))
             if self.proc.is_alive():
-                self.proc.terminate()
+                self.proc.kill()  # SIGTERM is ignored by the child
+                self.proc.join(2.0)
         self.ring.close()
         if self.can is not None:
             self.can.close()

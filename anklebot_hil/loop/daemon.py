@@ -342,13 +342,16 @@ class Daemon:
             except Exception:  # noqa: BLE001 - a failed preparation must not stop the loop
                 self.counters.staging_failures += 1
 
-    def wait_for_firmware(self, timeout_s: float, poll_s: float = 0.001) -> bool:
+    def wait_for_firmware(
+        self, timeout_s: float, poll_s: float = 0.001, stop: Callable[[], bool] | None = None
+    ) -> bool:
         """Before the loop starts: drain the bus until every sensor frame type has arrived (handshake).
 
         Freshness ages restart from zero afterwards, so a slow firmware boot is not a missing frame.
+        ``stop()`` true (SIGTERM during the wait) gives up at once (returns False).
         """
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not (stop is not None and stop()):
             self._drain(self.bus, self._decoders, 0.0)
             if self.sim_bus is not None:
                 self._drain(self.sim_bus, self._sim_decoders, 0.0)
