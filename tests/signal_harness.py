@@ -29,7 +29,9 @@ CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 KINDS = ("demo", "run", "firmware")
 MODES = ("group-term", "group-int", "pid-term")
 MOMENTS = ("startup", "mid", "shutdown")
-EXIT_BOUND_S = float(os.environ.get("SIGNAL_EXIT_BOUND_S", "30"))  # a deadlock never exits; a machine at load 17 needs ~12 s
+EXIT_BOUND_S = float(
+    os.environ.get("SIGNAL_EXIT_BOUND_S", "30")
+)  # a deadlock never exits; a machine at load 17 needs ~12 s
 
 RUN_HARNESS = textwrap.dedent(
     '''
@@ -192,9 +194,12 @@ def run_case(kind: str, mode: str, moment: str, tmp: Path, rng: random.Random) -
     err_path = tmp / "stderr.txt"
     with open(err_path, "wb") as err_fh:
         proc = subprocess.Popen(
-            cmd, cwd=tmp, stdout=subprocess.PIPE, stderr=err_fh, start_new_session=True, env=os.environ | {
-                "PYTHONUNBUFFERED": "1"
-            }
+            cmd,
+            cwd=tmp,
+            stdout=subprocess.PIPE,
+            stderr=err_fh,
+            start_new_session=True,
+            env=os.environ | {"PYTHONUNBUFFERED": "1"},
         )
     res = Outcome(kind, mode, moment, 0.0)
     seen: set[int] = set()
@@ -205,8 +210,10 @@ def run_case(kind: str, mode: str, moment: str, tmp: Path, rng: random.Random) -
         elif moment == "startup":  # the I/O child exists (it is importing / opening the log)
             started = _wait(lambda: bool(descendants(proc.pid)), proc, 60)
             res.delay_s = rng.uniform(0.0, 0.5)
-        else:  # the loop runs: a log chunk has been flushed
-            started = _wait(lambda: _mcap_size(out) > 20_000, proc, 90)
+        else:  # the loop runs: log chunks are being flushed (the file grows past its header)
+            started = _wait(lambda: _mcap_size(out) > 0, proc, 90)
+            size0 = _mcap_size(out)
+            started = started and _wait(lambda: _mcap_size(out) > size0 + 50_000, proc, 90)
             res.delay_s = rng.uniform(0.0, 1.0)
         if not started:
             res.problems.append("did not reach the moment")
@@ -263,7 +270,9 @@ def check_log(out: Path, res: Outcome) -> list[str]:
         summary = make_reader(fh).get_summary()
     if summary is None or summary.statistics is None:
         return ["MCAP has no summary/index"]
-    counts = {c.topic: summary.statistics.channel_message_counts.get(i, 0) for i, c in summary.channels.items()}
+    counts = {
+        c.topic: summary.statistics.channel_message_counts.get(i, 0) for i, c in summary.channels.items()
+    }
     state = info.topics.get("/state", [])
     cycles = [m["cycle"] for m in state]
     if cycles != list(range(len(cycles))):

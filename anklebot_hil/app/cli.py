@@ -30,7 +30,7 @@ def _load_profile(path: Path) -> Profile:
     try:
         return load_profile(path)
     except ProfileError as exc:
-        _fail(f"bad profile:\n{exc}")
+        _fail(str(exc))  # "FILE: field: reason", one line per problem
 
 
 @app.command()
@@ -57,13 +57,17 @@ def demo(
 ) -> None:
     """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default."""
     from anklebot_hil.app.demo import run_demo
+    from anklebot_hil.app.preflight import preflight_demo
     from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 
     prof = _load_profile(profile)
     try:
         check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
+        preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
     except BusLoadError as exc:
         _fail(f"refusing to start: {exc}")
+    except ProfileError as exc:
+        _fail(str(exc))
     summary = run_demo(
         prof,
         experiment=experiment,
@@ -99,14 +103,16 @@ def run(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
 ) -> None:
     """The service entry point: bus, profile, Zenoh and logs from the config file."""
+    from anklebot_hil.app.preflight import preflight_config
     from anklebot_hil.app.service import run_service
     from anklebot_hil.device.config import load_config
 
     try:
         cfg = load_config(config)
+        prof = load_profile(cfg.profile)
+        preflight_config(cfg, prof, config)  # before any process is spawned
     except ProfileError as exc:
-        _fail(f"bad config:\n{exc}")
-    prof = _load_profile(cfg.profile)
+        _fail(str(exc))  # "FILE: field: reason", exit 2
     code = run_service(cfg, prof, duration_s=duration, as_json=as_json)
     raise typer.Exit(code)
 

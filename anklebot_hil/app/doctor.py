@@ -168,7 +168,11 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
         load_config = None
     try:
         if load_config is not None:
+            from anklebot_hil.app.preflight import preflight_config
+            from anklebot_hil.device.profile import load_profile
+
             cfg = load_config(path)
+            preflight_config(cfg, load_profile(cfg.profile), path)  # the same refusal as `run`
             s = Settings(
                 interface=cfg.bus.interface,
                 channel=cfg.bus.channel,
@@ -188,8 +192,11 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
         else:
             s = _settings_from_toml(path)
     except Exception as exc:  # ProfileError, OSError, TOMLDecodeError: all mean "fix the file"
+        from anklebot_hil.device.profile import ProfileError
+
+        msg = str(exc) if isinstance(exc, ProfileError) else f"{path}: {exc}"  # as `run` prints it
         return Settings(source=str(path)), Check(
-            "config", "fail", f"{path}: {exc}", "fix the config file (schema: anklebot_hil/device/config.py)"
+            "config", "fail", msg, "fix the config file (schema: anklebot_hil/device/config.py)"
         )
     return s, Check("config", "ok", f"{path} loaded ({s.interface} {s.channel}, {s.rate_hz:g} Hz)")
 

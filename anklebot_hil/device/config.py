@@ -8,13 +8,17 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, format_validation_error, load_toml
+from anklebot_hil.observers.base import ObserverParams
+from anklebot_hil.safety.config import SafetyConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_ZENOH_CONFIG = REPO_ROOT / "config" / "zenoh-default.json5"
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """No unknown keys, no silent coercion ("12" is not 12), finite numbers only (issue #16)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 class BusConfig(_Strict):
@@ -53,26 +57,26 @@ class ExperimentConfig(_Strict):
 
 class ZenohConfig(_Strict):
     enabled: bool = True
-    config: Path = DEFAULT_ZENOH_CONFIG
+    config: Path = Field(default=DEFAULT_ZENOH_CONFIG, strict=False)  # TOML has no path type
     batch_ms: float = Field(default=10.0, ge=1.0, le=1000.0)
 
 
 class LogConfig(_Strict):
     enabled: bool = True
-    dir: Path = Path("logs")
+    dir: Path = Field(default=Path("logs"), strict=False)
 
 
 class DaemonConfig(_Strict):
     device_id: str = Field(default="anklebot01", pattern=r"^[A-Za-z0-9_\-]+$")
-    profile: Path = DEFAULT_PROFILE
+    profile: Path = Field(default=DEFAULT_PROFILE, strict=False)
     bus: BusConfig = BusConfig()
     sim_bus: SimBusConfig = SimBusConfig()
     loop: LoopConfig = LoopConfig()
     experiment: ExperimentConfig = ExperimentConfig()
     zenoh: ZenohConfig = ZenohConfig()
     log: LogConfig = LogConfig()
-    safety: dict = Field(default_factory=dict)
-    observers: dict = Field(default_factory=dict)
+    safety: SafetyConfig = SafetyConfig()  # typed tables: a typo is a "file: field: reason" error
+    observers: ObserverParams = ObserverParams()
 
     def resolve_paths(self, base: Path) -> DaemonConfig:
         """Relative paths in a config file are relative to that file's folder."""

@@ -26,7 +26,10 @@ class Mode(IntEnum):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    """No unknown keys, no silent coercion ("65536" is not 65536, "off" is not False) and finite
+    numbers only: an ``inf`` limit would make its safety check unable to fire (issue #16)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class Actuator(_Strict):

@@ -45,7 +45,7 @@ class ObserverParams(BaseModel):
     swap with :meth:`Observer.apply_params`, or accept one slow cycle with :meth:`Observer.set_params`.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
     gmo_k_i: float = Field(
         default=4.0, gt=0.0, le=200.0, description="GMO gain K_I (1/s), the residual's cut-off (Eq. 10)"

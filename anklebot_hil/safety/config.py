@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 
 class SafetyConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
     # joint range / speed
     soft_range_hysteresis_rad: float = Field(
@@ -68,7 +68,9 @@ class SafetyConfig(BaseModel):
         default=0xFFFF_FFFF, ge=0, lt=1 << 64, description="fault-word bits that stop; others warn"
     )
     fw_fault_states: tuple[int, ...] = Field(
-        default=(3,), description="FW_STATUS.state codes that stop (protocol.FwState.FAULT = 3)"
+        default=(3,),
+        strict=False,  # a TOML array is a list
+        description="FW_STATUS.state codes that stop (protocol.FwState.FAULT = 3)",
     )
     fw_reset_timeout_cycles: int = Field(
         default=200,

@@ -1,0 +1,248 @@
+"""Bad profiles, configs, missing files and unusable output dirs: one "FILE: field: reason" line, exit 2,
+nothing started (issue #16, and #13 point 4: typed ``[safety]`` / ``[observers]`` tables)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from anklebot_hil.app.cli import app
+from anklebot_hil.app.doctor import run_doctor
+from anklebot_hil.app.preflight import check_dbc
+from anklebot_hil.device.config import load_config
+from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
+
+CLI = str(Path(sys.executable).with_name("anklebot-hil"))
+BASE = DEFAULT_PROFILE.read_text()
+
+
+def profile_with(tmp: Path, section: str, key: str, value: str) -> Path:
+    """The default profile with ``[section] key = value`` replaced (value is TOML source text)."""
+    lines, cur, done = [], None, False
+    for line in BASE.splitlines():
+        s = line.strip()
+        if s.startswith("["):
+            cur = s.split("]")[0].strip("[")
+        if cur == section and s.split("=")[0].strip() == key:
+            line, done = f"{key} = {value}", True
+        lines.append(line)
+    assert done, (section, key)
+    p = tmp / "profile.toml"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+BAD_PROFILES = [  # (section, key, TOML value, field path in the message, words of the reason)
+    ("range_of_motion", "velocity_limit_rad_s", "inf", "range_of_motion.velocity_limit_rad_s", "finite"),
+    ("range_of_motion", "hard_min_rad", "-inf", "range_of_motion.hard_min_rad", "finite"),
+    ("range_of_motion", "hard_max_rad", "inf", "range_of_motion.hard_max_rad", "finite"),
+    ("load_cell", "range_n", "inf", "load_cell.range_n", "finite"),
+    ("actuator", "torque_rate_limit_nm_per_s", "inf", "actuator.torque_rate_limit_nm_per_s", "finite"),
+    ("load_cell", "offset_n", "nan", "load_cell.offset_n", "finite"),
+    ("encoder", "counts_per_rev", '"65536"', "encoder.counts_per_rev", "valid integer"),
+    ("actuator", "torque_limit_nm", '"12"', "actuator.torque_limit_nm", "valid number"),
+    ("controller", "friction_feedforward", '"off"', "controller.friction_feedforward", "valid boolean"),
+    ("range_of_motion", "soft_max_rad", "0.6", "range_of_motion", "hard_min_rad < soft_min_rad"),
+]
+
+
+def one_error_line(text: str, path: Path | str, field: str, reason: str) -> None:
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, text
+    assert lines[0].startswith(f"{path}: {field}"), lines[0]
+    assert reason in lines[0], lines[0]
+    assert "Traceback" not in text
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "field", "reason"), BAD_PROFILES, ids=[b[1] for b in BAD_PROFILES]
+)
+def test_bad_profile_refused(
+    tmp_path: Path, section: str, key: str, value: str, field: str, reason: str
+) -> None:
+    p = profile_with(tmp_path, section, key, value)
+    with pytest.raises(ProfileError) as exc:
+        load_profile(p)
+    one_error_line(str(exc.value), p, field, reason)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["demo", "--profile", str(p), "-o", str(out), "--duration", "1"])
+    assert res.exit_code == 2
+    one_error_line(res.output, p, field, reason)
+    assert not out.exists()  # nothing started, nothing written
+
+
+def test_good_profile_still_loads() -> None:
+    prof = load_profile(DEFAULT_PROFILE)
+    assert prof.encoder.counts_per_rev == 65536 and prof.actuator.torque_limit_nm == 12.0
+
+
+def write_config(
+    tmp: Path, extra: str = "", *, user: int = 1, zenoh: str = "enabled = false", log_dir: str | None = None
+) -> Path:
+    cfg = tmp / "daemon.toml"
+    cfg.write_text(
+        textwrap.dedent(
+            f"""
+            profile = "{DEFAULT_PROFILE}"
+            [bus]
+            interface = "virtual"
+            channel = "strict-{os.getpid()}"
+            [experiment]
+            user = {user}
+            [zenoh]
+            {zenoh}
+            [log]
+            dir = "{log_dir or tmp / "logs"}"
+            """
+        )
+        + textwrap.dedent(extra)
+    )
+    return cfg
+
+
+BAD_CONFIGS = [  # (extra TOML, field, reason)
+    ("[safety]\noverspeed_factr = 2.0\n", "safety.overspeed_factr", "Extra inputs are not permitted"),
+    ("[safety]\noverspeed_factor = 9.0\n", "safety.overspeed_factor", "less than or equal to 5"),
+    ("[safety]\nshutdown_ramp_s = inf\n", "safety.shutdown_ramp_s", "finite"),
+    ('[safety]\nstale_after_cycles = "3"\n', "safety.stale_after_cycles", "valid integer"),
+    ("[observers]\ngmo_ki = 5.0\n", "observers.gmo_ki", "Extra inputs are not permitted"),
+    ("[observers]\nkf_q = -1.0\n", "observers.kf_q", "greater than or equal to"),
+    ("[observers]\nkf_r = nan\n", "observers.kf_r", "finite"),
+    ('[loop]\nrate_hz = "2000"\n', "loop.rate_hz", "valid number"),
+]
+
+
+@pytest.mark.parametrize(("extra", "field", "reason"), BAD_CONFIGS, ids=[b[1] for b in BAD_CONFIGS])
+def test_bad_config_refused_by_run_and_doctor(tmp_path: Path, extra: str, field: str, reason: str) -> None:
+    cfg = write_config(tmp_path, extra)
+    with pytest.raises(ProfileError) as exc:
+        load_config(cfg)
+    one_error_line(str(exc.value), cfg, field, reason)
+    res = CliRunner().invoke(app, ["run", "--config", str(cfg)])
+    assert res.exit_code == 2
+    one_error_line(res.output, cfg, field, reason)
+    assert not (tmp_path / "logs").exists()
+    code, lines = run_doctor(cfg)
+    assert code != 0
+    fail = [ln for ln in lines if ln.startswith("[FAIL] config:")]
+    assert fail == [f"[FAIL] config: {res.output.strip()}"], lines
+
+
+def test_typed_tables_reach_the_daemon(tmp_path: Path) -> None:
+    cfg = load_config(write_config(tmp_path, "[safety]\noverspeed_factor = 2.0\n[observers]\ngmo_k_i = 8\n"))
+    assert cfg.safety.overspeed_factor == 2.0 and cfg.observers.gmo_k_i == 8.0
+
+
+def start_refusals(tmp: Path) -> list[tuple[str, list[str], str, str]]:
+    """(case, CLI args, expected message start, reason) for files and dirs that cannot be used."""
+    afile = tmp / "afile"
+    afile.write_text("x")
+    missing_zenoh = tmp / "nope.json5"
+    cases = [
+        (
+            "demo user 9",
+            ["demo", "-u", "9", "-o", str(tmp / "o1")],
+            f"{DEFAULT_PROFILE}: --user",
+            "user 9 is not in profile",
+        ),
+        (
+            "demo -o file",
+            ["demo", "-o", str(afile)],
+            "command line: --output",
+            "exists and is not a directory",
+        ),
+        (
+            "demo -o under file",
+            ["demo", "-o", str(afile / "x")],
+            "command line: --output",
+            "a parent is a file",
+        ),
+        ("demo -o /proc", ["demo", "-o", "/proc"], "command line: --output", "not writable"),
+        ("demo -o /proc/x", ["demo", "-o", "/proc/anklebot-x"], "command line: --output", "cannot create"),
+        (
+            "demo missing profile",
+            ["demo", "--profile", str(tmp / "none.toml")],
+            f"{tmp / 'none.toml'}",
+            "file not found",
+        ),
+        (
+            "demo missing zenoh config",
+            ["demo", "--zenoh", "--zenoh-config", str(missing_zenoh), "-o", str(tmp / "o2")],
+            "command line: --zenoh-config",
+            "file not found",
+        ),
+    ]
+    run_cases = [
+        ("run user 9", write_config(tmp / "c1", user=9), "experiment.user", "user 9 is not in profile"),
+        (
+            "run zenoh missing",
+            write_config(tmp / "c2", zenoh=f'config = "{missing_zenoh}"'),
+            "zenoh.config",
+            "file not found",
+        ),
+        (
+            "run log dir file",
+            write_config(tmp / "c3", log_dir=str(afile)),
+            "log.dir",
+            "exists and is not a directory",
+        ),
+        (
+            "run log dir /proc",
+            write_config(tmp / "c4", log_dir="/proc/anklebot-x"),
+            "log.dir",
+            "cannot create",
+        ),
+    ]
+    for name, cfg, field, reason in run_cases:
+        cases.append((name, ["run", "--config", str(cfg)], f"{cfg}: {field}", reason))
+    missing_profile = write_config(tmp / "c5")
+    missing_profile.write_text(
+        missing_profile.read_text().replace(str(DEFAULT_PROFILE), str(tmp / "none.toml"))
+    )
+    cases.append(
+        (
+            "run missing profile",
+            ["run", "--config", str(missing_profile)],
+            str(tmp / "none.toml"),
+            "file not found",
+        )
+    )
+    return cases
+
+
+def test_unusable_files_and_dirs_refused_before_anything_starts(tmp_path: Path) -> None:
+    for d in ("c1", "c2", "c3", "c4", "c5"):
+        (tmp_path / d).mkdir()
+    for name, args, start, reason in start_refusals(tmp_path):
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 2, (name, res.output)
+        lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith(start) and reason in lines[0], (name, res.output)
+    assert not list(tmp_path.rglob("*.mcap"))  # no logger ever ran
+
+
+def test_missing_dbc_is_one_line(tmp_path: Path) -> None:
+    with pytest.raises(ProfileError) as exc:
+        check_dbc(tmp_path / "anklebot.dbc")
+    assert str(exc.value) == f"installation: protocol DBC: {tmp_path / 'anklebot.dbc'}: file not found"
+    broken = tmp_path / "broken.dbc"
+    broken.write_text("BO_ this is not a DBC\n")
+    with pytest.raises(ProfileError) as exc:
+        check_dbc(broken)
+    assert str(exc.value).startswith(f"installation: protocol DBC: {broken}: cannot load DBC")
+    assert "\n" not in str(exc.value)
+
+
+def test_real_process_exit_code_and_no_traceback(tmp_path: Path) -> None:
+    """The real console script: exit 2 and one stderr line, no child process, within seconds."""
+    cfg = write_config(tmp_path, "[safety]\noverspeed_factr = 2.0\n")
+    for args in (["run", "--config", str(cfg)], ["demo", "-u", "9", "-o", str(tmp_path / "o")]):
+        res = subprocess.run([CLI, *args], capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr, res.stderr
