@@ -234,10 +234,13 @@ def analyze(
     """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
     from anklebot_hil.evaluation.analyze import AnalyzeError, analyze_files
 
+    notes: list[str] = []
     try:
-        report = analyze_files(files, output, drop_s=drop)
+        report = analyze_files(files, output, drop_s=drop, notes=notes)
     except (AnalyzeError, OSError) as exc:
         _fail(f"analyze: {exc}")
+    for note in notes:  # damaged logs: what was used (docs/shutdown-and-errors.md)
+        typer.secho(f"analyze: {note}", err=True, fg=typer.colors.YELLOW)
     typer.echo(f"report: {report}")
 
 
@@ -266,6 +269,8 @@ def replay(
         res = replay_file(file, set_ or [], profile=prof)
     except ReplayError as exc:
         _fail(f"replay: {exc}")
+    if res.note is not None:
+        typer.secho(f"replay: {res.note}", err=True, fg=typer.colors.YELLOW)
     console = Console()
     same = res.identical
     n = len(res.records)
@@ -293,6 +298,30 @@ def replay(
     console.print(t)
     if output is not None:
         console.print(f"replayed session: {write_replay(res, output)}")
+
+
+@app.command()
+def recover(
+    file: Annotated[Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)")],
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap")
+    ] = None,
+) -> None:
+    """Rewrite what a killed or damaged log still holds as a finished, indexed MCAP file."""
+    from anklebot_hil.io.mcap_damage import LogError
+    from anklebot_hil.io.mcap_recover import recover as recover_file
+
+    out = output or file.with_suffix(".recovered.mcap")
+    try:
+        rep = recover_file(file, out)
+    except LogError as exc:
+        _fail(f"recover: {exc}")
+    n = rep.messages.get("/state", 0)
+    if n == 0:
+        out.unlink(missing_ok=True)
+        _fail(f"recover: {file}: no usable cycles on /state" + (f" ({rep.error})" if rep.error else ""))
+    state = "finished" if rep.complete else f"unfinished: {rep.error}" if rep.error else "unfinished"
+    typer.echo(f"{file} ({state}): {n} cycles, {sum(rep.messages.values())} messages -> {out}")
 
 
 def main() -> None:

@@ -17,6 +17,7 @@ import pandas as pd
 
 from anklebot_hil.core.record import COL
 from anklebot_hil.evaluation.summary import DEFAULT_DROP_S
+from anklebot_hil.io.mcap_damage import LogError, usable_note
 from anklebot_hil.io.mcap_recover import load_records, read_metadata
 
 
@@ -33,6 +34,7 @@ class LoadedSession:
     ts: float
     records: np.ndarray
     metadata: dict[str, str]
+    note: str | None = None  # what is damaged and how much is used (mcap_damage.usable_note)
 
 
 def expand_paths(paths: Iterable[str | Path]) -> list[Path]:
@@ -63,17 +65,23 @@ def load_session(path: str | Path) -> LoadedSession:
     from anklebot_hil.evaluation.replay import session_period
 
     path = Path(path)
-    records = load_records(path)
-    if not len(records):
-        raise AnalyzeError(f"{path}: no records on /state")
-    md = read_metadata(path).get("session", {})
+    try:  # a damaged or foreign file: one line naming it and what is wrong (issue #16)
+        records = load_records(path)
+        note = usable_note(path, len(records))
+        md = read_metadata(path).get("session", {})
+    except LogError as exc:
+        raise AnalyzeError(str(exc)) from None
     try:
         user = _mode_value(records, "user")
         experiment = _mode_value(records, "experiment")
     except AnalyzeError as exc:
         raise AnalyzeError(f"{path}: {exc}") from None
-    ts = session_period(md, records)
-    return LoadedSession(path, f"user{user}_exp{experiment}", user, experiment, ts, records, dict(md))
+    try:
+        ts = session_period(md, records)
+    except ValueError as exc:
+        raise AnalyzeError(f"{path}: {exc}") from None
+    key = f"user{user}_exp{experiment}"
+    return LoadedSession(path, key, user, experiment, ts, records, dict(md), note)
 
 
 def analyze_files(
@@ -83,6 +91,7 @@ def analyze_files(
     drop_s: float = DEFAULT_DROP_S,
     plot_users: Iterable[int] | None = (1,),
     progress: Callable[[int, int, str], None] | None = None,
+    notes: list[str] | None = None,
 ) -> Path:
     """Write ``out_dir/report.md`` (+ figures, stats.json, observations.csv) from session logs."""
     from anklebot_hil.app.study import figure_frame, observations_from_records
@@ -98,13 +107,19 @@ def analyze_files(
     synthetic = True
     for i, f in enumerate(files, 1):
         s = load_session(f)
+        if s.note is not None and notes is not None:
+            notes.append(s.note)
         key = s.key
         n = 2
         while key in series:  # the same user and experiment twice: keep both
             key = f"{s.key}_{n}"
             n += 1
-        obs += observations_from_records(s.records, s.ts, s.user, s.experiment, drop_s)
-        series[key] = figure_frame(s.records)
+        try:
+            obs += observations_from_records(s.records, s.ts, s.user, s.experiment, drop_s)
+            series[key] = figure_frame(s.records)
+        except (ValueError, KeyError, IndexError) as exc:  # too little left of a damaged log
+            n = len(s.records)
+            raise AnalyzeError(f"{f}: not enough usable data for the report ({n} cycles): {exc}") from None
         sources.append(str(f))
         rates.add(round(1.0 / s.ts, 6))
         synthetic &= bool(np.isfinite(s.records[:, COL["true_tau_a_nm"]]).any())
@@ -123,4 +138,7 @@ def analyze_files(
         "rate_hz": ", ".join(f"{r:g}" for r in sorted(rates)),
         "plot_sessions": plot,
     }
-    return write_report(out, df, series, meta)
+    try:
+        return write_report(out, df, series, meta)
+    except (ValueError, KeyError, IndexError) as exc:
+        raise AnalyzeError(f"{', '.join(sources)}: not enough usable data for the report: {exc}") from None

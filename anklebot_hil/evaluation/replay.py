@@ -29,6 +29,7 @@ from pydantic import ValidationError
 from anklebot_hil.core.model import active_model
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode, Profile, load_profile
+from anklebot_hil.io.mcap_damage import LogError, usable_note
 from anklebot_hil.io.mcap_recover import load_records, read_metadata
 from anklebot_hil.loop.commands import OBSERVERS, SetObserverParam, observer_algorithm
 from anklebot_hil.observers import ESTIMATE_COLUMNS, INPUT_FIELDS, Observer, ObserverParams, default_observers
@@ -228,6 +229,7 @@ class ReplayResult:
     setup: ReplaySetup
     metadata: dict[str, str]
     sets: list[str]
+    note: str | None = None  # what is damaged and how much is used (mcap_damage.usable_note)
 
     @property
     def identical(self) -> dict[str, bool]:
@@ -246,14 +248,19 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after."""
     path = Path(path)
     sets = list(sets)
-    md = read_metadata(path).get("session", {})
-    records = load_records(path)
-    if not len(records):
-        raise ReplayError(f"{path}: no records on /state")
+    try:  # a damaged or foreign file: one line naming it and what is wrong (issue #16)
+        md = read_metadata(path).get("session", {})
+        records = load_records(path)
+        note = usable_note(path, len(records))
+    except LogError as exc:
+        raise ReplayError(str(exc)) from None
     for f in (*INPUT_FIELDS, "user", "mode", "experiment"):
         if not np.isfinite(records[:, COL[f]]).any():
             raise ReplayError(f"{path}: column {f} is missing")
-    setup = setup_from_log(md, records, profile)
+    try:
+        setup = setup_from_log(md, records, profile)
+    except ReplayError as exc:
+        raise ReplayError(f"{path}: {exc}") from None
     setup.params = apply_sets(setup.params, sets)
     setup.source = str(path)
     cols = [COL[c] for c in ESTIMATE_COLUMNS]
@@ -261,7 +268,7 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     replayed = replay_records(records, setup)
     new = records.copy()
     new[:, cols] = replayed
-    return ReplayResult(new, recorded, replayed, setup, dict(md), sets)
+    return ReplayResult(new, recorded, replayed, setup, dict(md), sets, note)
 
 
 def describe_set(setup: ReplaySetup, records: np.ndarray) -> list[dict]:

@@ -34,21 +34,33 @@ class SessionInfo:
     schemas: dict[str, dict] = field(default_factory=dict)  # topic -> JSON schema
     complete: bool = False  # footer reached (file was closed properly)
     error: str | None = None  # why reading stopped early (truncated file)
+    undecodable: dict[str, int] = field(default_factory=dict)  # topic -> messages skipped (bad JSON)
+    first_undecodable: str | None = None  # "message M on topic T: reason"
 
 
 def iter_raw(path: str | Path) -> Iterator[Schema | Channel | Message | Metadata | Footer]:
-    """Schema/Channel/Message/Metadata/Footer records in file order; stops at a truncated record."""
+    """Schema/Channel/Message/Metadata/Footer records in file order; stops at a truncated record.
+
+    Raises :class:`~anklebot_hil.io.mcap_damage.LogError` at once for an empty or non-MCAP file.
+    """
+    from anklebot_hil.io.mcap_damage import check_magic
+
+    size = check_magic(path)
     with open(path, "rb") as fh:
         stream = io.BufferedReader(fh)  # type: ignore[arg-type]
         reader = StreamReader(stream, record_size_limit=1 << 30)
         it = reader.records
+        good = 0  # end of the last record read whole
         while True:
             try:
                 rec = next(it)
             except StopIteration:
                 return
             except Exception as exc:  # EndOfFile, struct.error, bad chunk: the writer was killed
-                raise _Truncated(f"{type(exc).__name__}: {exc}") from None
+                raise _Truncated(
+                    f"truncated or damaged after byte {good} of {size} ({type(exc).__name__}: {exc})"
+                ) from None
+            good = stream.tell()
             if isinstance(rec, Schema | Channel | Message | Metadata | Footer):
                 yield rec
 
@@ -75,7 +87,18 @@ def read_session_info(path: str | Path, topics: set[str] | None = None) -> Sessi
                 ch = channels.get(rec.channel_id)
                 if ch is None or (topics is not None and ch.topic not in topics):
                     continue
-                info.topics[ch.topic].append(orjson.loads(rec.data))
+                try:
+                    msg = orjson.loads(rec.data)
+                    if not isinstance(msg, dict):
+                        raise ValueError(f"a JSON {type(msg).__name__}, not an object")
+                except ValueError as exc:  # a flipped byte: skip the message, say which (issue #16)
+                    n_bad = info.undecodable.get(ch.topic, 0)
+                    info.undecodable[ch.topic] = n_bad + 1
+                    if info.first_undecodable is None:
+                        n = len(info.topics[ch.topic]) + n_bad
+                        info.first_undecodable = f"message {n} on topic {ch.topic} undecodable: {exc}"
+                    continue
+                info.topics[ch.topic].append(msg)
                 info.log_times[ch.topic].append(rec.log_time)
             elif isinstance(rec, Metadata):
                 info.metadata[rec.name] = dict(rec.metadata)
@@ -144,6 +167,15 @@ def recover(path: str | Path, out_path: str | Path, compression: str = "auto") -
     return RecoveryReport(out_path, counts, complete, error)
 
 
+def _numeric_row(msg: dict, fields: tuple[str, ...] | list[str]) -> list[float] | None:
+    """The message's fields as floats (missing -> NaN); None if one is not a number (damaged)."""
+    try:
+        row = [np.nan if (v := msg.get(f)) is None else float(v) for f in fields]
+    except (TypeError, ValueError):
+        return None
+    return row if row[0] == row[0] else None  # the cycle must be there
+
+
 def load_records(path: str | Path) -> np.ndarray:
     """The logged records as a ``(n, N_FIELDS)`` float64 array in ``RECORD_FIELDS`` order.
 
@@ -156,9 +188,10 @@ def load_records(path: str | Path) -> np.ndarray:
         return np.empty((0, N_FIELDS))
     tables: dict[str, np.ndarray] = {}
     for topic, fields in MCAP_ROW_TOPICS.items():
-        msgs = info.topics.get(topic, [])
-        arr = np.array([[m.get(f) for f in fields] for m in msgs], dtype=np.float64)
-        tables[topic] = arr.reshape(len(msgs), len(fields))
+        rows = [r for m in info.topics.get(topic, []) if (r := _numeric_row(m, fields)) is not None]
+        tables[topic] = np.array(rows, dtype=np.float64).reshape(len(rows), len(fields))
+    if not len(tables["/state"]):
+        return np.empty((0, N_FIELDS))
     st = tables["/state"]
     order = np.argsort(st[:, 0], kind="stable")
     st = st[order]
