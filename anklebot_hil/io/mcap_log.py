@@ -22,6 +22,8 @@ writes the summary and indexes. A killed file is read with :mod:`anklebot_hil.io
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
 import os
 import platform
@@ -242,6 +244,8 @@ class McapLogger:
         self.flushes = 0
         self.errors = 0
         self.last_error: str | None = None
+        self.write_failed: str | None = None  # disk full / I/O error: the log stopped (issue #16)
+        self.rows_not_logged = 0  # rows read from the ring after the log stopped
         self.closed = False
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -292,17 +296,21 @@ class McapLogger:
             self._thread.join(timeout_s)
             self._thread = None
         with self._lock:
-            if self._writer is not None:
+            if self._writer is not None and self.write_failed is None:
                 try:
                     self._drain_locked()
+                    self._writer.finish()
+                    self._fh.flush()
+                    if self.fsync:
+                        os.fsync(self._fh.fileno())
+                except OSError as exc:
+                    self._write_failed(exc)
                 except Exception as exc:
                     self._error(exc)
-                self._writer.finish()
-                self._fh.flush()
-                if self.fsync:
-                    os.fsync(self._fh.fileno())
-                self._fh.close()
-                self._writer = None
+            if self._fh is not None:
+                with contextlib.suppress(OSError):  # what was flushed stays (recoverable)
+                    self._fh.close()
+            self._writer = None
             self.closed = True
         return self.path
 
@@ -322,6 +330,8 @@ class McapLogger:
             "flushes": self.flushes,
             "errors": self.errors,
             "last_error": self.last_error,
+            "write_failed": self.write_failed,
+            "rows_not_logged": self.rows_not_logged,
         }
 
     # -- thread --------------------------------------------------------------------------------
@@ -330,12 +340,25 @@ class McapLogger:
             with self._lock:
                 if self._writer is None:
                     return
+                if self.write_failed is not None:  # keep the ring moving; nothing more is written
+                    self.rows_not_logged += len(self.reader.read())
+                    continue
                 try:
                     self._drain_locked()
                     if time.monotonic() - self._last_flush >= self.flush_period_s:
                         self._flush()
+                except OSError as exc:
+                    self._write_failed(exc)
                 except Exception as exc:
                     self._error(exc)
+
+    def _write_failed(self, exc: OSError) -> None:
+        """Disk full, file too large, I/O error: stop logging (once, one warning), keep what is on disk."""
+        self.errors += 1
+        name = errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+        self.write_failed = f"{name}: {exc.strerror or exc}"
+        self.last_error = self.write_failed
+        log.warning("mcap logger: cannot write %s (%s): logging stopped, the loop goes on", self.path, name)
 
     def _error(self, exc: Exception) -> None:
         self.errors += 1

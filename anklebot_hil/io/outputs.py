@@ -90,4 +90,12 @@ class Outputs:
             self._forwarder.join(1.0)
             while self.inbox.audit:
                 self.io.operator(self.inbox.audit.popleft())
-        return self.io.close() if self.io is not None else {}
+        out = self.io.close() if self.io is not None else {}
+        failed = out.get("mcap_stats", {}).get("write_failed")
+        if failed and "error" not in out:  # disk full / I/O error: the run went on, the log did not
+            n = out["mcap_stats"].get("rows_not_logged", 0)
+            out["error"] = (
+                f"log {out.get('mcap')} stopped early ({failed}); {n} cycles not logged; "
+                f"finish it with `anklebot-hil recover {out.get('mcap')}`"
+            )
+        return out
