@@ -172,7 +172,8 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
             from anklebot_hil.device.profile import load_profile
 
             cfg = load_config(path)
-            preflight_config(cfg, load_profile(cfg.profile), path)  # the same refusal as `run`
+            if Path(cfg.profile).exists():  # the same refusal as `run` (dirs: doctor's own checks)
+                preflight_config(cfg, load_profile(cfg.profile), path, check_dirs=False)
             s = Settings(
                 interface=cfg.bus.interface,
                 channel=cfg.bus.channel,

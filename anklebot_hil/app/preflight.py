@@ -70,13 +70,16 @@ def _reason(exc: OSError) -> str:
     return exc.strerror or errno.errorcode.get(exc.errno or 0, str(exc))
 
 
-def preflight_config(cfg: DaemonConfig, profile: Profile, source: Path | str) -> None:
-    """Everything ``run --config`` needs that validation of the file alone cannot see."""
+def preflight_config(
+    cfg: DaemonConfig, profile: Profile, source: Path | str, check_dirs: bool = True
+) -> None:
+    """Everything ``run --config`` needs that validation of the file alone cannot see (``doctor``
+    passes ``check_dirs=False``: it must not create the log directory)."""
     check_dbc()
     check_user(profile, cfg.experiment.user, source, "experiment.user")
     if cfg.zenoh.enabled:
         check_file(cfg.zenoh.config, source, "zenoh.config")
-    if cfg.log.enabled:
+    if cfg.log.enabled and check_dirs:
         check_output_dir(cfg.log.dir, source, "log.dir")
 
 
