@@ -33,12 +33,12 @@ ENABLED when the motor runs, else READY.
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections import deque
 from dataclasses import replace as dc_replace
 from pathlib import Path
 from typing import NamedTuple
+from typing import Protocol as TypingProtocol
 
 import can
 
@@ -62,6 +62,12 @@ HEARTBEAT_PERIOD_S = 0.100
 HEARTBEAT_TIMEOUT_S = 0.35
 OVERVELOCITY_FACTOR = 2.0
 _NO_FAULTS = ActiveFaults(())
+
+
+class _Stoppable(TypingProtocol):
+    """What :meth:`Firmware.run_realtime` polls: a ``threading.Event`` or the CLI's signal flag."""
+
+    def is_set(self) -> bool: ...
 
 
 class Truth(NamedTuple):
@@ -558,7 +564,7 @@ class Firmware:
 
     # ------------------------------------------------------------------------------------ realtime
     def run_realtime(
-        self, stop_event: threading.Event, spin_s: float = 0.0, max_catchup_ticks: int = 20
+        self, stop_event: _Stoppable, spin_s: float = 0.0, max_catchup_ticks: int = 20
     ) -> dict[str, float]:
         """Tick at ``rate_hz`` on absolute deadlines (sleep, then spin the last ``spin_s``) until
         ``stop_event`` is set. Late ticks are caught up back-to-back (emulator time stays ``k Ts``);

@@ -38,7 +38,7 @@ def _load_profile(path: Path) -> Profile:
     try:
         return load_profile(path)
     except ProfileError as exc:
-        _fail(f"bad profile:\n{exc}")
+        _fail(str(exc))  # "FILE: field: reason", one line per problem
 
 
 @app.command()
@@ -65,13 +65,17 @@ def demo(
 ) -> None:
     """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default."""
     from anklebot_hil.app.demo import run_demo
+    from anklebot_hil.app.preflight import preflight_demo
     from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 
     prof = _load_profile(profile)
     try:
         check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
+        preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
     except BusLoadError as exc:
         _fail(f"refusing to start: {exc}")
+    except ProfileError as exc:
+        _fail(str(exc))
     summary = run_demo(
         prof,
         experiment=experiment,
@@ -94,6 +98,10 @@ def demo(
             orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY).decode()
         )
         sys.stdout.write("\n")
+    if "error" in summary:  # the I/O process did not finish the log in time (docs/shutdown-and-errors.md)
+        from anklebot_hil.app.service import EXIT_IO
+
+        raise typer.Exit(EXIT_IO)
 
 
 @app.command()
@@ -103,14 +111,16 @@ def run(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
 ) -> None:
     """The service entry point: bus, profile, Zenoh and logs from the config file."""
+    from anklebot_hil.app.preflight import preflight_config
     from anklebot_hil.app.service import run_service
     from anklebot_hil.device.config import load_config
 
     try:
         cfg = load_config(config)
+        prof = load_profile(cfg.profile)
+        preflight_config(cfg, prof, config)  # before any process is spawned
     except ProfileError as exc:
-        _fail(f"bad config:\n{exc}")
-    prof = _load_profile(cfg.profile)
+        _fail(str(exc))  # "FILE: field: reason", exit 2
     code = run_service(cfg, prof, duration_s=duration, as_json=as_json)
     raise typer.Exit(code)
 
@@ -237,10 +247,13 @@ def analyze(
     """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
     from anklebot_hil.evaluation.analyze import AnalyzeError, analyze_files
 
+    notes: list[str] = []
     try:
-        report = analyze_files(files, output, drop_s=drop)
+        report = analyze_files(files, output, drop_s=drop, notes=notes)
     except (AnalyzeError, OSError) as exc:
         _fail(f"analyze: {exc}")
+    for note in notes:  # damaged logs: what was used (docs/shutdown-and-errors.md)
+        typer.secho(f"analyze: {note}", err=True, fg=typer.colors.YELLOW)
     typer.echo(f"report: {report}")
 
 
@@ -269,6 +282,8 @@ def replay(
         res = replay_file(file, set_ or [], profile=prof)
     except ReplayError as exc:
         _fail(f"replay: {exc}")
+    if res.note is not None:
+        typer.secho(f"replay: {res.note}", err=True, fg=typer.colors.YELLOW)
     console = Console()
     same = res.identical
     n = len(res.records)
@@ -296,6 +311,30 @@ def replay(
     console.print(t)
     if output is not None:
         console.print(f"replayed session: {write_replay(res, output)}")
+
+
+@app.command()
+def recover(
+    file: Annotated[Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)")],
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap")
+    ] = None,
+) -> None:
+    """Rewrite what a killed or damaged log still holds as a finished, indexed MCAP file."""
+    from anklebot_hil.io.mcap_damage import LogError
+    from anklebot_hil.io.mcap_recover import recover as recover_file
+
+    out = output or file.with_suffix(".recovered.mcap")
+    try:
+        rep = recover_file(file, out)
+    except LogError as exc:
+        _fail(f"recover: {exc}")
+    n = rep.messages.get("/state", 0)
+    if n == 0:
+        out.unlink(missing_ok=True)
+        _fail(f"recover: {file}: no usable cycles on /state" + (f" ({rep.error})" if rep.error else ""))
+    state = "finished" if rep.complete else f"unfinished: {rep.error}" if rep.error else "unfinished"
+    typer.echo(f"{file} ({state}): {n} cycles, {sum(rep.messages.values())} messages -> {out}")
 
 
 def main() -> None:

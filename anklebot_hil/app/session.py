@@ -116,6 +116,7 @@ def run_emulated(
     sim_channel: bool = False,
     rt_priority: int | None = None,
     emulator_profile: Profile | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
 
@@ -128,6 +129,8 @@ def run_emulated(
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
     :class:`~anklebot_hil.loop.daemon.SimLink`, which saves three frames per cycle (the same data).
+    ``stop()`` (e.g. a :class:`~anklebot_hil.loop.signals.StopFlag` set by SIGTERM) ends the run
+    early: the torque is ramped to zero and the motor disabled first.
     """
     from firmware_sim.faults import FaultPlan
     from firmware_sim.firmware import Firmware
@@ -171,7 +174,7 @@ def run_emulated(
     wall0 = time.perf_counter()
     try:
         if realtime:
-            _run_realtime(daemon, fw, collector, n_cycles, progress, rt_priority)
+            _run_realtime(daemon, fw, collector, n_cycles, progress, rt_priority, stop)
         else:
 
             def every_block(t: float) -> None:
@@ -181,7 +184,7 @@ def run_emulated(
                 if progress is not None:
                     progress(t, total)
 
-            run_lockstep(daemon, fw, n_cycles, every_block)
+            run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
         records = collector.records()
     finally:
@@ -208,10 +211,16 @@ def run_lockstep(
     n_cycles: int,
     every_block: Callable[[float], None] | None = None,
     block: int = 1000,
+    stop: Callable[[], bool] | None = None,
 ) -> None:
     """Deterministic simulated time: per period the firmware ticks once, then the daemon cycles once."""
     clock = LockstepClock(daemon.ts)
-    drive(daemon, clock, n_cycles=n_cycles, tick=fw.tick, every=block, on_every=every_block)
+    stopped = (lambda _k: stop()) if stop is not None else None
+    drive(
+        daemon, clock, n_cycles=n_cycles, tick=fw.tick, every=block, on_every=every_block, after_cycle=stopped
+    )
+    if stop is not None and stop():
+        ramp_down(daemon, fw.tick, clock)
     if every_block is not None:
         every_block(clock.now())
 
@@ -223,6 +232,7 @@ def _run_realtime(
     n_cycles: int,
     progress: Callable[[float, float], None] | None,
     rt_priority: int | None = None,
+    stop_run: Callable[[], bool] | None = None,
 ) -> None:
     """Emulator thread with its own deadlines + daemon loop on this thread, sharing the GIL.
 
@@ -267,7 +277,10 @@ def _run_realtime(
             n_cycles=n_cycles,
             every=every,
             on_every=(lambda t: progress(t, total)) if progress else None,
+            after_cycle=(lambda _k: stop_run()) if stop_run is not None else None,
         )
+        if stop_run is not None and stop_run():
+            ramp_down(daemon, None, clock)
     finally:
         daemon.timing.skipped_deadlines = clock.skipped
         stop.set()
@@ -277,6 +290,14 @@ def _run_realtime(
         sys.setswitchinterval(old_switch)
         if rt_priority is not None:
             os.sched_setscheduler(0, *old_policy)
+
+
+def ramp_down(daemon: Daemon, tick: Callable[[], None] | None, clock: LockstepClock | RealtimeClock) -> None:
+    """Stop requested (SIGTERM/SIGINT): keep cycling while the torque ramps to zero and the motor is
+    disabled (:class:`~anklebot_hil.safety.ramp.ShutdownRamp`); ``tick`` steps a lockstep firmware."""
+    daemon.begin_shutdown()
+    if not daemon.shutdown_done:
+        drive(daemon, clock, tick=tick, after_cycle=lambda _k: daemon.shutdown_done)
 
 
 def _try_fifo(priority: int) -> None:

@@ -30,6 +30,7 @@ from pydantic import BaseModel, ValidationError
 
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode, Profile, load_profile
+from anklebot_hil.io.mcap_damage import LogError, usable_note
 from anklebot_hil.io.mcap_recover import load_records, read_session_info
 from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import SetObserverParam
@@ -247,6 +248,7 @@ class ReplayResult:
     setup: ReplaySetup
     metadata: dict[str, str]
     sets: list[str]
+    note: str | None = None  # what is damaged and how much is used (mcap_damage.usable_note)
 
     @property
     def identical(self) -> dict[str, bool]:
@@ -265,18 +267,23 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after."""
     path = Path(path)
     sets = list(sets)
-    info = read_session_info(path, topics={"/operator"})
-    md = dict(info.metadata.get("session", {}))
-    obs_md = info.metadata.get("observers", {})
-    if not md.get("observers") and obs_md.get("observers"):  # written by the logger (loop/param_log.py)
-        md["observers"] = obs_md["observers"]
-    records = load_records(path)
-    if not len(records):
-        raise ReplayError(f"{path}: no records on /state")
+    try:  # a damaged or foreign file: one line naming it and what is wrong (issue #16)
+        info = read_session_info(path, topics={"/operator"})
+        md = dict(info.metadata.get("session", {}))
+        obs_md = info.metadata.get("observers", {})
+        if not md.get("observers") and obs_md.get("observers"):  # written by the logger (loop/param_log.py)
+            md["observers"] = obs_md["observers"]
+        records = load_records(path)
+        note = usable_note(path, len(records))
+    except LogError as exc:
+        raise ReplayError(str(exc)) from None
     for f in (*INPUT_FIELDS, "user", "mode", "experiment"):
         if not np.isfinite(records[:, COL[f]]).any():
             raise ReplayError(f"{path}: column {f} is missing")
-    setup = setup_from_log(md, records, profile)
+    try:
+        setup = setup_from_log(md, records, profile)
+    except ReplayError as exc:
+        raise ReplayError(f"{path}: {exc}") from None
     setup.params = apply_sets(setup.params, sets)
     setup.changes = changes_from_log(info.topics.get("/operator", []))
     setup.source = str(path)
@@ -285,7 +292,7 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     replayed = replay_records(records, setup)
     new = records.copy()
     new[:, cols] = replayed
-    return ReplayResult(new, recorded, replayed, setup, dict(md), sets)
+    return ReplayResult(new, recorded, replayed, setup, dict(md), sets, note)
 
 
 def describe_set(setup: ReplaySetup, records: np.ndarray) -> list[dict]:

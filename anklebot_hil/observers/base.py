@@ -49,7 +49,7 @@ class ObserverParams(BaseModel):
     swap with :meth:`Observer.apply_params`, or accept one slow cycle with :meth:`Observer.set_params`.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
     gmo_k_i: float = Field(
         default=4.0, ge=0.1, le=100.0, description="GMO gain K_I (1/s), the residual's cut-off (Eq. 10)"
