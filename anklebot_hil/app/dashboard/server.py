@@ -1,0 +1,286 @@
+"""``anklebot-hil dashboard``: one page over HTTP, decimated data over a WebSocket (aiohttp).
+
+aiohttp rather than Starlette + uvicorn: one dependency gives the HTTP server, the WebSocket server
+with per-connection write back-pressure (``send_str`` waits for the socket to drain past 64 KiB) and
+the WebSocket client the tests and the benchmark use; no ASGI layer in between.
+
+Fan-out: every tick (``1 / push_hz``) the Zenoh queue is drained into the :class:`Window`, the new
+rows are serialised once and offered to each page's bounded queue. A page that does not read (a
+frozen tab) fills its queue: further frames are dropped and counted for it (memory stays bounded)
+and it gets the whole window again once it reads. Messages from the page are JSON
+``{"type": "cmd", "id": n, "verb": "...", "args": {...}}``; anything else is answered with an error
+and counted, never fatal.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import secrets
+import time
+from dataclasses import dataclass, field
+from importlib.resources import files
+from typing import Any
+
+import orjson
+from aiohttp import WSMsgType, web
+
+from anklebot_hil.app.dashboard.feed import VERBS, ZenohFeed
+from anklebot_hil.app.dashboard.window import Window
+
+STATIC = files("anklebot_hil.app.dashboard").joinpath("static")
+TOKEN_COOKIE = "anklebot_dashboard_token"
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def parse_listen(listen: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port) with a clear error."""
+    host, sep, port = listen.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise ValueError(f"--listen {listen!r}: expected HOST:PORT, e.g. 127.0.0.1:8080")
+    return host.strip("[]"), int(port)
+
+
+@dataclass(eq=False)
+class Page:
+    """One connected page and its bounded outgoing queue."""
+
+    ws: web.WebSocketResponse
+    queue: asyncio.Queue[str] = field(default_factory=lambda: asyncio.Queue(maxsize=32))
+    sent: int = 0
+    dropped: int = 0
+    bad_messages: int = 0
+    resync: bool = False
+
+    def offer(self, text: str) -> None:
+        try:
+            self.queue.put_nowait(text)
+        except asyncio.QueueFull:
+            self.dropped += 1
+            self.resync = True
+
+
+class Dashboard:
+    def __init__(
+        self,
+        feed: ZenohFeed,
+        *,
+        token: str | None = None,
+        push_hz: float = 40.0,
+        panel_hz: float = 5.0,
+        decimate: int = 10,
+        window_s: float = 10.0,
+        bridges: list[Any] | None = None,
+    ) -> None:
+        self.feed = feed
+        self.window = Window(window_s=window_s, decimate=decimate)
+        self.token = token
+        self.push_period = 1.0 / push_hz
+        self.panel_period = 1.0 / panel_hz
+        self.pages: set[Page] = set()
+        self.bridges = bridges or []  # e.g. the Foxglove bridge: .feed(kind, msg)
+        self.bad_payloads = 0
+        self.commands = 0
+        self.ticks = 0
+        self._event = asyncio.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._n_estimators = 0
+        self._alive_seen = False
+
+    # -- app ---------------------------------------------------------------------------------------
+    def app(self) -> web.Application:
+        app = web.Application(middlewares=[self._auth])
+        app.router.add_get("/", self._index)
+        app.router.add_get("/ws", self._ws)
+        app.router.add_get("/stats", self._stats)
+        app.router.add_get("/static/{path:.+}", self._static)
+        app.on_startup.append(self._on_startup)
+        app.on_cleanup.append(self._on_cleanup)
+        return app
+
+    @web.middleware
+    async def _auth(self, request: web.Request, handler: Any) -> web.StreamResponse:
+        if self.token is None:
+            return await handler(request)
+        given = request.query.get("token") or request.cookies.get(TOKEN_COOKIE) or ""
+        if not secrets.compare_digest(given, self.token):
+            return web.Response(status=401, text="access token required: open the URL printed at start\n")
+        resp = await handler(request)
+        if request.query.get("token") and not resp.prepared:
+            resp.set_cookie(TOKEN_COOKIE, self.token, httponly=True, samesite="Strict")
+        return resp
+
+    async def _index(self, request: web.Request) -> web.Response:
+        return web.Response(body=STATIC.joinpath("index.html").read_bytes(), content_type="text/html")
+
+    async def _static(self, request: web.Request) -> web.Response:
+        parts = request.match_info["path"].split("/")
+        if any(p in ("", ".", "..") for p in parts):
+            raise web.HTTPNotFound()
+        node = STATIC
+        for p in parts:
+            node = node.joinpath(p)
+        if not node.is_file():
+            raise web.HTTPNotFound()
+        ctype = {"js": "text/javascript", "css": "text/css"}.get(parts[-1].rsplit(".", 1)[-1], "text/plain")
+        return web.Response(body=node.read_bytes(), content_type=ctype)
+
+    async def _stats(self, request: web.Request) -> web.Response:
+        return web.json_response(self.stats())
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "alive": self.feed.alive,
+            "zenoh_messages": self.feed.received,
+            "ticks": self.ticks,
+            "bad_payloads": self.bad_payloads,
+            "commands": self.commands,
+            "window_rows": len(self.window.cycles),
+            "malformed_batches": self.window.malformed,
+            "pages": [
+                {"sent": p.sent, "dropped": p.dropped, "queued": p.queue.qsize(), "bad_messages": p.bad_messages}
+                for p in self.pages
+            ],
+        }
+
+    # -- background tick ---------------------------------------------------------------------------
+    async def _on_startup(self, app: web.Application) -> None:
+        self._loop = asyncio.get_running_loop()
+        self.feed._on_event = lambda: self._loop.call_soon_threadsafe(self._event.set) if self._loop else None
+        self._task = asyncio.create_task(self._run())
+
+    async def _on_cleanup(self, app: web.Application) -> None:
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+        for p in list(self.pages):
+            await p.ws.close()
+
+    async def _run(self) -> None:
+        next_panel = 0.0
+        alive = self.feed.alive
+        while True:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._event.wait(), self.push_period)
+            self._event.clear()
+            self.ticks += 1
+            self._ingest()
+            w = self.window
+            if len(w.estimators) != self._n_estimators:
+                self._n_estimators = len(w.estimators)
+                self._broadcast(self._hello())
+            delta = w.delta()
+            if delta is not None:
+                self._broadcast(delta)
+            now = time.monotonic()
+            if now >= next_panel or self.feed.alive != alive:
+                alive = self.feed.alive
+                if self.feed.status is not None:
+                    w.feed_status(self.feed.status)
+                self._broadcast(w.panel(alive))
+                next_panel = now + self.panel_period
+
+    def _ingest(self) -> None:
+        for kind, payload in self.feed.drain():
+            try:
+                msg = orjson.loads(payload)
+                if not isinstance(msg, dict):
+                    raise ValueError("not an object")
+            except ValueError:
+                self.bad_payloads += 1
+                continue
+            if kind != "safety":
+                self.window.feed(kind, msg)
+            for b in self.bridges:
+                b.feed(kind, msg)
+
+    def _broadcast(self, msg: dict[str, Any]) -> None:
+        if not self.pages:
+            return
+        text = orjson.dumps(msg).decode()
+        for p in self.pages:
+            p.offer(text)
+
+    # -- one page ----------------------------------------------------------------------------------
+    async def _ws(self, request: web.Request) -> web.WebSocketResponse:
+        ws = web.WebSocketResponse(heartbeat=30.0, max_msg_size=1 << 16)
+        await ws.prepare(request)
+        page = Page(ws)
+        self._greet(page)
+        self.pages.add(page)
+        pump = asyncio.create_task(self._pump(page))
+        try:
+            async for msg in ws:
+                if msg.type == WSMsgType.TEXT:
+                    self._on_message(page, msg.data)
+                elif msg.type == WSMsgType.BINARY:
+                    page.bad_messages += 1
+                    self._reply(page, {"type": "error", "error": "binary messages are not accepted"})
+        finally:
+            self.pages.discard(page)
+            pump.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await pump
+        return ws
+
+    def _greet(self, page: Page) -> None:
+        w = self.window
+        for m in (self._hello(), w.snapshot(), w.panel(self.feed.alive)):
+            page.offer(orjson.dumps(m).decode())
+
+    async def _pump(self, page: Page) -> None:
+        while True:
+            text = await page.queue.get()
+            if page.resync and page.queue.empty():  # it fell behind: send the whole window again
+                page.resync = False
+                text = orjson.dumps(self.window.snapshot()).decode()
+            try:
+                await page.ws.send_str(text)
+            except (ConnectionResetError, RuntimeError):
+                return
+            page.sent += 1
+
+    def _hello(self) -> dict[str, Any]:
+        return {**self.window.hello(), "device_id": self.feed.keys.device_id}
+
+    def _reply(self, page: Page, msg: dict[str, Any]) -> None:
+        page.offer(orjson.dumps(msg).decode())
+
+    def _on_message(self, page: Page, data: str) -> None:
+        try:
+            msg = orjson.loads(data)
+            if not isinstance(msg, dict) or msg.get("type") != "cmd":
+                raise ValueError('expected {"type": "cmd", "verb": ..., "args": {...}}')
+            verb, args, cid = msg.get("verb"), msg.get("args", {}), msg.get("id")
+            if not isinstance(verb, str) or not isinstance(args, dict):
+                raise ValueError("verb must be a string and args an object")
+        except ValueError as exc:
+            page.bad_messages += 1
+            self._reply(page, {"type": "error", "error": f"malformed message: {exc}"[:300]})
+            return
+        if verb not in VERBS:
+            self._reply(
+                page,
+                {"type": "reply", "id": cid, "verb": verb, "ok": False,
+                 "error": f"unknown command {verb!r} (have {', '.join(VERBS)})"},
+            )  # fmt: skip
+            return
+        self.commands += 1
+        asyncio.create_task(self._command(page, cid, verb, args))
+
+    async def _command(self, page: Page, cid: Any, verb: str, args: dict[str, Any]) -> None:
+        out = await asyncio.to_thread(self.feed.command, verb, args)
+        self._reply(page, {"type": "reply", "id": cid, "verb": verb, **out, "ok": bool(out.get("ok"))})
+
+
+def new_token() -> str:
+    return secrets.token_urlsafe(18)
