@@ -124,14 +124,18 @@ def monitor(
 def dashboard(
     connect: Annotated[str | None, typer.Option(help="Zenoh endpoint of the daemon")] = None,
     device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
-    listen: Annotated[str, typer.Option(help="HOST:PORT of the page (loopback by default)")] = "127.0.0.1:8080",
+    listen: Annotated[
+        str, typer.Option(help="HOST:PORT of the page (loopback by default)")
+    ] = "127.0.0.1:8080",
     allow_remote: Annotated[
         bool, typer.Option("--allow-remote", help="allow a non-loopback --listen (prints an access token)")
     ] = False,
     zenoh_config: Annotated[
         Path | None, typer.Option(help="Zenoh JSON5 config for the dashboard's session (e.g. credentials)")
     ] = None,
-    foxglove: Annotated[bool, typer.Option("--foxglove", help="also serve Foxglove's WebSocket protocol")] = False,
+    foxglove: Annotated[
+        bool, typer.Option("--foxglove", help="also serve Foxglove's WebSocket protocol")
+    ] = False,
     foxglove_port: Annotated[int, typer.Option(help="Foxglove WebSocket port")] = 8765,
     foxglove_every: Annotated[int, typer.Option(min=1, help="Foxglove: send every N-th cycle")] = 10,
 ) -> None:

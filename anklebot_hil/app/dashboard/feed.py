@@ -126,10 +126,7 @@ class ZenohFeed:
         if not replies:
             return {"ok": False, "error": "no reply (daemon offline?)"}
         r = replies[0]
-        if r.ok is not None:
-            data = r.ok.payload.to_bytes()
-        else:
-            data = r.err.payload.to_bytes()
+        data = r.ok.payload.to_bytes() if r.ok is not None else r.err.payload.to_bytes()
         try:
             out = orjson.loads(data)
         except orjson.JSONDecodeError:

@@ -56,9 +56,7 @@ class FoxgloveBridge:
             )
             for topic, sf in TOPIC_SCHEMAS.items()
         }
-        self.server = foxglove.start_server(
-            name="anklebot-hil", host=host, port=port, context=self.context
-        )
+        self.server = foxglove.start_server(name="anklebot-hil", host=host, port=port, context=self.context)
         self.port = self.server.port
         self.sent = dict.fromkeys(self.channels, 0)
 
@@ -73,7 +71,9 @@ class FoxgloveBridge:
             first, count = int(msg["seq_first"]), int(msg["count"])
         except (KeyError, TypeError, ValueError):
             return
-        topics = ("/estimates",) if kind == "estimates" else tuple(t for t in MCAP_ROW_TOPICS if t != "/estimates")
+        topics = (
+            ("/estimates",) if kind == "estimates" else tuple(t for t in MCAP_ROW_TOPICS if t != "/estimates")
+        )
         t_col = msg.get("t_s")
         for i in range((-first) % self.every, count, self.every):
             cycle = first + i

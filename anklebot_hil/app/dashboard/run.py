@@ -63,7 +63,9 @@ def run_dashboard(
         try:
             from anklebot_hil.app.dashboard.foxglove_bridge import FoxgloveBridge
         except ImportError as exc:
-            raise DashboardError(f"--foxglove needs foxglove-sdk: pip install 'anklebot-hil[foxglove]' ({exc})")
+            raise DashboardError(
+                f"--foxglove needs foxglove-sdk: pip install 'anklebot-hil[foxglove]' ({exc})"
+            ) from exc
         fox = FoxgloveBridge("127.0.0.1" if token is None else host, foxglove_port, foxglove_every)
         bridges.append(fox)
         print(f"foxglove: ws://127.0.0.1:{fox.port} (Foxglove app: open connection, Foxglove WebSocket)",

@@ -147,7 +147,12 @@ class Dashboard:
             "window_rows": len(self.window.cycles),
             "malformed_batches": self.window.malformed,
             "pages": [
-                {"sent": p.sent, "dropped": p.dropped, "queued": p.queue.qsize(), "bad_messages": p.bad_messages}
+                {
+                    "sent": p.sent,
+                    "dropped": p.dropped,
+                    "queued": p.queue.qsize(),
+                    "bad_messages": p.bad_messages,
+                }
                 for p in self.pages
             ],
         }
@@ -168,6 +173,7 @@ class Dashboard:
     async def _run(self) -> None:
         next_panel = 0.0
         alive = self.feed.alive
+        flag_changes = 0
         while True:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._event.wait(), self.push_period)
@@ -182,7 +188,8 @@ class Dashboard:
             if delta is not None:
                 self._broadcast(delta)
             now = time.monotonic()
-            if now >= next_panel or self.feed.alive != alive:
+            if now >= next_panel or self.feed.alive != alive or w.flag_changes != flag_changes:
+                flag_changes = w.flag_changes
                 alive = self.feed.alive
                 if self.feed.status is not None:
                     w.feed_status(self.feed.status)

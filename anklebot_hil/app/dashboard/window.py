@@ -107,6 +107,8 @@ class Window:
         self.cycles: deque[int] = deque()
         self.series: dict[str, deque[float | None]] = {}
         self._pending: list[int] = []  # cycles appended since the last delta()
+        self._restarted = False
+        self.flag_changes = 0  # transitions of the flag word seen (the server pushes a panel on change)
         self._flags_word = 0
         self._severity = 0
         self.mode: int | None = None
@@ -154,6 +156,11 @@ class Window:
         t = vals.get("t_s")
         if t is None:
             return
+        if self.cycles and cycle <= self.cycles[-1]:  # the daemon restarted: start a new window
+            self.cycles.clear()
+            self.series.clear()
+            self._pending.clear()
+            self._restarted = True
         self.cycles.append(cycle)
         for k, v in vals.items():
             self.series.setdefault(k, deque()).append(v)
@@ -175,6 +182,7 @@ class Window:
             word = int(f) if isinstance(f, int | float) and math.isfinite(f) else 0
             if word != last:
                 changed = word ^ last
+                self.flag_changes += 1
                 for bit, st in self.flags.items():
                     if changed >> bit & 1:
                         st.on = bool(word >> bit & 1)
@@ -209,9 +217,7 @@ class Window:
         for st in self.flags.values():
             if st.name in latched:
                 st.latched = True
-            elif st.latched and (
-                t_status is None or st.last_event_t is None or t_status >= st.last_event_t
-            ):
+            elif st.latched and (t_status is None or st.last_event_t is None or t_status >= st.last_event_t):
                 st.latched = False
 
     # -- views -----------------------------------------------------------------------------------
@@ -236,6 +242,9 @@ class Window:
         """Rows appended since the last call (None if nothing new)."""
         n = len(self._pending)
         self._pending.clear()
+        if self._restarted:
+            self._restarted = False
+            return self.snapshot()
         if n == 0:
             return None
         return {"type": "data", "reset": False, **self._rows(n)}

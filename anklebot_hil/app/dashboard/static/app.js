@@ -7,7 +7,7 @@
   const PALETTE = ["#e06c00", "#1f9d55", "#7b3fbf", "#1f6feb", "#c2185b", "#00897b", "#795548", "#5c6bc0"];
   const st = {
     ws: null, windowS: 10, columns: [], estimators: [], cols: {}, cycle: [],
-    alive: false, updates: 0, messages: 0, lastPanel: null, lastReply: null, dirty: false, backoff: 500,
+    alive: false, flagShown: {}, updates: 0, messages: 0, lastPanel: null, lastReply: null, dirty: false, backoff: 500,
   };
   window.dash = st; // for tests and for curious operators (read-only use)
 
@@ -18,7 +18,7 @@
   function mkPlot(el, series, height) {
     const opts = {
       width: el.clientWidth || 800, height: height,
-      scales: { x: { time: false } },
+      scales: { x: { time: false }, y: { range: (u, lo, hi) => (hi - lo < 1e-9 ? [lo - 1, hi + 1] : uPlot.rangeNum(lo, hi, 0.1, true)) } },
       axes: [{ label: "t (s)", stroke: "#6b7585", grid: { stroke: "#eef0f3" } }, { stroke: "#6b7585", grid: { stroke: "#eef0f3" }, size: 52 }],
       legend: { live: false },
       cursor: { show: false },
@@ -44,7 +44,7 @@
       torque: { el: "plot-torque", h: 260, s: tq },
       cmd: { el: "plot-cmd", h: 160, s: [{ col: "tau_cmd_nm", s: { label: "τcmd", stroke: "#c2185b", width: 1.6 } }] },
     };
-    plots = {};
+    plots = {}; st.plots = plots;
     for (const [k, d] of Object.entries(defs)) {
       const el = $(d.el); el.innerHTML = "";
       plots[k] = { u: mkPlot(el, d.s.map((x) => x.s), d.h), cols: d.s.map((x) => x.col) };
@@ -101,11 +101,11 @@
       m.nrmse[e.column] === null || m.nrmse[e.column] === undefined ? "—" : (100 * m.nrmse[e.column]).toFixed(1) + " %"]));
     const tm = m.timing || {};
     table($("timing"), [["lateness p99", fmt(tm.lateness_p99_us, 0) + " µs"], ["lateness max", fmt(tm.lateness_max_us, 0) + " µs"],
-      ["overruns", tm.overruns ?? "—"], ["stalls > 10 periods", tm.stalls ?? "—"], ["bus load", m.bus_load === null || m.bus_load === undefined ? "—" : (100 * m.bus_load).toFixed(0) + " %"]]);
+      ["overruns", tm.overruns ?? "—"], ["stalls > 10 periods", tm.stalls ?? "—"], ["CAN bus load", m.bus_load && typeof m.bus_load.fraction === "number" ? (100 * m.bus_load.fraction).toFixed(0) + " %" : "—"]]);
     const fr = [];
     for (const [k, v] of Object.entries(m.frames || {})) {
-      if (v !== null && typeof v === "object") { const sum = Object.values(v).reduce((a, b) => a + (typeof b === "number" ? b : 0), 0); fr.push([k, sum]); }
-      else fr.push([k, v]);
+      if (v !== null && typeof v === "object") { const sum = Object.values(v).reduce((a, b) => a + (typeof b === "number" ? b : 0), 0); fr.push(["CAN " + k.replace(/_/g, " "), sum]); }
+      else fr.push(["CAN " + k.replace(/_/g, " "), v]);
     }
     const s = (m.stream || {}).state || {};
     fr.push(["stream batches", s.messages ?? "—"], ["lost batches / cycles", `${s.lost_batches ?? "—"} / ${s.lost_cycles ?? "—"}`], ["publisher dropped", s.publisher_dropped ?? "—"]);
@@ -118,7 +118,10 @@
     const latched = [];
     m.flags.forEach((f, i) => {
       const tr = body.rows[i];
-      if (tr.dataset.state !== f.state) { tr.dataset.state = f.state; tr.cells[2].firstChild.textContent = f.state; }
+      if (tr.dataset.state !== f.state) {
+        tr.dataset.state = f.state; tr.cells[2].firstChild.textContent = f.state;
+        const t = st.cols.t_s; st.flagShown[f.name] = { state: f.state, page_t: t && t.length ? t[t.length - 1] : null };
+      }
       tr.cells[3].textContent = f.last_event_t === null ? "" : fmt(f.last_event_t, 3);
       if (f.state === "latched") latched.push(f.name);
     });
