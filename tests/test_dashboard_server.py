@@ -223,6 +223,7 @@ def _raw_ws_that_never_reads(port: int) -> socket.socket:
     """A WebSocket handshake by hand, a tiny receive buffer, and then never a recv() again."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.settimeout(30)
     sock.connect(("127.0.0.1", port))
     key = base64.b64encode(os.urandom(16)).decode()
     sock.sendall(
@@ -244,7 +245,7 @@ def test_a_page_that_stops_reading_has_frames_dropped_and_counted_memory_bounded
     async def main() -> None:
         dash = Dashboard(stack["feed"])
         server = await _serve(dash)
-        stuck = _raw_ws_that_never_reads(server.port)
+        stuck = await asyncio.to_thread(_raw_ws_that_never_reads, server.port)  # not on this loop
         try:
             async with aiohttp.ClientSession() as s, s.ws_connect(server.make_url("/ws")) as ws:
                 await _until(lambda: len(dash.pages) == 2)
@@ -280,8 +281,8 @@ def test_an_access_token_is_required_when_one_is_set(stack: dict[str, Any]) -> N
     async def main() -> None:
         dash = Dashboard(stack["feed"], token="s3cret-token")
         server = await _serve(dash)
-        try:
-            async with aiohttp.ClientSession() as s:
+        try:  # unsafe=True: keep cookies of an IP-address host, as browsers do
+            async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as s:
                 for path in ("/", "/ws", "/stats", "/static/app.js"):
                     async with s.get(server.make_url(path)) as r:
                         assert r.status == 401, path
@@ -304,6 +305,11 @@ def test_a_non_loopback_listen_needs_the_explicit_flag() -> None:
         run_dashboard(connect=None, device_id=DEVICE, listen="0.0.0.0:8080")
     with pytest.raises(ValueError, match="expected HOST:PORT"):
         run_dashboard(connect=None, device_id=DEVICE, listen="8080")
+
+
+#: foxglove-sdk >= 0.2x negotiates ``foxglove.sdk.v1`` (the renamed ``foxglove.websocket.v1``) and
+#: refuses a client offering only the old name; the messages are the same protocol.
+FOXGLOVE_PROTOCOLS = ("foxglove.websocket.v1", "foxglove.sdk.v1")
 
 
 # -- Foxglove ----------------------------------------------------------------------------------------
@@ -334,9 +340,11 @@ def test_foxglove_channels_and_schemas_match_the_mcap_and_messages_arrive(
         try:
             async with (
                 aiohttp.ClientSession() as s,
-                s.ws_connect(f"ws://127.0.0.1:{bridge.port}", protocols=("foxglove.websocket.v1",)) as ws,
+                s.ws_connect(
+                    f"ws://127.0.0.1:{bridge.port}/", protocols=FOXGLOVE_PROTOCOLS, compress=0
+                ) as ws,
             ):
-                assert ws.protocol == "foxglove.websocket.v1"
+                assert ws.protocol in FOXGLOVE_PROTOCOLS
                 channels: dict[int, dict] = {}
                 while len(channels) < len(bridge.channels):
                     m = json.loads((await ws.receive(timeout=30)).data)
