@@ -100,6 +100,10 @@ class ZenohFeed:
 
         return cb
 
+    def set_listener(self, on_event: Callable[[], None]) -> None:
+        """Called (from a Zenoh thread) when the daemon's liveliness changes."""
+        self._on_event = on_event
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
         if alive != self.alive:
@@ -126,7 +130,12 @@ class ZenohFeed:
         if not replies:
             return {"ok": False, "error": "no reply (daemon offline?)"}
         r = replies[0]
-        data = r.ok.payload.to_bytes() if r.ok is not None else r.err.payload.to_bytes()
+        if r.ok is not None:
+            data = r.ok.payload.to_bytes()
+        elif r.err is not None:
+            data = r.err.payload.to_bytes()
+        else:
+            return {"ok": False, "error": "empty reply"}
         try:
             out = orjson.loads(data)
         except orjson.JSONDecodeError:

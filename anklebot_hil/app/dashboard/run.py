@@ -23,7 +23,9 @@ async def _serve(dash: Dashboard, host: str, port: int, url: str) -> None:
     await runner.setup()
     site = web.TCPSite(runner, host, port)
     await site.start()
-    bound = site._server.sockets[0].getsockname()[1] if site._server and site._server.sockets else port
+    server = site._server
+    socks = getattr(server, "sockets", None) or []
+    bound = socks[0].getsockname()[1] if socks else port
     print(url.replace(f":{port}/", f":{bound}/"), flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

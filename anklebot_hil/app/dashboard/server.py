@@ -159,8 +159,12 @@ class Dashboard:
 
     # -- background tick ---------------------------------------------------------------------------
     async def _on_startup(self, app: web.Application) -> None:
-        self._loop = asyncio.get_running_loop()
-        self.feed._on_event = lambda: self._loop.call_soon_threadsafe(self._event.set) if self._loop else None
+        loop = self._loop = asyncio.get_running_loop()
+
+        def wake() -> None:  # from a Zenoh thread: push a panel now, not at the next tick
+            loop.call_soon_threadsafe(self._event.set)
+
+        self.feed.set_listener(wake)
         self._task = asyncio.create_task(self._run())
 
     async def _on_cleanup(self, app: web.Application) -> None:
