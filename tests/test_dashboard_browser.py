@@ -215,14 +215,15 @@ def test_twenty_tabs_all_get_data(rig: dict[str, Any]) -> None:
     browser = rig["browser"]
     ctx = browser.new_context(viewport={"width": 900, "height": 700})
     try:
+        ctx.set_default_timeout(180_000)  # 20 renderers on a shared 2-core host: generous, never wall-timed
         tabs = [ctx.new_page() for _ in range(20)]
         for t in tabs:
-            t.goto(rig["url"])
+            t.goto(rig["url"], wait_until="commit")
         for t in tabs:
-            t.wait_for_function("window.dash && window.dash.cycle.length > 5", timeout=60_000)
+            t.wait_for_function("window.dash && window.dash.cycle.length > 5", polling=200)
         first = [t.evaluate("dash.cycle[dash.cycle.length - 1]") for t in tabs]
         for t, c in zip(tabs, first, strict=True):
-            t.wait_for_function(f"dash.cycle[dash.cycle.length - 1] > {c}", timeout=30_000)
+            t.wait_for_function(f"dash.cycle[dash.cycle.length - 1] > {c}", polling=200)
         assert all(t.evaluate("dash.estimators.length") == 6 for t in tabs)
         assert rig["page"].evaluate("dash.alive")
     finally:
