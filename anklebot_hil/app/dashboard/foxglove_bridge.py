@@ -15,12 +15,12 @@ from typing import Any
 
 import orjson
 
-from anklebot_hil.io.streaming.fields import MCAP_ROW_TOPICS, TRUTH_FIELDS
+from anklebot_hil.io.streaming.fields import TRUTH_FIELDS, mcap_row_topics
 from anklebot_hil.io.streaming.schema import build_schemas
 
 #: MCAP topic -> schema file (the same mapping :class:`McapLogger` registers).
 TOPIC_SCHEMAS: dict[str, str] = {
-    **{t: f"mcap_{t.strip('/')}.json" for t in MCAP_ROW_TOPICS},
+    **{t: f"mcap_{t.strip('/')}.json" for t in mcap_row_topics()},
     "/safety": "safety.json",
 }
 
@@ -72,14 +72,15 @@ class FoxgloveBridge:
         except (KeyError, TypeError, ValueError):
             return
         topics = (
-            ("/estimates",) if kind == "estimates" else tuple(t for t in MCAP_ROW_TOPICS if t != "/estimates")
+            ("/estimates",) if kind == "estimates" else tuple(t for t in mcap_row_topics() if t != "/estimates")
         )
         t_col = msg.get("t_s")
+        row_topics = mcap_row_topics()
         for i in range((-first) % self.every, count, self.every):
             cycle = first + i
             t = t_col[i] if isinstance(t_col, list) and i < len(t_col) else None
             for topic in topics:
-                fields = MCAP_ROW_TOPICS[topic]
+                fields = row_topics[topic]
                 if topic == "/truth" and all(_at(msg, f, i) is None for f in TRUTH_FIELDS):
                     continue  # like the MCAP: /truth only on cycles with emulator ground truth
                 row = {"cycle": cycle, "t_s": t}
