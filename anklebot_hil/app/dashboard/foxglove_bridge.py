@@ -72,7 +72,9 @@ class FoxgloveBridge:
         except (KeyError, TypeError, ValueError):
             return
         topics = (
-            ("/estimates",) if kind == "estimates" else tuple(t for t in mcap_row_topics() if t != "/estimates")
+            ("/estimates",)
+            if kind == "estimates"
+            else tuple(t for t in mcap_row_topics() if t != "/estimates")
         )
         t_col = msg.get("t_s")
         row_topics = mcap_row_topics()
