@@ -163,8 +163,10 @@ def test_theta_plot_data_advances_and_matches_the_stream(rig: dict[str, Any]) ->
     b = page.evaluate(read)
     assert b["n"] > 50 and b["t"] > a["t"] + 0.5
     # the θ the page plots is the daemon's θ of that cycle, as a plain Zenoh subscriber receives it
-    row = sub.row("state", b["cycle"])
-    assert row is not None and row["theta_rad"] == b["theta"] and row["t_s"] == b["t"]
+    # (read from the page's window in one evaluation: the plot redraws on its own frame clock)
+    last = page.evaluate("dash.latest()")
+    row = sub.row("state", last["cycle"])
+    assert row is not None and row["theta_rad"] == last["theta_rad"] and row["t_s"] == last["t_s"]
 
 
 def test_estimates_equal_the_subscribers_for_the_same_cycle(rig: dict[str, Any]) -> None:

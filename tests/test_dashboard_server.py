@@ -28,7 +28,7 @@ from anklebot_hil.app.dashboard.window import Window, estimators_of
 from anklebot_hil.core.record import COL, N_FIELDS, RecordRing
 from anklebot_hil.evaluation.metrics import nrmse
 from anklebot_hil.io.streaming import Publisher, load_config
-from anklebot_hil.io.streaming.session import free_loopback_port
+from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
 from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.safety.flags import MASK
 
@@ -72,14 +72,15 @@ class Producer(threading.Thread):
 
 
 @pytest.fixture
-def stack() -> Iterator[dict[str, Any]]:
+def stack(tmp_path: Path) -> Iterator[dict[str, Any]]:
     port = free_loopback_port()
     ring = RecordRing(1 << 15)
     inbox = CommandInbox(timeout_s=0.3)  # nobody applies commands here: the daemon side times out
     pub = Publisher(
         ring,
         DEVICE,
-        config=load_config(listen=[f"tcp/127.0.0.1:{port}"]),
+        # plain loopback, no access control: the default config's ACL admits authenticated operators only
+        config=load_config(write_loopback_config(tmp_path / "zenoh.json5", port)),
         status=lambda: {"mode": "passive", "t_s": 0.0, "safety": {"latched": []}, "latched": False},
         inbox=inbox,
     ).start()

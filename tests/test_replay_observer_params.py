@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import orjson
 import pytest
 
 from anklebot_hil.app.session import virtual_buses
@@ -94,7 +95,8 @@ def test_service_session_with_non_default_k_i_replays_bit_exact(tmp_path, inbox)
         obs = md["observers"]
         assert obs["cycle"] == "0" and f'"gmo_k_i":{K_I}' in obs["observers"]
     else:
-        assert "observers" not in md and '"observers":{"gmo_k_i":11.0}' in md["session"]["configuration"]
+        cfg = orjson.loads(md["session"]["configuration"])
+        assert "observers" not in md and cfg["observers"]["gmo_k_i"] == K_I
     res = replay_file(path)
     assert res.setup.params[0].gmo_k_i == K_I
     _identical(res)

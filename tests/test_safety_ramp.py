@@ -60,7 +60,8 @@ def test_rejects_bad_parameters() -> None:
 
 
 def test_ramp_through_supervisor_and_stop_still_overrides() -> None:
-    cfg = SafetyConfig(shutdown_ramp_s=0.01)
+    # constant synthetic sensor values would be frozen sensors (safety/plausibility.py): that check off
+    cfg = SafetyConfig(shutdown_ramp_s=0.01, frozen_identical_frames=20_000, frozen_encoder_frames=20_000)
     sup = Supervisor(load_profile(), TS, cfg)
     ramp = ShutdownRamp(TS, cfg.shutdown_ramp_s)
     inp = sup.new_input()

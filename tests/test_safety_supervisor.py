@@ -35,8 +35,16 @@ STEP = PROFILE.actuator.torque_rate_limit_nm_per_s * TS
 BASE_TAU = 2.0  # healthy steady request (constant, so no rate limiting)
 
 
+#: the frozen-sensor checks are stateful over many new frames of a noisy signal: the constant synthetic
+#: input below would *be* a frozen sensor, so they are off here (their max thresholds) and tested with
+#: their own inputs and with the emulator (test_safety_plausibility.py, test_faults_lockstep.py)
+FROZEN = ("ENC_FROZEN", "CUR_FROZEN", "LC_FROZEN")
+NO_FROZEN = {"frozen_identical_frames": 20_000, "frozen_encoder_frames": 20_000}
+GENERIC = [n for n in NAMES if n not in FROZEN]
+
+
 def make(**cfg) -> tuple[Supervisor, SafetyInput]:
-    config = SafetyConfig(fw_fault_states=(3,), **cfg)
+    config = SafetyConfig(fw_fault_states=(3,), **{**NO_FROZEN, **cfg})
     sup = Supervisor(PROFILE, TS, config)
     inp = sup.new_input()
     healthy(inp)
@@ -115,7 +123,7 @@ CASES: dict[str, Case] = {
 
 
 def test_every_flag_has_a_case() -> None:
-    assert set(CASES) == set(NAMES)
+    assert set(CASES) | set(FROZEN) == set(NAMES)
 
 
 def _raise(sup: Supervisor, inp: SafetyInput, name: str):
@@ -134,7 +142,7 @@ def _raise(sup: Supervisor, inp: SafetyInput, name: str):
     return d
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", GENERIC)
 def test_raised_in_detecting_cycle_with_its_severity(name: str) -> None:
     sup, inp = make()
     spec = BY_NAME[name]
@@ -146,7 +154,12 @@ def test_raised_in_detecting_cycle_with_its_severity(name: str) -> None:
 
 
 @pytest.mark.parametrize(
-    "name", [f.name for f in FLAGS if f.severity == Severity.STOP and not MASK[f.name] & FW_LATCHED_MASK]
+    "name",
+    [
+        f.name
+        for f in FLAGS
+        if f.severity == Severity.STOP and not MASK[f.name] & FW_LATCHED_MASK and f.name not in FROZEN
+    ],
 )
 def test_stop_zero_torque_and_disable_in_same_cycle_then_latch_and_reset(name: str) -> None:
     sup, inp = make()

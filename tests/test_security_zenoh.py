@@ -242,6 +242,7 @@ class _ArrivalInbox(CommandInbox):
         return super().submit_async(verb, payload, deadline, callback)
 
 
+@pytest.mark.stress
 def test_flood_is_rate_limited_and_stop_gets_through(tmp_path: Path) -> None:
     """1 000 valid set_mode/s for 5 s from one operator source; the operator's disable_motor in the
     middle is answered and puts zero torque on the wire within 100 cycles of reaching the loop."""

@@ -151,6 +151,10 @@ def dashboard(
     zenoh_config: Annotated[
         Path | None, typer.Option(help="Zenoh JSON5 config for the dashboard's session (e.g. credentials)")
     ] = None,
+    operator: Annotated[
+        bool,
+        typer.Option("--operator", help="log in with the operator credential (default daemon config)"),
+    ] = False,
     foxglove: Annotated[
         bool, typer.Option("--foxglove", help="also serve Foxglove's WebSocket protocol")
     ] = False,
@@ -167,6 +171,7 @@ def dashboard(
             listen=listen,
             allow_remote=allow_remote,
             zenoh_config=zenoh_config,
+            operator=operator,
             foxglove=foxglove,
             foxglove_port=foxglove_port,
             foxglove_every=foxglove_every,

@@ -27,7 +27,7 @@ class BusConfig(_Strict):
     bitrate: int | None = None  # default: the profile's
     fd: bool | None = None
     receive_own_messages: bool = False
-    dbc: Path | None = None  # another DBC file (default: the packaged anklebot.dbc)
+    dbc: Path | None = Field(default=None, strict=False)  # another DBC (default: the packaged anklebot.dbc)
 
 
 class SimBusConfig(BusConfig):

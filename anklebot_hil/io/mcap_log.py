@@ -285,8 +285,7 @@ class McapLogger:
         channel("/can/rx", "mcap_can.json")
         channel("/can/tx", "mcap_can.json")
         channel("/operator", "mcap_operator.json")
-        if getattr(self.inbox, "command_audit", None) is not None:
-            channel("/command_audit", "mcap_command_audit.json")
+        channel("/command_audit", "mcap_command_audit.json")  # every log has the layout of a live one
         w.add_metadata("session", self.metadata)
         self._writer = w
         self._flush()

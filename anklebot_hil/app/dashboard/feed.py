@@ -20,6 +20,7 @@ from typing import Any
 import orjson
 import zenoh
 
+from anklebot_hil.io.security.credentials import OPERATOR_USER, load_credential
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.session import load_config
 
@@ -27,20 +28,22 @@ from anklebot_hil.io.streaming.session import load_config
 VERBS = ("start_experiment", "stop_experiment", "set_mode", "reset_faults", "enable_motor", "disable_motor")
 
 
-def dashboard_config(connect: str | None, config_file: Path | None = None) -> zenoh.Config:
-    """Peer, listens nowhere, scouting off, connects to ``connect`` (or the file's own settings)."""
+def dashboard_config(
+    connect: str | None, config_file: Path | None = None, credentials: bool = False
+) -> zenoh.Config:
+    """Peer, listens nowhere, scouting off, connects to ``connect`` (or the file's own settings);
+    ``credentials``: log in with the operator credential (``anklebot-hil credentials init``)."""
     if config_file is not None:
         return load_config(config_file, connect=[connect] if connect else None)
-    return zenoh.Config.from_json5(
-        orjson.dumps(
-            {
-                "mode": "peer",
-                "listen": {"endpoints": []},
-                "connect": {"endpoints": [connect or "tcp/127.0.0.1:7447"]},
-                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            }
-        ).decode()
-    )
+    cfg: dict[str, Any] = {
+        "mode": "peer",
+        "listen": {"endpoints": []},
+        "connect": {"endpoints": [connect or "tcp/127.0.0.1:7447"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    if credentials:  # the default daemon config admits authenticated sessions only (docs/security.md)
+        cfg["transport"] = {"auth": {"usrpwd": load_credential(OPERATOR_USER)}}
+    return zenoh.Config.from_json5(orjson.dumps(cfg).decode())
 
 
 class ZenohFeed:

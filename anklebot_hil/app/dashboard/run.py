@@ -45,6 +45,7 @@ def run_dashboard(
     listen: str = "127.0.0.1:8080",
     allow_remote: bool = False,
     zenoh_config: Path | None = None,
+    operator: bool = False,
     foxglove: bool = False,
     foxglove_port: int = 8765,
     foxglove_every: int = 10,
@@ -72,7 +73,7 @@ def run_dashboard(
         bridges.append(fox)
         print(f"foxglove: ws://127.0.0.1:{fox.port} (Foxglove app: open connection, Foxglove WebSocket)",
               flush=True)  # fmt: skip
-    feed = ZenohFeed(dashboard_config(connect, zenoh_config), device_id).start()
+    feed = ZenohFeed(dashboard_config(connect, zenoh_config, credentials=operator), device_id).start()
     dash = Dashboard(feed, token=token, decimate=decimate, push_hz=push_hz, bridges=bridges)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
