@@ -57,6 +57,14 @@ class ObserverParams(BaseModel):
     kfm_a_d: float = Field(
         default=0.0, ge=-100.0, le=0.0, description="KF-M disturbance dynamics A_d (1/s), 0 = random walk"
     )
+    sakf_q: float = Field(default=1e-3, ge=1e-12, le=1e6, description="SAKF disturbance process noise")
+    sakf_r: float = Field(default=1e-6, ge=1e-15, le=1e3, description="SAKF momentum measurement noise")
+    sakf_hold_s: float = Field(
+        default=0.03, ge=0.0, le=1.0, description="SAKF smoothing (s) of the value held while stuck"
+    )
+    sakf_gamma: float = Field(
+        default=1e-3, ge=0.0, le=1.0, description="SAKF Coulomb adaptation gain (0 = fixed Eq. 4 level)"
+    )
     fast_path: bool = Field(default=True, description="steady-state fixed-gain Kalman update (validated)")
 
 

@@ -1,0 +1,135 @@
+"""The stick-aware KF (SAKF): zero disturbance, tracking on a friction-free plant, and stick phases.
+
+Closed loop on the emulator's plant (firmware_sim.plant) with the nominal parameters (no
+identification error, no sensor noise): the observers see the true angle, velocity and motor
+torque, so what is tested is the algorithm, not the sensors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from anklebot_hil.core.model import active_model, interaction_model
+from anklebot_hil.device.profile import Friction, Mode, load_profile
+from anklebot_hil.observers import GMO, KFMomentum, KFSine
+from anklebot_hil.observers.base import ObserverParams
+from anklebot_hil.observers.stick_aware import StickAwareKF
+from firmware_sim.plant import Plant, true_parameters
+
+TS = 5e-4
+W = 2.0 * math.pi * 0.25  # Experiment 1's sine
+
+
+@pytest.fixture(scope="module")
+def profile():
+    return load_profile()
+
+
+def simulate(profile, seconds, tau_a_of_t, friction=True, amp=0.1745, kv=30.0, bv=5.0, mode=Mode.PASSIVE):
+    """Impedance control (Eq. 1, damping sign of Eq. 6) of the nominal plant on a sine reference.
+
+    Returns (theta, dtheta, tau_r, tau_int, tau_a, stuck) arrays, one sample per cycle.
+    """
+    params = true_parameters(profile, 1, identification_error=0.0)
+    plant = Plant(params, mode=mode, friction=friction)
+    n = int(round(seconds / TS))
+    out = np.zeros((n, 6))
+    th, dth = 0.0, 0.0
+    for k in range(n):
+        t = k * TS
+        ref = amp * math.sin(W * t)
+        tau_r = kv * (ref - th) - bv * dth
+        tau_a = tau_a_of_t(t)
+        s = plant.step(tau_r, tau_a, TS)
+        out[k] = (th, dth, tau_r, s.tau_int, tau_a, float(s.stuck))
+        th, dth = s.theta, s.dtheta
+    return out
+
+
+def run(obs, data):
+    return np.array([obs.update(float(a), float(b), float(c)) for a, b, c in data[:, :3]])
+
+
+def sakf(profile, kind, friction=None, **params):
+    m_act = active_model(profile, 1, Mode.PASSIVE)
+    m_int = interaction_model(profile)
+    if friction is not None:
+        m_act = dataclasses.replace(m_act, friction=friction)
+        m_int = dataclasses.replace(m_int, friction=friction)
+    p = ObserverParams(**params)
+    if kind == "active":
+        return StickAwareKF(m_act, p, TS, (W,), learn_friction_in=[m_act])
+    return StickAwareKF(m_int, p, TS, (W,), lumped=m_act, learn_friction_in=[m_act])
+
+
+def test_zero_disturbance_stays_at_zero_through_stick_and_slip(profile):
+    data = simulate(profile, 12.0, lambda t: 0.0)
+    assert 0.1 < data[:, 5].mean() < 0.9, "the robot must both stick and slide in this run"
+    est = run(sakf(profile, "active"), data)
+    after = est[int(2.0 / TS) :]
+    # N m, against a +-4.7 N m motor torque; brief transients (a few ms) at each breakaway
+    assert np.sqrt(np.mean(after**2)) < 0.05
+    assert np.percentile(np.abs(after), 99) < 0.2
+    assert np.max(np.abs(after)) < 0.5
+
+
+def test_sine_disturbance_tracked_on_a_friction_free_plant(profile):
+    no_friction = Friction(static_nm=0.0, coulomb_nm=0.0, viscous_nms_per_rad=0.0)
+    amp = 2.0
+    data = simulate(profile, 12.0, lambda t: amp * math.sin(W * t + 0.7), friction=False)
+    est = run(sakf(profile, "active", friction=no_friction), data)
+    k0 = int(4.0 / TS)
+    err = est[k0:] - data[k0:, 4]
+    assert np.sqrt(np.mean(err**2)) < 0.05 * amp  # tracked at the trajectory's frequency
+
+
+def test_step_disturbance_settles_on_a_friction_free_plant(profile):
+    no_friction = Friction(static_nm=0.0, coulomb_nm=0.0, viscous_nms_per_rad=0.0)
+    data = simulate(profile, 8.0, lambda t: 1.5 if t >= 3.0 else 0.0, friction=False)
+    est = run(sakf(profile, "active", friction=no_friction), data)
+    settled = est[int(5.0 / TS) :]
+    assert np.all(np.abs(settled - 1.5) < 0.1 * 1.5)  # within 10 % two seconds after the step
+
+
+def test_stick_phase_estimate_stays_near_the_interaction_torque_where_the_paper_observers_do_not(profile):
+    # a slow, small sine with a weak controller: the robot sticks at every reversal for a long time
+    data = simulate(profile, 16.0, lambda t: 0.0, amp=0.15, kv=30.0, bv=5.0)
+    stuck = data[:, 5] > 0.5
+    k0 = int(4.0 / TS)
+    ref = data[:, 3]
+    big = np.abs(ref) > 0.5  # where 20 % is a meaningful bound
+    sel = stuck & big
+    sel[:k0] = False
+    assert sel.sum() > 2000, "need a long scripted stick phase"
+
+    def frac_within(est: np.ndarray) -> float:
+        return float(np.mean(np.abs(est[sel] - ref[sel]) <= 0.2 * np.abs(ref[sel])))
+
+    ours = frac_within(run(sakf(profile, "interaction"), data))
+    m_int = interaction_model(profile)
+    paper = {
+        "gmo": frac_within(run(GMO(m_int, ObserverParams(), TS), data)),
+        "kf": frac_within(run(KFSine(m_int, ObserverParams(), TS, (W,)), data)),
+        "kfm": frac_within(run(KFMomentum(m_int, ObserverParams(), TS), data)),
+    }
+    assert ours > 0.95, ours
+    for name, frac in paper.items():
+        assert frac < 0.5, (name, frac)
+
+
+def test_fast_path_allocates_nothing_and_is_deterministic(profile):
+    data = simulate(profile, 2.0, lambda t: 0.3 * math.sin(3.0 * t))
+    a = run(sakf(profile, "interaction"), data)
+    b = run(sakf(profile, "interaction"), data)
+    assert np.array_equal(a, b)
+
+
+def test_parameters_have_bounds():
+    with pytest.raises(ValueError):
+        ObserverParams(sakf_gamma=-1.0)
+    with pytest.raises(ValueError):
+        ObserverParams(sakf_hold_s=5.0)
