@@ -33,11 +33,12 @@ ENABLED when the motor runs, else READY.
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections import deque
+from dataclasses import replace as dc_replace
 from pathlib import Path
 from typing import NamedTuple
+from typing import Protocol as TypingProtocol
 
 import can
 
@@ -61,6 +62,12 @@ HEARTBEAT_PERIOD_S = 0.100
 HEARTBEAT_TIMEOUT_S = 0.35
 OVERVELOCITY_FACTOR = 2.0
 _NO_FAULTS = ActiveFaults(())
+
+
+class _Stoppable(TypingProtocol):
+    """What :meth:`Firmware.run_realtime` polls: a ``threading.Event`` or the CLI's signal flag."""
+
+    def is_set(self) -> bool: ...
 
 
 class Truth(NamedTuple):
@@ -105,6 +112,7 @@ class Firmware:
         gravity: bool = True,
         end_stops: bool = True,
         heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
+        foot_attached: bool = True,
     ) -> None:
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError("rate_hz must be a positive finite number")
@@ -123,6 +131,10 @@ class Firmware:
         self.faults = faults
         r_plant, r_patient, r_sensors = child_rngs(seed, 3)
         self.params: PlantParams = true_parameters(prof, user_id, r_plant, identification_error)
+        if not foot_attached:  # unloaded robot (friction identification): no foot, no gravity, no patient
+            self.params = dc_replace(
+                self.params, foot_inertia=0.0, impedance={m: (0.0, 0.0) for m in Mode}, gravity_mgx=0.0
+            )
         self.plant = Plant(
             self.params,
             prof.emulator.substeps,
@@ -133,6 +145,8 @@ class Firmware:
             end_stops=end_stops,
         )
         pp = patient_params if patient_params is not None else PatientParams.from_profile(prof)
+        if not foot_attached:
+            pp = dc_replace(pp, effort_noise_nm=0.0)
         self.patient = Patient(pp, self.params, self.dt, r_patient, mode=mode)
         self.sensors = Sensors(prof, r_sensors)
         act = prof.actuator
@@ -550,7 +564,7 @@ class Firmware:
 
     # ------------------------------------------------------------------------------------ realtime
     def run_realtime(
-        self, stop_event: threading.Event, spin_s: float = 0.0, max_catchup_ticks: int = 20
+        self, stop_event: _Stoppable, spin_s: float = 0.0, max_catchup_ticks: int = 20
     ) -> dict[str, float]:
         """Tick at ``rate_hz`` on absolute deadlines (sleep, then spin the last ``spin_s``) until
         ``stop_event`` is set. Late ticks are caught up back-to-back (emulator time stays ``k Ts``);

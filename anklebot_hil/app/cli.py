@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import orjson
 import typer
@@ -18,10 +18,18 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+from anklebot_hil.app.credentials import credentials_app  # noqa: E402
+
+app.add_typer(credentials_app, name="credentials")
+
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
 
+from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
 
-def _fail(msg: str, code: int = 2) -> None:
+app.add_typer(identify_app, name="identify")
+
+
+def _fail(msg: str, code: int = 2) -> NoReturn:
     typer.secho(msg, err=True, fg=typer.colors.RED)
     raise typer.Exit(code)
 
@@ -30,7 +38,7 @@ def _load_profile(path: Path) -> Profile:
     try:
         return load_profile(path)
     except ProfileError as exc:
-        _fail(f"bad profile:\n{exc}")
+        _fail(str(exc))  # "FILE: field: reason", one line per problem
 
 
 @app.command()
@@ -57,13 +65,17 @@ def demo(
 ) -> None:
     """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default."""
     from anklebot_hil.app.demo import run_demo
+    from anklebot_hil.app.preflight import preflight_demo
     from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 
     prof = _load_profile(profile)
     try:
         check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
+        preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
     except BusLoadError as exc:
         _fail(f"refusing to start: {exc}")
+    except ProfileError as exc:
+        _fail(str(exc))
     summary = run_demo(
         prof,
         experiment=experiment,
@@ -86,6 +98,10 @@ def demo(
             orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY).decode()
         )
         sys.stdout.write("\n")
+    if "error" in summary:  # the I/O process did not finish the log in time (docs/shutdown-and-errors.md)
+        from anklebot_hil.app.service import EXIT_IO
+
+        raise typer.Exit(EXIT_IO)
 
 
 @app.command()
@@ -95,14 +111,16 @@ def run(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
 ) -> None:
     """The service entry point: bus, profile, Zenoh and logs from the config file."""
+    from anklebot_hil.app.preflight import preflight_config
     from anklebot_hil.app.service import run_service
     from anklebot_hil.device.config import load_config
 
     try:
         cfg = load_config(config)
+        prof = load_profile(cfg.profile)
+        preflight_config(cfg, prof, config)  # before any process is spawned
     except ProfileError as exc:
-        _fail(f"bad config:\n{exc}")
-    prof = _load_profile(cfg.profile)
+        _fail(str(exc))  # "FILE: field: reason", exit 2
     code = run_service(cfg, prof, duration_s=duration, as_json=as_json)
     raise typer.Exit(code)
 
@@ -118,6 +136,43 @@ def monitor(
     from anklebot_hil.app.monitor import run_monitor
 
     run_monitor(connect, device_id, duration_s=duration, plain=plain)
+
+
+@app.command()
+def dashboard(
+    connect: Annotated[str | None, typer.Option(help="Zenoh endpoint of the daemon")] = None,
+    device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
+    listen: Annotated[
+        str, typer.Option(help="HOST:PORT of the page (loopback by default)")
+    ] = "127.0.0.1:8080",
+    allow_remote: Annotated[
+        bool, typer.Option("--allow-remote", help="allow a non-loopback --listen (prints an access token)")
+    ] = False,
+    zenoh_config: Annotated[
+        Path | None, typer.Option(help="Zenoh JSON5 config for the dashboard's session (e.g. credentials)")
+    ] = None,
+    foxglove: Annotated[
+        bool, typer.Option("--foxglove", help="also serve Foxglove's WebSocket protocol")
+    ] = False,
+    foxglove_port: Annotated[int, typer.Option(help="Foxglove WebSocket port")] = 8765,
+    foxglove_every: Annotated[int, typer.Option(min=1, help="Foxglove: send every N-th cycle")] = 10,
+) -> None:
+    """Browser dashboard (and optionally Foxglove live) in its own process, fed from Zenoh."""
+    from anklebot_hil.app.dashboard.run import DashboardError, run_dashboard
+
+    try:
+        run_dashboard(
+            connect=connect,
+            device_id=device_id,
+            listen=listen,
+            allow_remote=allow_remote,
+            zenoh_config=zenoh_config,
+            foxglove=foxglove,
+            foxglove_port=foxglove_port,
+            foxglove_every=foxglove_every,
+        )
+    except (DashboardError, ValueError, FileNotFoundError) as exc:
+        _fail(f"dashboard: {exc}")
 
 
 @app.command()
@@ -163,6 +218,10 @@ def study(
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
     rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
+    emulator_profile: Annotated[
+        Path | None,
+        typer.Option(help="profile the emulator's true plant derives from (default: --profile)"),
+    ] = None,
 ) -> None:
     """The paper's protocol (users x Experiments 1-3) on the emulator in lockstep, then the report."""
     import time
@@ -201,6 +260,7 @@ def study(
                 workers=workers,
                 write_logs=logs,
                 progress=progress,
+                emulator_profile_path=emulator_profile,
             )
         except (ValueError, KeyError) as exc:
             _fail(f"study: {exc}")
@@ -224,10 +284,13 @@ def analyze(
     """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
     from anklebot_hil.evaluation.analyze import AnalyzeError, analyze_files
 
+    notes: list[str] = []
     try:
-        report = analyze_files(files, output, drop_s=drop)
+        report = analyze_files(files, output, drop_s=drop, notes=notes)
     except (AnalyzeError, OSError) as exc:
         _fail(f"analyze: {exc}")
+    for note in notes:  # damaged logs: what was used (docs/shutdown-and-errors.md)
+        typer.secho(f"analyze: {note}", err=True, fg=typer.colors.YELLOW)
     typer.echo(f"report: {report}")
 
 
@@ -256,6 +319,8 @@ def replay(
         res = replay_file(file, set_ or [], profile=prof)
     except ReplayError as exc:
         _fail(f"replay: {exc}")
+    if res.note is not None:
+        typer.secho(f"replay: {res.note}", err=True, fg=typer.colors.YELLOW)
     console = Console()
     same = res.identical
     n = len(res.records)
@@ -283,6 +348,30 @@ def replay(
     console.print(t)
     if output is not None:
         console.print(f"replayed session: {write_replay(res, output)}")
+
+
+@app.command()
+def recover(
+    file: Annotated[Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)")],
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap")
+    ] = None,
+) -> None:
+    """Rewrite what a killed or damaged log still holds as a finished, indexed MCAP file."""
+    from anklebot_hil.io.mcap_damage import LogError
+    from anklebot_hil.io.mcap_recover import recover as recover_file
+
+    out = output or file.with_suffix(".recovered.mcap")
+    try:
+        rep = recover_file(file, out)
+    except LogError as exc:
+        _fail(f"recover: {exc}")
+    n = rep.messages.get("/state", 0)
+    if n == 0:
+        out.unlink(missing_ok=True)
+        _fail(f"recover: {file}: no usable cycles on /state" + (f" ({rep.error})" if rep.error else ""))
+    state = "finished" if rep.complete else f"unfinished: {rep.error}" if rep.error else "unfinished"
+    typer.echo(f"{file} ({state}): {n} cycles, {sum(rep.messages.values())} messages -> {out}")
 
 
 def main() -> None:

@@ -3,7 +3,10 @@
 Bus, profile, Zenoh and logs come from the config. Start-up order: bus-load check (refuse above
 the profile's limit), buses, logger process, firmware handshake (every sensor frame type seen),
 Zenoh, then READY=1 to systemd, real-time scheduling for the loop thread, and the loop itself.
-SIGTERM/SIGINT ramp the torque to zero, disable the motor, finish the MCAP file and exit 0.
+SIGTERM/SIGINT ramp the torque to zero, disable the motor, finish the MCAP file and exit 0
+(before the loop runs: stop waiting, exit 0). The handler only sets a flag
+(:mod:`anklebot_hil.loop.signals`); if the I/O process does not report closing within
+``io_process.CLOSE_TIMEOUT_S`` the daemon says so and exits :data:`EXIT_IO` (log recoverable).
 """
 
 from __future__ import annotations
@@ -20,15 +23,20 @@ from anklebot_hil.app.session import Collector
 from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 from anklebot_hil.device.config import BusConfig, DaemonConfig
 from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.device.protocol import Protocol, ProtocolError
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon
+from anklebot_hil.loop.driver import drive
+from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 
 log = logging.getLogger("anklebot_hil")
 
 #: Exit codes (systemd Restart=on-failure restarts on non-zero).
 EXIT_OK, EXIT_CONFIG, EXIT_BUS, EXIT_HANDSHAKE = 0, 2, 3, 4
+#: The I/O process did not finish in time at shutdown: the MCAP file needs recovery.
+EXIT_IO = 5
 
 
 def open_bus(cfg: BusConfig, profile: Profile) -> can.BusABC:
@@ -50,6 +58,8 @@ def run_service(
     from anklebot_hil.loop.rt import setup_realtime, tune_can_socket
 
     configure_logging()
+    stop = StopFlag()  # SIGTERM/SIGINT set it (no lock: safe in a handler); the loop polls it
+    install_stop_handlers(stop)
     rate = cfg.loop.rate_hz
     try:
         load = check_profile_bus_load(profile.can, rate, bitrate=cfg.bus.bitrate, fd=cfg.bus.fd)
@@ -57,6 +67,11 @@ def run_service(
         log.error("refusing to start: %s", exc)
         return EXIT_CONFIG
     log.info("bus load at %.0f Hz: %.1f %% (%s)", rate, 100 * load.fraction, load.describe())
+    try:  # [bus].dbc names another DBC; default: the packaged anklebot.dbc
+        protocol = Protocol(path=cfg.bus.dbc) if cfg.bus.dbc is not None else None
+    except ProtocolError as exc:
+        log.error("refusing to start: %s", exc)
+        return EXIT_CONFIG
 
     try:
         bus = open_bus(cfg.bus, profile)
@@ -98,28 +113,25 @@ def run_service(
         duration_s=cfg.experiment.duration_s,
         ramp_s=cfg.experiment.ramp_s,
         autostart=False,
-        observer_params=cfg.observers,
-        safety=cfg.safety,
+        observer_params=cfg.observers.model_dump(),
+        safety=cfg.safety.model_dump(),
         ring=outputs.ring,
         can_log=outputs.can,
         inbox=outputs.inbox,
         realtime=realtime,
+        protocol=protocol,
     )
     daemon.bus_load = bus_load_dict(load)
     collector = Collector(daemon.ring) if (as_json and duration_s is not None) else None
-    stop = {"signal": None}
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop["signal"] = signum
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
     notifier = ServiceNotifier(LoopHealth(lambda: daemon.cycle_no, max_age_s=0.25))
     code = EXIT_OK
     try:
         notifier.extend_timeout(120)
         log.info("waiting for the firmware on %s/%s", cfg.bus.interface, cfg.bus.channel)
-        if not daemon.wait_for_firmware(timeout_s=120.0):
+        if not daemon.wait_for_firmware(timeout_s=120.0, stop=stop.is_set):
+            if stop.is_set():
+                log.info("stopped (%s) before the firmware handshake", stop.name)
+                return EXIT_OK
             log.error("no sensor frames from the firmware within 120 s: is it powered and on the bus?")
             return EXIT_HANDSHAKE
         outputs.attach(daemon)
@@ -137,6 +149,7 @@ def run_service(
         log.info(
             "loop starting at %g Hz (%d queued frames drained)", rate, daemon.counters.received - n_queued
         )
+        clock: RealtimeClock | LockstepClock
         if realtime:
             clock = RealtimeClock(daemon.ts)
             clock.start()
@@ -145,29 +158,35 @@ def run_service(
         n_max = int(round(duration_s * rate)) if duration_s is not None else None
         wall0 = time.perf_counter()
         next_status = 0
-        while True:
-            t, late = clock.wait_next()
-            daemon.cycle(t, late)
+
+        def after_cycle(_: int) -> bool:  # the service's hook of the one loop driver (loop.driver)
+            nonlocal next_status
             k = daemon.cycle_no
-            if stop["signal"] is not None or (n_max is not None and k >= n_max):
+            if stop.signum is not None or (n_max is not None and k >= n_max):
                 if not daemon.ramp.active:
-                    log.info("stopping (%s): ramping torque to zero", _why(stop["signal"]))
+                    log.info("stopping (%s): ramping torque to zero", _why(stop.signum))
                     notifier.stopping("ramping torque to zero")
                     daemon.begin_shutdown()
                 elif daemon.shutdown_done:
-                    break
+                    return True
             if collector is not None and k % 1000 == 0:
                 collector.drain()
             if k >= next_status:
                 next_status = k + int(rate)
                 notifier.status(_status_line(daemon))
+            return False
+
+        drive(daemon, clock, after_cycle=after_cycle)
         if isinstance(clock, RealtimeClock):
             daemon.timing.skipped_deadlines = clock.skipped
         wall = time.perf_counter() - wall0
     finally:
         notifier.stop()
         records = collector.records() if collector is not None else None
-        closed = outputs.close()
+        closed = outputs.close()  # bounded: io_process.CLOSE_TIMEOUT_S
+        if "error" in closed:
+            log.error("%s", closed["error"])
+            code = EXIT_IO
         daemon.close()
         for b in (bus, sim_bus):
             if b is not None:
@@ -180,7 +199,7 @@ def run_service(
                 wall_s=wall,
                 realtime=realtime,
                 bus_load=daemon.bus_load,
-                collector_dropped=collector.dropped,
+                collector_dropped=collector.dropped,  # type: ignore[union-attr]  # as_json: a collector
                 channel=cfg.bus.channel,
             )
         else:

@@ -16,13 +16,14 @@ from typing import TYPE_CHECKING
 import can
 import numpy as np
 
-from anklebot_hil.core.record import RECORD_FIELDS, RecordRing, RingReader
+from anklebot_hil.core.record import RecordRing, RingReader, n_fields
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon
+from anklebot_hil.loop.driver import drive
 
 if TYPE_CHECKING:
     from firmware_sim.firmware import Firmware
@@ -43,7 +44,7 @@ class Collector:
     def records(self) -> np.ndarray:
         self.drain()
         if not self.chunks:
-            return np.zeros((0, len(RECORD_FIELDS)))
+            return np.zeros((0, n_fields()))
         return np.concatenate(self.chunks)
 
     @property
@@ -58,7 +59,11 @@ class SessionResult:
     extras: dict = field(default_factory=dict)
 
 
-def virtual_buses(tag: str | None = None) -> tuple[can.BusABC, can.BusABC, can.BusABC, can.BusABC, str]:
+#: ``(daemon bus, firmware bus, daemon sim bus, firmware sim bus, control channel name)``
+BusPair = tuple[can.BusABC, can.BusABC, can.BusABC, can.BusABC, str]
+
+
+def virtual_buses(tag: str | None = None) -> BusPair:
     """Two python-can ``virtual`` channels (control + sim), each with a daemon and a firmware end."""
     tag = tag or uuid.uuid4().hex[:8]
     ctl, sim = f"anklebot-{tag}", f"anklebot-{tag}-sim"
@@ -69,6 +74,28 @@ def virtual_buses(tag: str | None = None) -> tuple[can.BusABC, can.BusABC, can.B
         can.Bus(interface="virtual", channel=sim),
         ctl,
     )
+
+
+BusKind = str  # "inproc" (zero-copy, lockstep) | "virtual" (python-can, thread-safe copies)
+
+
+def make_bus_pair(kind: BusKind = "inproc", tag: str | None = None) -> BusPair:
+    """The one seam choosing the in-process transport: ``(d_bus, f_bus, d_sim, f_sim, channel)``.
+
+    ``inproc`` hands frames by reference (:mod:`anklebot_hil.device.inproc_bus`; lockstep orders the two
+    sides), ``virtual`` is python-can's copying, thread-safe bus.
+    """
+    if kind == "virtual":
+        return virtual_buses(tag)
+    if kind != "inproc":
+        raise ValueError(f"bus kind {kind!r}: expected 'inproc' or 'virtual'")
+    from anklebot_hil.device.inproc_bus import inproc_pair
+
+    tag = tag or uuid.uuid4().hex[:8]
+    ctl, sim = f"anklebot-{tag}", f"anklebot-{tag}-sim"
+    d_bus, f_bus = inproc_pair(ctl)
+    d_sim, f_sim = inproc_pair(sim)
+    return d_bus, f_bus, d_sim, f_sim, ctl
 
 
 def run_emulated(
@@ -88,21 +115,37 @@ def run_emulated(
     ring_capacity: int = 1 << 16,
     sim_channel: bool = False,
     rt_priority: int | None = None,
+    emulator_profile: Profile | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> SessionResult:
-    """Emulator + daemon on in-process python-can ``virtual`` buses; returns all records and the summary.
+    """Emulator + daemon on in-process buses; returns all records and the summary.
+
+    Lockstep runs on the zero-copy :class:`~anklebot_hil.device.inproc_bus.InprocBus`, the threaded
+    realtime demo on python-can ``virtual`` (thread-safe copies); see :func:`make_bus_pair`.
+
+    ``emulator_profile``: the profile the emulator derives its true plant from (default: ``profile``); a
+    daemon running an identified profile against the lab's original robot passes the original here.
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
     :class:`~anklebot_hil.loop.daemon.SimLink`, which saves three frames per cycle (the same data).
+    ``stop()`` (e.g. a :class:`~anklebot_hil.loop.signals.StopFlag` set by SIGTERM) ends the run
+    early: the torque is ramped to zero and the motor disabled first.
     """
     from firmware_sim.faults import FaultPlan
     from firmware_sim.firmware import Firmware
 
-    d_bus, f_bus, d_sim, f_sim, channel = virtual_buses()
+    d_bus, f_bus, d_sim, f_sim, channel = make_bus_pair("virtual" if realtime else "inproc")
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     plan = FaultPlan.parse(faults or [])
     fw = Firmware(
-        profile, user, f_bus, sim_bus=f_sim if sim_channel else None, seed=seed, rate_hz=rate_hz, faults=plan
+        emulator_profile or profile,
+        user,
+        f_bus,
+        sim_bus=f_sim if sim_channel else None,
+        seed=seed,
+        rate_hz=rate_hz,
+        faults=plan,
     )
     daemon = Daemon(
         profile,
@@ -125,12 +168,13 @@ def run_emulated(
     collector = Collector(ring)
     if outputs is not None:
         outputs.attach(daemon)
+    assert daemon.experiment is not None  # autostart/experiment set by the caller
     total = daemon.experiment.duration_s
     n_cycles = int(round(total * rate_hz))
     wall0 = time.perf_counter()
     try:
         if realtime:
-            _run_realtime(daemon, fw, collector, n_cycles, progress, rt_priority)
+            _run_realtime(daemon, fw, collector, n_cycles, progress, rt_priority, stop)
         else:
 
             def every_block(t: float) -> None:
@@ -140,7 +184,7 @@ def run_emulated(
                 if progress is not None:
                     progress(t, total)
 
-            run_lockstep(daemon, fw, n_cycles, every_block)
+            run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
         records = collector.records()
     finally:
@@ -167,15 +211,16 @@ def run_lockstep(
     n_cycles: int,
     every_block: Callable[[float], None] | None = None,
     block: int = 1000,
+    stop: Callable[[], bool] | None = None,
 ) -> None:
     """Deterministic simulated time: per period the firmware ticks once, then the daemon cycles once."""
     clock = LockstepClock(daemon.ts)
-    for k in range(n_cycles):
-        fw.tick()
-        t, late = clock.wait_next()
-        daemon.cycle(t, late)
-        if every_block is not None and k % block == block - 1:
-            every_block(t)
+    stopped = (lambda _k: stop()) if stop is not None else None
+    drive(
+        daemon, clock, n_cycles=n_cycles, tick=fw.tick, every=block, on_every=every_block, after_cycle=stopped
+    )
+    if stop is not None and stop():
+        ramp_down(daemon, fw.tick, clock)
     if every_block is not None:
         every_block(clock.now())
 
@@ -187,6 +232,7 @@ def _run_realtime(
     n_cycles: int,
     progress: Callable[[float, float], None] | None,
     rt_priority: int | None = None,
+    stop_run: Callable[[], bool] | None = None,
 ) -> None:
     """Emulator thread with its own deadlines + daemon loop on this thread, sharing the GIL.
 
@@ -221,14 +267,20 @@ def _run_realtime(
         _try_fifo(rt_priority)
     clock = RealtimeClock(daemon.ts)
     clock.start()
+    assert daemon.experiment is not None  # autostart/experiment set by the caller
     total = daemon.experiment.duration_s
     every = max(1, int(daemon.rate_hz))
     try:
-        for k in range(n_cycles):
-            t, late = clock.wait_next()
-            daemon.cycle(t, late)
-            if progress is not None and k % every == 0:
-                progress(t, total)
+        drive(
+            daemon,
+            clock,
+            n_cycles=n_cycles,
+            every=every,
+            on_every=(lambda t: progress(t, total)) if progress else None,
+            after_cycle=(lambda _k: stop_run()) if stop_run is not None else None,
+        )
+        if stop_run is not None and stop_run():
+            ramp_down(daemon, None, clock)
     finally:
         daemon.timing.skipped_deadlines = clock.skipped
         stop.set()
@@ -238,6 +290,14 @@ def _run_realtime(
         sys.setswitchinterval(old_switch)
         if rt_priority is not None:
             os.sched_setscheduler(0, *old_policy)
+
+
+def ramp_down(daemon: Daemon, tick: Callable[[], None] | None, clock: LockstepClock | RealtimeClock) -> None:
+    """Stop requested (SIGTERM/SIGINT): keep cycling while the torque ramps to zero and the motor is
+    disabled (:class:`~anklebot_hil.safety.ramp.ShutdownRamp`); ``tick`` steps a lockstep firmware."""
+    daemon.begin_shutdown()
+    if not daemon.shutdown_done:
+        drive(daemon, clock, tick=tick, after_cycle=lambda _k: daemon.shutdown_done)
 
 
 def _try_fifo(priority: int) -> None:

@@ -13,8 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-PROFILE_DIR = Path(__file__).resolve().parents[2] / "device_profiles"
-DEFAULT_PROFILE = PROFILE_DIR / "anklebot.toml"
+from anklebot_hil.device.resources import DEFAULT_PROFILE
 
 
 class Mode(IntEnum):
@@ -26,7 +25,10 @@ class Mode(IntEnum):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    """No unknown keys, no silent coercion ("65536" is not 65536, "off" is not False) and finite
+    numbers only: an ``inf`` limit would make its safety check unable to fire (issue #16)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class Actuator(_Strict):

@@ -8,7 +8,9 @@ uses ``json`` messages with a ``jsonschema`` schema, so Foxglove shows typed fie
   column of ``RECORD_FIELDS`` (joined on ``cycle``, see :func:`anklebot_hil.io.mcap_recover.load_records`);
 - ``/safety``: one message per change of (flags, severity);
 - ``/can/rx``, ``/can/tx``: raw frames queued by the loop via :meth:`CanFrameLog.log_can_frame`;
-- ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`).
+- ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`);
+- ``/command_audit``: every command the daemon's gate saw, with identity and outcome (io/command_gate.py;
+  not ``/commands``, which is the per-cycle torque command).
 
 Log time = publish time = the cycle's controller time ``t_s`` in ns (simulated time in lockstep).
 One metadata record ``session`` (profile, user, experiment, configuration, software version,
@@ -22,6 +24,8 @@ writes the summary and indexes. A killed file is read with :mod:`anklebot_hil.io
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
 import os
 import platform
@@ -38,16 +42,17 @@ import numpy as np
 import orjson
 from mcap.writer import CompressionType, Writer
 
-from anklebot_hil.core.record import COL, RECORD_FIELDS, RecordRing
+from anklebot_hil.core.record import COL, RecordRing, record_fields
+from anklebot_hil.io.ports import AuditSource, FrameSource
 from anklebot_hil.io.streaming.fields import (
-    MCAP_ROW_TOPICS,
     TRUTH_FIELDS,
     columns_json,
     flag_names_of,
+    mcap_row_topics,
     severity_name,
 )
 from anklebot_hil.io.streaming.schema import build_schemas
-from anklebot_hil.loop.commands import CommandInbox
+from anklebot_hil.loop.param_log import IN_FORCE
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +141,7 @@ def build_session_metadata(
         "mcap_version": _pkg_version("mcap"),
         "zenoh_version": _pkg_version("eclipse-zenoh"),
         "host": platform.node(),
-        "record_fields": ",".join(RECORD_FIELDS),
+        "record_fields": ",".join(record_fields()),
         "start_utc": datetime.now(UTC).isoformat(),
         "time_base": "log_time = controller time t_s in ns (simulated time in lockstep)",
     }
@@ -175,7 +180,7 @@ class CanFrameLog:
 
     def drain(self, max_frames: int = 1 << 20) -> list[tuple[str, float, int, bytes]]:
         q = self._q
-        out = []
+        out: list[tuple[str, float, int, bytes]] = []
         while q and len(out) < max_frames:
             out.append(q.popleft())
         return out
@@ -198,8 +203,8 @@ class McapLogger:
         device_id: str,
         metadata: Mapping[str, str],
         *,
-        can: CanFrameLog | None = None,
-        inbox: CommandInbox | None = None,
+        can: FrameSource | None = None,
+        inbox: AuditSource | None = None,
         compression: str = "auto",
         chunk_size: int = 512 * 1024,
         flush_period_s: float = 0.5,
@@ -228,7 +233,7 @@ class McapLogger:
         self.fsync = fsync
         self._start_time = start_time
         self.path: Path | None = None
-        self._fh = None
+        self._fh: Any = None  # the open .mcap file (binary), None until start()
         self._writer: Writer | None = None
         self._ch: dict[str, int] = {}
         self._stop = threading.Event()
@@ -237,11 +242,14 @@ class McapLogger:
         self._last_flush = 0.0
         self._last_log_ns = 0
         self._last_safety: tuple[int, int] | None = None
+        self._observers_md = False
         self.counts: dict[str, int] = {}
         self.rows = 0
         self.flushes = 0
         self.errors = 0
         self.last_error: str | None = None
+        self.write_failed: str | None = None  # disk full / I/O error: the log stopped (issue #16)
+        self.rows_not_logged = 0  # rows read from the ring after the log stopped
         self.closed = False
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -270,12 +278,15 @@ class McapLogger:
             self._ch[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self.counts[topic] = 0
 
-        for topic in MCAP_ROW_TOPICS:
+        self._topics = mcap_row_topics()  # the record layout at open (incl. registered observers)
+        for topic in self._topics:
             channel(topic, f"mcap_{topic.strip('/')}.json")
         channel("/safety", "safety.json")
         channel("/can/rx", "mcap_can.json")
         channel("/can/tx", "mcap_can.json")
         channel("/operator", "mcap_operator.json")
+        if getattr(self.inbox, "command_audit", None) is not None:
+            channel("/command_audit", "mcap_command_audit.json")
         w.add_metadata("session", self.metadata)
         self._writer = w
         self._flush()
@@ -292,17 +303,21 @@ class McapLogger:
             self._thread.join(timeout_s)
             self._thread = None
         with self._lock:
-            if self._writer is not None:
+            if self._writer is not None and self.write_failed is None:
                 try:
                     self._drain_locked()
+                    self._writer.finish()
+                    self._fh.flush()
+                    if self.fsync:
+                        os.fsync(self._fh.fileno())
+                except OSError as exc:
+                    self._write_failed(exc)
                 except Exception as exc:
                     self._error(exc)
-                self._writer.finish()
-                self._fh.flush()
-                if self.fsync:
-                    os.fsync(self._fh.fileno())
-                self._fh.close()
-                self._writer = None
+            if self._fh is not None:
+                with contextlib.suppress(OSError):  # what was flushed stays (recoverable)
+                    self._fh.close()
+            self._writer = None
             self.closed = True
         return self.path
 
@@ -322,6 +337,8 @@ class McapLogger:
             "flushes": self.flushes,
             "errors": self.errors,
             "last_error": self.last_error,
+            "write_failed": self.write_failed,
+            "rows_not_logged": self.rows_not_logged,
         }
 
     # -- thread --------------------------------------------------------------------------------
@@ -330,12 +347,25 @@ class McapLogger:
             with self._lock:
                 if self._writer is None:
                     return
+                if self.write_failed is not None:  # keep the ring moving; nothing more is written
+                    self.rows_not_logged += len(self.reader.read())
+                    continue
                 try:
                     self._drain_locked()
                     if time.monotonic() - self._last_flush >= self.flush_period_s:
                         self._flush()
+                except OSError as exc:
+                    self._write_failed(exc)
                 except Exception as exc:
                     self._error(exc)
+
+    def _write_failed(self, exc: OSError) -> None:
+        """Disk full, file too large, I/O error: stop logging (once, one warning), keep what is on disk."""
+        self.errors += 1
+        name = errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+        self.write_failed = f"{name}: {exc.strerror or exc}"
+        self.last_error = self.write_failed
+        log.warning("mcap logger: cannot write %s (%s): logging stopped, the loop goes on", self.path, name)
 
     def _error(self, exc: Exception) -> None:
         self.errors += 1
@@ -343,6 +373,7 @@ class McapLogger:
         log.exception("mcap logger")
 
     def _flush(self) -> None:
+        assert self._writer is not None
         self._writer.flush()
         if self.fsync:
             os.fsync(self._fh.fileno())
@@ -364,9 +395,12 @@ class McapLogger:
             self._write_can(self.can.drain())
         if self.inbox is not None and self.inbox.audit:
             self._write_operator()
+        if getattr(self.inbox, "command_audit", None):
+            self._write_command_audit()
         return n
 
     def _add(self, topic: str, log_ns: int, data: bytes, seq: int = 0) -> None:
+        assert self._writer is not None
         self._writer.add_message(self._ch[topic], log_ns, data, log_ns, seq & 0xFFFFFFFF)
         self.counts[topic] += 1
 
@@ -378,7 +412,7 @@ class McapLogger:
         truth_rows = np.isfinite(rows[:, _TRUTH_IDX]).any(axis=1)
         for start in range(0, len(rows), 200):  # slices: give the loop thread the GIL in between
             sl = slice(start, start + 200)
-            for topic, fields in MCAP_ROW_TOPICS.items():
+            for topic, fields in self._topics.items():
                 sub, ns, cyc = rows[sl], all_ns[sl], cycles[sl]
                 if topic == "/truth":
                     m = truth_rows[sl]
@@ -386,6 +420,7 @@ class McapLogger:
                         continue
                     sub, ns, cyc = sub[m], ns[m], cyc[m]
                 cid = self._ch[topic]
+                assert self._writer is not None
                 add = self._writer.add_message
                 for lt, c, vals in zip(
                     ns.tolist(), cyc.tolist(), zip(*columns_json(sub, fields), strict=True), strict=True
@@ -406,7 +441,7 @@ class McapLogger:
         for i in np.flatnonzero(changed).tolist():
             f, s = int(flags[i]), int(sev[i])
             t_s = float(t[i])
-            msg = {
+            msg: dict[str, Any] = {
                 "device_id": self.device_id,
                 "seq": self.counts["/safety"],
                 "reason": "change",
@@ -436,9 +471,24 @@ class McapLogger:
             self._add(topic, _ns(t), orjson.dumps(msg), self.counts[topic])
 
     def _write_operator(self) -> None:
+        assert self.inbox is not None
         audit = self.inbox.audit
         while audit:
             t_s, verb, args, rep = audit.popleft()
             ns = _ns(t_s) if t_s is not None else self._last_log_ns
             msg = {"t_s": t_s, "verb": verb, "args": args, "reply": rep}
             self._add("/operator", ns, orjson.dumps(msg, default=str), self.counts["/operator"])
+            if verb == IN_FORCE and not self._observers_md:  # the observers' describe() (loop/param_log.py)
+                assert self._writer is not None  # _add above wrote to it
+                self._observers_md = True
+                obs_md = {"cycle": str(args.get("cycle")), "observers": _to_str(args.get("observers"))}
+                self._writer.add_metadata("observers", obs_md)
+
+    def _write_command_audit(self) -> None:
+        """The command gate's records (io/command_gate.py), stamped with the last logged cycle's time."""
+        assert self.inbox is not None
+        audit = self.inbox.command_audit
+        while audit:
+            rec = audit.popleft()
+            data = orjson.dumps(rec, default=str)
+            self._add("/command_audit", self._last_log_ns, data, self.counts["/command_audit"])

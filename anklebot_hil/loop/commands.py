@@ -17,23 +17,29 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from anklebot_hil.device.profile import Mode
+from anklebot_hil.observers import bank
 
-#: Observer instances of the default set (algorithm_model).
-OBSERVERS: tuple[str, ...] = ("gmo_int", "kf_int", "kfm_int", "gmo_act", "kf_act", "kfm_act")
 
-#: Tunable parameters per observer algorithm with inclusive bounds (name -> (low, high)).
-#: GMO gain K_I (Eqs. 8-10); KF / KF-M process and measurement noise scale q, r (Eqs. 13-15, 18-20).
-PARAM_BOUNDS: dict[str, dict[str, tuple[float, float]]] = {
-    "gmo": {"K_I": (0.1, 100.0)},
-    "kf": {"q": (1e-9, 10.0), "r": (1e-9, 10.0)},
-    "kfm": {"q": (1e-9, 10.0), "r": (1e-9, 10.0)},
-}
+def __getattr__(name: str) -> object:
+    """``OBSERVERS`` (instance names, algorithm_model) and ``PARAM_BOUNDS`` (algorithm -> parameter
+    -> inclusive (low, high)): read from the observer bank at the time of the lookup. GMO gain K_I
+    (Eqs. 8-10); KF / KF-M process and measurement noise scale q, r (Eqs. 13-15, 18-20)."""
+    if name == "OBSERVERS":
+        return bank.names()
+    if name == "PARAM_BOUNDS":
+        return bank.param_bounds()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+#: Stop-class verbs: a priority lane in the inbox, their own queryable (never behind other commands).
+STOP_VERBS: frozenset[str] = frozenset({"disable_motor", "stop_experiment"})
 
 #: Upper bound of an experiment's duration (s).
 MAX_DURATION_S = 3600.0
@@ -82,13 +88,15 @@ class ResetFaults(_Cmd):
 
 
 class SetObserverParam(_Cmd):
-    observer: Literal["gmo_int", "kf_int", "kfm_int", "gmo_act", "kf_act", "kfm_act"]
+    observer: str  # an instance of the observer bank (bank.names()), checked below
     param: str
     value: float = Field(allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _in_table(self) -> SetObserverParam:
-        table = PARAM_BOUNDS[observer_algorithm(self.observer)]
+        if self.observer not in bank.names():
+            raise ValueError(f"unknown observer {self.observer!r} (one of {', '.join(bank.names())})")
+        table = bank.param_bounds()[observer_algorithm(self.observer)]
         if self.param not in table:
             raise ValueError(
                 f"param {self.param!r} is not tunable on {self.observer} (tunable: {sorted(table)})"
@@ -192,9 +200,15 @@ def reply(verb: str, ok: bool, *, error: str | None = None, result: Any = None) 
 
 
 class _Pending:
-    __slots__ = ("verb", "cmd", "done", "reply", "state", "lock", "submitted")
+    __slots__ = ("verb", "cmd", "done", "reply", "state", "lock", "submitted", "deadline", "callback")
 
-    def __init__(self, verb: str, cmd: _Cmd) -> None:
+    def __init__(
+        self,
+        verb: str,
+        cmd: _Cmd,
+        deadline: float | None = None,
+        callback: Callable[[dict], None] | None = None,
+    ) -> None:
         self.verb = verb
         self.cmd = cmd
         self.done = threading.Event()
@@ -202,6 +216,8 @@ class _Pending:
         self.state = 0  # 0 queued, 1 taken by the loop, 2 withdrawn by the submitter
         self.lock = threading.Lock()
         self.submitted = time.monotonic()
+        self.deadline = deadline  # time.monotonic() after which the loop must not apply it
+        self.callback = callback  # submit_async: called with the reply (loop thread)
 
 
 class CommandInbox:
@@ -216,8 +232,9 @@ class CommandInbox:
         self.timeout_s = timeout_s
         self.max_pending = max_pending
         self._q: deque[_Pending] = deque()
+        self._urgent: deque[_Pending] = deque()  # STOP_VERBS: polled first, never "busy"
         self.audit: deque[tuple[float | None, str, dict, dict]] = deque(maxlen=audit_len)
-        self.counters = {"accepted": 0, "refused": 0, "rejected": 0, "timeouts": 0, "errors": 0}
+        self.counters = {"accepted": 0, "refused": 0, "rejected": 0, "timeouts": 0, "errors": 0, "expired": 0}
         self._count_lock = threading.Lock()
 
     def _count(self, key: str) -> None:
@@ -226,25 +243,38 @@ class CommandInbox:
 
     # -- command-server side -------------------------------------------------------------------
     def submit(
-        self, verb: str, payload: bytes | bytearray | str | None, timeout_s: float | None = None
+        self,
+        verb: str,
+        payload: bytes | bytearray | str | None,
+        timeout_s: float | None = None,
+        deadline: float | None = None,
     ) -> dict:
-        """Validate, enqueue, wait for the loop's reply (dict). Never raises for bad input."""
+        """Validate, enqueue, wait for the loop's reply (dict). Never raises for bad input.
+
+        ``deadline`` (``time.monotonic()``): the loop never applies the command after it; it is
+        dropped, counted ``expired`` and answered "expired" (see io/command_gate.py)."""
         try:
             cmd = parse_command(verb, payload)
         except CommandError as exc:
             self._count("rejected")
             return reply(verb, False, error=str(exc))
-        if len(self._q) >= self.max_pending:
+        urgent = verb in STOP_VERBS
+        if not urgent and len(self._q) >= self.max_pending:
             self._count("rejected")
             return reply(verb, False, error=f"busy: {len(self._q)} commands pending")
-        p = _Pending(verb, cmd)
-        self._q.append(p)
         timeout = self.timeout_s if timeout_s is None else timeout_s
+        if deadline is not None:
+            timeout = min(timeout, deadline - time.monotonic())
+            if timeout <= 0:
+                self._count("expired")
+                return reply(verb, False, error="expired: its deadline passed before it reached the loop")
+        p = _Pending(verb, cmd, deadline)
+        (self._urgent if urgent else self._q).append(p)
         if not p.done.wait(timeout):
             with p.lock:
                 if p.state == 0:
                     p.state = 2
-                    self._count("timeouts")
+                    self._count("timeouts" if deadline is None else "expired")
                     return reply(
                         verb,
                         False,
@@ -252,6 +282,30 @@ class CommandInbox:
                     )
             p.done.wait(max(timeout, 1.0))  # taken: the loop is applying it right now
         return p.reply or reply(verb, False, error="internal: no reply from the loop")
+
+    def submit_async(
+        self,
+        verb: str,
+        payload: bytes | bytearray | str | None,
+        deadline: float,
+        callback: Callable[[dict], None],
+    ) -> dict | None:
+        """Like :meth:`submit` without waiting: returns the reply of a command rejected at once, else
+        None and the loop calls ``callback(reply)`` when it applies, refuses or drops it (expired)."""
+        try:
+            cmd = parse_command(verb, payload)
+        except CommandError as exc:
+            self._count("rejected")
+            return reply(verb, False, error=str(exc))
+        urgent = verb in STOP_VERBS
+        if not urgent and len(self._q) >= self.max_pending:
+            self._count("rejected")
+            return reply(verb, False, error=f"busy: {len(self._q)} commands pending")
+        if deadline <= time.monotonic():
+            self._count("expired")
+            return reply(verb, False, error="expired: its deadline passed before it reached the loop")
+        (self._urgent if urgent else self._q).append(_Pending(verb, cmd, deadline, callback))
+        return None
 
     def submit_json(
         self, verb: str, payload: bytes | bytearray | str | None, timeout_s: float | None = None
@@ -261,14 +315,22 @@ class CommandInbox:
     # -- loop side -------------------------------------------------------------------------------
     def poll(self, control: DaemonControl, t_s: float | None = None) -> int:
         """Apply queued commands (loop thread, once per cycle). O(1) when empty; returns count applied."""
-        if not self._q:
+        if not self._q and not self._urgent:
             return 0
         n = 0
-        while self._q:
-            p = self._q.popleft()
+        while self._urgent or self._q:
+            p = self._urgent.popleft() if self._urgent else self._q.popleft()
             with p.lock:
                 if p.state != 0:
                     continue  # withdrawn after a timeout
+                if p.deadline is not None and time.monotonic() > p.deadline:
+                    p.state = 2  # its sender can no longer get the reply: never apply it late
+                    self._count("expired")
+                    p.reply = reply(p.verb, False, error="expired: the loop took it after its deadline")
+                    p.done.set()
+                    if p.callback is not None:
+                        p.callback(p.reply)
+                    continue
                 p.state = 1
             args = p.cmd.model_dump()
             try:
@@ -284,11 +346,13 @@ class CommandInbox:
                 self._count("refused")
             self.audit.append((t_s, p.verb, args, p.reply))
             p.done.set()
+            if p.callback is not None:
+                p.callback(p.reply)
             n += 1
         return n
 
     def pending(self) -> int:
-        return len(self._q)
+        return len(self._q) + len(self._urgent)
 
 
 def request_schema() -> dict:
@@ -303,8 +367,9 @@ def request_schema() -> dict:
         defs[verb] = s
     # bounds of set_observer_param.value depend on (observer, param): one if/then per pair
     rules = []
-    for algo, table in PARAM_BOUNDS.items():
-        obs = [o for o in OBSERVERS if observer_algorithm(o) == algo]
+    defs["set_observer_param"]["properties"]["observer"]["enum"] = list(bank.names())
+    for algo, table in bank.param_bounds().items():
+        obs = [o for o in bank.names() if observer_algorithm(o) == algo]
         rules.append(
             {
                 "if": {"properties": {"observer": {"enum": obs}}, "required": ["observer"]},
