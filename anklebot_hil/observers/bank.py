@@ -37,6 +37,7 @@ from anklebot_hil.observers.base import Observer, ObserverParams
 from anklebot_hil.observers.gmo import GMO
 from anklebot_hil.observers.kf_momentum import KFMomentum
 from anklebot_hil.observers.kf_sine import KFSine
+from anklebot_hil.observers.stick_aware import StickAwareKF
 
 #: model kind -> (instance suffix, reference column for the estimator's NRMSE, reference label)
 KINDS: dict[str, tuple[str, str, str]] = {
@@ -44,8 +45,11 @@ KINDS: dict[str, tuple[str, str, str]] = {
     "active": ("act", "true_tau_a_nm", "true active torque"),
 }
 
-#: ``factory(model, params, ts, omegas, models) -> Observer``
-Factory = Callable[[NominalModel, Any, float, Sequence[float], Sequence[NominalModel]], Observer]
+#: every user's active model, keyed ``(user id, mode)`` (what the active instances precompute)
+UserModels = Mapping[tuple[str, Mode], NominalModel]
+#: ``factory(model, params, ts, omegas, models) -> Observer``; ``models`` is :data:`UserModels` for the
+#: active instances (and for interaction instances of ``user_models`` algorithms), else empty
+Factory = Callable[[NominalModel, Any, float, Sequence[float], UserModels], Observer]
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,7 @@ class Algorithm:
     params_model: type[BaseModel] = ObserverParams
     kinds: tuple[str, ...] = ("interaction", "active")
     rank: int = 100  # position in report tables (paper order: KF, GMO, KF-M)
+    user_models: bool = False  # its interaction instance also needs every user's active model
 
     def bounds(self) -> dict[str, tuple[float, float]]:
         """Inclusive bounds per operator parameter, from ``params_model``'s field constraints."""
@@ -102,9 +107,7 @@ def field_bounds(model: type[BaseModel], name: str) -> tuple[float, float]:
 
 
 def _class_factory(cls: type[Observer]) -> Factory:
-    def make(
-        model: NominalModel, params: Any, ts: float, omegas: Sequence[float], models: Sequence[NominalModel]
-    ):  # noqa: ANN202
+    def make(model: NominalModel, params: Any, ts: float, omegas: Sequence[float], models: UserModels):  # noqa: ANN202
         return cls(model, params, ts, models=models)
 
     return make
@@ -119,6 +122,7 @@ def register(
     kinds: tuple[str, ...] = ("interaction", "active"),
     factory: Factory | None = None,
     rank: int = 100,
+    user_models: bool = False,
 ) -> Algorithm:
     """Add an observer algorithm; its instances' columns are appended to the record.
 
@@ -135,7 +139,9 @@ def register(
     for p, f in params.items():
         if f not in params_model.model_fields:
             raise ValueError(f"{name}: parameter {p!r} maps to {f!r}, not a field of {params_model.__name__}")
-    alg = Algorithm(name, display, factory or _class_factory(cls), params, params_model, kinds, rank)
+    alg = Algorithm(
+        name, display, factory or _class_factory(cls), params, params_model, kinds, rank, user_models
+    )
     new = [Instance(alg, k) for k in kinds]
     record.append_fields([i.column for i in new])
     _algorithms[name] = alg
@@ -274,7 +280,7 @@ class ObserverSet(list[Observer]):
     def __init__(self, observers: Iterable[Observer], active: Mapping[Mode, NominalModel]) -> None:
         super().__init__(observers)
         self.active = dict(active)
-        self.switching: list[Observer] = [o for o in self if o.kind == "active"]
+        self.switching: list[Observer] = [o for o in self if o.kind == "active" or o.follows_user_model]
 
     def set_mode(self, mode: Mode) -> None:
         """Switch the active-model observers to ``mode`` (call before the cycle's :meth:`step`)."""
@@ -309,23 +315,36 @@ def build(
     if len(per) != len(_instances):
         raise ValueError(f"{len(per)} parameter sets for {len(_instances)} observers")
     m_int = interaction_model(profile)
-    extra = list(all_active_models(profile).values())
+    extra = all_active_models(profile)
     active = {m: active_model(profile, user_id, m) for m in Mode}
     m_act = active[Mode(mode)]
     obs = []
     for inst, p in zip(_instances, per, strict=True):
         if inst.kind == "interaction":
-            obs.append(inst.algorithm.factory(m_int, p, ts, omegas, ()))
+            obs.append(
+                inst.algorithm.factory(m_int, p, ts, omegas, extra if inst.algorithm.user_models else {})
+            )
         else:
             obs.append(inst.algorithm.factory(m_act, p, ts, omegas, extra))
-    return ObserverSet(obs, active)
+    out = ObserverSet(obs, active)
+    out.set_mode(Mode(mode))  # the user-following interaction instances take the user's model
+    return out
 
 
 # ------------------------------------------------------------------------------------------ built-ins
 def _kf_factory(
-    model: NominalModel, params: Any, ts: float, omegas: Sequence[float], models: Sequence[NominalModel]
+    model: NominalModel, params: Any, ts: float, omegas: Sequence[float], models: UserModels
 ) -> Observer:
     return KFSine(model, params, ts, omegas, models=models)
+
+
+def _sakf_factory(
+    model: NominalModel, params: Any, ts: float, omegas: Sequence[float], models: UserModels
+) -> Observer:
+    """SAKF on either model; it learns the Coulomb level under every user's passive model."""
+    passive = [m for (_, mode), m in models.items() if mode == Mode.PASSIVE]
+    lumped = None if model.kind == "active" else next(iter(models.values()))
+    return StickAwareKF(model, params, ts, omegas, models=models, lumped=lumped, learn_friction_in=passive)
 
 
 def _register_builtins() -> None:
@@ -339,6 +358,22 @@ def _register_builtins() -> None:
     cols = [i.column for i in _instances]
     if tuple(cols) != tuple(f for f in record.BASE_FIELDS if f.startswith("est_")):
         raise RuntimeError("record.BASE_FIELDS est_* columns differ from the bank's built-in instances")
+
+
+def register_sakf() -> Algorithm:
+    """Register the stick-aware KF (:mod:`~anklebot_hil.observers.stick_aware`, not in the paper).
+
+    Opt-in for now (issue #14: the study's four-group comparison is not wired yet): call it before
+    building rings, loggers or the daemon; its columns ``est_sakf_{int,act}_nm`` are appended.
+    """
+    return register(
+        StickAwareKF,
+        "SAKF",
+        params={"q": "sakf_q", "r": "sakf_r", "hold_s": "sakf_hold_s", "gamma": "sakf_gamma"},
+        factory=_sakf_factory,
+        rank=3,
+        user_models=True,
+    )
 
 
 _register_builtins()

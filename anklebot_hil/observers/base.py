@@ -124,6 +124,9 @@ class Observer(ABC):
     name: ClassVar[str] = ""
     #: the record columns consumed per cycle (see :data:`INPUT_FIELDS`)
     inputs_used: ClassVar[tuple[str, ...]] = INPUT_FIELDS
+    #: True if :meth:`set_model` takes the user's active model on a mode/user change even when the
+    #: instance runs on the interaction model (the bank's :class:`~anklebot_hil.observers.bank.ObserverSet`)
+    follows_user_model: ClassVar[bool] = False
 
     def __init__(
         self,

@@ -101,6 +101,7 @@ class StickAwareKF(Observer):
     """
 
     name = "sakf"
+    follows_user_model = True
 
     def __init__(
         self,
