@@ -117,6 +117,7 @@ class StickAwareKF(Observer):
         self.omegas = tuple(float(w) for w in omegas)
         self.n = 2 + 2 * len(self.omegas)
         self._output_kind = model.kind
+        self._robot: NominalModel | None
         if model.kind == "interaction":
             if lumped is None:
                 raise ValueError("the interaction SAKF needs the user's lumped (active) model")
