@@ -242,6 +242,19 @@ class CommandInbox:
             self.counters[key] += 1
 
     # -- command-server side -------------------------------------------------------------------
+    def _admit(self, verb: str, payload: bytes | bytearray | str | None) -> tuple[Any, bool] | dict:
+        """Parse and admit a command: ``(command, urgent)``, or the rejection reply (counted)."""
+        try:
+            cmd = parse_command(verb, payload)
+        except CommandError as exc:
+            self._count("rejected")
+            return reply(verb, False, error=str(exc))
+        urgent = verb in STOP_VERBS  # the stop lane is never "busy"
+        if not urgent and len(self._q) >= self.max_pending:
+            self._count("rejected")
+            return reply(verb, False, error=f"busy: {len(self._q)} commands pending")
+        return cmd, urgent
+
     def submit(
         self,
         verb: str,
@@ -253,15 +266,10 @@ class CommandInbox:
 
         ``deadline`` (``time.monotonic()``): the loop never applies the command after it; it is
         dropped, counted ``expired`` and answered "expired" (see io/command_gate.py)."""
-        try:
-            cmd = parse_command(verb, payload)
-        except CommandError as exc:
-            self._count("rejected")
-            return reply(verb, False, error=str(exc))
-        urgent = verb in STOP_VERBS
-        if not urgent and len(self._q) >= self.max_pending:
-            self._count("rejected")
-            return reply(verb, False, error=f"busy: {len(self._q)} commands pending")
+        admitted = self._admit(verb, payload)
+        if isinstance(admitted, dict):
+            return admitted
+        cmd, urgent = admitted
         timeout = self.timeout_s if timeout_s is None else timeout_s
         if deadline is not None:
             timeout = min(timeout, deadline - time.monotonic())
@@ -292,15 +300,10 @@ class CommandInbox:
     ) -> dict | None:
         """Like :meth:`submit` without waiting: returns the reply of a command rejected at once, else
         None and the loop calls ``callback(reply)`` when it applies, refuses or drops it (expired)."""
-        try:
-            cmd = parse_command(verb, payload)
-        except CommandError as exc:
-            self._count("rejected")
-            return reply(verb, False, error=str(exc))
-        urgent = verb in STOP_VERBS
-        if not urgent and len(self._q) >= self.max_pending:
-            self._count("rejected")
-            return reply(verb, False, error=f"busy: {len(self._q)} commands pending")
+        admitted = self._admit(verb, payload)
+        if isinstance(admitted, dict):
+            return admitted
+        cmd, urgent = admitted
         if deadline <= time.monotonic():
             self._count("expired")
             return reply(verb, False, error="expired: its deadline passed before it reached the loop")
