@@ -15,6 +15,7 @@ Jacobian.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -136,26 +137,14 @@ def identify_eq6(
     delay_s: float = 0.0,
 ) -> tuple[Frf, SecondOrderFit]:
     """H1 of the whole record + its fit, with 95 % CIs from ``n_split`` independent segments."""
-    frf = h1_estimate(x, y, fs, nperseg, delay_s)
-    fit = fit_second_order(frf, band_hz, min_coherence)
-    parts = []
-    seg_len = len(x) // max(n_split, 1)
-    if n_split >= 2 and seg_len >= nperseg // 2:
-        for j in range(n_split):
-            sl = slice(j * seg_len, (j + 1) * seg_len)
-            try:
-                seg_frf = h1_estimate(x[sl], y[sl], fs, min(nperseg, seg_len // 2), delay_s)
-                p = fit_second_order(seg_frf, band_hz, min_coherence)
-            except FitFailed:
-                continue
-            parts.append((p.inertia, p.damping, p.stiffness))
-    ci: dict[str, float] = {}
-    if len(parts) >= 2:
-        arr = np.array(parts)
-        tq = float(stats.t.ppf(0.975, len(parts) - 1))
-        half = tq * arr.std(axis=0, ddof=1) / np.sqrt(len(parts))
-        ci = {"inertia": float(half[0]), "damping": float(half[1]), "stiffness": float(half[2])}
-    return frf, SecondOrderFit(fit.inertia, fit.damping, fit.stiffness, fit.band_hz, fit.n_bins, ci)
+    return _fit_with_cis(
+        lambda sl, nps: h1_estimate(x[sl], y[sl], fs, nps, delay_s),
+        len(x),
+        nperseg,
+        band_hz,
+        min_coherence,
+        n_split,
+    )
 
 
 def best_second_order(
@@ -234,15 +223,34 @@ def identify_ratio(
     n_split: int = 4,
 ) -> tuple[Frf, SecondOrderFit]:
     """:func:`instrumented_ratio` + second-order fit, 95 % CIs from ``n_split`` segments."""
-    frf = instrumented_ratio(x, y, z, fs, nperseg)
+    return _fit_with_cis(
+        lambda sl, nps: instrumented_ratio(x[sl], y[sl], z[sl], fs, nps),
+        len(x),
+        nperseg,
+        band_hz,
+        min_coherence,
+        n_split,
+    )
+
+
+def _fit_with_cis(
+    estimate: Callable[[slice, int], Frf],
+    n: int,
+    nperseg: int,
+    band_hz: tuple[float, float],
+    min_coherence: float,
+    n_split: int,
+) -> tuple[Frf, SecondOrderFit]:
+    """``estimate(samples, nperseg)`` on the whole record + its fit; 95 % CIs from the fits of
+    ``n_split`` independent segments (those whose fit fails are left out)."""
+    frf = estimate(slice(None), nperseg)
     fit = fit_second_order(frf, band_hz, min_coherence)
     parts = []
-    seg_len = len(x) // max(n_split, 1)
+    seg_len = n // max(n_split, 1)
     if n_split >= 2 and seg_len >= nperseg // 2:
         for j in range(n_split):
-            sl = slice(j * seg_len, (j + 1) * seg_len)
             try:
-                seg = instrumented_ratio(x[sl], y[sl], z[sl], fs, min(nperseg, seg_len // 2))
+                seg = estimate(slice(j * seg_len, (j + 1) * seg_len), min(nperseg, seg_len // 2))
                 p = fit_second_order(seg, band_hz, min_coherence)
             except FitFailed:
                 continue
