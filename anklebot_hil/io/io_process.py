@@ -113,6 +113,14 @@ def _child(
 
         threading.Thread(target=pump_audit, daemon=True).start()
     status: dict = {"starting": True}
+
+    def pump_status() -> None:  # the loop's status snapshots: the Zenoh status queryable, the MCAP
+        while (item := status_q.get()) is not None:
+            status.clear()
+            status.update(item)
+
+    status_pump = threading.Thread(target=pump_status, daemon=True)
+    status_pump.start()
     gate_stop = threading.Event()
     cmd_server = None
     if zen is not None:
@@ -133,16 +141,10 @@ def _child(
             burst=zen.get("command_burst", 20.0),
         )
 
-        def pump_status() -> None:
-            while (item := status_q.get()) is not None:
-                status.clear()
-                status.update(item)
-
         def pump_replies() -> None:
             while (item := cmd_reply_q.get()) is not None:
                 gate.deliver(*item)
 
-        threading.Thread(target=pump_status, daemon=True).start()
         threading.Thread(target=pump_replies, daemon=True).start()
         publisher = Publisher(
             ring,
@@ -182,6 +184,9 @@ def _child(
             assert session is not None  # opened with the publisher
             session.close()
     if logger is not None:
+        # every counter the daemon keeps, as of its last status snapshot (issue #13: nothing silent)
+        status_pump.join(1.0)  # the parent's last snapshot first (IOProcess.close)
+        logger.final_status = dict(status)
         out["mcap"] = str(logger.close())
         out["mcap_stats"] = logger.stats()
     replies.put(("closed", out))
@@ -293,11 +298,15 @@ class IOProcess:
         """Forward one command audit entry (t_s, verb, args, reply) to the MCAP /operator channel."""
         self._audit.put(event)
 
-    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> dict:
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S, final_status: dict | None = None) -> dict:
         """Ask the child to finish (publisher stats, MCAP file); wait at most ``timeout_s``; release
         shared memory. If the child does not report closing in time it is killed (it ignores SIGTERM)
-        and ``result["error"]`` says so: the MCAP file is then unfinished but recoverable."""
+        and ``result["error"]`` says so: the MCAP file is then unfinished but recoverable.
+        ``final_status``: the daemon's last status (every counter), written into the MCAP metadata."""
         self._quit.set()
+        if final_status is not None:
+            self._status.put(final_status)
+        self._status.put(None)  # the child's status pump ends after the last snapshot
         if self.proc.is_alive():
             self._stop.set()
             deadline = time.monotonic() + timeout_s

@@ -251,6 +251,7 @@ class McapLogger:
         self.write_failed: str | None = None  # disk full / I/O error: the log stopped (issue #16)
         self.rows_not_logged = 0  # rows read from the ring after the log stopped
         self.closed = False
+        self.final_status: dict = {}  # set by the I/O process before close: written as metadata
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> McapLogger:
@@ -305,6 +306,9 @@ class McapLogger:
             if self._writer is not None and self.write_failed is None:
                 try:
                     self._drain_locked()
+                    if self.final_status:  # the daemon's counters at the end (metadata "final_status")
+                        data = {"status": orjson.dumps(self.final_status, default=str).decode()}
+                        self._writer.add_metadata("final_status", data)
                     self._writer.finish()
                     self._fh.flush()
                     if self.fsync:

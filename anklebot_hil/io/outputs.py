@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from anklebot_hil.core.record import RecordRing
@@ -34,6 +35,7 @@ class Outputs:
         self.io = None
         self._stop = threading.Event()
         self._forwarder: threading.Thread | None = None
+        self._status_of: Callable[[], dict] | None = None
         if log_dir is not None or zenoh:
             from anklebot_hil.io.io_process import IOProcess
 
@@ -62,6 +64,7 @@ class Outputs:
         if self.io is None:
             return
         self.io.wait_started()
+        self._status_of = daemon.status  # the final snapshot goes into the MCAP at close
         if self.inbox is not None:
             self.io.serve(self.inbox, daemon.status)
             self._forwarder = threading.Thread(target=self._forward_audit, name="audit-forward", daemon=True)
@@ -92,7 +95,13 @@ class Outputs:
             assert self.inbox is not None and self.io is not None
             while self.inbox.audit:
                 self.io.operator(self.inbox.audit.popleft())
-        out = self.io.close() if self.io is not None else {}
+        final: dict | None = None
+        if self._status_of is not None:
+            try:
+                final = self._status_of()
+            except Exception as exc:  # noqa: BLE001 - a status failure must not lose the log
+                final = {"error": f"status() failed at close: {exc!r}"}
+        out = self.io.close(final_status=final) if self.io is not None else {}
         failed = out.get("mcap_stats", {}).get("write_failed")
         if failed and "error" not in out:  # disk full / I/O error: the run went on, the log did not
             n = out["mcap_stats"].get("rows_not_logged", 0)
