@@ -238,14 +238,11 @@ def test_timed_out_command_is_withdrawn_and_never_applied_late() -> None:
     assert ctl.calls == [] and ctl.state["motor"] is False
 
 
-def test_poll_is_cheap_when_empty() -> None:
+def test_poll_does_nothing_when_empty() -> None:
+    # its cost per call is a figure in benchmarks/io_costs.py (wall-clock bounds flake on a busy host)
     inbox, ctl = CommandInbox(), FakeControl()
-    n = 200_000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        inbox.poll(ctl)
-    per_call_us = (time.perf_counter() - t0) / n * 1e6
-    assert per_call_us < 2.0, per_call_us  # typically ~0.1 us
+    assert all(inbox.poll(ctl) == 0 for _ in range(1000))
+    assert ctl.calls == []
 
 
 def test_param_table_and_schema_agree() -> None:

@@ -244,15 +244,13 @@ def test_row_topics_cover_every_record_field() -> None:
     assert sorted(fields + ["cycle", "t_s"]) == sorted(RECORD_FIELDS)
 
 
-def test_can_frame_queue_is_cheap_and_bounded() -> None:
+def test_can_frame_queue_is_bounded() -> None:
+    # its cost per frame is a figure in benchmarks/io_costs.py (wall-clock bounds flake on a busy host)
     q = CanFrameLog(capacity=100_000)
     data = bytes(8)
     n = 100_000
-    t0 = time.perf_counter()
     for i in range(n):
         q.log_can_frame("rx", i * DT, 0x100, data)
-    per_us = (time.perf_counter() - t0) / n * 1e6
-    assert per_us < 2.0, per_us
     q.log_tx(0.0, 1, b"")
     assert q.dropped == 1 and len(q) == n
     assert len(q.drain()) == n and len(q) == 0
