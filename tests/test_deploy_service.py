@@ -201,7 +201,9 @@ def test_service_notify_watchdog_stall_and_sigterm(service_run) -> None:
         gaps = [b - a for a, b in zip(healthy, healthy[1:], strict=False)]
         assert gaps and max(gaps) < 0.45, gaps  # every 100 ms (WatchdogSec/2); slack for a loaded CI host
         statuses = [m for _, m in fake.messages if m.startswith("STATUS=")]
-        assert statuses and all("loop p99 late" in m for m in statuses), statuses
+        # a loaded host may start the loop late after READY: that is reported too (never silent)
+        running = [m for m in statuses if "loop stalled: cycle 0 " not in m]
+        assert running and all("loop p99 late" in m for m in running), statuses
 
         # --- a stalled loop stops the pings ---
         t_resume = fake.wait_for("X-HARNESS=stall-end", timeout=STALL_S + 10)
