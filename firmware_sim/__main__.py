@@ -18,6 +18,7 @@ from typing import Annotated
 import can
 import typer
 
+from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
 from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 from firmware_sim.faults import FaultPlan, FaultSpecError
@@ -50,6 +51,16 @@ def main(
     ] = None,
     spin_us: Annotated[float, typer.Option(min=0.0, help="busy-wait before each deadline (us)")] = 200.0,
     duration: Annotated[float | None, typer.Option(min=0.0, help="stop after this many seconds")] = None,
+    paced: Annotated[
+        bool,
+        typer.Option(
+            help="once commanded, each tick also waits for the next MOTOR_CMD: emulator time follows "
+            "a slow daemon instead of tripping its watchdog (slow or emulated hosts, e.g. CI's vcan VM)"
+        ),
+    ] = False,
+    pace_timeout_ms: Annotated[
+        float, typer.Option(min=1.0, help="--paced: longest wait for a MOTOR_CMD before ticking anyway")
+    ] = 1000.0,
 ) -> None:
     """Emulated Anklebot firmware: answers MOTOR_CMD, streams sensors, simulates plant and patient."""
     try:
@@ -72,6 +83,7 @@ def main(
     stop = StopFlag()
     restore_handlers = install_stop_handlers(stop)
     timer = threading.Timer(duration, stop.set) if duration is not None else None
+    sync: FrameSync | None = None
     try:
         try:
             fw = Firmware(
@@ -86,9 +98,16 @@ def main(
             + (f", faults: {'; '.join(plan.specs())}" if plan else ""),
             err=True,
         )
+        if paced:  # a second socket that sees only MOTOR_CMD (device.frame_sync)
+            sync = FrameSync(interface, channel, fw.proto.ids["MOTOR_CMD"])
         if timer is not None:
             timer.start()
-        timing = fw.run_realtime(stop, spin_s=spin_us * 1e-6)
+        timing = fw.run_realtime(
+            stop,
+            spin_s=spin_us * 1e-6,
+            wait_command=sync.wait if sync is not None else None,
+            pace_timeout_s=pace_timeout_ms * 1e-3,
+        )
         out = fw.stats()
         out["timing"] = timing
         typer.echo(json.dumps(out, default=str), err=True)
@@ -96,6 +115,8 @@ def main(
         if timer is not None:
             timer.cancel()
         bus.shutdown()
+        if sync is not None:
+            sync.close()
         if sim_bus is not None:
             sim_bus.shutdown()
         restore_handlers()

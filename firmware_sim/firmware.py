@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import replace as dc_replace
 from pathlib import Path
 from typing import NamedTuple
@@ -564,13 +565,24 @@ class Firmware:
 
     # ------------------------------------------------------------------------------------ realtime
     def run_realtime(
-        self, stop_event: _Stoppable, spin_s: float = 0.0, max_catchup_ticks: int = 20
+        self,
+        stop_event: _Stoppable,
+        spin_s: float = 0.0,
+        max_catchup_ticks: int = 20,
+        wait_command: Callable[[float], bool] | None = None,
+        pace_timeout_s: float = 1.0,
     ) -> dict[str, float]:
         """Tick at ``rate_hz`` on absolute deadlines (sleep, then spin the last ``spin_s``) until
         ``stop_event`` is set. Late ticks are caught up back-to-back (emulator time stays ``k Ts``);
         beyond ``max_catchup_ticks`` behind, the schedule is re-based and the missed periods counted.
         The default ``spin_s=0`` (sleep only, ~0.1 ms jitter) suits a thread sharing the GIL with the daemon;
-        a separate process (``python -m firmware_sim``) spins 0.2 ms. Returns timing statistics."""
+        a separate process (``python -m firmware_sim``) spins 0.2 ms. Returns timing statistics.
+
+        ``wait_command`` (paced mode, ``--paced``): once the daemon has sent a MOTOR_CMD, each tick
+        also waits (up to ``pace_timeout_s``) for the next one, and the schedule is re-anchored instead
+        of caught up: emulator time never runs ahead of the wall clock and stretches when the daemon
+        is slow, so a slow host changes how long a run takes, not its physics. Real firmware does not
+        wait for its host; the watchdog still trips (in ticks) when the commands stop."""
         dt = self.dt
         perf = time.perf_counter
         t0 = perf()
@@ -578,7 +590,16 @@ class Firmware:
         late_max = 0.0
         overruns = 0
         rebased = 0
+        paced = 0
+        pace_timeouts = 0
         while not stop_event.is_set():
+            if wait_command is not None and self.cmd_tick >= 0:
+                if not wait_command(pace_timeout_s):
+                    pace_timeouts += 1
+                now = perf()
+                if now > t0 + n * dt:  # the command came after this tick's deadline: re-anchor
+                    t0 = now - n * dt
+                    paced += 1
             deadline = t0 + n * dt
             now = perf()
             rem = deadline - now
@@ -599,12 +620,12 @@ class Firmware:
             n += 1
         self._count("rt_overruns", overruns)
         self._count("rt_rebased_ticks", rebased)
-        return {
-            "ticks": float(n),
-            "late_max_s": late_max,
-            "overruns": float(overruns),
-            "rebased": float(rebased),
-        }
+        out = {"ticks": float(n), "late_max_s": late_max, "overruns": float(overruns)}
+        out["rebased"] = float(rebased)
+        if wait_command is not None:
+            out["paced_ticks"] = float(paced)
+            out["pace_timeouts"] = float(pace_timeouts)
+        return out
 
 
 def _clip(x: float, lim: float) -> float:

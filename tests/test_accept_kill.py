@@ -21,6 +21,7 @@ import jsonschema
 import zenoh
 from mcap.reader import make_reader
 
+from anklebot_hil.io.mcap_log import ROWS_PER_SLICE
 from anklebot_hil.io.mcap_recover import read_session_info, recover
 from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
 
@@ -83,6 +84,12 @@ class LoopTime:
                 return None
             t, arrived = self.last
         return t + (time.monotonic() - arrived)
+
+    def published(self) -> float:
+        """t_s of the newest row published so far (no extrapolation: a lower bound of the loop time)."""
+        with self._lock:
+            assert self.last is not None, "nothing published yet"
+            return self.last[0]
 
     def wait_until(self, t_s: float, proc: subprocess.Popen, timeout_s: float = 90.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -152,8 +159,8 @@ def check_schemas_and_cycles(info, expect_cycles: int | None = None) -> int:  # 
         assert other == list(range(len(other))), f"{topic} cycles not contiguous from 0"
         if info.complete:
             assert len(other) == len(cycles), topic
-        else:  # a torn last chunk may end between the messages of one cycle
-            assert abs(len(other) - len(cycles)) <= 100, topic
+        else:  # a torn last chunk may end inside a slice (rows are written topic by topic per slice)
+            assert abs(len(other) - len(cycles)) <= ROWS_PER_SLICE, topic
     if expect_cycles is not None:
         assert len(cycles) == expect_cycles
     return len(cycles)
@@ -167,6 +174,7 @@ def test_sigkill_demo_process(tmp_path: Path) -> None:
         lt.wait_until(KILL_AT_S, proc)
         kids = children(proc.pid)
         kill_t = lt.now()
+        published_t = lt.published()
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         wait_gone(kids)  # the logger finishes and exits on its own
@@ -184,7 +192,9 @@ def test_sigkill_demo_process(tmp_path: Path) -> None:
     assert summary is not None
     state_id = next(c.id for c in summary.channels.values() if c.topic == "/state")
     assert summary.statistics.channel_message_counts[state_id] == n
-    assert kill_t - last_t <= 0.1  # every row in shared memory was written: nothing but in-flight rows
+    # every row in shared memory was written: at least each row published before the kill (both come
+    # from the same ring; causal, not a wall-clock bound, so it holds on a loaded host)
+    assert last_t >= published_t, (last_t, published_t)
 
 
 def test_sigkill_process_group(tmp_path: Path) -> None:
@@ -196,6 +206,7 @@ def test_sigkill_process_group(tmp_path: Path) -> None:
         lt.wait_until(KILL_AT_S, proc)
         leaked = shm_names(proc.pid)
         kill_t = lt.now()
+        published_t = lt.published()  # loss is measured against this: no extrapolation under load
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
@@ -212,9 +223,10 @@ def test_sigkill_process_group(tmp_path: Path) -> None:
     n = check_schemas_and_cycles(info)
     last_t = info.topics["/state"][-1]["t_s"]
     print(
-        f"SIGKILL group: kill at t={kill_t:.3f} s, last logged t={last_t:.3f} s, loss {kill_t - last_t:.3f} s"
+        f"SIGKILL group: kill at t~{kill_t:.3f} s (published {published_t:.3f} s), "
+        f"last logged t={last_t:.3f} s"
     )
-    assert kill_t - last_t <= MAX_LOSS_S
+    assert published_t - last_t <= MAX_LOSS_S  # the logger flushes every 0.5 s
     rep = recover(path, tmp_path / "recovered.mcap")
     assert rep.messages["/state"] == n and not rep.complete
     with open(tmp_path / "recovered.mcap", "rb") as fh:

@@ -22,11 +22,12 @@ import orjson
 from anklebot_hil.app.session import Collector
 from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 from anklebot_hil.device.config import BusConfig, DaemonConfig
+from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.device.protocol import Protocol, ProtocolError
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
-from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
+from anklebot_hil.loop.clock import FirmwareClock, LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon
 from anklebot_hil.loop.driver import drive
 from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
@@ -82,6 +83,14 @@ def run_service(
     for b in (bus, sim_bus):
         if b is not None and cfg.bus.interface == "socketcan":
             tune_can_socket(b)
+    sync = None
+    if cfg.loop.clock == "firmware":  # a second socket that sees only the firmware's sync frame
+        sync_id = (protocol or Protocol()).ids[cfg.loop.sync_frame]
+        try:
+            sync = FrameSync(cfg.bus.interface, cfg.bus.channel, sync_id)
+        except (can.CanError, OSError, ValueError) as exc:
+            log.error("cannot open the sync socket on %s/%s: %s", cfg.bus.interface, cfg.bus.channel, exc)
+            return EXIT_BUS
 
     metadata = None
     if cfg.log.enabled:
@@ -149,10 +158,13 @@ def run_service(
         log.info(
             "loop starting at %g Hz (%d queued frames drained)", rate, daemon.counters.received - n_queued
         )
-        clock: RealtimeClock | LockstepClock
+        clock: RealtimeClock | LockstepClock | FirmwareClock
         if realtime:
             clock = RealtimeClock(daemon.ts)
             clock.start()
+        elif sync is not None:
+            sync.flush()
+            clock = FirmwareClock(daemon.ts, sync.wait, cfg.loop.sync_timeout_ms * 1e-3)
         else:
             clock = LockstepClock(daemon.ts)
         n_max = int(round(duration_s * rate)) if duration_s is not None else None
@@ -179,6 +191,8 @@ def run_service(
         drive(daemon, clock, after_cycle=after_cycle)
         if isinstance(clock, RealtimeClock):
             daemon.timing.skipped_deadlines = clock.skipped
+        elif isinstance(clock, FirmwareClock):
+            daemon.timing.sync_timeouts = clock.timeouts
         wall = time.perf_counter() - wall0
     finally:
         notifier.stop()
@@ -191,6 +205,8 @@ def run_service(
         for b in (bus, sim_bus):
             if b is not None:
                 b.shutdown()
+        if sync is not None:
+            sync.close()
     if as_json:
         if records is not None:
             summary = session_summary(

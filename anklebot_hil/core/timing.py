@@ -63,6 +63,7 @@ class LoopTiming:
         self.max_overrun_streak = 0
         self.stalls = 0  # cycles later than 10 periods (VM/host stalls)
         self.skipped_deadlines = 0
+        self.sync_timeouts = 0  # firmware clock: cycles started by the timeout, not the sync frame
 
     def add(self, period_s: float, lateness_s: float, compute_s: float) -> None:
         self.period.add(period_s)
@@ -87,4 +88,5 @@ class LoopTiming:
             "max_overrun_streak": self.max_overrun_streak,
             "stalls_over_10_periods": self.stalls,
             "skipped_deadlines": self.skipped_deadlines,
+            "sync_timeouts": self.sync_timeouts,
         }

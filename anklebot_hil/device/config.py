@@ -39,7 +39,11 @@ class SimBusConfig(BusConfig):
 
 class LoopConfig(_Strict):
     rate_hz: float = Field(default=2000.0, ge=50.0, le=5000.0)
-    clock: Literal["realtime", "lockstep"] = "realtime"
+    # realtime: wall-clock deadlines (the lab default); lockstep: simulated, as fast as possible;
+    # firmware: one cycle per firmware tick, started by its `sync_frame` (loop.clock.FirmwareClock)
+    clock: Literal["realtime", "lockstep", "firmware"] = "realtime"
+    sync_frame: Literal["ENCODER", "MOTOR_CURRENT", "LOAD_CELL"] = "LOAD_CELL"  # the tick's last
+    sync_timeout_ms: float = Field(default=100.0, gt=0.0, le=10_000.0)
     realtime_scheduling: bool = True  # SCHED_FIFO + affinity + mlockall for the loop thread
     cpu: int | None = Field(default=None, ge=0)
     sched_priority: int = Field(default=80, ge=1, le=99)

@@ -54,6 +54,7 @@ from anklebot_hil.io.streaming.fields import (
 from anklebot_hil.io.streaming.schema import build_schemas
 from anklebot_hil.loop.param_log import IN_FORCE
 
+ROWS_PER_SLICE = 200  # rows written topic by topic: a torn file's topics differ by < this many cycles
 log = logging.getLogger(__name__)
 
 REQUIRED_METADATA = ("friction_feedforward", "gravity_feedforward")
@@ -245,6 +246,7 @@ class McapLogger:
         self._observers_md = False
         self.counts: dict[str, int] = {}
         self.rows = 0
+        self.rows_flushed = 0
         self.flushes = 0
         self.errors = 0
         self.last_error: str | None = None
@@ -382,6 +384,7 @@ class McapLogger:
             os.fsync(self._fh.fileno())
         self._last_flush = time.monotonic()
         self.flushes += 1
+        self.rows_flushed = self.rows  # on disk in closed chunks: survives a SIGKILL
 
     def drain(self) -> int:
         """Write everything new now (normally done by the thread). Returns rows written."""
@@ -413,8 +416,8 @@ class McapLogger:
         all_ns = np.rint(t * 1e9).astype(np.int64)
         cycles = np.nan_to_num(rows[:, _C_CYCLE]).astype(np.int64)
         truth_rows = np.isfinite(rows[:, _TRUTH_IDX]).any(axis=1)
-        for start in range(0, len(rows), 200):  # slices: give the loop thread the GIL in between
-            sl = slice(start, start + 200)
+        for start in range(0, len(rows), ROWS_PER_SLICE):  # slices: the loop thread gets the GIL between
+            sl = slice(start, start + ROWS_PER_SLICE)
             for topic, fields in self._topics.items():
                 sub, ns, cyc = rows[sl], all_ns[sl], cycles[sl]
                 if topic == "/truth":

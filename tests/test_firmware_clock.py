@@ -1,0 +1,118 @@
+"""Firmware-paced operation: the daemon's ``firmware`` clock and the emulator's ``--paced`` mode.
+
+The pair runs as two threads on python-can ``virtual`` buses (each side pacing off the other's frames
+through a second, filtered socket: :class:`~anklebot_hil.device.frame_sync.FrameSync`). The daemon
+stalls for longer than the firmware's 20 ms command watchdog every 40th cycle: a free-running
+emulator would disable the motor; the paced one waits, so device time, not wall time, governs both
+sides and the ankle follows theta_ref as in lockstep. Asserted in device time (ticks, cycles), never in
+wall-clock durations.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import can
+import numpy as np
+import pytest
+from faultlib import PROFILE
+
+from anklebot_hil.app.session import virtual_buses
+from anklebot_hil.device.frame_sync import FrameSync
+from anklebot_hil.loop.clock import FirmwareClock
+from anklebot_hil.loop.daemon import Daemon
+from anklebot_hil.loop.driver import drive
+from firmware_sim.firmware import Firmware
+
+RATE = 200.0
+
+
+def test_frame_sync_sees_only_its_id_and_leaves_the_main_socket_its_frames():
+    d_bus, f_bus, _, _, channel = virtual_buses()
+    sync = FrameSync("virtual", channel, 0x123)
+    try:
+        assert not sync.wait(0.0)
+        f_bus.send(can.Message(arbitration_id=0x321, data=b"\x01", is_extended_id=False))
+        assert not sync.wait(0.01)  # another id does not wake it
+        for _ in range(3):
+            f_bus.send(can.Message(arbitration_id=0x123, data=b"\x02", is_extended_id=False))
+        assert sync.wait(1.0)
+        assert sync.skipped == 2  # three queued: one wake, two counted as skipped
+        assert not sync.wait(0.0)
+        ids = [d_bus.recv(0.1).arbitration_id for _ in range(4)]  # the main socket still has all four
+        assert ids == [0x321, 0x123, 0x123, 0x123]
+        assert sync.timeouts == 3
+    finally:
+        sync.close()
+        d_bus.shutdown()
+        f_bus.shutdown()
+
+
+def test_paced_emulator_follows_a_stalling_daemon_without_tripping_its_watchdog():
+    d_bus, f_bus, _, _, channel = virtual_buses()
+    fw = Firmware(PROFILE, 1, f_bus, seed=0, rate_hz=RATE)
+    assert fw.watchdog_ticks == 4  # 20 ms at 200 Hz: a 30 ms stall would trip a free-running node
+    daemon = Daemon(PROFILE, d_bus, rate_hz=RATE, experiment=1, user=1, duration_s=60.0, sim_link=fw)
+    cmd_sync = FrameSync("virtual", channel, daemon.proto.ids["MOTOR_CMD"])
+    tick_sync = FrameSync("virtual", channel, daemon.proto.ids["LOAD_CELL"])
+    stop = threading.Event()
+    timing: dict[str, float] = {}
+
+    def run_fw() -> None:
+        timing.update(fw.run_realtime(stop, wait_command=cmd_sync.wait, pace_timeout_s=5.0))
+
+    fw_thread = threading.Thread(target=run_fw, daemon=True)
+    n = 1200
+    theta, ref = np.zeros(n), np.zeros(n)
+    try:
+        fw_thread.start()
+        assert daemon.wait_for_firmware(timeout_s=10.0)
+        tick_sync.flush()
+        clock = FirmwareClock(daemon.ts, tick_sync.wait, timeout_s=5.0)
+        ticks0 = fw.tick_count
+
+        def after_cycle(k: int) -> bool:
+            theta[k - 1], ref[k - 1] = fw.truth.theta, fw.theta_ref
+            if k % 40 == 0:
+                time.sleep(0.03)  # a host stall of 6 periods, longer than the 20 ms watchdog
+            return False
+
+        assert drive(daemon, clock, n_cycles=n, after_cycle=after_cycle) == n
+        stop.set()
+        fw_thread.join(10)
+    finally:
+        stop.set()
+        cmd_sync.close()
+        tick_sync.close()
+        daemon.close()
+        d_bus.shutdown()
+        f_bus.shutdown()
+    stats = fw.stats()["counters"]
+    assert not any(k.startswith("watchdog_trips") for k in stats), stats
+    assert fw.fault_word == 0
+    assert clock.timeouts == 0
+    # device time is shared: one emulator tick per daemon cycle (+ the free-run ticks before the
+    # first command, + a command that was still in flight when the daemon stopped)
+    assert n - 2 <= fw.tick_count - ticks0 <= n + 2, (fw.tick_count - ticks0, timing)
+    assert timing["paced_ticks"] >= n // 40 - 1  # each stall re-anchored the emulator's schedule
+    assert daemon.supervisor.latched == 0, daemon.supervisor.flag_names(daemon.supervisor.latched)
+    half = slice(n // 2, n)  # passive mode: the ankle follows theta_ref (Eq. 1)
+    corr = float(np.corrcoef(theta[half], ref[half])[0, 1])
+    assert corr > 0.9, corr
+
+
+def test_firmware_clock_config_names_file_field_and_reason(tmp_path):
+    from anklebot_hil.device.config import load_config
+    from anklebot_hil.device.profile import ProfileError
+
+    good = tmp_path / "good.toml"
+    good.write_text('[loop]\nrate_hz = 100\nclock = "firmware"\nsync_timeout_ms = 500\n')
+    cfg = load_config(good)
+    assert (cfg.loop.clock, cfg.loop.sync_frame, cfg.loop.sync_timeout_ms) == ("firmware", "LOAD_CELL", 500.0)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[loop]\nclock = "firmware"\nsync_frame = "MOTOR_CMD"\n')
+    with pytest.raises(ProfileError) as exc:
+        load_config(bad)
+    msg = str(exc.value)
+    assert "bad.toml" in msg and "loop.sync_frame" in msg and "LOAD_CELL" in msg, msg
