@@ -220,7 +220,7 @@ def run_service(
             )
         else:
             summary = daemon.status()
-        summary["outputs"] = {k: v for k, v in closed.items() if k == "mcap"}
+        summary["outputs"] = {k: v for k, v in closed.items() if k in ("mcap", "error")}
         sys.stdout.write(
             orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY).decode() + "\n"
         )
@@ -240,4 +240,5 @@ def _status_line(d: Daemon) -> str:
         f"exp {exp.number if exp else '-'} user {d.user} mode {Mode(d._mode).name.lower()} "
         f"{'running' if d.running else 'idle'}; loop p99 late {tm['lateness']['p99_us']:.0f}us "
         f"overruns {tm['overruns']}; latched {latched}; dropped {sum(d.counters.lost.values())}"
+        + ("; LOG WRITE FAILED (LOG_WRITE_FAILED)" if d.log_health is not None and d.log_health.value else "")
     )

@@ -71,6 +71,7 @@ def _child(
     cmd_reply_q: Any,
     observers: list | None = None,
     cmd_stop_q: Any = None,
+    log_health: Any = None,
 ) -> None:
     if observers:  # observers registered in the parent: the same record layout, names and bounds
         from anklebot_hil.observers import bank
@@ -104,6 +105,12 @@ def _child(
             ring, log["dir"], log["device_id"], log["metadata"], can=can, inbox=sink, flag_names=flag_names
         )
         logger.reader.tail = 0  # rows written before we attached are logged too
+        if log_health is not None:  # the loop raises LOG_WRITE_FAILED from this shared word
+
+            def on_write_failed(_why: str) -> None:
+                log_health.value = 1
+
+            logger.on_write_failed = on_write_failed
         logger.start()
         readers.append(logger.reader)
 
@@ -215,6 +222,9 @@ class IOProcess:
         self._cmd = _CTX.Queue()
         self._cmd_reply = _CTX.Queue()
         self._cmd_stop = _CTX.Queue()  # stop-class commands: their own queue and relay thread
+        # 1 once the child's logger cannot write (disk full / I/O error): a shared int, no lock (one
+        # writer; the loop reads it every cycle for LOG_WRITE_FAILED)
+        self.log_health: Any = _CTX.Value("i", 0, lock=False)
         self.mcap_path: Path | None = None
         self.result: dict = {}
         self._started = False
@@ -243,6 +253,7 @@ class IOProcess:
                 self._cmd_reply,
                 _registered_observers(),
                 self._cmd_stop,
+                self.log_health,
             ),
             name="anklebot-io",
             daemon=False,

@@ -32,7 +32,7 @@ import platform
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -251,6 +251,7 @@ class McapLogger:
         self.errors = 0
         self.last_error: str | None = None
         self.write_failed: str | None = None  # disk full / I/O error: the log stopped (issue #16)
+        self.on_write_failed: Callable[[str], None] | None = None  # told once, from the logger thread
         self.rows_not_logged = 0  # rows read from the ring after the log stopped
         self.closed = False
         self.final_status: dict = {}  # set by the I/O process before close: written as metadata
@@ -371,6 +372,8 @@ class McapLogger:
         self.write_failed = f"{name}: {exc.strerror or exc}"
         self.last_error = self.write_failed
         log.warning("mcap logger: cannot write %s (%s): logging stopped, the loop goes on", self.path, name)
+        if self.on_write_failed is not None:
+            self.on_write_failed(self.write_failed)
 
     def _error(self, exc: Exception) -> None:
         self.errors += 1

@@ -64,6 +64,7 @@ class Outputs:
         if self.io is None:
             return
         self.io.wait_started()
+        daemon.log_health = self.io.log_health  # LOG_WRITE_FAILED, status "log"
         self._status_of = daemon.status  # the final snapshot goes into the MCAP at close
         if self.inbox is not None:
             self.io.serve(self.inbox, daemon.status)

@@ -15,6 +15,7 @@ import errno
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 from typing import Protocol as TypingProtocol
 
 import can
@@ -184,6 +185,7 @@ class Daemon:
         self._staged: Future | None = None
         self._staged_what = ""  # the acknowledged command being prepared (for a failure report)
         self._staging_failed = 0  # failures since the last cycle (SafetyInput.staging_failures)
+        self.log_health: Any = None  # Outputs.attach: shared int, 1 = the MCAP log cannot be written
         self.staging_last_error: str | None = None
         self._est_cols: slice | list[int] = slice(0)
         # experiment
@@ -402,6 +404,7 @@ class Daemon:
             "bus_load": self.bus_load,
             "frames": self.counters.as_dict(),
             "staging": {"failures": self.counters.staging_failures, "last_error": self.staging_last_error},
+            "log": {"write_failed": bool(self.log_health is not None and self.log_health.value)},
             "commands": dict(self.inbox.counters) if self.inbox is not None else None,
             "feedforward": {"friction": self.ctrl.friction_on, "gravity": self.ctrl.gravity_on},
             "observers": [o.describe() for o in self.observers],
@@ -650,6 +653,8 @@ class Daemon:
         si.estimates = ests
         si.overrun_streak = self.timing.overrun_streak
         si.staging_failures = self._staging_failed
+        lh = self.log_health
+        si.log_write_failed = lh is not None and lh.value != 0
         si.dt = (t - self._last_t) if self._last_t is not None else self.ts
         self._last_t = t
         dec = self.supervisor.evaluate(si)

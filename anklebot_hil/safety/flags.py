@@ -130,6 +130,10 @@ FLAGS: tuple[FlagSpec, ...] = (
     FlagSpec(40, "LC_FROZEN", S, True,
              "{frozen_n} consecutive new LOAD_CELL frames bit-identical (not saturated)", _STOP,
              0, "raised on the frame that reaches the count"),
+    # --- outputs (io/io_process.py) ----------------------------------------------------------
+    FlagSpec(41, "LOG_WRITE_FAILED", W, False,
+             "the MCAP log cannot be written (disk full, file too large, I/O error): logging stopped "
+             "(state, from then on)", "publish, status, journal, non-zero exit; the loop keeps controlling"),
 )  # fmt: skip
 
 N_FLAGS = len(FLAGS)
@@ -215,6 +219,7 @@ STAGING_FAILED = MASK["STAGING_FAILED"]
 ENC_FROZEN = MASK["ENC_FROZEN"]
 CUR_FROZEN = MASK["CUR_FROZEN"]
 LC_FROZEN = MASK["LC_FROZEN"]
+LOG_WRITE_FAILED = MASK["LOG_WRITE_FAILED"]
 
 
 def flag_names(mask: int) -> list[str]:

@@ -77,6 +77,7 @@ class SafetyInput:
     can_bus_off: bool = False
     malformed_frames: int = 0
     staging_failures: int = 0  # acknowledged staged changes that failed this cycle (delta)
+    log_write_failed: bool = False  # the I/O process could not write the MCAP log (state)
     # firmware: latest FW_STATUS fault word and state; E-stop pressed now (MOTOR_CURRENT.estop)
     fw_fault_word: int = 0
     fw_state: int = 1  # protocol.FwState.READY
@@ -360,6 +361,8 @@ class Supervisor:
             self.malformed_total += inp.malformed_frames
         if inp.staging_failures > 0:
             act |= F.STAGING_FAILED
+        if inp.log_write_failed:
+            act |= F.LOG_WRITE_FAILED
 
         # --- firmware
         w = inp.fw_fault_word
