@@ -23,7 +23,7 @@
 #   PACED (1; 0 = the old wall-clock run: realtime clock, free-running emulator), PACE_TIMEOUT_MS (2000),
 #   FW_WATCHDOG_MS / FW_HB_TIMEOUT_S / SAFETY_MISSING_CYCLES (empty = the profile's and defaults; the
 #   PACED=0 run sets 500 / 2.0 / 200), LOG (0: no MCAP logger in the guest), VM_TIMEOUT (900 s),
-#   FW_START_TIMEOUT (180 s), VCAN_VM_TOOL, DAEMON_CMD / FW_CMD (override the two commands),
+#   FW_START_TIMEOUT (420 s; exit 40 if the emulator is not up by then), VCAN_VM_TOOL, DAEMON_CMD / FW_CMD (override the two commands),
 #   DAEMON_ARGS (extra `run` options), DAEMON_DBC (the daemon's [bus].dbc; the log is still decoded
 #   with DBC), NO_RETRY=1 (no second attempt at half the rate), KEEP=1 (keep the work dir).
 set -uo pipefail
@@ -69,7 +69,7 @@ else
 	FW_WATCHDOG_MS=${FW_WATCHDOG_MS:-500} FW_HB_TIMEOUT_S=${FW_HB_TIMEOUT_S:-2.0} SAFETY_MISSING_CYCLES=${SAFETY_MISSING_CYCLES:-200}
 fi
 VM_TIMEOUT=${VM_TIMEOUT:-900}
-FW_START_TIMEOUT=${FW_START_TIMEOUT:-180}
+FW_START_TIMEOUT=${FW_START_TIMEOUT:-420}
 LOG=${LOG:-0}
 DBC=${DBC:-$REPO/device_profiles/anklebot.dbc}
 PROFILE_SRC=${PROFILE:-$REPO/device_profiles/anklebot.toml}
@@ -217,7 +217,7 @@ if ! grep -q '^firmware_sim:' "$W/fw.err" 2>/dev/null; then
     note "EMULATOR NOT UP"
     cat "$W/fw.err" >&2
     kill -TERM \$FW \$CD 2>/dev/null; wait
-    exit 4
+    exit 40  # not a daemon exit code (service.py: 0, 2-5)
 fi
 note "emulator up; starting the daemon"
 $DAEMON_CMD run --config "$W/daemon.toml" --duration $DURATION --json $DAEMON_ARGS >"$W/summary.json" \\
@@ -225,7 +225,7 @@ $DAEMON_CMD run --config "$W/daemon.toml" --duration $DURATION --json $DAEMON_AR
 RC=\$?
 note "daemon exited \$RC"
 if kill -0 \$FW 2>/dev/null; then kill -TERM \$FW; wait \$FW 2>/dev/null; else
-    wait \$FW; note "EMULATOR DIED EARLY (exit \$?)"; [ \$RC = 0 ] && RC=3; fi
+    wait \$FW; note "EMULATOR DIED EARLY (exit \$?)"; [ \$RC = 0 ] && RC=41; fi  # 41: the emulator died
 sleep 0.2
 kill -TERM \$CD 2>/dev/null; wait \$CD 2>/dev/null
 ip -statistics -details link show vcan0 >>"$W/ip-link.txt" 2>&1
@@ -254,6 +254,11 @@ case $rc in
 	loud "THE VCAN VM FAILED TO START OR DIED (exit 125): NO SocketCAN CHECK WAS RUN. See the console tail above."
 	FAILED=0 # nothing to keep: the guest never ran
 	exit 125
+	;;
+40)
+	show_logs
+	loud "THE EMULATOR DID NOT START IN THE GUEST within ${FW_START_TIMEOUT} s (exit 40): NO SocketCAN CHECK WAS RUN (host too slow? raise FW_START_TIMEOUT)"
+	exit 40
 	;;
 124)
 	say "(host copies of the guest's files may be stale after a timeout: see the live 'guest' lines above)"

@@ -4,7 +4,8 @@
 #   send-nothing    the daemon never puts a frame on the bus (Daemon._send is a no-op)
 #   wrong-dbc       the daemon runs with a DBC whose MOTOR_CMD has another frame id ([bus].dbc)
 # Each case boots the vcan VM once (TCG: minutes). Passes only if every case makes vcan_check.sh exit 1
-# (its assertions failed); a VM that did not run (124/125) or a check that passed is a FAILURE here.
+# (its assertions failed, or the broken daemon itself exited non-zero in the guest); a VM or emulator that
+# did not run (exit 124/125/40) or a check that passed is a FAILURE here: it would show nothing.
 # usage: .ci/vcan_negative.sh [CASE...]      (default: all three; VENV as for vcan_check.sh)
 set -uo pipefail
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
