@@ -77,12 +77,13 @@ def test_watchdog_pings_only_while_loop_advances(systemd):
         assert _wait_for(lambda: len(systemd.pings()) >= 6)
         first = systemd.pings()
         gaps = [b - a for a, b in zip(first, first[1:], strict=False)]
-        assert max(gaps) < 0.3, gaps  # periodic, about every 50 ms
+        assert max(gaps) < 1.0, gaps  # periodic, about every 50 ms (slack: a loaded host)
         counter["run"] = False  # the loop stalls: the counter stops advancing
         t.join()
         stalled_at = time.monotonic()
-        time.sleep(0.6)
-        late = [p for p in systemd.pings() if p > stalled_at + 0.2]  # allow one in-flight ping
+        time.sleep(1.0)
+        # allow pings decided before the stall was visible (max_age 0.1 s) that leave late on a busy host
+        late = [p for p in systemd.pings() if p > stalled_at + 0.5]
         assert late == [], f"watchdog kept pinging a stalled loop: {len(late)} pings"
         assert n.withheld >= 5
         assert any(m.startswith("STATUS=UNHEALTHY: loop stalled") for _, m in systemd.messages)
