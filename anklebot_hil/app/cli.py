@@ -62,12 +62,27 @@ def demo(
         int | None,
         typer.Option(help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)"),
     ] = None,
+    emulator: Annotated[
+        str | None,
+        typer.Option(
+            help="--realtime: where the emulator runs: 'process' (default; its own process and GIL, "
+            "frames over shared memory) or 'thread' (beside the loop, sharing its GIL; for comparison)"
+        ),
+    ] = None,
 ) -> None:
-    """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default."""
+    """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default.
+
+    With --realtime the loop runs on the wall clock and the emulator in its own process
+    (docs/hot-path.md, "Emulator process"); lockstep keeps both in one process.
+    """
     from anklebot_hil.app.demo import run_demo
     from anklebot_hil.app.preflight import preflight_demo
     from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 
+    if emulator is not None and emulator not in ("process", "thread"):
+        _fail(f"--emulator {emulator!r}: expected 'process' or 'thread'")
+    if emulator is not None and not realtime:
+        _fail("--emulator applies to --realtime only (lockstep runs the emulator in-process)")
     prof = _load_profile(profile)
     try:
         check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
@@ -92,6 +107,7 @@ def demo(
         quiet=as_json,
         profile_path=profile,
         rt_priority=rt_priority,
+        emulator=emulator or "process",
     )
     if as_json:
         sys.stdout.write(

@@ -34,6 +34,7 @@ def run_demo(
     profile_path: Path | None = None,
     device_id: str = "anklebot01",
     rt_priority: int | None = None,
+    emulator: str = "process",
 ) -> dict:
     console = Console(stderr=True, quiet=quiet)
     # SIGTERM/SIGINT (to this PID or the whole group) only set the flag; the loop then ramps the
@@ -57,6 +58,7 @@ def run_demo(
                 "duration_s": duration_s,
                 "seed": seed,
                 "faults": faults or [],
+                "emulator": emulator if realtime else "lockstep",
                 "profile_path": str(profile_path) if profile_path else None,
             },
         )
@@ -96,6 +98,7 @@ def run_demo(
                 outputs=outputs,
                 rt_priority=rt_priority,
                 stop=stop.is_set,
+                emulator=emulator,
             )
         finally:
             closed = outputs.close()  # bounded (io_process.CLOSE_TIMEOUT_S)

@@ -26,6 +26,7 @@ from anklebot_hil.loop.daemon import Daemon
 from anklebot_hil.loop.driver import drive
 
 if TYPE_CHECKING:
+    from anklebot_hil.app.emulator_process import EmulatorProcess
     from firmware_sim.firmware import Firmware
 
 
@@ -76,19 +77,28 @@ def virtual_buses(tag: str | None = None) -> BusPair:
     )
 
 
-BusKind = str  # "inproc" (zero-copy, lockstep) | "virtual" (python-can, thread-safe copies)
+BusKind = str  # "inproc" (zero-copy, lockstep) | "virtual" (python-can, thread-safe copies) | "shm"
+EmulatorKind = str  # --realtime: "process" (own GIL, shared-memory buses) | "thread" (shares the GIL)
 
 
 def make_bus_pair(kind: BusKind = "inproc", tag: str | None = None) -> BusPair:
     """The one seam choosing the in-process transport: ``(d_bus, f_bus, d_sim, f_sim, channel)``.
 
     ``inproc`` hands frames by reference (:mod:`anklebot_hil.device.inproc_bus`; lockstep orders the two
-    sides), ``virtual`` is python-can's copying, thread-safe bus.
+    sides), ``virtual`` is python-can's copying, thread-safe bus, ``shm`` the cross-process
+    shared-memory link (:mod:`anklebot_hil.device.shm_bus`) with both ends here (the realtime demo's
+    emulator process attaches its own ends instead: :mod:`anklebot_hil.app.emulator_process`).
     """
     if kind == "virtual":
         return virtual_buses(tag)
+    if kind == "shm":
+        from anklebot_hil.device.shm_bus import shm_pair
+
+        ctl_d, ctl_f = shm_pair()
+        sim_d, sim_f = shm_pair()
+        return ctl_d, ctl_f, sim_d, sim_f, ctl_d.channel
     if kind != "inproc":
-        raise ValueError(f"bus kind {kind!r}: expected 'inproc' or 'virtual'")
+        raise ValueError(f"bus kind {kind!r}: expected 'inproc', 'virtual' or 'shm'")
     from anklebot_hil.device.inproc_bus import inproc_pair
 
     tag = tag or uuid.uuid4().hex[:8]
@@ -117,6 +127,7 @@ def run_emulated(
     rt_priority: int | None = None,
     emulator_profile: Profile | None = None,
     stop: Callable[[], bool] | None = None,
+    emulator: EmulatorKind = "process",
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
 
@@ -131,28 +142,54 @@ def run_emulated(
     :class:`~anklebot_hil.loop.daemon.SimLink`, which saves three frames per cycle (the same data).
     ``stop()`` (e.g. a :class:`~anklebot_hil.loop.signals.StopFlag` set by SIGTERM) ends the run
     early: the torque is ramped to zero and the motor disabled first.
+
+    ``emulator`` (realtime only): ``"process"`` runs the firmware in a spawned child on shared-memory
+    buses, truth and display on the sim bus (:mod:`anklebot_hil.app.emulator_process`); ``"thread"``
+    runs it in a thread beside the loop on ``virtual`` (shares the GIL; kept for comparison).
+    Lockstep is always in-process.
     """
     from firmware_sim.faults import FaultPlan
     from firmware_sim.firmware import Firmware
 
-    d_bus, f_bus, d_sim, f_sim, channel = make_bus_pair("virtual" if realtime else "inproc")
+    if emulator not in ("process", "thread"):
+        raise ValueError(f"emulator {emulator!r}: expected 'process' or 'thread'")
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
-    plan = FaultPlan.parse(faults or [])
-    fw = Firmware(
-        emulator_profile or profile,
-        user,
-        f_bus,
-        sim_bus=f_sim if sim_channel else None,
-        seed=seed,
-        rate_hz=rate_hz,
-        faults=plan,
-    )
+    fw: Firmware | EmulatorProcess
+    d_bus: can.BusABC
+    d_sim: can.BusABC
+    if realtime and emulator == "process":
+        from anklebot_hil.app.emulator_process import EmulatorProcess
+
+        fw = EmulatorProcess(
+            emulator_profile or profile,
+            user=user,
+            seed=seed,
+            rate_hz=rate_hz,
+            faults=faults,
+            rt_priority=rt_priority - 1 if rt_priority is not None else None,
+        )
+        d_bus, d_sim, channel = fw.bus, fw.sim_bus, fw.channel
+        buses: tuple[can.BusABC, ...] = ()  # the EmulatorProcess closes (and unlinks) its links
+        sim_channel = True  # across processes, truth and display travel as frames
+    else:
+        d_bus, f_bus, d_sim, f_sim, channel = make_bus_pair("virtual" if realtime else "inproc")
+        buses = (d_bus, f_bus, d_sim, f_sim)
+        plan = FaultPlan.parse(faults or [])
+        fw = Firmware(
+            emulator_profile or profile,
+            user,
+            f_bus,
+            sim_bus=f_sim if sim_channel else None,
+            seed=seed,
+            rate_hz=rate_hz,
+            faults=plan,
+        )
     daemon = Daemon(
         profile,
         d_bus,
         rate_hz=rate_hz,
         sim_bus=d_sim if sim_channel else None,
-        sim_link=None if sim_channel else fw,
+        sim_link=None if sim_channel or not isinstance(fw, Firmware) else fw,
         realtime=realtime,
         experiment=experiment,
         user=user,
@@ -184,13 +221,16 @@ def run_emulated(
                 if progress is not None:
                     progress(t, total)
 
+            assert isinstance(fw, Firmware)  # lockstep: always in-process
             run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
         records = collector.records()
     finally:
         daemon.close()
-        for b in (d_bus, f_bus, d_sim, f_sim):
+        for b in buses:
             b.shutdown()
+        if not isinstance(fw, Firmware):
+            fw.close()  # the emulator child (stopped in _run_realtime) and its shared memory
     summary = session_summary(
         records,
         daemon,
@@ -201,7 +241,7 @@ def run_emulated(
         channel=channel,
         seed=seed,
     )
-    summary["firmware"] = fw.stats() if hasattr(fw, "stats") else {}
+    summary["firmware"] = fw.stats() if isinstance(fw, Firmware) else fw.stats
     return SessionResult(records, summary, {"daemon": daemon, "firmware": fw})
 
 
@@ -227,14 +267,17 @@ def run_lockstep(
 
 def _run_realtime(
     daemon: Daemon,
-    fw: Firmware,
+    fw: Firmware | EmulatorProcess,
     collector: Collector,
     n_cycles: int,
     progress: Callable[[float, float], None] | None,
     rt_priority: int | None = None,
     stop_run: Callable[[], bool] | None = None,
 ) -> None:
-    """Emulator thread with its own deadlines + daemon loop on this thread, sharing the GIL.
+    """Emulator thread with its own deadlines + daemon loop on this thread, sharing the GIL; or
+    (``fw`` an :class:`~anklebot_hil.app.emulator_process.EmulatorProcess`) the emulator in its own
+    process: started here, ticking once the daemon's loop is about to start, stopped after the loop
+    (and its ramp to zero) with its stats collected.
 
     With ``rt_priority`` (needs CAP_SYS_NICE / root) the loop thread runs SCHED_FIFO at that priority
     and the emulator thread just below it, as the service and a firmware would on a lab PC; other
@@ -242,11 +285,18 @@ def _run_realtime(
     """
     import sys
 
+    from anklebot_hil.app.emulator_process import EmulatorProcess
+
+    process = fw if isinstance(fw, EmulatorProcess) else None
+    if process is not None:  # the child builds its Firmware (imports, a few s on a loaded host) first
+        process.start()
+        process.wait_ready()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(50e-6)  # two real-time threads in one interpreter: hand the GIL over fast
     stop = threading.Event()
 
     def firmware() -> None:
+        assert not isinstance(fw, EmulatorProcess)
         if rt_priority is not None:
             _try_fifo(rt_priority - 1)
         fw.run_realtime(stop)
@@ -259,9 +309,14 @@ def _run_realtime(
             collector.drain()
 
     drain_thread = threading.Thread(target=drainer, name="collector", daemon=True)
-    fw_thread.start()
+    if process is not None:
+        process.go()
+    else:
+        fw_thread.start()
     drain_thread.start()
     time.sleep(0.02)  # let the firmware produce its first samples
+    if process is not None:  # its first ticks may come later: wait for every sensor frame (handshake)
+        daemon.wait_for_firmware(2.0, stop=stop_run)
     old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
     if rt_priority is not None:
         _try_fifo(rt_priority)
@@ -285,7 +340,10 @@ def _run_realtime(
         daemon.timing.skipped_deadlines = clock.skipped
         stop.set()
         drain_stop.set()
-        fw_thread.join(2.0)
+        if process is not None:
+            process.stop()  # after the loop (and its ramp): the plant answered until the motor was off
+        else:
+            fw_thread.join(2.0)
         drain_thread.join(2.0)
         sys.setswitchinterval(old_switch)
         if rt_priority is not None:

@@ -1,0 +1,199 @@
+"""The emulator in its own process for ``demo --realtime``: the daemon's loop keeps its GIL to itself.
+
+The parent creates two shared-memory CAN links (:mod:`anklebot_hil.device.shm_bus`): the control bus
+(the real protocol) and the sim bus (SIM_TRUTH_A/B from the firmware, SIM_DISPLAY to it; across
+processes the daemon cannot read the firmware object, so ground truth travels as frames). A ``spawn``
+child (never ``fork`` a process that runs threads) attaches to both, builds
+:class:`~firmware_sim.firmware.Firmware` on them and ticks it on its own absolute deadlines
+(:meth:`~firmware_sim.firmware.Firmware.run_realtime`) from :meth:`EmulatorProcess.go` until
+:meth:`EmulatorProcess.stop`; its final ``stats()`` (with the tick timing) come back on a queue for
+the run summary's ``firmware`` section.
+
+Signals: like the I/O child (:mod:`anklebot_hil.io.io_process`), the emulator child ignores SIGINT and
+SIGTERM (a Ctrl-C or ``kill -TERM -PGID`` reaches the whole group) and is started with both blocked,
+so a signal during its imports cannot kill it. The parent stops it in order: after the daemon's loop
+has finished (and ramped the torque to zero when a signal stopped the run), so the plant keeps
+answering until the motor is disabled.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import time
+from typing import Any
+
+from anklebot_hil.device.profile import Profile
+from anklebot_hil.device.shm_bus import DEFAULT_CAPACITY, ShmBus, ShmLinkSpec, attach_link, create_link
+from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
+
+_CTX = mp.get_context("spawn")
+START_TIMEOUT_S = 60.0  # the child's imports (numpy, scipy, cantools) on a loaded host
+STOP_TIMEOUT_S = 5.0
+DEFAULT_SPIN_S = 0.0  # sleep-only ticks: spinning would take CPU from the daemon on a small host
+
+
+def _child(
+    profile: Profile,
+    user: int,
+    seed: int,
+    rate_hz: float,
+    faults: list[str],
+    ctl: ShmLinkSpec,
+    sim: ShmLinkSpec,
+    go: Any,
+    stop: Any,
+    out: Any,
+    spin_s: float,
+    rt_priority: int | None,
+) -> None:
+    ignore_stop_signals()  # the parent stops this child in order (see the module docstring)
+    from firmware_sim.faults import FaultPlan
+    from firmware_sim.firmware import Firmware
+
+    bus = attach_link(ctl)
+    sim_bus = attach_link(sim)
+    try:
+        try:
+            fw = Firmware(
+                profile,
+                user,
+                bus,
+                sim_bus=sim_bus,
+                seed=seed,
+                rate_hz=rate_hz,
+                faults=FaultPlan.parse(faults),
+            )
+        except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
+            out.put(("error", f"{type(exc).__name__}: {exc}"))
+            return
+        out.put(("ready", None))
+        while not go.wait(0.1):
+            if stop.is_set():
+                out.put(("stats", fw.stats()))
+                return
+        if rt_priority is not None:
+            _try_fifo(rt_priority)
+        timing = fw.run_realtime(stop, spin_s=spin_s)
+        stats = fw.stats()
+        stats["timing"] = timing
+        stats["process"] = "spawn"
+        stats["tx_ring_full"] = bus.tx_full + sim_bus.tx_full
+        out.put(("stats", stats))
+    finally:
+        bus.shutdown()
+        sim_bus.shutdown()
+
+
+def _try_fifo(priority: int) -> None:
+    import warnings
+
+    from anklebot_hil.loop.rt import set_fifo
+
+    try:
+        set_fifo(priority)
+    except OSError as exc:
+        warnings.warn(f"emulator: SCHED_FIFO {priority} not permitted ({exc}); SCHED_OTHER", stacklevel=2)
+
+
+class EmulatorProcess:
+    """Parent side: the daemon's ends of the two links and the child running the firmware.
+
+    ``start()`` -> ``wait_ready()`` -> ``go()`` (the firmware starts ticking) -> ``stop()`` (returns
+    its stats) -> ``close()`` (unlinks the shared memory). Also a context manager (``close`` on exit).
+    """
+
+    def __init__(
+        self,
+        profile: Profile,
+        *,
+        user: int = 1,
+        seed: int = 0,
+        rate_hz: float = 2000.0,
+        faults: list[str] | None = None,
+        spin_s: float = DEFAULT_SPIN_S,
+        rt_priority: int | None = None,
+        capacity: int = DEFAULT_CAPACITY,
+    ) -> None:
+        from firmware_sim.faults import FaultPlan
+
+        FaultPlan.parse(faults or [])  # a bad spec fails here, in the parent, before a child exists
+        self.bus, ctl = create_link(capacity)
+        try:
+            self.sim_bus, sim = create_link(capacity)
+        except BaseException:
+            self.bus.shutdown()
+            raise
+        self.channel = ctl.name
+        self._go = _CTX.Event()
+        self._stop = _CTX.Event()
+        self._out = _CTX.Queue()
+        self.stats: dict[str, Any] = {}
+        self.proc = _CTX.Process(
+            target=_child,
+            args=(profile, user, seed, rate_hz, list(faults or []), ctl, sim, self._go, self._stop, self._out,
+                  spin_s, rt_priority),
+            name="anklebot-emulator",
+            daemon=False,
+        )  # fmt: skip
+
+    def start(self) -> None:
+        with stop_signals_blocked():  # the child inherits the mask until it ignores them itself
+            self.proc.start()
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        """Until the child has built the firmware; raises RuntimeError if it could not."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                kind, detail = self._out.get(timeout=0.2)
+                break
+            except queue.Empty:
+                if not self.proc.is_alive():
+                    raise RuntimeError(
+                        f"emulator process exited during start-up (exit code {self.proc.exitcode})"
+                    ) from None
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"emulator process did not start within {timeout_s:g} s") from None
+        if kind != "ready":
+            raise RuntimeError(f"emulator process failed to start: {detail}")
+
+    def go(self) -> None:
+        """The firmware starts ticking on its own deadlines."""
+        self._go.set()
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> dict[str, Any]:
+        """Stop the firmware, collect its final stats (``{}`` and an ``error`` entry if it did not
+        answer in time; it is then killed: it ignores SIGTERM)."""
+        if not self.proc.is_alive() and self._out.empty():
+            self.stats = {"error": f"emulator process exited early (exit code {self.proc.exitcode})"}
+            return self.stats
+        self._stop.set()
+        try:
+            kind, detail = self._out.get(timeout=timeout_s)
+            self.stats = detail if kind == "stats" else {"error": str(detail)}
+        except queue.Empty:
+            self.stats = {"error": f"emulator process did not report its stats within {timeout_s:g} s"}
+        self.proc.join(timeout_s)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(2.0)
+        return self.stats
+
+    def close(self) -> None:
+        """Stop the child if it still runs, then close and unlink both links (this side owns them)."""
+        if self.proc.is_alive():
+            self.stop()
+        self._out.close()
+        self._out.join_thread()
+        for b in (self.bus, self.sim_bus):
+            b.shutdown()
+
+    def __enter__(self) -> EmulatorProcess:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+__all__ = ["EmulatorProcess", "ShmBus"]

@@ -1,0 +1,113 @@
+"""``demo --realtime`` with the emulator in its own process (app/emulator_process.py, device/shm_bus.py).
+
+These tests check the plumbing on the wall clock without asserting wall-clock timing: the loop's
+frame/timing stops and the firmware's 20 ms watchdog are relaxed, because a shared 2-core host stalls
+Python processes for tens of ms now and then, and that is what ``benchmarks/realtime_demo.py``
+measures (next to an empty loop), not what these tests are about.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+from typer.testing import CliRunner
+
+from anklebot_hil.app.cli import app
+from anklebot_hil.app.emulator_process import EmulatorProcess
+from anklebot_hil.app.session import run_emulated
+from anklebot_hil.core.record import COL
+from anklebot_hil.device.profile import Profile, load_profile
+from anklebot_hil.device.shm_bus import NAME_PREFIX
+
+PROFILE = load_profile()
+RELAXED = {
+    "missing_after_cycles": 200,
+    "fw_status_timeout_cycles": 1000,
+    "clock_jump_periods": 1e6,
+    "overrun_stop_cycles": 10_000,
+}
+
+
+def _our_shm() -> set[str]:
+    return {n for n in os.listdir("/dev/shm") if n.startswith(NAME_PREFIX)}
+
+
+def _patient_firmware_profile() -> Profile:
+    """The emulator's watchdog at 1 s instead of 20 ms: a host stall must not disable the motor here."""
+    return PROFILE.model_copy(
+        update={"emulator": PROFILE.emulator.model_copy(update={"watchdog_ms": 1000.0})}
+    )
+
+
+def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stats():
+    before = _our_shm()
+    rate, duration = 500.0, 4.0
+    res = run_emulated(
+        PROFILE,
+        experiment=2,  # gait, passive throughout
+        duration_s=duration,
+        rate_hz=rate,
+        realtime=True,
+        emulator="process",
+        safety=RELAXED,
+        emulator_profile=_patient_firmware_profile(),
+    )
+    rec, s = res.records, res.summary
+    n = int(rate * duration)
+    assert len(rec) == n
+    fw = s["firmware"]
+    assert "error" not in fw, fw
+    # the child's final stats came back: it ticked on its own clock and heard the daemon
+    assert fw["process"] == "spawn" and fw["timing"]["ticks"] >= 0.5 * n
+    counters = fw["counters"]
+    assert counters["rx_motor_cmd"] >= 0.9 * n and counters["rx_sim_display"] >= 0.9 * n
+    assert not any(k.startswith("watchdog_trips") for k in counters), counters
+    assert fw["tx_ring_full"] == 0
+    assert s["frames"]["malformed"] == 0 and s["frames"]["send_failures"] == 0
+    # ground truth crossed as SIM_TRUTH frames: it agrees with the encoder (quantisation + lag)
+    half = slice(n // 2, n)
+    theta, truth, ref = (rec[half, COL[c]] for c in ("theta_rad", "true_theta_rad", "theta_ref_rad"))
+    assert np.all(np.isfinite(truth))
+    assert float(np.max(np.abs(theta - truth))) < 0.05
+    # passive mode: the ankle follows theta_ref (Eq. 1) across the process boundary
+    assert float(np.std(ref)) > 0.01
+    corr = float(np.corrcoef(theta, ref)[0, 1])
+    assert corr > 0.8, corr
+    assert s["safety"]["latched_now"] == [], s["safety"]
+    assert _our_shm() == before  # both links unlinked
+
+
+def test_emulator_child_ignores_sigterm_and_is_stopped_in_order():
+    before = _our_shm()
+    emu = EmulatorProcess(PROFILE, rate_hz=500.0)
+    try:
+        emu.start()
+        emu.wait_ready()
+        assert emu.proc.pid is not None
+        os.kill(emu.proc.pid, signal.SIGTERM)  # as from `kill -TERM -PGID` or a Ctrl-C to the group
+        os.kill(emu.proc.pid, signal.SIGINT)
+        emu.go()
+        deadline = time.monotonic() + 15.0
+        got = 0
+        while got < 50 and time.monotonic() < deadline:
+            if emu.bus.recv(timeout=0.1) is not None:
+                got += 1
+        assert got == 50  # it kept ticking: sensor frames arrive after the signals
+        assert emu.proc.is_alive()
+        stats = emu.stop()
+        assert emu.proc.exitcode == 0
+        assert stats["ticks"] > 0 and stats["state"] == "READY"  # never commanded: motor off
+    finally:
+        emu.close()
+    assert _our_shm() == before
+
+
+def test_demo_emulator_option_is_for_realtime_only(tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(app, ["demo", "--emulator", "process", "--no-log", "-o", str(tmp_path)])
+    assert res.exit_code == 2 and "--realtime only" in res.output
+    res = runner.invoke(app, ["demo", "--realtime", "--emulator", "fork", "--no-log", "-o", str(tmp_path)])
+    assert res.exit_code == 2 and "expected 'process' or 'thread'" in res.output
