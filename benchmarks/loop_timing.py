@@ -9,6 +9,8 @@ Three loops on the same RealtimeClock (absolute deadlines, sleep then spin):
   daemon|fw  - the same daemon with the emulator ticked inline before each cycle (no GIL sharing),
                which isolates the cost of hosting the emulator in a second thread.
 Prints lateness p50/p99/p99.9/max, overruns and stalls for each. Not a test: figures to compare.
+The emulator in its own process (the ``demo --realtime`` default since issue #11) is compared with
+these in ``benchmarks/realtime_demo.py``.
 """
 
 from __future__ import annotations
@@ -41,7 +43,9 @@ def empty_loop(seconds: float, rate: float) -> dict:
 
 
 def daemon_threaded(seconds: float, rate: float) -> dict:
-    res = run_emulated(load_profile(), experiment=1, duration_s=seconds, rate_hz=rate, realtime=True)
+    res = run_emulated(
+        load_profile(), experiment=1, duration_s=seconds, rate_hz=rate, realtime=True, emulator="thread"
+    )
     return res.summary["timing"]
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -111,3 +113,54 @@ def test_demo_emulator_option_is_for_realtime_only(tmp_path):
     assert res.exit_code == 2 and "--realtime only" in res.output
     res = runner.invoke(app, ["demo", "--realtime", "--emulator", "fork", "--no-log", "-o", str(tmp_path)])
     assert res.exit_code == 2 and "expected 'process' or 'thread'" in res.output
+
+
+_ORPHAN_PARENT = """
+import sys, time
+from anklebot_hil.app.emulator_process import EmulatorProcess
+from anklebot_hil.device.profile import load_profile
+emu = EmulatorProcess(load_profile(), rate_hz=500.0)
+emu.start()
+emu.wait_ready()
+emu.go()
+print(emu.proc.pid, emu.bus.channel, flush=True)
+time.sleep(60)
+"""
+
+
+def test_emulator_child_exits_when_its_parent_is_killed():
+    """SIGKILL to the daemon: nobody sets the stop event, and the child ignores SIGTERM; it must notice
+    that its parent is gone and exit (and the shared memory is released after it)."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _ORPHAN_PARENT], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+    )
+    try:
+        assert parent.stdout is not None
+        pid_s, name = parent.stdout.readline().split()
+        child = int(pid_s)
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline and _alive(child):
+            time.sleep(0.05)
+        assert not _alive(child), "the emulator child outlived its killed parent"
+        deadline = time.monotonic() + 15.0  # the resource tracker unlinks the blocks after the child
+        while time.monotonic() < deadline and name in _our_shm():
+            time.sleep(0.05)
+        assert name not in _our_shm()
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait(10)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (exited, not reaped yet) counts as gone
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1][0] != "Z"
+    except FileNotFoundError:
+        return False

@@ -19,6 +19,7 @@ answering until the motor is disabled.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import queue
 import time
 from typing import Any
@@ -31,6 +32,27 @@ _CTX = mp.get_context("spawn")
 START_TIMEOUT_S = 60.0  # the child's imports (numpy, scipy, cantools) on a loaded host
 STOP_TIMEOUT_S = 5.0
 DEFAULT_SPIN_S = 0.0  # sleep-only ticks: spinning would take CPU from the daemon on a small host
+
+
+class _StopOrOrphaned:
+    """What the child's tick loop polls: the parent's stop event, or the parent has died (SIGKILL: nobody
+    would ever set the event, and this child ignores SIGTERM). The parent check runs every
+    ``every`` polls (0.1 s at 2 kHz), like the I/O child's (:mod:`anklebot_hil.io.io_process`)."""
+
+    def __init__(self, event: Any, every: int = 200) -> None:
+        self.event = event
+        self.parent = os.getppid()
+        self.every = every
+        self._n = 0
+        self.orphaned = False
+
+    def is_set(self) -> bool:
+        self._n += 1
+        if self._n >= self.every:
+            self._n = 0
+            if os.getppid() != self.parent:
+                self.orphaned = True
+        return self.orphaned or self.event.is_set()
 
 
 def _child(
@@ -51,6 +73,7 @@ def _child(
     from firmware_sim.faults import FaultPlan
     from firmware_sim.firmware import Firmware
 
+    stopped = _StopOrOrphaned(stop)
     bus = attach_link(ctl)
     sim_bus = attach_link(sim)
     try:
@@ -69,16 +92,18 @@ def _child(
             return
         out.put(("ready", None))
         while not go.wait(0.1):
-            if stop.is_set():
+            if stop.is_set() or os.getppid() != stopped.parent:
                 out.put(("stats", fw.stats()))
                 return
         if rt_priority is not None:
             _try_fifo(rt_priority)
-        timing = fw.run_realtime(stop, spin_s=spin_s)
+        timing = fw.run_realtime(stopped, spin_s=spin_s)
         stats = fw.stats()
         stats["timing"] = timing
         stats["process"] = "spawn"
         stats["tx_ring_full"] = bus.tx_full + sim_bus.tx_full
+        if stopped.orphaned:
+            return  # nobody to report to
         out.put(("stats", stats))
     finally:
         bus.shutdown()

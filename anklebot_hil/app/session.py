@@ -132,7 +132,8 @@ def run_emulated(
     """Emulator + daemon on in-process buses; returns all records and the summary.
 
     Lockstep runs on the zero-copy :class:`~anklebot_hil.device.inproc_bus.InprocBus`, the threaded
-    realtime demo on python-can ``virtual`` (thread-safe copies); see :func:`make_bus_pair`.
+    realtime demo on python-can ``virtual`` (thread-safe copies), the realtime demo's emulator process
+    on shared memory (``emulator`` below); see :func:`make_bus_pair`.
 
     ``emulator_profile``: the profile the emulator derives its true plant from (default: ``profile``); a
     daemon running an identified profile against the lab's original robot passes the original here.

@@ -163,6 +163,11 @@ class ShmBus(can.BusABC):
         data = bytearray(self._buf[off + _DATA_OFF : off + _DATA_OFF + n])
         self._rx_tail = t + 1
         self._rx_idx[_TAIL] = t + 1  # the slot may now be rewritten
+        if not flags:  # the protocol's frames (classic, 11-bit): fewer keywords, same Message
+            return can.Message(
+                timestamp=ts, arbitration_id=arb, is_extended_id=False, channel=self.channel, dlc=dlc,
+                data=data, is_rx=True,
+            )  # fmt: skip
         return can.Message(
             timestamp=ts,
             arbitration_id=arb,
@@ -180,6 +185,8 @@ class ShmBus(can.BusABC):
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """Next frame (passing the filters) or None; ``timeout=0`` never waits."""
+        if self._open and self._rx_idx[_HEAD] == self._rx_tail and timeout == 0:
+            return None  # the loop's most frequent call: the ring is drained
         if not self._open:
             raise can.CanOperationError(f"{self.channel_info}: bus closed")
         filters = self._filters

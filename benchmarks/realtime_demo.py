@@ -1,0 +1,108 @@
+"""``demo --realtime`` timing: empty loop vs daemon + emulator thread vs daemon + emulator process.
+
+    python benchmarks/realtime_demo.py [--seconds 30] [--rate 2000]
+
+Runs, one after the other in one process (the same host state, as far as a shared host allows):
+  empty       - an empty loop on the daemon's RealtimeClock: what the host does to any Python loop;
+  fw-thread   - ``run_emulated(realtime=True, emulator="thread")``: the emulator in a thread beside the
+                loop, sharing its GIL, on python-can ``virtual`` (the arrangement before issue #11);
+  fw-process  - ``run_emulated(realtime=True, emulator="process")``: the emulator in a spawned child on
+                the shared-memory buses (device/shm_bus.py), truth/display on the sim bus (the default);
+  empty again - the host may drift during the run: a second empty loop at the end shows by how much.
+Each at Experiment 1, default safety config, no log. Prints lateness p50/p99, compute p50, overruns,
+stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the ratios of overruns and
+lateness p99 to the first empty loop's (issue #11 acceptance: <= 1.5x, and nothing latched). Timings
+also in loop units (1 lu = a 10^6-iteration ``s += i`` loop timed in this run). Not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from anklebot_hil.app.session import run_emulated  # noqa: E402
+from anklebot_hil.core.timing import LoopTiming  # noqa: E402
+from anklebot_hil.device.profile import load_profile  # noqa: E402
+from anklebot_hil.loop.clock import RealtimeClock  # noqa: E402
+
+
+def loop_unit() -> float:
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(1_000_000):
+        s += i
+    return time.perf_counter() - t0
+
+
+def empty_loop(seconds: float, rate: float) -> dict:
+    ts = 1.0 / rate
+    clock = RealtimeClock(ts)
+    timing = LoopTiming(ts)
+    clock.start()
+    for _ in range(int(seconds * rate)):
+        _, late = clock.wait_next()
+        timing.add(ts, late, 0.0)
+    timing.skipped_deadlines = clock.skipped
+    out = timing.summary()
+    out["latched"] = []
+    return out
+
+
+def daemon_with(emulator: str, seconds: float, rate: float) -> dict:
+    res = run_emulated(
+        load_profile(), experiment=1, duration_s=seconds, rate_hz=rate, realtime=True, emulator=emulator
+    )
+    out = dict(res.summary["timing"])
+    out["latched"] = res.summary["safety"]["latched_now"]
+    fw = res.summary["firmware"]
+    out["fw_overruns"] = int(fw.get("counters", {}).get("rt_overruns", 0))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--rate", type=float, default=2000.0)
+    a = ap.parse_args()
+    lu0 = loop_unit()
+    print(f"{a.seconds:g} s per loop at {a.rate:g} Hz, {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    runs = {
+        "empty": empty_loop(a.seconds, a.rate),
+        "fw-thread": daemon_with("thread", a.seconds, a.rate),
+        "fw-process": daemon_with("process", a.seconds, a.rate),
+        "empty again": empty_loop(a.seconds, a.rate),
+    }
+    lu = (lu0 + loop_unit()) / 2
+    print(f"loop unit: {lu:.3f} s (start {lu0:.3f} s); latency figures in us and in micro-lu (1e-6 lu)")
+    print(
+        f"{'loop':<12} {'late p50':>9} {'p99':>9} {'p99 ulu':>8} {'cpu p50':>8} {'cpu ulu':>8} "
+        f"{'overruns':>9} {'stalls':>7} {'skipped':>8} {'fw overr.':>9}  latched"
+    )
+    for name, s in runs.items():
+        lt, cp = s["lateness"], s["compute"]
+        print(
+            f"{name:<12} {lt['p50_us']:>9.0f} {lt['p99_us']:>9.0f} {lt['p99_us'] / lu:>8.0f} "
+            f"{cp['p50_us']:>8.0f} {cp['p50_us'] / lu:>8.0f} {s['overruns']:>9d} "
+            f"{s['stalls_over_10_periods']:>7d} {s['skipped_deadlines']:>8d} "
+            f"{s.get('fw_overruns', 0):>9d}  {','.join(s['latched']) or '-'}"
+        )
+    base = runs["empty"]
+    b_over = max(base["overruns"], 1)
+    b_p99 = base["lateness"]["p99_us"] or 1.0
+    for name in ("fw-thread", "fw-process", "empty again"):
+        s = runs[name]
+        r_over = s["overruns"] / b_over
+        r_p99 = s["lateness"]["p99_us"] / b_p99
+        ok = r_over <= 1.5 and r_p99 <= 1.5 and not s["latched"]
+        print(
+            f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x the empty loop's; "
+            f"latched {len(s['latched'])} -> {'within' if ok else 'outside'} the 1.5x acceptance"
+        )
+
+
+if __name__ == "__main__":
+    main()
