@@ -43,23 +43,45 @@ def empty_loop(seconds: float, rate: float) -> dict:
     clock = RealtimeClock(ts)
     timing = LoopTiming(ts)
     clock.start()
+    c0, w0 = time.thread_time(), time.perf_counter()
     for _ in range(int(seconds * rate)):
         _, late = clock.wait_next()
         timing.add(ts, late, 0.0)
+    c1, w1 = time.thread_time(), time.perf_counter()
     timing.skipped_deadlines = clock.skipped
     out = timing.summary()
     out["latched"] = []
+    out["loop_cpu_per_cycle_us"] = (c1 - c0) / ((w1 - w0) * rate) * 1e6  # the clock's spin, mostly
+    out["loop_cpu_share"] = (c1 - c0) / (w1 - w0)
     return out
 
 
 def daemon_with(emulator: str, seconds: float, rate: float) -> dict:
+    marks: list[tuple[float, float]] = []  # (loop-thread CPU, wall) once a second, from the loop thread
+
+    def progress(_t: float, _total: float) -> None:
+        marks.append((time.thread_time(), time.perf_counter()))
+
     res = run_emulated(
-        load_profile(), experiment=1, duration_s=seconds, rate_hz=rate, realtime=True, emulator=emulator
+        load_profile(),
+        experiment=1,
+        duration_s=seconds,
+        rate_hz=rate,
+        realtime=True,
+        emulator=emulator,
+        progress=progress,
     )
     out = dict(res.summary["timing"])
+    if len(marks) >= 2:  # the loop thread's CPU per cycle (its compute, clock spin and waits)
+        (c0, w0), (c1, w1) = marks[0], marks[-1]
+        out["loop_cpu_per_cycle_us"] = (c1 - c0) / ((w1 - w0) * rate) * 1e6
+        out["loop_cpu_share"] = (c1 - c0) / (w1 - w0)
     out["latched"] = res.summary["safety"]["latched_now"]
     fw = res.summary["firmware"]
     out["fw_overruns"] = int(fw.get("counters", {}).get("rt_overruns", 0))
+    fw_cpu = fw.get("timing", {}).get("cpu_s")  # the emulator process reports its CPU time
+    if fw_cpu is not None:
+        out["fw_cpu_share"] = fw_cpu / seconds
     return out
 
 
@@ -90,6 +112,13 @@ def main() -> None:
             f"{s['stalls_over_10_periods']:>7d} {s['skipped_deadlines']:>8d} "
             f"{s.get('fw_overruns', 0):>9d}  {','.join(s['latched']) or '-'}"
         )
+    for name, s in runs.items():
+        if "loop_cpu_share" in s:
+            fw_share = f", emulator process {100 * s['fw_cpu_share']:.0f} %" if "fw_cpu_share" in s else ""
+            print(
+                f"{name}: loop thread CPU {s['loop_cpu_per_cycle_us']:.0f} us per cycle "
+                f"({100 * s['loop_cpu_share']:.0f} % of a core){fw_share}"
+            )
     base = runs["empty"]
     b_over = max(base["overruns"], 1)
     b_p99 = base["lateness"]["p99_us"] or 1.0

@@ -97,7 +97,9 @@ def _child(
                 return
         if rt_priority is not None:
             _try_fifo(rt_priority)
+        cpu0 = time.process_time()
         timing = fw.run_realtime(stopped, spin_s=spin_s)
+        timing["cpu_s"] = time.process_time() - cpu0  # what ticking cost this process (benchmarks)
         stats = fw.stats()
         stats["timing"] = timing
         stats["process"] = "spawn"
