@@ -96,6 +96,7 @@ def run_demo(
                 outputs=outputs,
                 rt_priority=rt_priority,
                 stop=stop.is_set,
+                keep_records=False,  # the summary is streamed: memory flat in long sessions (#16)
             )
         finally:
             closed = outputs.close()  # bounded (io_process.CLOSE_TIMEOUT_S)

@@ -25,6 +25,7 @@ from anklebot_hil.device.config import BusConfig, DaemonConfig
 from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.device.protocol import Protocol, ProtocolError
+from anklebot_hil.evaluation.streaming_summary import StreamingSummary
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import FirmwareClock, LockstepClock, RealtimeClock
@@ -131,7 +132,12 @@ def run_service(
         protocol=protocol,
     )
     daemon.bus_load = bus_load_dict(load)
-    collector = Collector(daemon.ring) if (as_json and duration_s is not None) else None
+    # the JSON summary is streamed (no records held: memory flat in long sessions, issue #16)
+    collector = (
+        Collector(daemon.ring, keep=False, summary=StreamingSummary(daemon.ts))
+        if (as_json and duration_s is not None)
+        else None
+    )
     notifier = ServiceNotifier(LoopHealth(lambda: daemon.cycle_no, max_age_s=0.25))
     code = EXIT_OK
     try:
@@ -196,7 +202,7 @@ def run_service(
         wall = time.perf_counter() - wall0
     finally:
         notifier.stop()
-        records = collector.records() if collector is not None else None
+        figures = collector.figures() if collector is not None else None
         closed = outputs.close()  # bounded: io_process.CLOSE_TIMEOUT_S
         if "error" in closed:
             log.error("%s", closed["error"])
@@ -208,9 +214,9 @@ def run_service(
         if sync is not None:
             sync.close()
     if as_json:
-        if records is not None:
+        if figures is not None:
             summary = session_summary(
-                records,
+                figures,
                 daemon,
                 wall_s=wall,
                 realtime=realtime,

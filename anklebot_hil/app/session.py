@@ -19,6 +19,7 @@ import numpy as np
 from anklebot_hil.core.record import RecordRing, RingReader, n_fields
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
+from anklebot_hil.evaluation.streaming_summary import StreamingSummary, SummaryFigures
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
@@ -30,18 +31,34 @@ if TYPE_CHECKING:
 
 
 class Collector:
-    """Keeps every record of a session (off the hot loop) for the summary and the study."""
+    """Reads a session's records off the hot loop: keeps them all (``keep``, for the study, identify
+    and tests) and/or feeds a :class:`StreamingSummary` (``summary``, memory bounded: issue #16)."""
 
-    def __init__(self, ring: RecordRing) -> None:
+    def __init__(
+        self, ring: RecordRing, *, keep: bool = True, summary: StreamingSummary | None = None
+    ) -> None:
         self.reader: RingReader = ring.reader()
         self.chunks: list[np.ndarray] = []
+        self.keep = keep
+        self.summary = summary
 
     def drain(self) -> None:
         rows = self.reader.read()
         if len(rows):
-            self.chunks.append(rows)
+            if self.summary is not None:
+                self.summary.feed(rows)
+            if self.keep:
+                self.chunks.append(rows)
+
+    def figures(self) -> SummaryFigures:
+        """The streaming summary's figures (drains first); needs ``summary``."""
+        if self.summary is None:
+            raise ValueError("Collector: no StreamingSummary attached")
+        self.drain()
+        return self.summary.result()
 
     def records(self) -> np.ndarray:
+        """All records (empty when ``keep`` is off)."""
         self.drain()
         if not self.chunks:
             return np.zeros((0, n_fields()))
@@ -117,8 +134,13 @@ def run_emulated(
     rt_priority: int | None = None,
     emulator_profile: Profile | None = None,
     stop: Callable[[], bool] | None = None,
+    keep_records: bool = True,
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
+
+    The summary's figures come from a :class:`StreamingSummary` fed as the records are read, so with
+    ``keep_records=False`` (demo) no record is held and memory stays flat whatever the session length;
+    ``SessionResult.records`` is then empty.
 
     Lockstep runs on the zero-copy :class:`~anklebot_hil.device.inproc_bus.InprocBus`, the threaded
     realtime demo on python-can ``virtual`` (thread-safe copies); see :func:`make_bus_pair`.
@@ -165,7 +187,7 @@ def run_emulated(
     )
     # refuses (BusLoadError) above the profile's limit, as the service does
     daemon.bus_load = bus_load_dict(check_profile_bus_load(profile.can, rate_hz))
-    collector = Collector(ring)
+    collector = Collector(ring, keep=keep_records, summary=StreamingSummary(daemon.ts))
     if outputs is not None:
         outputs.attach(daemon)
     assert daemon.experiment is not None  # autostart/experiment set by the caller
@@ -187,12 +209,13 @@ def run_emulated(
             run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
         records = collector.records()
+        figures = collector.figures()
     finally:
         daemon.close()
         for b in (d_bus, f_bus, d_sim, f_sim):
             b.shutdown()
     summary = session_summary(
-        records,
+        figures,
         daemon,
         wall_s=wall,
         realtime=realtime,

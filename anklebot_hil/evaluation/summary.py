@@ -13,6 +13,7 @@ from anklebot_hil.observers import bank
 
 if TYPE_CHECKING:
     from anklebot_hil.device.busload import BusLoad
+    from anklebot_hil.evaluation.streaming_summary import SummaryFigures
     from anklebot_hil.loop.daemon import Daemon
 
 
@@ -122,8 +123,22 @@ def bus_load_dict(load: BusLoad) -> dict:
     }
 
 
+def figures_from_records(records: np.ndarray, ts: float, drop_s: float = DEFAULT_DROP_S) -> SummaryFigures:
+    """The summary figures from all records at once (the batch reference of the streaming path)."""
+    from anklebot_hil.evaluation.streaming_summary import SummaryFigures
+
+    flags = int(np.bitwise_or.reduce(records[:, COL["flags"]].astype(np.int64))) if len(records) else 0
+    return SummaryFigures(
+        int(len(records)),
+        flags,
+        tracking_by_mode(records, drop_s),
+        estimator_table(records, ts, drop_s),
+        drop_s,
+    )
+
+
 def session_summary(
-    records: np.ndarray,
+    data: SummaryFigures | np.ndarray,
     daemon: Daemon,
     *,
     wall_s: float,
@@ -134,9 +149,12 @@ def session_summary(
     seed: int = 0,
     drop_s: float = DEFAULT_DROP_S,
 ) -> dict:
+    """The end-of-session summary. ``data``: the figures of a
+    :class:`~anklebot_hil.evaluation.streaming_summary.StreamingSummary` (no records held; its own
+    ``drop_s`` is used) or all records (computed here with the batch functions and ``drop_s``)."""
+    fig = figures_from_records(data, daemon.ts, drop_s) if isinstance(data, np.ndarray) else data
     exp = daemon.experiment
-    sim_s = len(records) * daemon.ts
-    flags_seen = int(np.bitwise_or.reduce(records[:, COL["flags"]].astype(np.int64))) if len(records) else 0
+    sim_s = fig.cycles * daemon.ts
     return {
         "experiment": exp.number if exp else None,
         "experiment_name": exp.name if exp else None,
@@ -144,7 +162,7 @@ def session_summary(
         "seed": seed,
         "clock": "realtime" if realtime else "lockstep",
         "rate_hz": daemon.rate_hz,
-        "cycles": int(len(records)),
+        "cycles": fig.cycles,
         "simulated_s": sim_s,
         "wall_s": wall_s,
         "speed_vs_realtime": (sim_s / wall_s) if wall_s > 0 else math.inf,
@@ -152,15 +170,15 @@ def session_summary(
             "friction": daemon.ctrl.friction_on,
             "gravity": daemon.ctrl.gravity_on,
         },
-        "transient_dropped_s": drop_s,
-        "tracking_rms_rad": tracking_by_mode(records, drop_s),
-        "estimators": estimator_table(records, daemon.ts, drop_s),
+        "transient_dropped_s": fig.drop_s,
+        "tracking_rms_rad": fig.tracking_rms_rad,
+        "estimators": fig.estimators,
         "timing": daemon.timing.summary(),
         "bus_load": bus_load,
         "frames": daemon.counters.as_dict(),
         "records_dropped": collector_dropped,
         "safety": {
-            "flags_seen": daemon.supervisor.flag_names(flags_seen),
+            "flags_seen": daemon.supervisor.flag_names(fig.flags_seen),
             "latched_now": daemon.supervisor.flag_names(daemon.supervisor.latched),
         },
         "channel": channel,
