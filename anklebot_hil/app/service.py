@@ -187,13 +187,13 @@ def run_service(
                     daemon.begin_shutdown()
                 elif daemon.shutdown_done:
                     return True
-            if collector is not None and k % 1000 == 0:
-                collector.drain()
             if k >= next_status:
                 next_status = k + int(rate)
                 notifier.status(_status_line(daemon))
             return False
 
+        if collector is not None:
+            collector.start()  # drains off the loop thread (the streamed summary's FFT work)
         drive(daemon, clock, after_cycle=after_cycle)
         if isinstance(clock, RealtimeClock):
             daemon.timing.skipped_deadlines = clock.skipped

@@ -41,19 +41,41 @@ class Collector:
         self.chunks: list[np.ndarray] = []
         self.keep = keep
         self.summary = summary
+        self._lock = threading.Lock()
+        self._halt = threading.Event()
+        self._thread: threading.Thread | None = None
 
     def drain(self) -> None:
-        rows = self.reader.read()
-        if len(rows):
-            if self.summary is not None:
-                self.summary.feed(rows)
-            if self.keep:
-                self.chunks.append(rows)
+        with self._lock:
+            rows = self.reader.read()
+            if len(rows):
+                if self.summary is not None:
+                    self.summary.feed(rows)
+                if self.keep:
+                    self.chunks.append(rows)
+
+    def start(self, period_s: float = 0.05) -> None:
+        """Drain from a background thread every ``period_s``: keeps the summary's FFT work (a few ms
+        per chunk of 4 s of records) off the loop thread; :meth:`stop`, :meth:`figures` end it."""
+
+        def run() -> None:
+            while not self._halt.wait(period_s):
+                self.drain()
+
+        self._thread = threading.Thread(target=run, name="collector", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._halt.set()
+            self._thread.join(5.0)
+            self._thread = None
 
     def figures(self) -> SummaryFigures:
-        """The streaming summary's figures (drains first); needs ``summary``."""
+        """The streaming summary's figures (stops a background drain, drains); needs ``summary``."""
         if self.summary is None:
             raise ValueError("Collector: no StreamingSummary attached")
+        self.stop()
         self.drain()
         return self.summary.result()
 

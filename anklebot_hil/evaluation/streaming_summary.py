@@ -145,7 +145,9 @@ class StreamingSummary:
         if self._result is not None:
             raise RuntimeError("StreamingSummary: feed() after result()")
         rows = np.asarray(rows, dtype=float)
-        if rows.ndim != 2 or len(rows) == 0:
+        if rows.ndim != 2:
+            raise ValueError(f"StreamingSummary.feed: rows must be 2-D records, not shape {rows.shape}")
+        if len(rows) == 0:
             return
         self._cycles += len(rows)
         self._flags |= int(np.bitwise_or.reduce(rows[:, self._c_flags].astype(np.int64)))
