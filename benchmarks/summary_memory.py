@@ -3,7 +3,8 @@
 Each configuration runs in its own child process (a fresh heap) and samples its resident set size
 from ``/proc/self/statm`` every simulated minute (the I/O process's RSS, with the log on, is read from
 ``/proc/<pid>/statm`` of this process's children and printed next to it). Printed per configuration:
-the RSS samples and the least-squares slope after the warm-up, in MB per 10 simulated minutes.
+the RSS samples (one per simulated minute during the run; the RSS after it is printed apart)
+and the least-squares slope of the in-run samples after the warm-up, in MB per 10 simulated minutes.
 
 - ``stream``: ``run_emulated(keep_records=False)``: what ``demo`` and ``run --json --duration`` do now;
 - ``records``: the old path (the Collector keeps every record), measured in the same run, shorter.
@@ -91,9 +92,14 @@ def child(minutes: float, keep: bool, log: bool) -> dict:
             if outputs is not None:
                 outputs.close()
         wall = time.perf_counter() - wall0
-    # after the run (the I/O process has exited: no figure for it)
-    samples.append((res.summary["simulated_s"] / 60.0, rss_mb(), float("nan")))
-    return {"samples": samples, "wall_s": wall, "sim_s": res.summary["simulated_s"], "rows": len(res.records)}
+    after = rss_mb()  # after the run and the summary (outputs closed, records concatenated)
+    return {
+        "samples": samples,
+        "after_mb": after,
+        "wall_s": wall,
+        "sim_s": res.summary["simulated_s"],
+        "rows": len(res.records),
+    }
 
 
 def slope_per_10min(samples: list, warmup: float, idx: int = 1) -> float:
@@ -139,7 +145,8 @@ def main() -> None:
             f"({r['sim_s'] / r['wall_s']:.2f}x real time), records kept: {r['rows']}"
         )
         print("  sim min : " + " ".join(f"{m:6.1f}" for m, _, _ in s))
-        print("  RSS MB  : " + " ".join(f"{v:6.1f}" for _, v, _ in s))
+        rss = " ".join(f"{v:6.1f}" for _, v, _ in s)
+        print(f"  RSS MB  : {rss}   (after the run: {r['after_mb']:.1f})")
         if log:
             print("  I/O MB  : " + " ".join(f"{v:6.1f}" for _, _, v in s))
         warm = a.baseline_warmup if keep else a.warmup
