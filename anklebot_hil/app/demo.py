@@ -99,6 +99,7 @@ def run_demo(
                 rt_priority=rt_priority,
                 stop=stop.is_set,
                 emulator=emulator,
+                keep_records=False,  # the summary is streamed: memory flat in long sessions (#16)
             )
         finally:
             closed = outputs.close()  # bounded (io_process.CLOSE_TIMEOUT_S)

@@ -19,6 +19,7 @@ import numpy as np
 from anklebot_hil.core.record import RecordRing, RingReader, n_fields
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
+from anklebot_hil.evaluation.streaming_summary import StreamingSummary, SummaryFigures
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
@@ -31,18 +32,56 @@ if TYPE_CHECKING:
 
 
 class Collector:
-    """Keeps every record of a session (off the hot loop) for the summary and the study."""
+    """Reads a session's records off the hot loop: keeps them all (``keep``, for the study, identify
+    and tests) and/or feeds a :class:`StreamingSummary` (``summary``, memory bounded: issue #16)."""
 
-    def __init__(self, ring: RecordRing) -> None:
+    def __init__(
+        self, ring: RecordRing, *, keep: bool = True, summary: StreamingSummary | None = None
+    ) -> None:
         self.reader: RingReader = ring.reader()
         self.chunks: list[np.ndarray] = []
+        self.keep = keep
+        self.summary = summary
+        self._lock = threading.Lock()
+        self._halt = threading.Event()
+        self._thread: threading.Thread | None = None
 
     def drain(self) -> None:
-        rows = self.reader.read()
-        if len(rows):
-            self.chunks.append(rows)
+        with self._lock:
+            rows = self.reader.read()
+            if len(rows):
+                if self.summary is not None:
+                    self.summary.feed(rows)
+                if self.keep:
+                    self.chunks.append(rows)
+
+    def start(self, period_s: float = 0.05) -> None:
+        """Drain from a background thread every ``period_s``: keeps the summary's FFT work (a few ms
+        per chunk of 4 s of records) off the loop thread; :meth:`stop`, :meth:`figures` end it."""
+
+        def run() -> None:
+            while not self._halt.wait(period_s):
+                self.drain()
+
+        self._thread = threading.Thread(target=run, name="collector", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._halt.set()
+            self._thread.join(5.0)
+            self._thread = None
+
+    def figures(self) -> SummaryFigures:
+        """The streaming summary's figures (stops a background drain, drains); needs ``summary``."""
+        if self.summary is None:
+            raise ValueError("Collector: no StreamingSummary attached")
+        self.stop()
+        self.drain()
+        return self.summary.result()
 
     def records(self) -> np.ndarray:
+        """All records (empty when ``keep`` is off)."""
         self.drain()
         if not self.chunks:
             return np.zeros((0, n_fields()))
@@ -128,8 +167,13 @@ def run_emulated(
     emulator_profile: Profile | None = None,
     stop: Callable[[], bool] | None = None,
     emulator: EmulatorKind = "process",
+    keep_records: bool = True,
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
+
+    The summary's figures come from a :class:`StreamingSummary` fed as the records are read, so with
+    ``keep_records=False`` (demo) no record is held and memory stays flat whatever the session length;
+    ``SessionResult.records`` is then empty.
 
     Lockstep runs on the zero-copy :class:`~anklebot_hil.device.inproc_bus.InprocBus`, the threaded
     realtime demo on python-can ``virtual`` (thread-safe copies), the realtime demo's emulator process
@@ -203,7 +247,7 @@ def run_emulated(
     )
     # refuses (BusLoadError) above the profile's limit, as the service does
     daemon.bus_load = bus_load_dict(check_profile_bus_load(profile.can, rate_hz))
-    collector = Collector(ring)
+    collector = Collector(ring, keep=keep_records, summary=StreamingSummary(daemon.ts))
     if outputs is not None:
         outputs.attach(daemon)
     assert daemon.experiment is not None  # autostart/experiment set by the caller
@@ -226,6 +270,7 @@ def run_emulated(
             run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
         records = collector.records()
+        figures = collector.figures()
     finally:
         daemon.close()
         for b in buses:
@@ -233,7 +278,7 @@ def run_emulated(
         if not isinstance(fw, Firmware):
             fw.close()  # the emulator child (stopped in _run_realtime) and its shared memory
     summary = session_summary(
-        records,
+        figures,
         daemon,
         wall_s=wall,
         realtime=realtime,
