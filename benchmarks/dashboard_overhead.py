@@ -25,7 +25,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from loopunit import loop_unit as loop_unit_s  # noqa: E402
 from streaming_overhead import pct  # noqa: E402
 
 from anklebot_hil.app.session import run_emulated  # noqa: E402
@@ -45,14 +45,6 @@ from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 CHROMIUM = "/usr/bin/chromium"
 DEVICE = "anklebot01"
-
-
-def loop_unit_s() -> float:
-    t0 = time.perf_counter()
-    s = 0
-    for i in range(1_000_000):
-        s += i
-    return time.perf_counter() - t0
 
 
 class Pages:

@@ -25,6 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import can  # noqa: E402
+from loopunit import loop_unit  # noqa: E402
 
 from anklebot_hil.app.session import make_bus_pair, run_lockstep  # noqa: E402
 from anklebot_hil.core.record import RecordRing  # noqa: E402
@@ -34,14 +35,6 @@ from anklebot_hil.loop.daemon import Daemon  # noqa: E402
 from firmware_sim.firmware import Firmware  # noqa: E402
 
 PERIOD_S = 500e-6
-
-
-def loop_unit() -> float:
-    t0 = time.perf_counter()
-    s = 0
-    for i in range(1_000_000):
-        s += i
-    return time.perf_counter() - t0
 
 
 def codec_cycle(proto: Protocol, n: int) -> float:

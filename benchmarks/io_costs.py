@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import time
 
+from loopunit import loop_unit
+
 from anklebot_hil.io.mcap_log import CanFrameLog
 from anklebot_hil.loop.commands import CommandInbox
 
@@ -18,14 +20,6 @@ from anklebot_hil.loop.commands import CommandInbox
 class _Control:
     def __getattr__(self, name: str) -> object:  # never called while the inbox is empty
         raise AssertionError(name)
-
-
-def loop_unit() -> float:
-    t0 = time.perf_counter()
-    s = 0
-    for i in range(10**6):
-        s += i
-    return time.perf_counter() - t0
 
 
 def per_call_us(fn, n: int) -> float:  # noqa: ANN001

@@ -24,18 +24,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from loopunit import loop_unit  # noqa: E402
+
 from anklebot_hil.app.session import run_emulated  # noqa: E402
 from anklebot_hil.core.timing import LoopTiming  # noqa: E402
 from anklebot_hil.device.profile import load_profile  # noqa: E402
 from anklebot_hil.loop.clock import RealtimeClock  # noqa: E402
-
-
-def loop_unit() -> float:
-    t0 = time.perf_counter()
-    s = 0
-    for i in range(1_000_000):
-        s += i
-    return time.perf_counter() - t0
 
 
 def empty_loop(seconds: float, rate: float) -> dict:

@@ -18,19 +18,11 @@ import random
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from loopunit import loop_unit  # noqa: E402
 from signal_harness import KINDS, MODES, MOMENTS, run_case  # noqa: E402
-
-
-def loop_unit() -> float:
-    t = time.perf_counter()
-    s = 0
-    for i in range(1_000_000):
-        s += i
-    return time.perf_counter() - t
 
 
 def _hog() -> None:

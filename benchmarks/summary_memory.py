@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from loopunit import loop_unit  # noqa: E402
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -47,14 +48,6 @@ def children_rss_mb() -> float:
             with contextlib.suppress(OSError):  # exited meanwhile
                 total += rss_mb(pid)
     return total
-
-
-def loop_unit() -> float:
-    t0 = time.perf_counter()
-    s = 0
-    for i in range(10**6):
-        s += i
-    return time.perf_counter() - t0
 
 
 def child(minutes: float, keep: bool, log: bool) -> dict:
