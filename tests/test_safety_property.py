@@ -49,6 +49,7 @@ FIELD_STRATEGIES = {
     "can_bus_off": boolean,
     "malformed_frames": small_int,
     "staging_failures": small_int,
+    "log_write_failed": boolean,
     "fw_fault_word": small_int,
     "fw_state": small_int,
     "fw_estop": boolean,
