@@ -119,6 +119,7 @@ CASES: dict[str, Case] = {
     "CLOCK_JUMP": Case(_set(dt=(SafetyConfig().clock_jump_periods + 1) * TS)),
     "MALFORMED_FRAME": Case(_set(malformed_frames=2)),
     "STAGING_FAILED": Case(_set(staging_failures=1)),
+    "LOG_WRITE_FAILED": Case(_set(log_write_failed=True)),
 }
 
 
