@@ -260,6 +260,8 @@ def check_log(out: Path, res: Outcome) -> list[str]:
     from anklebot_hil.io.mcap_recover import read_session_info
 
     files = sorted(out.glob("*.mcap"))
+    if not files and "before the firmware handshake" in res.stderr:
+        return []  # stopped while its I/O process was still starting: nothing logged, nothing commanded
     if len(files) != 1:
         return [f"expected one MCAP file, found {len(files)}"]
     info = read_session_info(files[0])

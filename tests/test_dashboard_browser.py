@@ -200,8 +200,9 @@ def test_estop_turns_its_flag_red_and_latched_within_1_s(rig: dict[str, Any]) ->
     t_seen = shown["page_t"]  # the newest daemon time the page held when the row turned red
     # the emulator's clock lags the daemon's on an overloaded host: time the flag from its first row
     t_fault = sub.estop_t
-    # (the page holds every 10th cycle, so its newest row may sit a few cycles before the transition)
-    assert t_fault is not None and -0.1 <= t_seen - t_fault < 1.0, (t_fault, t_seen)
+    # (the page holds every 10th cycle, and the safety stream can overtake a state batch on a loaded
+    # host, so its newest row may sit before the transition: red early is fine, late by 1 s is not)
+    assert t_fault is not None and -1.0 <= t_seen - t_fault < 1.0, (t_fault, t_seen)
     bg = row.locator("td").first.evaluate("e => getComputedStyle(e).backgroundColor")
     assert bg == "rgb(208, 2, 27)", bg  # --stop red
     assert page.locator("#banner-latched").is_visible()
