@@ -177,7 +177,8 @@ def test_only_the_operator_commands(daemon: SecureDaemon) -> None:
 
 
 def test_never_late_and_counters_add_up(tmp_path: Path) -> None:
-    """2 000 commands queued at once with 0.6 s timeouts, a loop that spends ~1 ms per command."""
+    """2 000 commands queued at once with 0.6 s timeouts, a loop that stalls 0.8 s on the first one and
+    then spends ~1 ms per command: the backlog expires however fast the (loaded) sender is."""
     applied: list[tuple[float, int]] = []
     inbox = CommandInbox(max_pending=5000)
     d = SecureDaemon(tmp_path, zen={"command_rate_per_s": 1e9, "command_burst": 1e9}, inbox=inbox)
@@ -186,7 +187,7 @@ def test_never_late_and_counters_add_up(tmp_path: Path) -> None:
         """The loop's side of set_observer_param as a recorder that takes 1 ms (the daemon's own
         gain recomputation refuses a change while the previous one is pending: not under test here)."""
         applied.append((time.monotonic(), round((value - 1.0) * 100)))
-        time.sleep(0.001)
+        time.sleep(timeout + 0.2 if len(applied) == 1 else 0.001)  # a stall while the flood queues
         return True, f"{observer}.{param} = {value}"
 
     d.rig.daemon.set_observer_param = slow_param  # type: ignore[method-assign]
