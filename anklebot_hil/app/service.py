@@ -246,5 +246,5 @@ def _status_line(d: Daemon) -> str:
         f"exp {exp.number if exp else '-'} user {d.user} mode {Mode(d._mode).name.lower()} "
         f"{'running' if d.running else 'idle'}; loop p99 late {tm['lateness']['p99_us']:.0f}us "
         f"overruns {tm['overruns']}; latched {latched}; dropped {sum(d.counters.lost.values())}"
-        + ("; LOG WRITE FAILED (LOG_WRITE_FAILED)" if d.log_health is not None and d.log_health.value else "")
+        + ("; LOG WRITE FAILED (LOG_WRITE_FAILED)" if d.log_write_failed else "")
     )

@@ -34,16 +34,13 @@ class FrameSync:
             pass
 
     def wait(self, timeout_s: float) -> bool:
-        msg = self.bus.recv(timeout=timeout_s)
-        while msg is not None and msg.arbitration_id != self.arb_id:  # backends without kernel filters
-            msg = self.bus.recv(timeout=timeout_s)
-        if msg is None:
+        # can_filters: BusABC.recv returns only arb_id (in the kernel or in python-can)
+        if self.bus.recv(timeout=timeout_s) is None:
             self.timeouts += 1
             return False
         recv = self.bus.recv
-        while (extra := recv(timeout=0.0)) is not None:
-            if extra.arbitration_id == self.arb_id:
-                self.skipped += 1
+        while recv(timeout=0.0) is not None:
+            self.skipped += 1
         return True
 
     def close(self) -> None:

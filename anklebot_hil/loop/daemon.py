@@ -368,6 +368,12 @@ class Daemon:
     def close(self) -> None:
         self._staging.shutdown(wait=False, cancel_futures=True)
 
+    @property
+    def log_write_failed(self) -> bool:
+        """The I/O process could not write the MCAP log (its shared word, set once)."""
+        lh = self.log_health
+        return lh is not None and lh.value != 0
+
     def status(self) -> dict:
         """Snapshot for the ``status`` queryable (called from other threads; reads only)."""
         exp = self.experiment
@@ -404,7 +410,7 @@ class Daemon:
             "bus_load": self.bus_load,
             "frames": self.counters.as_dict(),
             "staging": {"failures": self.counters.staging_failures, "last_error": self.staging_last_error},
-            "log": {"write_failed": bool(self.log_health is not None and self.log_health.value)},
+            "log": {"write_failed": self.log_write_failed},
             "commands": dict(self.inbox.counters) if self.inbox is not None else None,
             "feedforward": {"friction": self.ctrl.friction_on, "gravity": self.ctrl.gravity_on},
             "observers": [o.describe() for o in self.observers],
@@ -653,8 +659,7 @@ class Daemon:
         si.estimates = ests
         si.overrun_streak = self.timing.overrun_streak
         si.staging_failures = self._staging_failed
-        lh = self.log_health
-        si.log_write_failed = lh is not None and lh.value != 0
+        si.log_write_failed = self.log_write_failed
         si.dt = (t - self._last_t) if self._last_t is not None else self.ts
         self._last_t = t
         dec = self.supervisor.evaluate(si)
