@@ -177,17 +177,16 @@ def test_only_the_operator_commands(daemon: SecureDaemon) -> None:
 
 
 def test_never_late_and_counters_add_up(tmp_path: Path) -> None:
-    """2 000 commands queued at once with 0.6 s timeouts, a loop that stalls 0.8 s on the first one and
-    then spends ~1 ms per command: the backlog expires however fast the (loaded) sender is."""
+    """2 000 commands queued at once with 0.6 s timeouts, a loop that spends ~5 ms per command."""
     applied: list[tuple[float, int]] = []
     inbox = CommandInbox(max_pending=5000)
     d = SecureDaemon(tmp_path, zen={"command_rate_per_s": 1e9, "command_burst": 1e9}, inbox=inbox)
 
     def slow_param(observer: str, param: str, value: float) -> tuple[bool, str]:
-        """The loop's side of set_observer_param as a recorder that takes 1 ms (the daemon's own
+        """The loop's side of set_observer_param as a recorder that takes 5 ms (the daemon's own
         gain recomputation refuses a change while the previous one is pending: not under test here)."""
         applied.append((time.monotonic(), round((value - 1.0) * 100)))
-        time.sleep(timeout + 0.2 if len(applied) == 1 else 0.001)  # a stall while the flood queues
+        time.sleep(0.005)  # 5 ms: the backlog outgrows the deadline even from a sender slowed by load
         return True, f"{observer}.{param} = {value}"
 
     d.rig.daemon.set_observer_param = slow_param  # type: ignore[method-assign]
