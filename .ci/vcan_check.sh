@@ -20,7 +20,7 @@
 # usage: .ci/vcan_check.sh            (from anywhere; needs root for apt-get if can-utils is missing)
 # knobs (environment): VENV (.venv), RATE (100), DURATION (8), TRACKING_CORR_MIN (0.8),
 #   TRACKING_REL_MAX (0.75; the lockstep demo's passive segment is ~0.5), MAX_SEQ_GAPS (-1 = report only),
-#   PACED (1; 0 = the old wall-clock run: realtime clock, free-running emulator), PACE_TIMEOUT_MS (2000),
+#   PACED (1; 0 = the old wall-clock run: realtime clock, free-running emulator), PACE_TIMEOUT_MS (10000: a daemon stall longer than this trips the firmware watchdog),
 #   FW_WATCHDOG_MS / FW_HB_TIMEOUT_S / SAFETY_MISSING_CYCLES (empty = the profile's and defaults; the
 #   PACED=0 run sets 500 / 2.0 / 200), LOG (0: no MCAP logger in the guest), VM_TIMEOUT (900 s),
 #   FW_START_TIMEOUT (420 s; exit 40 if the emulator is not up by then), VCAN_VM_TOOL, DAEMON_CMD / FW_CMD (override the two commands),
@@ -62,7 +62,7 @@ TRACKING_CORR_MIN=${TRACKING_CORR_MIN:-0.8}
 TRACKING_REL_MAX=${TRACKING_REL_MAX:-0.75}
 MAX_SEQ_GAPS=${MAX_SEQ_GAPS:--1}
 PACED=${PACED:-1}
-PACE_TIMEOUT_MS=${PACE_TIMEOUT_MS:-2000}
+PACE_TIMEOUT_MS=${PACE_TIMEOUT_MS:-10000} # a guest process stalled >2 s at load ~45 (3 timeouts: FW watchdog tripped)
 if [ "$PACED" = 1 ]; then
 	FW_WATCHDOG_MS=${FW_WATCHDOG_MS:-} FW_HB_TIMEOUT_S=${FW_HB_TIMEOUT_S:-} SAFETY_MISSING_CYCLES=${SAFETY_MISSING_CYCLES:-}
 else
@@ -207,7 +207,12 @@ $FW_CMD --interface socketcan --channel vcan0 --sim-interface socketcan --sim-ch
     --profile "$PROFILE" --user 1 --rate $RATE $FW_PACE >"$W/fw.out" 2>"$W/fw.err" &
 FW=\$!
 note "emulator pid \$FW started"
-# Python imports are 20-40x slower under TCG: wait for the emulator's banner before starting the daemon.
+# The daemon starts at once: its imports and model precomputation (20-40x slower under TCG, ~1 min)
+# overlap the emulator's; its firmware handshake (up to 120 s) only begins after them.
+$DAEMON_CMD run --config "$W/daemon.toml" --duration $DURATION --json $DAEMON_ARGS >"$W/summary.json" \\
+    2> >(tee "$W/daemon.err" | sed -u 's/^/guest daemon: /' >&2) &
+DM=\$!
+note "daemon pid \$DM started"
 for _ in \$(seq 1 $((FW_START_TIMEOUT * 10))); do
     grep -q '^firmware_sim:' "$W/fw.err" 2>/dev/null && break
     kill -0 \$FW 2>/dev/null || break
@@ -216,12 +221,11 @@ done
 if ! grep -q '^firmware_sim:' "$W/fw.err" 2>/dev/null; then
     note "EMULATOR NOT UP"
     cat "$W/fw.err" >&2
-    kill -TERM \$FW \$CD 2>/dev/null; wait
+    kill -TERM \$FW \$DM \$CD 2>/dev/null; wait
     exit 40  # not a daemon exit code (service.py: 0, 2-5)
 fi
-note "emulator up; starting the daemon"
-$DAEMON_CMD run --config "$W/daemon.toml" --duration $DURATION --json $DAEMON_ARGS >"$W/summary.json" \\
-    2> >(tee "$W/daemon.err" | sed -u 's/^/guest daemon: /' >&2)
+note "emulator up"
+wait \$DM
 RC=\$?
 note "daemon exited \$RC"
 if kill -0 \$FW 2>/dev/null; then kill -TERM \$FW; wait \$FW 2>/dev/null; else
@@ -233,6 +237,10 @@ note "done"
 exit \$RC
 EOF
 
+# Byte-compile the checkout on the host (a second): under TCG, compiling the package's sources at
+# import would cost each guest process ~20-40x that (the environment sets PYTHONDONTWRITEBYTECODE, and
+# the editable install imports from the checkout; site-packages was compiled by pip).
+"$PY" -m compileall -q "$REPO/anklebot_hil" "$REPO/firmware_sim" >/dev/null || say "compileall failed (not fatal)"
 say "work dir $W; booting the vcan VM (TCG: slow) ..."
 start=$(date +%s)
 "$VM" --timeout "$VM_TIMEOUT" --vcan vcan0,vcan1 --cwd "$REPO" -- bash "$W/guest.sh"

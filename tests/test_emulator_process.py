@@ -15,14 +15,16 @@ import sys
 import time
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
+from anklebot_hil.app import emulator_process
 from anklebot_hil.app.cli import app
 from anklebot_hil.app.emulator_process import EmulatorProcess
 from anklebot_hil.app.session import run_emulated
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Profile, load_profile
-from anklebot_hil.device.shm_bus import NAME_PREFIX
+from anklebot_hil.device.shm_bus import NAME_PREFIX, ShmBus, ShmLinkSpec, create_link
 
 PROFILE = load_profile()
 RELAXED = {
@@ -37,6 +39,21 @@ def _our_shm() -> set[str]:
     return {n for n in os.listdir("/dev/shm") if n.startswith(NAME_PREFIX)}
 
 
+@pytest.fixture
+def made_links(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """Names of the shared-memory links this test's EmulatorProcess creates (other tests, e.g. on
+    another pytest-xdist worker, may have links of their own in /dev/shm at the same time)."""
+    names: list[str] = []
+
+    def recording(capacity: int = emulator_process.DEFAULT_CAPACITY) -> tuple[ShmBus, ShmLinkSpec]:
+        bus, spec = create_link(capacity)
+        names.append(spec.name)
+        return bus, spec
+
+    monkeypatch.setattr(emulator_process, "create_link", recording)
+    return names
+
+
 def _patient_firmware_profile() -> Profile:
     """The emulator's watchdog at 1 s instead of 20 ms: a host stall must not disable the motor here."""
     return PROFILE.model_copy(
@@ -44,8 +61,7 @@ def _patient_firmware_profile() -> Profile:
     )
 
 
-def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stats():
-    before = _our_shm()
+def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stats(made_links: list[str]):
     rate, duration = 500.0, 4.0
     res = run_emulated(
         PROFILE,
@@ -79,11 +95,10 @@ def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stat
     corr = float(np.corrcoef(theta, ref)[0, 1])
     assert corr > 0.8, corr
     assert s["safety"]["latched_now"] == [], s["safety"]
-    assert _our_shm() == before  # both links unlinked
+    assert len(made_links) == 2 and not set(made_links) & _our_shm()  # both links unlinked
 
 
-def test_emulator_child_ignores_sigterm_and_is_stopped_in_order():
-    before = _our_shm()
+def test_emulator_child_ignores_sigterm_and_is_stopped_in_order(made_links: list[str]):
     emu = EmulatorProcess(PROFILE, rate_hz=500.0)
     try:
         emu.start()
@@ -104,7 +119,7 @@ def test_emulator_child_ignores_sigterm_and_is_stopped_in_order():
         assert stats["ticks"] > 0 and stats["state"] == "READY"  # never commanded: motor off
     finally:
         emu.close()
-    assert _our_shm() == before
+    assert made_links and not set(made_links) & _our_shm()
 
 
 def test_demo_emulator_option_is_for_realtime_only(tmp_path):
@@ -117,6 +132,7 @@ def test_demo_emulator_option_is_for_realtime_only(tmp_path):
 
 _ORPHAN_PARENT = """
 import sys, time
+from anklebot_hil.app import emulator_process
 from anklebot_hil.app.emulator_process import EmulatorProcess
 from anklebot_hil.device.profile import load_profile
 emu = EmulatorProcess(load_profile(), rate_hz=500.0)

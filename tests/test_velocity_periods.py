@@ -7,7 +7,7 @@ import math
 
 import can
 
-from anklebot_hil.core.controller import VelocityFilter
+from anklebot_hil.core.controller import VelocityFilter, butter2_lowpass
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.device.protocol import Protocol, rad_to_counts
 from anklebot_hil.loop.daemon import Daemon
@@ -51,3 +51,20 @@ def test_daemon_survives_a_full_seq_turn_backlog_and_reads_256_periods():
     finally:
         tx.shutdown()
         rx.shutdown()
+
+
+def test_butterworth_design_is_scipys_bit_for_bit_and_minus_3_db_at_the_cutoff():
+    """The loop designs its velocity low-pass without importing scipy.signal (start-up cost); the
+    coefficients must be exactly scipy's, and the filter must be the 50 Hz Butterworth it claims."""
+    import numpy as np
+    import scipy.signal
+
+    for wn in np.random.default_rng(3).uniform(1e-4, 0.99, 2000).tolist() + [0.05, 0.1, 0.5]:
+        b, a = scipy.signal.butter(2, wn)
+        bb, aa = butter2_lowpass(wn)
+        assert np.array_equal(b, bb) and np.array_equal(a, aa), wn
+    (b0, b1, b2), (_, a1, a2) = butter2_lowpass(50.0 / 1000.0)  # 50 Hz at 2 kHz
+    z = np.exp(1j * 2 * math.pi * 50.0 / 2000.0)
+    gain = abs((b0 + b1 / z + b2 / z**2) / (1 + a1 / z + a2 / z**2))
+    assert abs(gain - 2**-0.5) < 1e-12
+    assert abs(b0 + b1 + b2 - (1 + a1 + a2)) < 1e-15  # unit DC gain

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from scipy.signal import butter
+import numpy as np
 
 from anklebot_hil.device.profile import Profile
 
@@ -50,18 +50,38 @@ class ImpedanceController:
         return (lim if tau > lim else (-lim if tau < -lim else tau)), ff
 
 
+def butter2_lowpass(wn: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """``(b, a)`` of the 2nd-order digital Butterworth low-pass at ``wn`` (fraction of Nyquist).
+
+    scipy's own steps for ``scipy.signal.butter(2, wn)`` (prototype poles, pre-warped ``lp2lp``,
+    bilinear transform, ``poly``) in the same operation order, so the coefficients are bit-identical
+    to it (``tests/test_velocity_periods.py`` compares 2 000 cut-offs). Written out because importing
+    ``scipy.signal`` (it pulls in ``scipy.stats``) costs ~1.5 s of CPU at every daemon start.
+    """
+    if not 0.0 < wn < 1.0:
+        raise ValueError(f"wn must be in (0, 1), got {wn}")
+    fs2 = 4.0  # 2 fs with scipy's normalised fs = 2
+    warped = fs2 * np.tan(np.pi * wn / 2.0)
+    p = -np.exp(1j * np.pi * np.arange(-1.0, 2.0, 2.0) / 4) * warped  # buttap(2) poles, lp2lp
+    k = 1.0 * warped**2
+    p_z = (fs2 + p) / (fs2 - p)
+    k_z = k * np.real(1.0 / np.prod(fs2 - p))
+    b = k_z * np.poly(-np.ones(2))
+    a = np.real(np.poly(p_z))
+    return (float(b[0]), float(b[1]), float(b[2])), (float(a[0]), float(a[1]), float(a[2]))
+
+
 class VelocityFilter:
     """theta' by backward difference followed by a 2nd-order Butterworth low-pass (default 50 Hz).
 
-    Coefficients are designed once with scipy; the per-sample update is a plain-float biquad.
+    Coefficients are designed once (:func:`butter2_lowpass`, equal to ``scipy.signal.butter(2, wn)``,
+    checked in the tests); the per-sample update is a plain-float biquad.
     """
 
     def __init__(self, ts: float, cutoff_hz: float = 50.0) -> None:
         nyq = 0.5 / ts
         wn = min(cutoff_hz / nyq, 0.99)
-        b, a = butter(2, wn)
-        self._b0, self._b1, self._b2 = (float(x) for x in b)
-        self._a1, self._a2 = float(a[1]), float(a[2])
+        (self._b0, self._b1, self._b2), (_, self._a1, self._a2) = butter2_lowpass(wn)
         self.ts = ts
         self.reset(0.0)
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.signal
 from numpy.typing import ArrayLike
 
 
@@ -122,6 +121,7 @@ def xcorr_lag(ref: ArrayLike, est: ArrayLike, dt: float, max_lag_s: float = 2.0)
     # shift gives exactly 1 at l = D: no pull towards 0 from the shrinking overlap, no bias from
     # partial periods of slow signals or from missing samples.
     n = y.size
+    import scipy.signal  # here, not at module level: the daemon imports this module, never this function
 
     def xc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return scipy.signal.correlate(a, b, mode="full", method="auto")

@@ -100,6 +100,43 @@ class ModelConsts:
         )
 
 
+def filterpy_kf(dim_x: int, dim_z: int) -> Any:
+    """A filterpy ``KalmanFilter`` for the full recursion, imported only when one is built.
+
+    ``filterpy.kalman`` imports ``scipy.stats`` (about 1.3 s of every process start on this
+    project's 2-core CI host, ~40 s in the SocketCAN VM); the default fast path never needs it, so
+    the Kalman observers build theirs on first use (:class:`LazyFilterpy`).
+    """
+    from filterpy.kalman import KalmanFilter
+
+    return KalmanFilter(dim_x=dim_x, dim_z=dim_z, dim_u=1)
+
+
+class LazyFilterpy:
+    """Mixin: ``self._kf`` is a filterpy ``KalmanFilter`` built on first access, with the current
+    plan's matrices and a reset state (:meth:`_reset_kf`). Until then ``self._kf_built`` is None and
+    the hooks skip it: the fast path never reads it, and a switch to the full path overwrites its
+    state (``_on_params``), so building it late changes no estimate."""
+
+    _kf_dims: tuple[int, int]
+    _kf_built: Any = None
+    _plan: Any
+
+    @property
+    def _kf(self) -> Any:
+        kf = self._kf_built
+        if kf is None:
+            kf = filterpy_kf(*self._kf_dims)
+            share_matrices(kf, self._plan)
+            self._reset_kf(kf)
+            self._kf_built = kf
+        return kf
+
+    def _reset_kf(self, kf: Any) -> None:
+        """Reset ``kf`` as after :meth:`Observer.reset`."""
+        raise NotImplementedError
+
+
 def share_matrices(kf: Any, plan: Any) -> None:
     """Point a filterpy KalmanFilter at a plan's F, B, H, Q, R (filterpy only reads them, never in
     place, so the read-only arrays are shared instead of copied)."""

@@ -28,10 +28,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from anklebot_hil.core.model import NominalModel
 from anklebot_hil.observers.base import (
+    LazyFilterpy,
     ModelConsts,
     Observer,
     ObserverParams,
@@ -64,7 +64,7 @@ class KFMomentumPlan:
     K: np.ndarray  # (2, 1) steady-state gain
 
 
-class KFMomentum(Observer):
+class KFMomentum(LazyFilterpy, Observer):
     """KF-M (Eqs. 13-15)."""
 
     name = "kfm"
@@ -79,7 +79,7 @@ class KFMomentum(Observer):
         ts: float = 5e-4,
         models: Iterable[NominalModel] | Mapping[Any, NominalModel] = (),
     ) -> None:
-        self._kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
+        self._kf_dims = (2, 1)
         self._z = np.zeros((1, 1))
         super().__init__(model, params, ts, models)
 
@@ -95,14 +95,16 @@ class KFMomentum(Observer):
         self._k0 = float(new.K[0, 0])
         self._k1 = float(new.K[1, 0])
         self._f11 = float(new.F[1, 1])
-        kf = self._kf
-        share_matrices(kf, new)
+        kf = self._kf_built
+        if kf is not None:
+            share_matrices(kf, new)
         if old is not None and old.consts.inertia != new.consts.inertia:
             ratio = new.consts.inertia / old.consts.inertia  # p is in momentum units of the model
             self._p *= ratio
-            kf.x[0, 0] *= ratio
-            kf.P[0, :] *= ratio
-            kf.P[:, 0] *= ratio
+            if kf is not None:
+                kf.x[0, 0] *= ratio
+                kf.P[0, :] *= ratio
+                kf.P[:, 0] *= ratio
 
     def _on_params(self) -> None:
         fast = self.params.fast_path
@@ -119,11 +121,15 @@ class KFMomentum(Observer):
     def reset(self) -> None:
         self._p = 0.0  # prior p for this cycle
         self._d = 0.0  # prior d for this cycle
-        self._kf.x = np.zeros((2, 1))
-        self._kf.P = self._plan.P.copy() if self.p0 is None else np.eye(2) * self.p0
+        if self._kf_built is not None:
+            self._reset_kf(self._kf_built)
         self._fresh = True
         self._fast_state = self.params.fast_path
         self.d_hat = 0.0
+
+    def _reset_kf(self, kf: Any) -> None:
+        kf.x = np.zeros((2, 1))
+        kf.P = self._plan.P.copy() if self.p0 is None else np.eye(2) * self.p0
 
     @property
     def state(self) -> np.ndarray:

@@ -50,10 +50,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from anklebot_hil.core.model import NominalModel
 from anklebot_hil.observers.base import (
+    LazyFilterpy,
     ModelConsts,
     Observer,
     ObserverParams,
@@ -120,7 +120,7 @@ def kf_sine_matrices(
     return F, B, H, q * np.eye(n), r * np.eye(2)
 
 
-class KFSine(Observer):
+class KFSine(LazyFilterpy, Observer):
     """KF with a sinusoidal disturbance model (Eqs. 11-12, 18-20); ``omegas`` in rad/s."""
 
     name = "kf"
@@ -144,7 +144,7 @@ class KFSine(Observer):
         self._w = np.zeros(n + 3)
         self._v_head = self._v[: n + 1]
         self._w_head = self._w[: n + 1]
-        self._kf = KalmanFilter(dim_x=n, dim_z=2, dim_u=1)
+        self._kf_dims = (n, 2)
         self._z = np.zeros((2, 1))
         super().__init__(model, params, ts, models)
 
@@ -171,7 +171,8 @@ class KFSine(Observer):
     def _on_model(self, old: KFSinePlan | None, new: KFSinePlan) -> None:
         self._c = new.consts
         self._G = new.G
-        share_matrices(self._kf, new)
+        if self._kf_built is not None:
+            share_matrices(self._kf_built, new)
 
     def _on_params(self) -> None:
         fast = self.params.fast_path
@@ -188,11 +189,15 @@ class KFSine(Observer):
     def reset(self) -> None:
         self._v[:] = 0.0
         self._w[:] = 0.0
-        self._kf.x = np.zeros((self.n, 1))
-        self._kf.P = self._plan.P.copy() if self.p0 is None else np.eye(self.n) * self.p0
+        if self._kf_built is not None:
+            self._reset_kf(self._kf_built)
         self._fresh = True
         self._fast_state = self.params.fast_path
         self.d_hat = 0.0
+
+    def _reset_kf(self, kf: Any) -> None:
+        kf.x = np.zeros((self.n, 1))
+        kf.P = self._plan.P.copy() if self.p0 is None else np.eye(self.n) * self.p0
 
     @property
     def state(self) -> np.ndarray:
