@@ -54,8 +54,11 @@
   $("show-act").addEventListener("change", buildPlots);
   window.addEventListener("resize", () => { for (const p of Object.values(plots)) p.u.setSize({ width: p.u.root.parentNode.clientWidth, height: p.u.height }); });
 
+  // Draws at most once per data frame (the dirty flag) and never while the tab is hidden: a user
+  // with many tabs open pays for the one on screen only (data is still kept, the panels catch up
+  // when the tab is shown again).
   function redraw() {
-    if (st.dirty && st.cols.t_s) {
+    if (st.dirty && st.cols.t_s && !document.hidden) {
       st.dirty = false;
       const t = st.cols.t_s;
       for (const p of Object.values(plots)) p.u.setData([t].concat(p.cols.map((c) => st.cols[c] || [])));
@@ -64,6 +67,11 @@
     requestAnimationFrame(redraw);
   }
   requestAnimationFrame(redraw);
+  document.addEventListener("visibilitychange", () => {
+    if (document.hidden) return;
+    st.dirty = true;
+    if (st.pendingPanel) { const m = st.pendingPanel; st.pendingPanel = null; onPanel(m); }
+  });
 
   // ---------------------------------------------------------------- data
   function onData(m) {
@@ -90,6 +98,7 @@
   }
   function onPanel(m) {
     st.lastPanel = m;
+    if (document.hidden) { st.alive = !!m.alive; st.pendingPanel = m; return; } // no DOM work for a tab nobody sees
     setAlive(m.alive);
     $("mode").textContent = m.mode || "—";
     $("experiment").textContent = m.experiment ? `${m.experiment} ${m.experiment_name || ""} · user ${m.user ?? "—"}${m.running ? "" : " (stopped)"}` : "none";
