@@ -11,8 +11,9 @@ publisher on a free loopback port):
          WebSocket clients with ``--ws-pages`` (or when Chromium is missing).
 
 The modes alternate so slow drifts of a shared host hit both. Prints the loop lateness percentiles
-per run and pooled, the pooled p99 ratio dash/none (acceptance <= 1.10), the dashboard's CPU time,
-and the time of a 10^6-iteration ``s += i`` loop measured in the same run (the "loop unit").
+per run and pooled, the p99 ratio dash/none pooled and per back-to-back pair (acceptance: pooled
+<= 1.10), the dashboard's CPU time, the host's load average at start and end, and the time of a
+10^6-iteration ``s += i`` loop measured in the same run (the "loop unit").
 Not a test: figures to compare.
 """
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import re
 import subprocess
 import sys
@@ -161,6 +163,7 @@ def main() -> None:
         "--ws-pages", action="store_true", help="plain WebSocket clients instead of Chromium tabs"
     )
     a = ap.parse_args()
+    load0 = os.getloadavg()[0]
     unit = loop_unit_s()
     kind = "ws clients" if a.ws_pages or not Path(CHROMIUM).exists() else "Chromium tabs"
     print(
@@ -191,7 +194,13 @@ def main() -> None:
     ratio = pooled["dash"]["p99_us"] / pooled["none"]["p99_us"]
     for m in ("none", "dash"):
         print(f"{m + ' (all)':<10} p50 {pooled[m]['p50_us']:.0f} us  p99 {pooled[m]['p99_us']:.0f} us")
+    pairs = [  # each (none, dash) pair ran back to back: its ratio sees the least host drift
+        pct(runs[i + 1]["lateness_s"])["p99_us"] / pct(runs[i]["lateness_s"])["p99_us"]
+        for i in range(0, len(runs), 2)
+    ]
+    print("p99 ratio dash/none per pair: " + ", ".join(f"{r:.3f}" for r in pairs))
     print(f"p99 ratio dash/none: pooled {ratio:.3f} ({'PASS' if ratio <= 1.10 else 'FAIL'}, limit 1.10)")
+    print(f"load average (1 min) at start / end: {load0:.2f} / {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
