@@ -120,3 +120,28 @@ def test_damaged_corpus(session: Path, tmp_path: Path) -> None:
     # nothing readable at all: exit 2 from all three
     for name in ("magic_only", "cut1", "cut8", "cut100", "flipped_header"):
         assert outcome[name] == (2, 2, 2), (name, outcome[name])
+
+
+def test_damaged_ids_in_records_are_repaired_not_a_traceback(session: Path) -> None:
+    """A flipped byte can leave one record's user/experiment/mode NaN or out of range (seen: replay's
+    ``int(nan)`` traceback); replay keeps the previous record's ids, says how many, and replays."""
+    import numpy as np
+
+    from anklebot_hil.core.record import COL
+    from anklebot_hil.evaluation.replay import ReplayError, repair_session_ids
+
+    rec = load_records(session)
+    bad = rec.copy()
+    bad[10, COL["user"]] = np.nan
+    bad[20, COL["mode"]] = 77.0
+    bad[30, COL["experiment"]] = 1.5
+    fixed, n = repair_session_ids(bad)
+    assert n == 3
+    assert np.array_equal(fixed[:, COL["user"]], rec[:, COL["user"]])
+    assert np.array_equal(fixed[:, COL["mode"]], rec[:, COL["mode"]])
+    assert np.array_equal(fixed[:, COL["experiment"]], rec[:, COL["experiment"]])
+    assert repair_session_ids(rec)[1] == 0 and repair_session_ids(rec)[0] is rec
+    none = rec.copy()
+    none[:, COL["user"]] = -1.0
+    with pytest.raises(ReplayError, match="user"):
+        repair_session_ids(none)

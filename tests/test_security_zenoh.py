@@ -223,7 +223,10 @@ def test_never_late_and_counters_add_up(tmp_path: Path) -> None:
     assert 0 < gate["applied"] < n and gate["expired"] > 0, gate  # the backlog really expired
     assert d.inbox.counters["accepted"] == len(applied)
     not_ok = [r["reply"] for r in replies.values() if not r["reply"]["ok"]]
-    assert all(r["error"].startswith(("expired", "busy", "observer")) for r in not_ok), not_ok[:3]
+    # "zenoh: Timeout": the sender's own query timeout fired first (a loaded host); never-late is
+    # the t_apply check above
+    bad = [r for r in not_ok if not r["error"].startswith(("expired", "busy", "observer", "zenoh: Timeout"))]
+    assert not bad, bad[:3]
     print(f"never-late: {len(replies)} of {n} replies reached the (overloaded) sender in time")
     assert len(audit) == n and {a["outcome"] for a in audit} <= {"applied", "expired", "rejected", "refused"}
 

@@ -263,6 +263,36 @@ class ReplayResult:
         return {c: float(np.nanmax(d[:, j])) if len(d) else 0.0 for j, c in enumerate(bank.columns())}
 
 
+def repair_session_ids(records: np.ndarray) -> tuple[np.ndarray, int]:
+    """Records whose ``user``/``experiment``/``mode`` is not a valid id (a damaged log: NaN, out of
+    range, not an integer) take the nearest earlier valid record's (the first valid one's at the
+    start): ``(records, number of rows repaired)``; ``records`` is copied only when one is.
+    :class:`ReplayError` if a column has no valid value at all."""
+    ok_values = {
+        "user": lambda v: (v >= 1) & (v <= 1000),
+        "experiment": lambda v: np.isin(v, (1, 2, 3)),
+        "mode": lambda v: np.isin(v, [int(m) for m in Mode]),
+    }
+    bad_rows = np.zeros(len(records), dtype=bool)
+    out = records
+    for name, ok in ok_values.items():
+        v = records[:, COL[name]]
+        with np.errstate(invalid="ignore"):
+            valid = np.isfinite(v) & (v == np.round(v)) & ok(v)
+        if valid.all():
+            continue
+        if not valid.any():
+            raise ReplayError(f"column {name} has no valid value")
+        if out is records:
+            out = records.copy()
+        idx = np.where(valid, np.arange(len(v)), -1)
+        idx = np.maximum.accumulate(idx)
+        idx[idx < 0] = int(np.argmax(valid))
+        out[:, COL[name]] = v[idx]
+        bad_rows |= ~valid
+    return out, int(bad_rows.sum())
+
+
 def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | None = None) -> ReplayResult:
     """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after."""
     path = Path(path)
@@ -280,6 +310,13 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     for f in (*INPUT_FIELDS, "user", "mode", "experiment"):
         if not np.isfinite(records[:, COL[f]]).any():
             raise ReplayError(f"{path}: column {f} is missing")
+    try:
+        records, n_bad = repair_session_ids(records)
+    except ReplayError as exc:
+        raise ReplayError(f"{path}: {exc}") from None
+    if n_bad:
+        said = f"{n_bad} of {len(records)} records had a damaged user/experiment/mode (previous ids kept)"
+        note = f"{note}; {said}" if note else said
     try:
         setup = setup_from_log(md, records, profile)
     except ReplayError as exc:
