@@ -1,4 +1,4 @@
-"""Per-cycle cost of the six default observers: fast path vs a naive filterpy-per-step baseline.
+"""Per-cycle cost of every default observer (the paper's six, the SAKF): fast path vs filterpy per step.
 
 Prints medians and p99 in microseconds, measured in the same run on the same inputs, for the sine
 (n_d = 1) and gait (n_d = 3) disturbance models. A script that prints figures, not a timed test::
@@ -13,10 +13,16 @@ import gc
 import math
 import time
 
+import sys
+from pathlib import Path
+
 import numpy as np
 
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, load_profile
-from anklebot_hil.observers import ObserverParams, default_observers
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from loopunit import loop_unit  # noqa: E402
+
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, load_profile  # noqa: E402
+from anklebot_hil.observers import ObserverParams, default_observers  # noqa: E402
 
 TS = 5e-4
 CASES = {
@@ -36,7 +42,7 @@ def _inputs(n: int) -> list[tuple[float, float, float]]:
 
 
 def _time(observers, samples) -> tuple[np.ndarray, np.ndarray]:
-    """Per-observer and whole-set (all six per cycle) times in microseconds."""
+    """Per-observer and whole-set (all per cycle) times in microseconds."""
     n = len(samples)
     per = np.empty((len(observers), n))
     total = np.empty(n)
@@ -78,10 +84,11 @@ def main() -> None:
             print(f"  {o.column:<16}{a:>20}{b:>22}")
         a = f"{np.median(tf):7.2f} / {np.percentile(tf, 99):7.2f}"
         b = f"{np.median(tn):7.2f} / {np.percentile(tn, 99):7.2f}"
-        print(f"  {'all six / cycle':<16}{a:>20}{b:>22}")
+        print(f"  {f'all {len(fast)} / cycle':<16}{a:>20}{b:>22}")
         share = np.median(tf) / (TS * 1e4)
         print(f"  budget per cycle at 2 kHz: {TS * 1e6:.0f} us; the fast path set uses {share:.2f} %")
-    print("\n(GMO has no filterpy variant: both columns run the same float code.)")
+    print(f"\nloop unit (10^6 x s += i) measured after the run: {loop_unit():.3f} s")
+    print("(GMO and SAKF have no filterpy variant: both columns run the same code.)")
 
 
 if __name__ == "__main__":

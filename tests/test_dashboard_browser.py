@@ -29,6 +29,7 @@ import zenoh
 
 from anklebot_hil.io.streaming import Keys, client_config
 from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
+from anklebot_hil.observers import bank
 from anklebot_hil.safety.flags import MASK
 
 CHROMIUM = "/usr/bin/chromium"
@@ -173,7 +174,7 @@ def test_estimates_equal_the_subscribers_for_the_same_cycle(rig: dict[str, Any])
     page, sub = rig["page"], rig["sub"]
     latest = page.evaluate("dash.latest()")
     est_cols = [c for c in latest if c.startswith("est_")]
-    assert len(est_cols) == 6  # read from the stream's field names: 3 observers x 2 models today
+    assert len(est_cols) == len(bank.columns())  # read from the stream's field names: every observer
     row = sub.row("est", latest["cycle"])
     assert row is not None, latest["cycle"]
     for c in est_cols:
@@ -228,7 +229,7 @@ def test_several_tabs_all_get_data(rig: dict[str, Any]) -> None:
         first = [t.evaluate("dash.cycle[dash.cycle.length - 1]") for t in tabs]
         for t, c in zip(tabs, first, strict=True):
             t.wait_for_function(f"dash.cycle[dash.cycle.length - 1] > {c}", polling=200)
-        assert all(t.evaluate("dash.estimators.length") == 6 for t in tabs)
+        assert all(t.evaluate("dash.estimators.length") == len(bank.columns()) for t in tabs)
         assert rig["page"].evaluate("dash.alive")
     finally:
         ctx.close()

@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from anklebot_hil.app.session import run_emulated, virtual_buses
 from anklebot_hil.core.model import NominalModel
-from anklebot_hil.core.record import COL, record_fields
+from anklebot_hil.core.record import BASE_FIELDS, COL, record_fields
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.evaluation.replay import replay_file
 from anklebot_hil.io.mcap_log import build_session_metadata
@@ -67,9 +67,11 @@ def zero() -> Iterator[None]:
         bank.unregister("zero")
 
 
-def test_builtin_bank_is_the_six_paper_observers() -> None:
-    assert bank.names() == ("gmo_int", "kf_int", "kfm_int", "gmo_act", "kf_act", "kfm_act")
-    assert bank.display_names() == ("KF", "GMO", "KF-M")
+def test_builtin_bank_is_the_six_paper_observers_and_the_sakf() -> None:
+    paper = ("gmo_int", "kf_int", "kfm_int", "gmo_act", "kf_act", "kfm_act")
+    assert bank.names() == (*paper, "sakf_int", "sakf_act")
+    assert bank.display_names() == ("KF", "GMO", "KF-M", "SAKF")
+    assert bank.columns() == tuple(f for f in BASE_FIELDS if f.startswith("est_"))
     assert "est_zero_int_nm" not in record_fields()
 
 
@@ -139,7 +141,7 @@ def test_a_fifth_observer_is_everywhere(zero: None, tmp_path: Path) -> None:
 
     # replay: every estimate, the new ones included, bit for bit
     rp = replay_file(mcap)
-    assert rp.replayed.shape[1] == 8 and all(rp.identical.values()), rp.max_abs_diff()
+    assert rp.replayed.shape[1] == len(bank.columns()) and all(rp.identical.values()), rp.max_abs_diff()
 
 
 def test_set_observer_param_reaches_the_fifth_observer(zero: None) -> None:

@@ -135,26 +135,23 @@ def test_parameters_have_bounds():
         ObserverParams(sakf_hold_s=5.0)
 
 
-def test_registered_through_the_bank_it_runs_in_a_lockstep_session_and_replays_bit_exact(profile):
+def test_the_default_bank_runs_it_in_a_lockstep_session_and_replays_bit_exact(profile):
     from anklebot_hil.app.session import run_emulated
     from anklebot_hil.core.record import COL
     from anklebot_hil.evaluation.replay import ReplaySetup, replay_records
     from anklebot_hil.observers import bank
 
-    bank.register_sakf()
-    try:
-        res = run_emulated(profile, experiment=1, user=2, duration_s=4.0, seed=5)
-        rec = res.records
-        cols = [COL[c] for c in bank.columns()]
-        assert bank.columns()[-2:] == ("est_sakf_int_nm", "est_sakf_act_nm")
-        est = rec[:, COL["est_sakf_int_nm"]]
-        assert np.all(np.isfinite(est))
-        # after the ramp-in it follows the load cell (passive segment): a real estimate, not zeros
-        k = rec[:, COL["t_s"]] > 2.5
-        err = np.sqrt(np.mean((est[k] - rec[k, COL["tau_lc_nm"]]) ** 2))
-        assert err < 0.35 * np.ptp(rec[k, COL["tau_lc_nm"]])
-        setup = ReplaySetup(profile, 1.0 / 2000.0, bank.default_params())
-        again = replay_records(rec, setup)
-        assert np.array_equal(again, rec[:, cols])
-    finally:
-        bank.unregister("sakf")
+    assert ("sakf_int", "sakf_act") == bank.names()[6:8]  # built in, after the paper's six
+    assert bank.columns()[6:8] == ("est_sakf_int_nm", "est_sakf_act_nm")
+    res = run_emulated(profile, experiment=1, user=2, duration_s=4.0, seed=5)
+    rec = res.records
+    cols = [COL[c] for c in bank.columns()]
+    est = rec[:, COL["est_sakf_int_nm"]]
+    assert np.all(np.isfinite(est))
+    # after the ramp-in it follows the load cell (passive segment): a real estimate, not zeros
+    k = rec[:, COL["t_s"]] > 2.5
+    err = np.sqrt(np.mean((est[k] - rec[k, COL["tau_lc_nm"]]) ** 2))
+    assert err < 0.35 * np.ptp(rec[k, COL["tau_lc_nm"]])
+    setup = ReplaySetup(profile, 1.0 / 2000.0, bank.default_params())
+    again = replay_records(rec, setup)
+    assert np.array_equal(again, rec[:, cols])  # all eight estimates, bit for bit

@@ -50,8 +50,8 @@ def inputs(n: int, seed: int = 0):
 def test_default_set_order_matches_record_columns(profile):
     obs = default_observers(profile, 1, Mode.PASSIVE, (W_SINE,), TS)
     assert tuple(o.column for o in obs) == ESTIMATE_COLUMNS == ESTIMATE_FIELDS
-    assert [o.name for o in obs] == ["gmo", "kf", "kfm"] * 2
-    assert [o.kind for o in obs] == ["interaction"] * 3 + ["active"] * 3
+    assert [o.name for o in obs] == ["gmo", "kf", "kfm"] * 2 + ["sakf"] * 2
+    assert [o.kind for o in obs] == ["interaction"] * 3 + ["active"] * 3 + ["interaction", "active"]
     assert obs[0].model == interaction_model(profile)
     assert obs[3].model == active_model(profile, 1, Mode.PASSIVE)
     for o in obs:
@@ -84,7 +84,7 @@ def test_run_offline_replays_the_loop_bit_for_bit(profile):
     th, dth, tr = inputs(n, seed=1)
     modes = np.repeat([Mode.PASSIVE, Mode.RESISTIVE, Mode.COOPERATIVE], n // 3)
     obs = default_observers(profile, 2, Mode.PASSIVE, W_GAIT, TS)
-    live = np.empty((n, 6))
+    live = np.empty((n, len(obs)))
     for k in range(n):  # the loop: switch first, then update
         if k == 0 or modes[k] != modes[k - 1]:
             set_user_mode(obs, profile, 2, Mode(modes[k]))
@@ -92,7 +92,8 @@ def test_run_offline_replays_the_loop_bit_for_bit(profile):
             live[k, j] = o.update(th[k], dth[k], tr[k])
     fresh = default_observers(profile, 2, Mode.PASSIVE, W_GAIT, TS)
     for j, o in enumerate(fresh):
-        models = [active_model(profile, 2, Mode(m)) if o.kind == "active" else o.model for m in modes]
+        follows = o.kind == "active" or o.follows_user_model  # the SAKF runs on the user's lumped model
+        models = [active_model(profile, 2, Mode(m)) if follows else o.model for m in modes]
         assert np.array_equal(run_offline(o, th, dth, tr, models), live[:, j])
     # and an observer reused after reset() equals a fresh one
     assert np.array_equal(run_offline(obs[0], th, dth, tr), run_offline(fresh[0], th, dth, tr))
@@ -102,7 +103,9 @@ def test_reset_and_first_sample(profile):
     th, dth, tr = inputs(2000, seed=2)
     for o in default_observers(profile, 3, Mode.RESISTIVE, (W_SINE,), TS):
         a = run_offline(o, th, dth, tr)
-        assert a[0] == 0.0
+        # the SAKF starts at tau_a = 0 too, but publishes tau_int = tau_a - the foot's nominal torque
+        # (or, if the first sample is in the stick band, the clamp of a stuck joint)
+        assert a[0] == 0.0 or o.name == "sakf"
         o.reset()
         assert o.d_hat == 0.0
         assert np.array_equal(run_offline(o, th, dth, tr, reset=False), a)

@@ -69,7 +69,7 @@ def test_real_session_any_block_size_equals_batch(session, block):
     batch = figures_from_records(rec, TS)
     got = stream(rec, block or len(rec))
     assert_same_figures(got, batch)
-    assert len(batch.estimators) == 3 * 6  # three modes x six estimators, all references finite
+    assert len(batch.estimators) == 3 * len(estimators())  # three modes x every estimator, references finite
     assert set(batch.tracking_rms_rad) == {"passive", "resistive", "cooperative"}
 
 
@@ -101,7 +101,7 @@ def test_demo_holds_no_records_and_prints_the_batch_figures(tmp_path):
     batch = figures_from_records(kept.records, TS)
     got = SummaryFigures(demo["cycles"], 0, demo["tracking_rms_rad"], demo["estimators"])
     assert_same_figures(got, _no_flags(batch))
-    assert len(batch.estimators) == 6
+    assert len(batch.estimators) == len(estimators())
     nolog = run_emulated(prof, experiment=2, duration_s=1.0, seed=4, keep_records=False)
     assert nolog.records.shape == (0, n_fields())
     assert nolog.summary["cycles"] == 2000
@@ -168,7 +168,8 @@ def test_nan_estimates_and_a_nan_reference():
     got = stream(rec, 7)
     batch = figures_from_records(rec, TS)
     assert_same_figures(got, batch)
-    assert len(batch.estimators) == 6 + 3  # the three active-torque rows of segment 2 skipped
+    n_act = sum(model == "active" for _, model, _ in estimators().values())
+    assert len(batch.estimators) == 2 * len(estimators()) - n_act  # segment 2's active-torque rows skipped
     assert all(math.isfinite(r["nrmse"]) and math.isfinite(r["lag_s"]) for r in batch.estimators)
 
 

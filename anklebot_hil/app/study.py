@@ -23,22 +23,25 @@ from anklebot_hil.device.profile import Profile, load_profile
 from anklebot_hil.evaluation.summary import DEFAULT_DROP_S, estimator_table
 from anklebot_hil.safety import FLAGS, Severity
 
-#: Columns kept (decimated) for the time-response figures (Figs. 5, 7, 8).
-FIGURE_COLUMNS = (
+#: Columns kept (decimated) for the time-response figures (Figs. 5, 7, 8), besides every estimate.
+FIGURE_BASE_COLUMNS = (
     "t_s",
     "theta_ref_rad",
     "theta_rad",
     "tau_r_nm",
     "tau_lc_nm",
-    "est_kf_int_nm",
-    "est_gmo_int_nm",
-    "est_kfm_int_nm",
     "mode",
     "true_tau_a_nm",
-    "est_kf_act_nm",
-    "est_gmo_act_nm",
-    "est_kfm_act_nm",
 )
+
+
+def figure_columns() -> tuple[str, ...]:
+    """:data:`FIGURE_BASE_COLUMNS` and every estimate column of the observer bank."""
+    from anklebot_hil.observers import bank
+
+    return FIGURE_BASE_COLUMNS + bank.columns()
+
+
 TRAJECTORY = {1: "sine", 2: "gait", 3: "gait"}
 #: a session whose motor was stopped by the supervisor scores a robot that did not move: say so
 STOP_NAMES = frozenset(f.name for f in FLAGS if f.severity == Severity.STOP)
@@ -80,7 +83,7 @@ def observations_from_records(
 def figure_frame(records: np.ndarray, stride: int = 10) -> pd.DataFrame:
     """Decimated columns for plotting (every ``stride``-th cycle)."""
     sl = records[::stride]
-    return pd.DataFrame({c: sl[:, COL[c]] for c in FIGURE_COLUMNS})
+    return pd.DataFrame({c: sl[:, COL[c]] for c in figure_columns()})
 
 
 def run_session(

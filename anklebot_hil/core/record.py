@@ -13,7 +13,7 @@ import threading
 import numpy as np
 
 #: Column names (units in the names). Order is the on-the-wire / on-disk order; append only.
-#: The six ``est_*`` columns are the observer bank's built-in instances
+#: The ``est_*`` columns are the observer bank's built-in instances
 #: (:mod:`anklebot_hil.observers.bank`, which checks them at import); observers registered later
 #: get their columns appended at the end (:func:`append_fields`), so no existing column moves.
 BASE_FIELDS: tuple[str, ...] = (
@@ -51,6 +51,9 @@ BASE_FIELDS: tuple[str, ...] = (
     "seq_cmd",
     "lateness_s",
     "compute_s",
+    # the stick-aware KF (observer bank built-in, not in the paper), appended after the paper's six
+    "est_sakf_int_nm",
+    "est_sakf_act_nm",
 )
 #: Columns appended after :data:`BASE_FIELDS` (registered observers' estimates), in order.
 _extra: list[str] = []

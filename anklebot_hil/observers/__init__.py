@@ -1,4 +1,4 @@
-"""Disturbance observers (paper Section 2.4): GMO, KF (sinusoidal model) and KF-M.
+"""Disturbance observers (paper Section 2.4): GMO, KF (sinusoidal model), KF-M, and the SAKF (ours).
 
 Which observers run, on which nominal model, in which order, with which tunable parameters: the
 observer bank (:mod:`anklebot_hil.observers.bank`, where a new observer is registered in one call).
@@ -61,17 +61,18 @@ def default_observers(
     params: ObserverParams | None = None,
 ) -> ObserverSet:
     """Every observer of the bank (:func:`bank.build`): GMO, KF, KF-M on the interaction model,
-    then on the active model of ``user_id`` in ``mode``, then any registered ones."""
+    then on the active model of ``user_id`` in ``mode``, then the SAKF on both, then any registered."""
     return bank.build(profile, user_id, mode, omegas, ts, params)
 
 
 def set_user_mode(observers: Sequence[Observer], profile: Profile, user_id: int | str, mode: Mode) -> None:
-    """Switch the active-model observers to ``user_id`` in ``mode`` (interaction ones are unchanged).
+    """Switch the active-model observers (and the user-following ones, the SAKF) to ``user_id`` in
+    ``mode`` (the other interaction ones are unchanged).
 
     Call it before the observers' :meth:`~Observer.update` of the first cycle in the new mode, and
     record ``user`` and ``mode`` of that cycle: together with the inputs they replay the run.
     """
     m_act = active_model(profile, user_id, Mode(mode))
     for obs in observers:
-        if obs.kind == "active":
+        if obs.kind == "active" or obs.follows_user_model:
             obs.set_model(m_act)

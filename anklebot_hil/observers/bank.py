@@ -6,7 +6,8 @@ column (``est_gmo_int_nm``) and a reference column for its NRMSE (load cell for 
 model, the emulator's true active torque for the active one). Everything else reads the bank: record
 columns, MCAP / Zenoh schemas, the summary, stats and figures, replay, commands and the daemon.
 
-Adding an observer is one call (a fourth real one, or a test's trivial one)::
+Built in: GMO, KF, KF-M (the paper's) and the stick-aware KF (SAKF, issue #14). Adding an observer
+is one call (another real one, or a test's trivial one)::
 
     from anklebot_hil.observers.bank import register
 
@@ -347,33 +348,25 @@ def _sakf_factory(
     return StickAwareKF(model, params, ts, omegas, models=models, lumped=lumped, learn_friction_in=passive)
 
 
+#: the stick-aware KF's operator parameters (``set_observer_param sakf_int q 1e-3``)
+SAKF_PARAMS = {"q": "sakf_q", "r": "sakf_r", "hold_s": "sakf_hold_s", "gamma": "sakf_gamma"}
+
+
 def _register_builtins() -> None:
     gmo = Algorithm("gmo", "GMO", _class_factory(GMO), {"K_I": "gmo_k_i"}, rank=1)
     kf = Algorithm("kf", "KF", _kf_factory, {"q": "kf_q", "r": "kf_r"}, rank=0)
     kfm = Algorithm("kfm", "KF-M", _class_factory(KFMomentum), {"q": "kfm_q", "r": "kfm_r"}, rank=2)
-    for a in (gmo, kf, kfm):
+    # the stick-aware KF (issue #14, not in the paper): built in, its columns after the paper's six
+    sakf = Algorithm("sakf", "SAKF", _sakf_factory, SAKF_PARAMS, rank=3, user_models=True)
+    for a in (gmo, kf, kfm, sakf):
         _algorithms[a.name] = a
-    # the record's built-in order: the three algorithms on the interaction model, then on the active one
+    # the record's built-in order: the three algorithms on the interaction model, then on the active
+    # one, then the SAKF on both (appended later, so no paper column moved)
     _instances.extend(Instance(a, k) for k in ("interaction", "active") for a in (gmo, kf, kfm))
+    _instances.extend(Instance(sakf, k) for k in ("interaction", "active"))
     cols = [i.column for i in _instances]
     if tuple(cols) != tuple(f for f in record.BASE_FIELDS if f.startswith("est_")):
         raise RuntimeError("record.BASE_FIELDS est_* columns differ from the bank's built-in instances")
-
-
-def register_sakf() -> Algorithm:
-    """Register the stick-aware KF (:mod:`~anklebot_hil.observers.stick_aware`, not in the paper).
-
-    Opt-in for now (issue #14: the study's four-group comparison is not wired yet): call it before
-    building rings, loggers or the daemon; its columns ``est_sakf_{int,act}_nm`` are appended.
-    """
-    return register(
-        StickAwareKF,
-        "SAKF",
-        params={"q": "sakf_q", "r": "sakf_r", "hold_s": "sakf_hold_s", "gamma": "sakf_gamma"},
-        factory=_sakf_factory,
-        rank=3,
-        user_models=True,
-    )
 
 
 _register_builtins()

@@ -84,7 +84,7 @@ class SafetyInput:
     fw_estop: bool = False
     fw_reboots: int = 0  # cumulative reboots seen; any change raises FW_REBOOT for that cycle
     fw_status_age: int = 0  # cycles since the last FW_STATUS frame
-    # the six observer estimates (N m), record.ESTIMATE_FIELDS order; any sequence of floats
+    # the observer estimates (N m), record.ESTIMATE_FIELDS order; any sequence of floats
     estimates: Sequence[float] = field(default_factory=lambda: [0.0] * 6)
     # loop timing: consecutive overrun cycles; time since the previous cycle (s)
     overrun_streak: int = 0
