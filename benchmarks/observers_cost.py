@@ -11,9 +11,8 @@ from __future__ import annotations
 import argparse
 import gc
 import math
-import time
-
 import sys
+import time
 from pathlib import Path
 
 import numpy as np

@@ -141,7 +141,7 @@ def test_the_default_bank_runs_it_in_a_lockstep_session_and_replays_bit_exact(pr
     from anklebot_hil.evaluation.replay import ReplaySetup, replay_records
     from anklebot_hil.observers import bank
 
-    assert ("sakf_int", "sakf_act") == bank.names()[6:8]  # built in, after the paper's six
+    assert bank.names()[6:8] == ("sakf_int", "sakf_act")  # built in, after the paper's six
     assert bank.columns()[6:8] == ("est_sakf_int_nm", "est_sakf_act_nm")
     res = run_emulated(profile, experiment=1, user=2, duration_s=4.0, seed=5)
     rec = res.records
