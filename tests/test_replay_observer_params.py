@@ -101,7 +101,7 @@ def test_service_session_with_non_default_k_i_replays_bit_exact(tmp_path, inbox)
     assert res.setup.params[0].gmo_k_i == K_I
     _identical(res)
     # the test can fail: with the default K_I the GMO estimates differ
-    default = ReplaySetup(res.setup.profile, res.setup.ts, [ObserverParams()] * 6, res.setup.omegas)
+    default = ReplaySetup(res.setup.profile, res.setup.ts, [ObserverParams()] * len(ESTIMATE_COLUMNS), res.setup.omegas)
     other = replay_records(res.records, default)
     gmo = ESTIMATE_COLUMNS.index("est_gmo_int_nm")
     assert np.abs(other[:, gmo] - res.recorded[:, gmo]).max() > 1e-3
@@ -117,22 +117,29 @@ def test_mid_session_parameter_changes_replay_bit_exact(tmp_path):
     assert s.daemon.set_observer_param("kf_act", "q", 0.5)[0]
     s.wait_applied()
     k2 = s.k - 1
-    s.step(700)
+    s.step(3000)  # past the ramp-in, where the joint sticks and the SAKF holds its estimate
+    assert s.daemon.set_observer_param("sakf_int", "q", 1e-2)[0]  # the built-in fourth observer
+    s.wait_applied()
+    k3 = s.k - 1
+    s.step(2000)
+    assert not s.daemon.set_observer_param("sakf_act", "hold_s", 5.0)[0]  # out of its bounds
     path = s.close()
     ops = read_session_info(path, topics={"/operator"}).topics["/operator"]
     applied = [m["args"] for m in ops if m["verb"] == "observer_param_applied"]
     assert [(a["cycle"], a["observer"], a["param"], a["field"], a["value"]) for a in applied] == [
         (k1, "gmo_int", "K_I", "gmo_k_i", K_I),
         (k2, "kf_act", "q", "kf_q", 0.5),
+        (k3, "sakf_int", "q", "sakf_q", 1e-2),
     ]
     res = replay_file(path)
-    assert res.setup.changes == [(k1, 0, "gmo_k_i", K_I), (k2, 4, "kf_q", 0.5)]
+    sakf = ESTIMATE_COLUMNS.index("est_sakf_int_nm")
+    assert res.setup.changes == [(k1, 0, "gmo_k_i", K_I), (k2, 4, "kf_q", 0.5), (k3, sakf, "sakf_q", 1e-2)]
     _identical(res)
     # without the logged changes (the old replay) the estimates after the change differ
     res.setup.changes = []
     stale = replay_records(res.records, res.setup)
     rec = res.records[:, COL["cycle"]]
-    for col, k in (("est_gmo_int_nm", k1), ("est_kf_act_nm", k2)):
+    for col, k in (("est_gmo_int_nm", k1), ("est_kf_act_nm", k2), ("est_sakf_int_nm", k3)):
         j = ESTIMATE_COLUMNS.index(col)
         before, after = rec < k, rec >= k
         assert np.array_equal(stale[before, j], res.recorded[before, j])

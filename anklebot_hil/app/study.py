@@ -80,6 +80,19 @@ def observations_from_records(
     return rows
 
 
+def diagnostics_from_records(
+    records: np.ndarray, profile: Profile, user: int, experiment: int, drop_s: float = DEFAULT_DROP_S
+) -> list[dict]:
+    """Stick-band diagnostics per segment and estimator (:func:`new_observers.stick_diagnostics`)."""
+    from anklebot_hil.core.model import interaction_model
+    from anklebot_hil.evaluation.new_observers import stick_diagnostics
+    from anklebot_hil.evaluation.summary import estimators, mode_segments
+
+    delta = interaction_model(profile).friction.stiction_velocity_rad_s
+    rows = stick_diagnostics(records, COL, estimators(), mode_segments(records, drop_s), delta)
+    return [{"user": user, "experiment": experiment, "trajectory": TRAJECTORY[experiment], **r} for r in rows]
+
+
 def figure_frame(records: np.ndarray, stride: int = 10) -> pd.DataFrame:
     """Decimated columns for plotting (every ``stride``-th cycle)."""
     sl = records[::stride]
@@ -111,6 +124,7 @@ def run_session(
     out = {
         "key": spec.key,
         "observations": observations_from_records(res.records, ts, spec.user, spec.experiment, drop_s),
+        "diagnostics": diagnostics_from_records(res.records, profile, spec.user, spec.experiment, drop_s),
         "figure": figure_frame(res.records),
         "tracking": res.summary["tracking_rms_rad"],
         "stops": [f for f in res.summary["safety"]["flags_seen"] if f in STOP_NAMES],
@@ -187,6 +201,8 @@ def run_study(
     results.sort(key=lambda r: r["key"])
     obs = pd.DataFrame([o for r in results for o in r["observations"]])
     obs.to_csv(out_dir / "observations.csv", index=False)
+    diag = pd.DataFrame([d for r in results for d in r["diagnostics"]])
+    diag.to_csv(out_dir / "diagnostics.csv", index=False)
     series = {r["key"]: r["figure"] for r in results}
     meta = {
         "drop_initial_s": drop_s,
@@ -195,6 +211,7 @@ def run_study(
         "profile": str(profile_path),
         "emulator_profile": str(emulator_profile_path or profile_path),
         "seed": seed,
+        "tuning_seeds": tuning_seeds(),
         "sessions": len(results),
         "rate_hz": rate_hz,
         "feedforward": f"friction {profile.controller.friction_feedforward}, "
@@ -202,4 +219,11 @@ def run_study(
         "plot_sessions": [k for k in series if k.startswith("user1_")],
         "sessions_with_stop_flags": {r["key"]: r["stops"] for r in results if r["stops"]} or "none",
     }
-    return write_report(out_dir, obs, series, meta)
+    return write_report(out_dir, obs, series, meta, diagnostics=diag)
+
+
+def tuning_seeds() -> dict[str, list[int]]:
+    """Study seeds each observer not in the paper was developed and tuned on (the report says so)."""
+    from anklebot_hil.observers.stick_aware import TUNED_ON_STUDY_SEEDS
+
+    return {"SAKF": list(TUNED_ON_STUDY_SEEDS)}

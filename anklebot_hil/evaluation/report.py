@@ -28,6 +28,8 @@ from .stats import (
     clean_observations,
     condition_label,
     estimators,
+    extra_estimators,
+    paper_estimators,
     ranking_by_median,
 )
 
@@ -131,7 +133,7 @@ def _lt(a: float, b: float) -> bool | None:
 
 def _kfm_lag_check(df: pd.DataFrame, model: str) -> list[Check]:
     sub = df.loc[(df["model"] == model) & (df["experiment"] == 1)]
-    lag = {e: np.abs(sub.loc[sub["estimator"] == e, "lag_s"].to_numpy(dtype=float)) for e in estimators()}
+    lag = {e: np.abs(sub.loc[sub["estimator"] == e, "lag_s"].to_numpy(dtype=float)) for e in paper_estimators()}
     lag = {e: v[np.isfinite(v)] for e, v in lag.items()}
     kfm = lag["KF-M"]
     tol = pv.KFM_LAG_TOLERANCE_S
@@ -189,14 +191,14 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
         )
     # rankings
     for (exp, mode), (best, src) in pv.EXPECTED_BEST.items():
-        r = ranking_by_median(s, st.model, exp, mode)
+        r = ranking_by_median(s, st.model, exp, mode, paper_estimators())
         ok = None if len(r) < 2 else r[0] == best
         label = condition_label(exp, next(t for e, t, m in CONDITIONS if e == exp and m == mode), mode)
         checks.append(
             Check(f"{best} best (lowest median) in {label}", src, " < ".join(r) or "–", _status(ok))
         )
     for (exp, mode), (worst, src) in pv.EXPECTED_WORST.items():
-        r = ranking_by_median(s, st.model, exp, mode)
+        r = ranking_by_median(s, st.model, exp, mode, paper_estimators())
         ok = None if len(r) < 2 else r[-1] == worst
         label = condition_label(exp, next(t for e, t, m in CONDITIONS if e == exp and m == mode), mode)
         checks.append(
@@ -204,8 +206,8 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
         )
     worst_count, testable = 0, 0
     for exp, _traj, mode in CONDITIONS:
-        r = ranking_by_median(s, st.model, exp, mode)
-        if len(r) == len(estimators()):
+        r = ranking_by_median(s, st.model, exp, mode, paper_estimators())
+        if len(r) == len(paper_estimators()):
             testable += 1
             worst_count += r[-1] == "KF-M"
     checks.append(
@@ -219,7 +221,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
     checks += _kfm_lag_check(observations, st.model)
     # variability and mode / trajectory ordering
     iqr = {
-        (e, m): _med(s, 1, m, e, "iqr") for e in estimators() for m in ("passive", "resistive", "cooperative")
+        (e, m): _med(s, 1, m, e, "iqr") for e in paper_estimators() for m in ("passive", "resistive", "cooperative")
     }
     coop = [
         _all_true(
@@ -228,7 +230,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
                 _lt(iqr[(e, "cooperative")], iqr[(e, "resistive")]),
             ]
         )
-        for e in estimators()
+        for e in paper_estimators()
     ]
     checks.append(
         Check(
@@ -238,13 +240,13 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
             + ", ".join(
                 f"{e} {_f(iqr[(e, 'cooperative')], 3)} vs "
                 f"{_f(iqr[(e, 'passive')], 3)}/{_f(iqr[(e, 'resistive')], 3)}"
-                for e in estimators()
+                for e in paper_estimators()
             ),
             _status(_all_true(coop)),
         )
     )
-    res_gt_pas = [_lt(_med(s, 1, "passive", e), _med(s, 1, "resistive", e)) for e in estimators()] + [
-        _lt(_med(s, 2, "passive", e), _med(s, 3, "resistive", e)) for e in estimators()
+    res_gt_pas = [_lt(_med(s, 1, "passive", e), _med(s, 1, "resistive", e)) for e in paper_estimators()] + [
+        _lt(_med(s, 2, "passive", e), _med(s, 3, "resistive", e)) for e in paper_estimators()
     ]
     checks.append(
         Check(
@@ -254,7 +256,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
             _status(_all_true(res_gt_pas)),
         )
     )
-    coop_lt_res = [_lt(_med(s, 1, "cooperative", e), _med(s, 1, "resistive", e)) for e in estimators()]
+    coop_lt_res = [_lt(_med(s, 1, "cooperative", e), _med(s, 1, "resistive", e)) for e in paper_estimators()]
     checks.append(
         Check(
             "Cooperative errors lower than resistive (Exp 1 medians, every estimator)",
@@ -263,8 +265,8 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
             _status(_all_true(coop_lt_res)),
         )
     )
-    sine_lt_gait = [_lt(_med(s, 1, "passive", e), _med(s, 2, "passive", e)) for e in estimators()] + [
-        _lt(_med(s, 1, "resistive", e), _med(s, 3, "resistive", e)) for e in estimators()
+    sine_lt_gait = [_lt(_med(s, 1, "passive", e), _med(s, 2, "passive", e)) for e in paper_estimators()] + [
+        _lt(_med(s, 1, "resistive", e), _med(s, 3, "resistive", e)) for e in paper_estimators()
     ]
     checks.append(
         Check(
@@ -311,12 +313,12 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
     )
     # two-way ANOVA
     tw = st.two_way
-    modes = [None if math.isnan(tw[e].mode.p) else tw[e].mode.p < 0.01 for e in estimators()]
+    modes = [None if math.isnan(tw[e].mode.p) else tw[e].mode.p < 0.01 for e in paper_estimators()]
     checks.append(
         Check(
             "Two-way ANOVA: mode significant (p < 0.01) for every estimator",
             "Sec. 3.3.1",
-            ", ".join(f"{e}: {_peq(tw[e].mode.p)}" for e in estimators()),
+            ", ".join(f"{e}: {_peq(tw[e].mode.p)}" for e in paper_estimators()),
             _status(_all_true(modes)),
         )
     )
@@ -331,13 +333,13 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
     )
     inter = [
         None if tw[e].interaction.significant is None else not tw[e].interaction.significant
-        for e in estimators()
+        for e in paper_estimators()
     ]
     checks.append(
         Check(
             "Two-way ANOVA: mode × trajectory interaction not significant for any estimator",
             "Sec. 3.3.1, Table 3",
-            ", ".join(f"{e}: {_peq(tw[e].interaction.p)}" for e in estimators()),
+            ", ".join(f"{e}: {_peq(tw[e].interaction.p)}" for e in paper_estimators()),
             _status(_all_true(inter)),
         )
     )
@@ -352,7 +354,7 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
         )
     )
     for pair, expected in pv.DUNN_SIGNIFICANT.items():
-        a, b = sorted(pair, key=estimators().index)
+        a, b = sorted(pair, key=paper_estimators().index)
         dp = st.dunn.pair(a, b)
         verb = "differ" if expected else "do not differ"
         if dp is None or dp.significant is None:
@@ -391,10 +393,10 @@ def _nrmse_section(st: StudyStats) -> list[str]:
                 f"| {condition_label(exp, traj, mode)} | {est} | {int(c['n'])} | {_f(c['median'])} | "
                 f"[{_f(c['q1'])}, {_f(c['q3'])}] | {_f(c['iqr'])} | {paper} |"
             )
-    lines += ["", "Ranking by median NRMSE (best first) and the paper's statement:", ""]
+    lines += ["", "Ranking of the paper's three by median NRMSE (best first) and the paper's statement:", ""]
     rows = []
     for exp, traj, mode in CONDITIONS:
-        r = ranking_by_median(st.summary, st.model, exp, mode)
+        r = ranking_by_median(st.summary, st.model, exp, mode, paper_estimators())
         exp_best = pv.EXPECTED_BEST.get((exp, mode))
         exp_worst = pv.EXPECTED_WORST.get((exp, mode))
         said = []
@@ -580,14 +582,18 @@ def write_report(
     observations_df: pd.DataFrame,
     timeseries_by_session: Mapping[str, pd.DataFrame | Mapping[str, np.ndarray]] | None = None,
     meta: Mapping[str, Any] | None = None,
+    diagnostics: pd.DataFrame | None = None,
 ) -> Path:
     """Write ``out_dir/report.md``, ``out_dir/figures/*.png`` and ``out_dir/stats.json``.
 
     ``meta`` keys used: ``drop_initial_s`` (seconds dropped at the start of each mode segment),
     ``synthetic_users`` (default True), ``title``, ``p_adjust`` (default "bonferroni"),
     ``plot_sessions`` (subset of session keys to plot; default all). Every other key is listed in
-    the report's run-information table. Returns the path of ``report.md``.
+    the report's run-information table (``seed`` and ``tuning_seeds`` also in the comparison of the
+    observers not in the paper). ``diagnostics``: the study's per-session stick-band rows
+    (:func:`~anklebot_hil.evaluation.new_observers.stick_diagnostics`). Returns the path of ``report.md``.
     """
+    from . import new_observers
     from . import figures
 
     out = Path(out_dir)
@@ -702,6 +708,7 @@ def write_report(
         lines += [f"### {_MODEL_TITLES.get(model, model)}", ""]
         lines += _checks_table(checks)
         lines.append("")
+    lines += new_observers.section(all_stats, clean, extra_estimators(), meta, diagnostics)
 
     for model, st in all_stats.items():
         lines += [f"## {_MODEL_TITLES.get(model, model)}", ""]

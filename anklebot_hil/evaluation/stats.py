@@ -35,6 +35,21 @@ def estimators() -> tuple[str, ...]:
     return bank.display_names()
 
 
+#: The paper's three observers: its claims (rankings, RM-ANOVA, Kruskal-Wallis on three groups) are
+#: tested among these; other bank observers (the SAKF) get their own comparison with all groups.
+PAPER_ESTIMATORS: tuple[str, ...] = ("KF", "GMO", "KF-M")
+
+
+def paper_estimators() -> tuple[str, ...]:
+    """The paper's estimators among :func:`estimators`, in report order."""
+    return tuple(e for e in estimators() if e in PAPER_ESTIMATORS)
+
+
+def extra_estimators() -> tuple[str, ...]:
+    """The bank's estimators that are not in the paper (``("SAKF",)``), in report order."""
+    return tuple(e for e in estimators() if e not in PAPER_ESTIMATORS)
+
+
 def __getattr__(name: str) -> object:
     """``ESTIMATORS``: :func:`estimators` at the time of the lookup."""
     if name == "ESTIMATORS":
@@ -202,11 +217,16 @@ def summarize_lag(df: pd.DataFrame, model: str | None = None) -> pd.DataFrame:
     return _summarize(clean, "lag_s", model)
 
 
-def ranking_by_median(summary: pd.DataFrame, model: str, experiment: int, mode: str) -> list[str]:
-    """Estimators of one condition ordered by median NRMSE, best (lowest) first; NaN cells omitted."""
+def ranking_by_median(
+    summary: pd.DataFrame, model: str, experiment: int, mode: str, among: Iterable[str] | None = None
+) -> list[str]:
+    """Estimators of one condition ordered by median NRMSE, best (lowest) first; NaN cells omitted.
+    ``among``: only these estimators (default: every one in ``summary``)."""
     sub = summary.loc[
         (summary["model"] == model) & (summary["experiment"] == experiment) & (summary["mode"] == mode)
     ]
+    if among is not None:
+        sub = sub.loc[sub["estimator"].isin(list(among))]
     sub = sub.loc[np.isfinite(sub["median"].to_numpy(dtype=float))]
     return list(sub.sort_values(["median", "estimator"])["estimator"])
 
@@ -315,12 +335,15 @@ def rm_anova_mode(df: pd.DataFrame, model: str) -> RMAnovaResult:
     statsmodels ``AnovaRM(depvar="nrmse", subject="user", within=["mode", "estimator"])``; the
     paper reports the mode main effect (F = 20.135) and the mode × estimator interaction
     (F = 2.3032). Duplicate cells are averaged; users without the full 3 × 3 design are dropped.
+    The paper's three estimators only (:data:`PAPER_ESTIMATORS`), as its design.
     """
     from statsmodels.stats.anova import AnovaRM
 
     clean, notes = clean_observations(df)
     sub = _model_rows(clean, model)
-    sub = sub.loc[(sub["experiment"] == 1) & sub["mode"].isin(MODES) & sub["estimator"].isin(estimators())]
+    sub = sub.loc[
+        (sub["experiment"] == 1) & sub["mode"].isin(MODES) & sub["estimator"].isin(paper_estimators())
+    ]
     names = ("mode", "estimator", "mode:estimator")
     empty = {n: _nan_effect(n) for n in names}
     if sub.empty:
@@ -482,22 +505,25 @@ class KruskalResult:
         return None if math.isnan(self.p) else self.p < ALPHA
 
 
-def _groups(df: pd.DataFrame, model: str) -> tuple[dict[str, np.ndarray], list[str]]:
+def _groups(
+    df: pd.DataFrame, model: str, among: Iterable[str] | None = None
+) -> tuple[dict[str, np.ndarray], list[str]]:
     clean, notes = clean_observations(df)
     sub = _model_rows(clean, model)
     groups = {
         e: sub.loc[sub["estimator"] == e, "nrmse"].to_numpy(dtype=float)
-        for e in estimators()
+        for e in (estimators() if among is None else tuple(among))
         if (sub["estimator"] == e).any()
     }
     return groups, notes
 
 
-def kruskal_estimators(df: pd.DataFrame, model: str) -> KruskalResult:
-    """scipy.stats.kruskal over the estimator groups (paper: N = 90, H = 12.13, p = 0.0023)."""
+def kruskal_estimators(df: pd.DataFrame, model: str, among: Iterable[str] | None = None) -> KruskalResult:
+    """scipy.stats.kruskal over the estimator groups (paper: N = 90, H = 12.13, p = 0.0023).
+    ``among``: these estimators' groups only (default: every estimator of the bank)."""
     from scipy import stats as ss
 
-    groups, notes = _groups(df, model)
+    groups, notes = _groups(df, model, among)
     n_per = {k: int(v.size) for k, v in groups.items()}
     n_tot = int(sum(n_per.values()))
     if len(groups) < 2:
@@ -555,9 +581,13 @@ class DunnResult:
 
 
 def dunn_estimators(
-    df: pd.DataFrame, model: str, p_adjust: str = "bonferroni", alpha: float = ALPHA
+    df: pd.DataFrame,
+    model: str,
+    p_adjust: str = "bonferroni",
+    alpha: float = ALPHA,
+    among: Iterable[str] | None = None,
 ) -> DunnResult:
-    """Dunn's test (tie-corrected, Glantz 2012) with ``p_adjust`` over the three estimator pairs.
+    """Dunn's test (tie-corrected, Glantz 2012) with ``p_adjust`` over every estimator pair.
 
     Ranks are over all observations of the model (as in Table 4: rank sums and mean ranks per
     group). ``z`` is recomputed with the same formula as scikit-posthocs so it can be compared with
@@ -566,7 +596,7 @@ def dunn_estimators(
     import scikit_posthocs as sp
     from scipy import stats as ss
 
-    groups, notes = _groups(df, model)
+    groups, notes = _groups(df, model, among)
     n = {k: int(v.size) for k, v in groups.items()}
     if len(groups) < 2:
         return DunnResult(model, p_adjust, alpha, n, {}, {}, [], notes + ["fewer than two estimators"])
@@ -589,7 +619,7 @@ def dunn_estimators(
             warnings.simplefilter("ignore")
             p_raw_tab = sp.posthoc_dunn(frame, val_col="nrmse", group_col="estimator")
             p_adj_tab = sp.posthoc_dunn(frame, val_col="nrmse", group_col="estimator", p_adjust=p_adjust)
-    keys = [e for e in estimators() if e in groups]
+    keys = list(groups)
     pairs: list[DunnPair] = []
     for i, a in enumerate(keys):
         for b in keys[i + 1 :]:
@@ -620,15 +650,20 @@ class StudyStats:
     shapiro: list[ShapiroResult]
     rm_anova: RMAnovaResult
     two_way: dict[str, TwoWayAnovaResult]
-    kruskal: KruskalResult
+    kruskal: KruskalResult  # the paper's three groups (Sec. 3.3.2)
     dunn: DunnResult
     notes: list[str] = field(default_factory=list)
+    #: every estimator of the bank (four groups with the SAKF); None when the bank has only the paper's
+    kruskal_all: KruskalResult | None = None
+    dunn_all: DunnResult | None = None
 
 
 def analyze(df: pd.DataFrame, model: str, p_adjust: str = "bonferroni") -> StudyStats:
     """Run every test of Sec. 3.3 on one model's observations."""
     clean, notes = clean_observations(df)
     sub = _model_rows(clean, model)
+    paper = paper_estimators()
+    extra = bool(extra_estimators())
     return StudyStats(
         model=model,
         n_observations=int(len(sub)),
@@ -637,9 +672,11 @@ def analyze(df: pd.DataFrame, model: str, p_adjust: str = "bonferroni") -> Study
         shapiro=shapiro_by_group(clean, model),
         rm_anova=rm_anova_mode(clean, model),
         two_way={e: two_way_anova(clean, model, e) for e in estimators()},
-        kruskal=kruskal_estimators(clean, model),
-        dunn=dunn_estimators(clean, model, p_adjust=p_adjust),
+        kruskal=kruskal_estimators(clean, model, among=paper),
+        dunn=dunn_estimators(clean, model, p_adjust=p_adjust, among=paper),
         notes=notes,
+        kruskal_all=kruskal_estimators(clean, model) if extra else None,
+        dunn_all=dunn_estimators(clean, model, p_adjust=p_adjust) if extra else None,
     )
 
 

@@ -46,6 +46,10 @@ from anklebot_hil.core.model import NominalModel
 from anklebot_hil.observers.base import ModelConsts, Observer, ObserverParams, steady_state_gain
 from anklebot_hil.observers.kf_sine import disturbance_companion
 
+#: ``anklebot-hil study --seed`` values the SAKF was developed and tuned on (the study report states
+#: them; other seeds are an evaluation)
+TUNED_ON_STUDY_SEEDS: tuple[int, ...] = (0,)
+
 
 @dataclass(frozen=True, slots=True)
 class SAKFPlan:
