@@ -101,7 +101,9 @@ def test_service_session_with_non_default_k_i_replays_bit_exact(tmp_path, inbox)
     assert res.setup.params[0].gmo_k_i == K_I
     _identical(res)
     # the test can fail: with the default K_I the GMO estimates differ
-    default = ReplaySetup(res.setup.profile, res.setup.ts, [ObserverParams()] * len(ESTIMATE_COLUMNS), res.setup.omegas)
+    default = ReplaySetup(
+        res.setup.profile, res.setup.ts, [ObserverParams()] * len(ESTIMATE_COLUMNS), res.setup.omegas
+    )
     other = replay_records(res.records, default)
     gmo = ESTIMATE_COLUMNS.index("est_gmo_int_nm")
     assert np.abs(other[:, gmo] - res.recorded[:, gmo]).max() > 1e-3

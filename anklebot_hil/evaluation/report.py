@@ -133,7 +133,9 @@ def _lt(a: float, b: float) -> bool | None:
 
 def _kfm_lag_check(df: pd.DataFrame, model: str) -> list[Check]:
     sub = df.loc[(df["model"] == model) & (df["experiment"] == 1)]
-    lag = {e: np.abs(sub.loc[sub["estimator"] == e, "lag_s"].to_numpy(dtype=float)) for e in paper_estimators()}
+    lag = {
+        e: np.abs(sub.loc[sub["estimator"] == e, "lag_s"].to_numpy(dtype=float)) for e in paper_estimators()
+    }
     lag = {e: v[np.isfinite(v)] for e, v in lag.items()}
     kfm = lag["KF-M"]
     tol = pv.KFM_LAG_TOLERANCE_S
@@ -221,7 +223,9 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
     checks += _kfm_lag_check(observations, st.model)
     # variability and mode / trajectory ordering
     iqr = {
-        (e, m): _med(s, 1, m, e, "iqr") for e in paper_estimators() for m in ("passive", "resistive", "cooperative")
+        (e, m): _med(s, 1, m, e, "iqr")
+        for e in paper_estimators()
+        for m in ("passive", "resistive", "cooperative")
     }
     coop = [
         _all_true(
@@ -593,8 +597,7 @@ def write_report(
     observers not in the paper). ``diagnostics``: the study's per-session stick-band rows
     (:func:`~anklebot_hil.evaluation.new_observers.stick_diagnostics`). Returns the path of ``report.md``.
     """
-    from . import new_observers
-    from . import figures
+    from . import figures, new_observers
 
     out = Path(out_dir)
     fig_dir = out / "figures"
