@@ -16,8 +16,9 @@ What it does (one algorithm for both nominal models):
   sinusoids without lag at the trajectory's frequencies.
 * **No update while stuck.** When Eq. 4 says "stuck" (``|dtheta| <= delta`` and
   ``|tau_bar_nf + d_hat| < tau_s``, where ``tau_bar_nf`` is the known torque without friction),
-  the disturbance states are only predicted (the disturbance model carries the estimate through
-  the stick phase) and ``p`` is reset to its measurement. Both gains are precomputed: two
+  the disturbance states are held (no information; predicting them with the disturbance model
+  measured far worse: its derivative states carry the sliding filter's noise, cooperative NRMSE
+  0.55 instead of 0.12) and ``p`` is reset to its measurement. Both gains are precomputed: two
   fixed-gain maps, chosen per cycle.
 * **Set-membership clamp while stuck.** Quasi-statically, a stuck joint bounds the disturbance:
   ``|tau_bar_nf + d| <= tau_s``. The published estimate is clamped into that interval.
@@ -217,7 +218,10 @@ class StickAwareKF(Observer):
         # test uses the velocity only: testing the torque would feed the estimate back into it.
         stuck = abs(dtheta) <= c.delta
         if stuck:
-            f = -(nf + self._tau_a)  # friction balances the rest: no momentum innovation
+            # friction balances the rest: no momentum innovation. Measured (issue #14, study seed 0):
+            # the balance nf + tau_a (p' = 0 exactly) gives a worse momentum prior at breakaway than
+            # this sign (passive NRMSE 0.079 vs 0.059, lag -0.117 vs -0.061 s), so it stays
+            f = -(nf + self._tau_a)
         else:
             s = 1.0 if dtheta > 0.0 else -1.0
             f = (c.coulomb_nm + self._dc) * s + c.viscous * dtheta
