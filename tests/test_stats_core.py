@@ -49,8 +49,8 @@ def test_median_iqr_exact_on_hand_made_frame():
     assert (gmo["median"], gmo["q1"], gmo["q3"], gmo["iqr"]) == (5.0, 2.5, 7.5, 5.0)
     kfm = s[(s.experiment == 2) & (s.estimator == "KF-M")].iloc[0]
     assert (kfm["n"], kfm["median"], kfm["iqr"]) == (1, 7.0, 0.0) and math.isnan(kfm["sd"])
-    # 5 conditions x 3 estimators, empty cells have n = 0 and NaN
-    assert len(s) == 15
+    # 5 conditions x every estimator of the bank, empty cells have n = 0 and NaN
+    assert len(s) == 5 * len(stats.estimators())
     empty = s[(s.experiment == 3) & (s.estimator == "KF")].iloc[0]
     assert empty["n"] == 0 and math.isnan(empty["median"])
     lag = stats.summarize_lag(df, "interaction")
@@ -95,10 +95,11 @@ def test_kruskal_matches_eq17_without_ties():
     allv = np.concatenate(list(vals.values()))
     ranks = ss.rankdata(allv)
     N = allv.size
-    R = [ranks[i * 30 : (i + 1) * 30].sum() for i in range(3)]
+    k = len(vals)  # every estimator of the bank: four groups with the SAKF
+    R = [ranks[i * 30 : (i + 1) * 30].sum() for i in range(k)]
     H = 12.0 / (N * (N + 1)) * sum(r * r / 30 for r in R) - 3 * (N + 1)
     assert pytest.approx(H, rel=1e-12) == kw.H
-    assert kw.p == pytest.approx(ss.chi2.sf(H, 2), rel=1e-10)
+    assert kw.dof == k - 1 and kw.p == pytest.approx(ss.chi2.sf(H, k - 1), rel=1e-10)
 
 
 def test_dunn_z_and_bonferroni_match_hand_computation():
@@ -115,7 +116,8 @@ def test_dunn_z_and_bonferroni_match_hand_computation():
         p = dn.pair(a, b)
         assert p.z == pytest.approx(z, rel=1e-12)
         assert p.p_raw == pytest.approx(2 * ss.norm.sf(z), rel=1e-9)
-        assert p.p_adj == pytest.approx(min(1.0, 3 * p.p_raw), rel=1e-9)
+        n_pairs = math.comb(len(stats.ESTIMATORS), 2)  # every pair of the bank's estimators
+        assert p.p_adj == pytest.approx(min(1.0, n_pairs * p.p_raw), rel=1e-9)
     holm = stats.dunn_estimators(df, "interaction", p_adjust="holm")
     assert holm.p_adjust == "holm"
     assert all(h.p_adj <= b.p_adj + 1e-15 for h, b in zip(holm.pairs, dn.pairs, strict=True))
@@ -176,7 +178,7 @@ def test_rm_anova_matches_hand_computation():
     mode_eff = {"passive": 0.0, "resistive": 0.15, "cooperative": 0.02}
     est_eff = {"KF": 0.0, "GMO": 0.01, "KF-M": 0.1}
     rows = []
-    for u, m, e in itertools.product(users, stats.MODES, stats.ESTIMATORS):
+    for u, m, e in itertools.product(users, stats.MODES, stats.PAPER_ESTIMATORS):
         y = 0.2 + subj[u - 1] + mode_eff[m] + est_eff[e] + rng.normal(0, 0.02)
         rows.append(
             dict(
@@ -208,7 +210,7 @@ def test_rm_anova_matches_hand_computation():
 def test_shapiro_per_group_matches_scipy():
     df = stats.synthetic_observations(seed=4)
     res = stats.shapiro_by_group(df, "active")
-    assert len(res) == 15 and all(r.n == 6 for r in res)
+    assert len(res) == 15 and all(r.n == 6 for r in res)  # the SAKF: absent from these data, not tested
     sub = df[(df.model == "active") & (df.experiment == 3) & (df.estimator == "GMO")]["nrmse"]
     r = next(x for x in res if x.experiment == 3 and x.estimator == "GMO")
     ref = ss.shapiro(sub.to_numpy())
@@ -220,4 +222,4 @@ def test_analyze_all_orders_models_and_counts():
     out = stats.analyze_all(df.iloc[::-1])
     assert list(out) == ["interaction", "active"]
     assert all(s.n_observations == 90 for s in out.values())
-    assert set(out["interaction"].two_way) == set(stats.ESTIMATORS)
+    assert set(out["interaction"].two_way) == set(stats.PAPER_ESTIMATORS)  # the SAKF: no data here

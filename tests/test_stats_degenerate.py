@@ -21,7 +21,8 @@ def test_constant_frame_gives_nan_and_notes():
     assert math.isnan(st.kruskal.H) and st.kruskal.significant is None and st.kruskal.notes
     assert all(p.significant is None for p in st.dunn.pairs) and st.dunn.notes
     assert all(math.isnan(r.p) and "constant" in r.note for r in st.shapiro)
-    assert (st.summary["iqr"] == 0).all()
+    paper = st.summary["estimator"].isin(stats.PAPER_ESTIMATORS)  # the SAKF's cells: n = 0, NaN
+    assert (st.summary.loc[paper, "iqr"] == 0).all() and (st.summary.loc[~paper, "n"] == 0).all()
 
 
 def test_nan_rows_dropped_with_note():

@@ -472,7 +472,7 @@ def _rm_section(st: StudyStats) -> list[str]:
 
 def _two_way_section(st: StudyStats) -> list[str]:
     rows = []
-    for est in estimators():
+    for est in st.two_way:
         r = st.two_way[est]
         for name, label in (
             ("mode", "mode"),
@@ -487,12 +487,12 @@ def _two_way_section(st: StudyStats) -> list[str]:
     out.append("")
     out.append(
         "Residual Shapiro–Wilk p: "
-        + ", ".join(f"{e} {_p(st.two_way[e].residual_shapiro_p)}" for e in estimators())
+        + ", ".join(f"{e} {_p(st.two_way[e].residual_shapiro_p)}" for e in st.two_way)
         + ". n per estimator: "
-        + ", ".join(f"{e} {st.two_way[e].n}" for e in estimators())
+        + ", ".join(f"{e} {st.two_way[e].n}" for e in st.two_way)
         + "."
     )
-    for est in estimators():
+    for est in st.two_way:
         out += [f"- note ({est}): {n}" for n in st.two_way[est].notes]
     return out
 

@@ -50,6 +50,12 @@ def extra_estimators() -> tuple[str, ...]:
     return tuple(e for e in estimators() if e not in PAPER_ESTIMATORS)
 
 
+def _tested(sub: pd.DataFrame) -> tuple[str, ...]:
+    """The estimators to test: the paper's always (its claims name them), the others if in ``sub``."""
+    have = set(sub["estimator"])
+    return tuple(e for e in estimators() if e in PAPER_ESTIMATORS or e in have)
+
+
 def __getattr__(name: str) -> object:
     """``ESTIMATORS``: :func:`estimators` at the time of the lookup."""
     if name == "ESTIMATORS":
@@ -257,14 +263,15 @@ class ShapiroResult:
 
 
 def shapiro_by_group(df: pd.DataFrame, model: str) -> list[ShapiroResult]:
-    """Shapiro–Wilk (scipy.stats.shapiro) per estimator × condition; n < 3 or constant → NaN + note."""
+    """Shapiro–Wilk (scipy.stats.shapiro) per estimator × condition; n < 3 or constant → NaN + note.
+    The paper's estimators always, the others of the bank when the data has them."""
     from scipy import stats as ss
 
     clean, _ = clean_observations(df)
     sub = _model_rows(clean, model)
     out: list[ShapiroResult] = []
     for exp, traj, mode in CONDITIONS:
-        for est in estimators():
+        for est in _tested(sub):
             sel = (
                 (sub["experiment"] == exp)
                 & (sub["trajectory"] == traj)
@@ -671,7 +678,7 @@ def analyze(df: pd.DataFrame, model: str, p_adjust: str = "bonferroni") -> Study
         lags=_summarize(clean, "lag_s", model),
         shapiro=shapiro_by_group(clean, model),
         rm_anova=rm_anova_mode(clean, model),
-        two_way={e: two_way_anova(clean, model, e) for e in estimators()},
+        two_way={e: two_way_anova(clean, model, e) for e in _tested(sub)},
         kruskal=kruskal_estimators(clean, model, among=paper),
         dunn=dunn_estimators(clean, model, p_adjust=p_adjust, among=paper),
         notes=notes,
