@@ -199,7 +199,8 @@ def test_repeated_mode_later_segment_overwrites_and_short_segments():
     batch = figures_from_records(rec, TS)
     assert_same_figures(got, batch)
     assert list(got.tracking_rms_rad) == ["passive", "resistive", "cooperative"]  # 4 rows kept: tracked
-    assert [r["mode"] for r in got.estimators[:: len(estimators())]] == ["passive", "resistive", "passive"]  # < 10 rows: none
+    first_rows = got.estimators[:: len(estimators())]
+    assert [r["mode"] for r in first_rows] == ["passive", "resistive", "passive"]  # < 10 rows: none
     first_passive = stream(rec[: int(5.0 / TS)], 1000).tracking_rms_rad["passive"]
     assert got.tracking_rms_rad["passive"] != first_passive  # the later passive segment's figures
     assert got.flags_seen == 5
