@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .report import _f, _med, _p, _table
 from .stats import CONDITIONS, StudyStats, condition_label, paper_estimators
 
 #: (experiment, mode) -> NRMSE ratio to the best paper observer that the issue asks for
@@ -52,22 +53,13 @@ class ConditionVerdict:
         return None if math.isnan(self.median_abs_lag_s) else self.median_abs_lag_s <= LAG_TARGET_S
 
 
-def _cell(summary: pd.DataFrame, exp: int, mode: str, est: str, col: str = "median") -> float:
-    sel = summary.loc[
-        (summary["experiment"] == exp) & (summary["mode"] == mode) & (summary["estimator"] == est)
-    ]
-    if sel.empty or int(sel.iloc[0]["n"]) == 0:
-        return math.nan
-    return float(sel.iloc[0][col])
-
-
 def verdicts(st: StudyStats, observations: pd.DataFrame, estimator: str) -> list[ConditionVerdict]:
     """The acceptance per condition for ``estimator`` on ``st.model``."""
     out = []
     obs = observations.loc[(observations["model"] == st.model) & (observations["estimator"] == estimator)]
     for exp, traj, mode in CONDITIONS:
-        ours = _cell(st.summary, exp, mode, estimator)
-        paper = {e: _cell(st.summary, exp, mode, e) for e in paper_estimators()}
+        ours = _med(st.summary, exp, mode, estimator)
+        paper = {e: _med(st.summary, exp, mode, e) for e in paper_estimators()}
         paper = {e: v for e, v in paper.items() if not math.isnan(v)}
         best = min(paper, key=lambda e: paper[e]) if paper else "–"
         best_med = paper.get(best, math.nan)
@@ -145,23 +137,8 @@ def stick_diagnostics(
 
 
 # ------------------------------------------------------------------------------------------ markdown
-def _f(x: float, nd: int = 3) -> str:
-    return "–" if x is None or math.isnan(x) else f"{x:.{nd}f}"
-
-
 def _yes(ok: bool | None) -> str:
     return "–" if ok is None else ("✅ met" if ok else "❌ not met")
-
-
-def _p(p: float) -> str:
-    return "–" if math.isnan(p) else ("< 0.0001" if p < 1e-4 else f"{p:.4f}")
-
-
-def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    def esc(cells: list[str]) -> str:
-        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
-
-    return [esc(header), "|" + "|".join("---" for _ in header) + "|"] + [esc(r) for r in rows]
 
 
 def _seeds_text(estimator: str, meta: Mapping[str, Any]) -> str:
@@ -207,13 +184,13 @@ def section(
             rows = [
                 [
                     condition_label(v.experiment, v.trajectory, v.mode),
-                    _f(v.median),
-                    f"{v.best} {_f(v.best_median)}",
+                    _f(v.median, 3),
+                    f"{v.best} {_f(v.best_median, 3)}",
                     _f(v.ratio, 2),
                     f"≤ {v.ratio_target:g}",
                     _yes(v.nrmse_met),
-                    _f(v.median_lag_s),
-                    _f(v.median_abs_lag_s),
+                    _f(v.median_lag_s, 3),
+                    _f(v.median_abs_lag_s, 3),
                     _yes(v.lag_met),
                 ]
                 for v in vs
@@ -276,11 +253,11 @@ def _why_lines(diag: pd.DataFrame, est: str) -> list[str]:
         rows.append(
             [
                 condition_label(exp, traj, mode),
-                _f(float(np.median(c["load_cell_floor_nrmse"]))),
-                _f(float(np.median(ours["stick_time_share"]))) if len(ours) else "–",
-                _f(float(np.median(ours["stick_error_share"]))) if len(ours) else "–",
-                _f(float(np.median(paper["stick_error_share"]))) if len(paper) else "–",
-                _f(float(np.median(ours["nrmse_vs_true_tau_int"]))) if len(ours) else "–",
+                _f(float(np.median(c["load_cell_floor_nrmse"])), 3),
+                _f(float(np.median(ours["stick_time_share"])), 3) if len(ours) else "–",
+                _f(float(np.median(ours["stick_error_share"])), 3) if len(ours) else "–",
+                _f(float(np.median(paper["stick_error_share"])), 3) if len(paper) else "–",
+                _f(float(np.median(ours["nrmse_vs_true_tau_int"])), 3) if len(ours) else "–",
             ]
         )
     if not rows:
