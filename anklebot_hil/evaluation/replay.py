@@ -28,6 +28,7 @@ import numpy as np
 import orjson
 from pydantic import BaseModel, ValidationError
 
+from anklebot_hil.core.experiments import EXPERIMENTS
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode, Profile, load_profile
 from anklebot_hil.io.mcap_damage import LogError, usable_note
@@ -270,7 +271,7 @@ def repair_session_ids(records: np.ndarray) -> tuple[np.ndarray, int]:
     :class:`ReplayError` if a column has no valid value at all."""
     ok_values = {
         "user": lambda v: (v >= 1) & (v <= 1000),
-        "experiment": lambda v: np.isin(v, (1, 2, 3)),
+        "experiment": lambda v: np.isin(v, list(EXPERIMENTS)),
         "mode": lambda v: np.isin(v, [int(m) for m in Mode]),
     }
     bad_rows = np.zeros(len(records), dtype=bool)
