@@ -281,9 +281,9 @@ def test_liveliness_token(rig) -> None:
 def test_monitor_plain_mode_against_live_publisher(rig) -> None:
     ring, pub, rx, _ = rig
     out = io.StringIO()
-    producer = threading.Thread(target=produce, args=(ring, 0, 5000), kwargs={"realtime": 1.0})
+    producer = threading.Thread(target=produce, args=(ring, 0, 7000), kwargs={"realtime": 1.0})
     producer.start()
-    summary = run_monitor(rx.connect, "bench1", duration_s=2.1, plain=True, out=out)
+    summary = run_monitor(rx.connect, "bench1", duration_s=3.1, plain=True, out=out)
     producer.join()
     lines = out.getvalue().strip().splitlines()
     assert len(lines) >= 2 and all(line.startswith("[bench1]") for line in lines)
