@@ -122,6 +122,29 @@ def test_emulator_child_ignores_sigterm_and_is_stopped_in_order(made_links: list
     assert made_links and not set(made_links) & _our_shm()
 
 
+def test_stop_during_emulator_start_up_kills_the_child_before_its_first_tick(made_links: list[str]):
+    """A SIGTERM while the child still imports (demo start-up, #16): no waiting for it to finish
+    starting; it is killed, never ticked (no sensor frame on the link), and its links are unlinked."""
+    emu = EmulatorProcess(PROFILE, rate_hz=500.0)
+    try:
+        emu.start()
+        assert emu.proc.is_alive()  # spawned: importing
+        assert emu.wait_ready(stop=lambda: True) is False
+        assert not emu.proc.is_alive() and emu.proc.exitcode == -signal.SIGKILL
+        assert emu.bus.recv(timeout=0.05) is None
+        assert emu.stats == {"aborted": "stopped before the emulator started"}
+    finally:
+        emu.close()
+    assert made_links and not set(made_links) & _our_shm()
+
+
+def test_realtime_session_stopped_before_start_spawns_no_emulator(made_links: list[str]):
+    res = run_emulated(PROFILE, experiment=2, duration_s=4.0, rate_hz=500.0, realtime=True, stop=lambda: True)
+    assert res.extras["firmware"].proc.pid is None  # never started
+    assert res.extras["daemon"].cycle_no == 0 and len(res.records) == 0
+    assert not set(made_links) & _our_shm()
+
+
 def test_demo_emulator_option_is_for_realtime_only(tmp_path):
     runner = CliRunner()
     res = runner.invoke(app, ["demo", "--emulator", "process", "--no-log", "-o", str(tmp_path)])

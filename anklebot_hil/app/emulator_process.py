@@ -22,6 +22,7 @@ import multiprocessing as mp
 import os
 import queue
 import time
+from collections.abc import Callable
 from typing import Any
 
 from anklebot_hil.device.profile import Profile
@@ -168,12 +169,18 @@ class EmulatorProcess:
         with stop_signals_blocked():  # the child inherits the mask until it ignores them itself
             self.proc.start()
 
-    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
-        """Until the child has built the firmware; raises RuntimeError if it could not."""
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S, stop: Callable[[], bool] | None = None) -> bool:
+        """Until the child has built the firmware (True); raises RuntimeError if it could not.
+
+        False if ``stop()`` became true first (SIGTERM during start-up): the child, which has not
+        ticked yet, is then killed at once (:meth:`abort`) instead of finishing its imports."""
         deadline = time.monotonic() + timeout_s
         while True:
+            if stop is not None and stop():
+                self.abort()
+                return False
             try:
-                kind, detail = self._out.get(timeout=0.2)
+                kind, detail = self._out.get(timeout=0.05)
                 break
             except queue.Empty:
                 if not self.proc.is_alive():
@@ -184,6 +191,13 @@ class EmulatorProcess:
                     raise RuntimeError(f"emulator process did not start within {timeout_s:g} s") from None
         if kind != "ready":
             raise RuntimeError(f"emulator process failed to start: {detail}")
+        return True
+
+    def abort(self) -> None:
+        """Kill a child that has not started ticking (nothing was simulated, nothing to report)."""
+        self.proc.kill()
+        self.proc.join(2.0)
+        self.stats = {"aborted": "stopped before the emulator started"}
 
     def go(self) -> None:
         """The firmware starts ticking on its own deadlines."""

@@ -334,9 +334,12 @@ def _run_realtime(
     from anklebot_hil.app.emulator_process import EmulatorProcess
 
     process = fw if isinstance(fw, EmulatorProcess) else None
+    if stop_run is not None and stop_run():
+        return  # stopped during start-up (#16): no child spawned, nothing commanded
     if process is not None:  # the child builds its Firmware (imports, a few s on a loaded host) first
         process.start()
-        process.wait_ready()
+        if not process.wait_ready(stop=stop_run):
+            return  # stopped while the child was starting: it is killed before its first tick
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(50e-6)  # two real-time threads in one interpreter: hand the GIL over fast
     stop = threading.Event()
