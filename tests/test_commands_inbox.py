@@ -12,8 +12,12 @@ import pytest
 from anklebot_hil.device.profile import Mode
 from anklebot_hil.io.streaming.schema import load_schema, validator
 from anklebot_hil.loop.commands import (
+    APPLIED,
+    CLAIMED,
+    DROPPED,
     OBSERVERS,
     PARAM_BOUNDS,
+    REFUSED,
     VERBS,
     CommandInbox,
     DaemonControl,
@@ -259,3 +263,99 @@ def test_param_table_and_schema_agree() -> None:
                     parse_command(
                         "set_observer_param", orjson.dumps({"observer": obs, "param": param, "value": value})
                     )
+
+
+class RecordingClaims:
+    """A claim table that records every mark with the simulated time it was made at."""
+
+    def __init__(self, clock: SimClock) -> None:
+        self.clock = clock
+        self.marks: list[tuple[int, int]] = []
+
+    def mark(self, k: int, state: int) -> None:
+        self.marks.append((k, state))
+        self.clock.on_mark(k, state)
+
+
+class SimClock:
+    """The inbox's clock; ``jump_on_claim``: the time moves past the deadline right after the claim
+    (the loop preempted between its claim and its clock re-check)."""
+
+    def __init__(self, t: float = 0.0, jump_on_claim: float | None = None) -> None:
+        self.t = t
+        self.jump_on_claim = jump_on_claim
+
+    def __call__(self) -> float:
+        return self.t
+
+    def on_mark(self, k: int, state: int) -> None:
+        if state == CLAIMED and self.jump_on_claim is not None:
+            self.t = self.jump_on_claim
+
+
+@pytest.mark.parametrize("verb", ["set_mode", "disable_motor", "stop_experiment"])
+def test_inbox_claims_before_applying_and_records_the_outcome(verb: str) -> None:
+    clock = SimClock()
+    claims = RecordingClaims(clock)
+    seen: list[list[tuple[int, int]]] = []
+
+    class Checking(FakeControl):
+        def _do(self, v: str, *args: object) -> tuple[bool, str]:
+            seen.append(list(claims.marks))  # what the gate could read while the loop applies it
+            return super()._do(v, *args)
+
+    inbox, ctl = CommandInbox(clock=clock), Checking()
+    replies: list[dict] = []
+    payload = b'{"mode": "resistive"}' if verb == "set_mode" else b"{}"
+    assert inbox.submit_async(verb, payload, 0.5, replies.append, claims=claims, k=7) is None
+    assert claims.marks == []  # queued: not claimed yet
+    clock.t = 0.49
+    assert inbox.poll(ctl) == 1
+    assert seen == [[(7, CLAIMED)]]  # claimed before the control call
+    assert claims.marks == [(7, CLAIMED), (7, APPLIED)]
+    assert [r["ok"] for r in replies] == [True] and inbox.counters["accepted"] == 1
+
+
+def test_inbox_marks_dropped_when_the_recheck_after_the_claim_fails() -> None:
+    clock = SimClock(jump_on_claim=0.5001)  # before the deadline at the first check, after it once claimed
+    claims = RecordingClaims(clock)
+    inbox, ctl = CommandInbox(clock=clock), FakeControl()
+    replies: list[dict] = []
+    assert inbox.submit_async("enable_motor", b"{}", 0.5, replies.append, claims=claims, k=3) is None
+    clock.t = 0.4999
+    assert inbox.poll(ctl) == 0
+    assert claims.marks == [(3, CLAIMED), (3, DROPPED)]
+    assert ctl.calls == [] and ctl.state["motor"] is False  # never applied
+    assert replies[0]["ok"] is False and replies[0]["error"].startswith("expired")
+    assert inbox.counters["expired"] == 1 and inbox.counters["accepted"] == 0
+
+
+def test_inbox_past_the_deadline_leaves_the_claim_table_alone() -> None:
+    clock = SimClock()
+    claims = RecordingClaims(clock)
+    inbox, ctl = CommandInbox(clock=clock), FakeControl()
+    replies: list[dict] = []
+    assert inbox.submit_async("enable_motor", b"{}", 0.5, replies.append, claims=claims, k=1) is None
+    clock.t = 0.6
+    assert inbox.poll(ctl) == 0
+    assert claims.marks == [] and ctl.calls == []  # unclaimed: the gate says "expired", truly
+    assert replies[0]["error"].startswith("expired")
+    # rejected at once (its deadline already passed): never queued, never marked
+    rep = inbox.submit_async("enable_motor", b"{}", 0.5, replies.append, claims=claims, k=2)
+    assert rep is not None and rep["error"].startswith("expired") and claims.marks == []
+
+
+def test_inbox_marks_refusals_and_errors_refused() -> None:
+    class Broken(FakeControl):
+        def enable_motor(self) -> tuple[bool, str]:
+            raise RuntimeError("bus off")
+
+    clock = SimClock()
+    claims = RecordingClaims(clock)
+    inbox, ctl = CommandInbox(clock=clock), Broken(refuse={"reset_faults"})
+    replies: list[dict] = []
+    inbox.submit_async("reset_faults", b"{}", 0.5, replies.append, claims=claims, k=0)
+    inbox.submit_async("enable_motor", b"{}", 0.5, replies.append, claims=claims, k=1)
+    assert inbox.poll(ctl) == 2
+    assert claims.marks == [(0, CLAIMED), (0, REFUSED), (1, CLAIMED), (1, REFUSED)]
+    assert [r["ok"] for r in replies] == [False, False]

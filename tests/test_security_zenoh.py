@@ -211,15 +211,21 @@ def test_never_late_and_counters_add_up(tmp_path: Path) -> None:
     assert len(by_id) == n
     told_applied = {i for i, a in by_id.items() if a["outcome"] == "applied"}
     assert told_applied <= set(applied_ids)
-    # applied in time, but the loop's reply reached the gate after it had answered "expired" (counted)
+    # applied-vs-expired is decided once (the loop's claim): nothing applied was answered otherwise
+    assert gate["late_applied"] == 0, gate
     assert len(set(applied_ids) - told_applied) == gate["late_applied"]
     assert ok_ids <= set(applied_ids)  # nobody was told "ok" for a command that was not applied
+    told_expired = {i for i, a in by_id.items() if a["outcome"] == "expired"}
+    heard_expired = {int(i) for i, r in replies.items() if r["reply"].get("error", "").startswith("expired")}
+    assert heard_expired <= told_expired
+    assert not told_expired & set(applied_ids)  # every "expired" left no effect
     for t_apply, i in applied:  # CLOCK_MONOTONIC is system-wide: comparable across processes
         assert t_apply < sent_t[i] + timeout, (i, t_apply - sent_t[i])  # never after the sender gave up
     assert gate["received"] == n
     assert gate["applied"] + gate["refused"] + gate["rejected"] + gate["expired"] == n
     assert gate["applied"] + gate["late_applied"] == len(applied)
     print(f"never-late: {gate}")
+    print(f"never-late: {gate['applied_reply_late']} applied with the loop's reply late, answered applied")
     assert 0 < gate["applied"] < n and gate["expired"] > 0, gate  # the backlog really expired
     assert d.inbox.counters["accepted"] == len(applied)
     not_ok = [r["reply"] for r in replies.values() if not r["reply"]["ok"]]
@@ -231,6 +237,49 @@ def test_never_late_and_counters_add_up(tmp_path: Path) -> None:
     assert len(audit) == n and {a["outcome"] for a in audit} <= {"applied", "expired", "rejected", "refused"}
 
 
+class _SlowReplyInbox(CommandInbox):
+    """Applies as usual, but hands each reply back ``delay_s`` later (a pump lagging behind)."""
+
+    def __init__(self, delay_s: float) -> None:
+        super().__init__()
+        self.delay_s = delay_s
+        self.timers: list[threading.Timer] = []
+
+    def submit_async(self, verb, payload, deadline, callback, **kw):  # noqa: ANN001, ANN003, ANN201
+        def later(rep: dict) -> None:
+            t = threading.Timer(self.delay_s, callback, (rep,))
+            self.timers.append(t)
+            t.start()
+
+        return super().submit_async(verb, payload, deadline, later, **kw)
+
+
+def test_applied_with_its_reply_late_is_answered_applied(tmp_path: Path) -> None:
+    """The loop applies each command in time but its reply reaches the gate only after the sender's
+    budget: the gate answers from the claim table, "applied", never "expired" (normal and stop lane).
+    Budget 2 s: applied within 1 s of arrival, answered at 1.94 s, the loop's reply 2.5 s after it."""
+    inbox = _SlowReplyInbox(delay_s=2.5)
+    d = SecureDaemon(tmp_path, zen={"command_timeout_s": 2.0}, inbox=inbox)
+    cmds = [["set_mode", {"mode": "resistive"}], ["disable_motor", {}]]
+    with d.stepping():
+        op = peer(d.spec("operator", send=cmds, timeout=2.0))
+        for t in list(inbox.timers):
+            t.join(10)  # every late reply delivered to the gate before it closes
+    st = d.rig.daemon.status()
+    assert st["mode"] == "resistive" and st["motor_enable_requested"] is False  # both took effect
+    audit = d.close()
+    gate = d.result["command_gate"]
+    print(f"reply-late: {gate}, sender saw {[r for _, r in op['sent']]}")
+    assert [(a["verb"], a["outcome"]) for a in audit] == [(v, "applied") for v, _ in cmds]
+    for a in audit:
+        assert a["reply"]["ok"] is True and "late" in a["reply"]["result"]["message"], a
+    for _, r in op["sent"]:  # the reply went out just inside the budget: on a loaded host Zenoh's own
+        assert r["ok"] is True or r["error"] == "zenoh: Timeout", r  # timeout may still win
+    assert (gate["applied"], gate["expired"], gate["applied_reply_late"]) == (2, 0, 2), gate
+    assert (gate["late_replies"], gate["late_applied"], gate["late_refused"]) == (2, 0, 0), gate
+    assert inbox.counters["accepted"] == 2
+
+
 class _ArrivalInbox(CommandInbox):
     """Records the loop cycle at which each stop-class command reached the inbox."""
 
@@ -239,10 +288,10 @@ class _ArrivalInbox(CommandInbox):
         self.cycle_of: Callable[[], int] = lambda: -1
         self.stop_arrivals: list[tuple[str, int]] = []
 
-    def submit_async(self, verb, payload, deadline, callback):  # noqa: ANN001, ANN201
+    def submit_async(self, verb, payload, deadline, callback, **kw):  # noqa: ANN001, ANN003, ANN201
         if verb in STOP_VERBS:
             self.stop_arrivals.append((verb, self.cycle_of()))
-        return super().submit_async(verb, payload, deadline, callback)
+        return super().submit_async(verb, payload, deadline, callback, **kw)
 
 
 @pytest.mark.stress

@@ -9,10 +9,27 @@ second layer, in front of :class:`~anklebot_hil.loop.commands.CommandInbox`:
 - **deadline from hand-over**: ``t0`` = when Zenoh handed the query over. The budget is the
   daemon's ``budget_s``, shortened to what the sender still waits when its attachment says so
   (``timeout_s``, ``deadline_unix_s``: Zenoh does not carry the querier's timeout). The loop may
-  apply the command only before ``t0 + APPLY_FRACTION * budget``; at ``t0 + REPLY_FRACTION *
-  budget`` the gate answers "expired".
-  So a command is never applied after its "expired" reply went out, and the sender (who waits
-  ``budget``) still receives that reply.
+  apply the command only before ``apply_by = t0 + APPLY_FRACTION * budget``; at ``reply_by = t0 +
+  REPLY_FRACTION * budget`` the gate answers from the claim table if the loop has not replied.
+- **one decision, a true reply**: applied-vs-expired is decided once, by the loop. Before it applies
+  command ``k`` it marks ``k`` CLAIMED in a shared claim table (``io.shm.SharedClaimTable``), *then*
+  re-reads its clock: before ``apply_by`` it applies it and marks APPLIED / REFUSED before replying,
+  otherwise it marks DROPPED and replies "expired". At ``reply_by`` the gate reads ``k``'s slot:
+  unclaimed or DROPPED -> "expired" (true: never applied); CLAIMED / APPLIED / REFUSED -> it keeps
+  waiting for the loop's reply until ``final_by = t0 + FINAL_FRACTION * budget`` (just inside the
+  sender's budget) and then answers from the slot: "applied" (``ok``, also for a CLAIMED slot whose
+  apply is still running: the loop is committed) or "refused", each saying that the loop's detailed
+  reply was late (counted ``applied_reply_late`` / ``refused_reply_late``).
+  Why reading the slot at ``reply_by`` is sound: CLOCK_MONOTONIC (``time.monotonic``) is one clock
+  for every process on Linux; the loop's claim store precedes its clock read in program order and
+  leaves the core's store buffer within microseconds, while ``reply_by - apply_by`` is 0.4 budget
+  (hundreds of ms). A claim made before ``apply_by`` is therefore visible to the gate at ``reply_by``;
+  a command whose re-check passes was claimed before ``apply_by`` (the store may retire after that
+  clock read, by nanoseconds). Tripwires, logged as errors: ``late_applied`` (an "ok" loop reply
+  after the gate said "expired": 0 by construction) and ``late_refused`` (a refusal after the gate
+  said "applied" from a CLAIMED slot: only a loop stuck ~0.5 budget inside one apply call).
+  A slot is reused ``slots`` commands later; the gate answers "busy" rather than reuse a slot whose
+  command still waits.
 - **stop lane**: stop-class verbs (:data:`STOP_VERBS`) have their own queryable and thread here, their
   own queue to the loop process and a priority lane in the inbox; they are exempt from the rate
   limit (a stop only removes energy).
@@ -22,6 +39,7 @@ second layer, in front of :class:`~anklebot_hil.loop.commands.CommandInbox`:
 
 Outcomes (each received command gets exactly one): ``applied``, ``refused`` (the loop said no),
 ``rejected`` (invalid, rate-limited or busy) and ``expired``; they add up to ``received``.
+Without a claim table (``claims=None``) the gate answers "expired" at ``reply_by`` as before.
 """
 
 from __future__ import annotations
@@ -32,16 +50,26 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import orjson
 
-from anklebot_hil.loop.commands import STOP_VERBS, CommandError, parse_command, reply
+from anklebot_hil.loop.commands import (
+    APPLIED,
+    CLAIMED,
+    REFUSED,
+    STOP_VERBS,
+    UNCLAIMED,
+    CommandError,
+    parse_command,
+    reply,
+)
 
 log = logging.getLogger("anklebot_hil.commands")
 
 APPLY_FRACTION = 0.5
 REPLY_FRACTION = 0.9
+FINAL_FRACTION = 0.97  # a claimed command's answer: 3 % of the budget left for the reply's way back
 OUTCOMES = ("applied", "refused", "rejected", "expired")
 
 
@@ -64,12 +92,21 @@ class Deadlines:
     t0: float
     apply_by: float
     reply_by: float
+    final_by: float
 
 
 def deadlines(t0: float, budget_s: float, sender_timeout_s: float | None = None) -> Deadlines:
     """Deadlines of a command handed over at ``t0`` (monotonic, system-wide on Linux)."""
     b = budget_s if sender_timeout_s is None else max(0.0, min(budget_s, sender_timeout_s))
-    return Deadlines(t0, t0 + APPLY_FRACTION * b, t0 + REPLY_FRACTION * b)
+    return Deadlines(t0, t0 + APPLY_FRACTION * b, t0 + REPLY_FRACTION * b, t0 + FINAL_FRACTION * b)
+
+
+class ClaimView(Protocol):
+    """The gate's side of the claim table (``io.shm.SharedClaimTable``)."""
+
+    slots: int
+
+    def state(self, k: int) -> int: ...
 
 
 class RateLimiter:
@@ -121,7 +158,7 @@ def outcome_of(rep: dict) -> str:
 
 
 class _Waiting:
-    __slots__ = ("respond", "verb", "args", "identity", "dl")
+    __slots__ = ("respond", "verb", "args", "identity", "dl", "held")
 
     def __init__(
         self, respond: Callable[[dict], None], verb: str, args: dict, identity: Identity, dl: Deadlines
@@ -131,14 +168,20 @@ class _Waiting:
         self.args = args
         self.identity = identity
         self.dl = dl
+        self.held = False  # claimed by the loop at reply_by: waiting for its reply until final_by
 
 
 Forward = Callable[[int, str, bytes, float, bool], None]
 
 
+#: at most this many commands answered from the claim table are remembered, to check their late reply
+_TOLD_MAX = 4096
+
+
 class CommandGate:
     """Admits commands, forwards valid ones (``forward(k, verb, payload, apply_by, urgent)``), answers
-    each exactly once: :meth:`deliver` (the loop's reply) or :meth:`expire` (deadline)."""
+    each exactly once: :meth:`deliver` (the loop's reply) or :meth:`expire` (deadline; from the claim
+    table ``claims`` the loop marks, when given)."""
 
     def __init__(
         self,
@@ -149,8 +192,10 @@ class CommandGate:
         rate_per_s: float = 20.0,
         burst: float = 20.0,
         clock: Callable[[], float] = time.monotonic,
+        claims: ClaimView | None = None,
     ) -> None:
         self._forward = forward
+        self._claims = claims
         self._audit = audit
         self.budget_s = budget_s
         self.limiter = RateLimiter(rate_per_s, burst)
@@ -158,8 +203,19 @@ class CommandGate:
         self._lock = threading.Lock()
         self._waiting: dict[int, _Waiting] = {}
         self._next = 0
+        self._told: dict[int, str] = {}  # k -> outcome answered from the claim table (reply late)
         self.counters = dict.fromkeys(
-            ("received", *OUTCOMES, "rate_limited", "late_replies", "late_applied"), 0
+            (
+                "received",
+                *OUTCOMES,
+                "rate_limited",
+                "applied_reply_late",
+                "refused_reply_late",
+                "late_replies",
+                "late_applied",
+                "late_refused",
+            ),
+            0,
         )
 
     # -- admission (query threads) ---------------------------------------------------------------------
@@ -201,40 +257,88 @@ class CommandGate:
         dl = deadlines(t0, self.budget_s, sender_timeout_s)
         with self._lock:
             k = self._next
-            self._next += 1
-            self._waiting[k] = _Waiting(respond, verb, args, identity, dl)
+            # k's claim slot is shared with k - slots: never while that one still waits
+            busy = self._claims is not None and (k - self._claims.slots) in self._waiting
+            if not busy:
+                self._next += 1
+                self._waiting[k] = _Waiting(respond, verb, args, identity, dl)
+        if busy:
+            err = f"busy: {self.pending()} commands waiting for the loop; not applied"
+            self._finish(respond, verb, args, identity, reply(verb, False, error=err), t0, "rejected")
+            return
         self._forward(k, verb, bytes(payload), dl.apply_by, urgent)
 
     # -- completion ---------------------------------------------------------------------------------------
     def deliver(self, k: int, rep: dict) -> None:
         """The loop's reply for command ``k`` (pump thread)."""
+        late = ""
         with self._lock:
             w = self._waiting.pop(k, None)
-            if w is None:  # already answered "expired"; normally the loop's own "expired" drop
+            if w is None:  # already answered: normally the loop's own "expired" drop
                 self.counters["late_replies"] += 1
-                if rep.get("ok"):  # applied before apply_by, but its reply was slower than the margin
+                told = self._told.pop(k, None)
+                actual = outcome_of(rep)
+                if told is None and actual == "applied":  # tripwire: 0 with a claim table
                     self.counters["late_applied"] += 1
+                    late = "applied but its reply came after the gate answered expired"
+                elif told == "applied" and actual != "applied":  # tripwire: a CLAIMED apply refused
+                    self.counters["late_refused"] += 1
+                    late = f"answered applied from its claim, then the loop's reply said {actual}"
         if w is None:
-            if rep.get("ok"):
-                log.error("command %d (%s) applied but its reply came after the deadline", k, rep.get("verb"))
+            if late:
+                log.error("command %d (%s) %s", k, rep.get("verb"), late)
             return
         self._finish(w.respond, w.verb, w.args, w.identity, rep, w.dl.t0)
 
     def expire(self, now: float | None = None) -> int:
-        """Answer "expired" to every command past its reply deadline; returns how many."""
+        """Answer every command past its reply deadline without a reply from the loop: "expired" when
+        the loop never claimed it (or dropped it), else at its final deadline from its claim state.
+        Returns how many were answered."""
         now = self._clock() if now is None else now
+        out: list[tuple[_Waiting, dict, str]] = []
         with self._lock:
-            due = [k for k, w in self._waiting.items() if w.dl.reply_by <= now]
-            items = [self._waiting.pop(k) for k in due]
-        for w in items:
+            for k, w in list(self._waiting.items()):
+                if now < (w.dl.final_by if w.held else w.dl.reply_by):
+                    continue
+                state = self._claims.state(k) if self._claims is not None else UNCLAIMED
+                taken = state in (CLAIMED, APPLIED, REFUSED)
+                if taken and now < w.dl.final_by:
+                    w.held = True  # the loop took it before apply_by: its reply is on its way
+                    continue
+                del self._waiting[k]
+                rep, outcome = self._answer(w, state)
+                if taken:
+                    self.counters[f"{outcome}_reply_late"] += 1
+                    self._told[k] = outcome
+                    if len(self._told) > _TOLD_MAX:
+                        del self._told[next(iter(self._told))]
+                out.append((w, rep, outcome))
+        for w, rep, outcome in out:
+            self._finish(w.respond, w.verb, w.args, w.identity, rep, w.dl.t0, outcome)
+        return len(out)
+
+    @staticmethod
+    def _answer(w: _Waiting, state: int) -> tuple[dict, str]:
+        """The reply to a command the loop has not answered in time, from its claim ``state``."""
+        t0 = w.dl.t0
+        if state in (APPLIED, CLAIMED):
+            doing = "applied it" if state == APPLIED else "took it and was applying it"
+            msg = (
+                f"applied: the loop {doing} before its deadline ({w.dl.apply_by - t0:.3g} s after "
+                f"arrival); its detailed reply was late (none within {w.dl.final_by - t0:.3g} s)"
+            )
+            return reply(w.verb, True, result={"args": w.args, "message": msg}), "applied"
+        if state == REFUSED:
             err = (
-                f"expired: no answer from the loop within {w.dl.reply_by - w.dl.t0:.3g} s of arrival; "
-                f"never applied later than {w.dl.apply_by - w.dl.t0:.3g} s after arrival"
+                f"refused by the loop (nothing changed); its detailed reply was late (none within "
+                f"{w.dl.final_by - t0:.3g} s of arrival)"
             )
-            self._finish(
-                w.respond, w.verb, w.args, w.identity, reply(w.verb, False, error=err), w.dl.t0, "expired"
-            )
-        return len(items)
+            return reply(w.verb, False, error=err), "refused"
+        err = (
+            f"expired: no answer from the loop within {w.dl.reply_by - t0:.3g} s of arrival; "
+            f"never applied (the loop may apply it only within {w.dl.apply_by - t0:.3g} s, and did not)"
+        )
+        return reply(w.verb, False, error=err), "expired"
 
     def run_expiry(self, stop: threading.Event, period_s: float = 0.005) -> threading.Thread:
         def run() -> None:

@@ -12,6 +12,9 @@ What crosses the process boundary besides the rings:
   and audits them and gives each a deadline; valid ones go (stop-class verbs on their own queue) to the
   parent's :class:`~anklebot_hil.loop.commands.CommandInbox`, which the loop polls and which never
   applies a command after its deadline; the loop's reply comes back (a rejected command changes nothing);
+- the command claim table (:class:`~anklebot_hil.io.shm.SharedClaimTable`, created here with the
+  command queues): the loop marks each gate command claimed / applied / refused / dropped in it, so
+  the gate's reply agrees with what the loop did even when the loop's reply is late;
 - operator audit entries for the MCAP ``/operator`` channel.
 
 The child finishes the MCAP file (summary + index) and undeclares its liveliness token when asked,
@@ -30,7 +33,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from anklebot_hil.io.shm import SharedCanLog, SharedRecordRing
+from anklebot_hil.io.shm import SharedCanLog, SharedClaimTable, SharedRecordRing
 from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
 
@@ -72,6 +75,8 @@ def _child(
     observers: list | None = None,
     cmd_stop_q: Any = None,
     log_health: Any = None,
+    claims_name: str = "",
+    claims_slots: int = 0,
 ) -> None:
     if observers:  # observers registered in the parent: the same record layout, names and bounds
         from anklebot_hil.observers import bank
@@ -130,6 +135,7 @@ def _child(
     status_pump.start()
     gate_stop = threading.Event()
     cmd_server = None
+    claims = SharedClaimTable(claims_slots, name=claims_name) if claims_name else None
     if zen is not None:
         from anklebot_hil.io.command_gate import CommandGate, journal
         from anklebot_hil.io.streaming.command_server import CommandServer
@@ -146,6 +152,7 @@ def _child(
             budget_s=zen.get("command_timeout_s", 1.0),
             rate_per_s=zen.get("command_rate_per_s", 20.0),
             burst=zen.get("command_burst", 20.0),
+            claims=claims,
         )
 
         def pump_replies() -> None:
@@ -196,6 +203,8 @@ def _child(
         logger.final_status = dict(status)
         out["mcap"] = str(logger.close())
         out["mcap_stats"] = logger.stats()
+    if claims is not None:
+        claims.close()
     replies.put(("closed", out))
 
 
@@ -222,6 +231,8 @@ class IOProcess:
         self._cmd = _CTX.Queue()
         self._cmd_reply = _CTX.Queue()
         self._cmd_stop = _CTX.Queue()  # stop-class commands: their own queue and relay thread
+        # what the loop did with each gate command (io/command_gate.py): the loop writes, the gate reads
+        self.claims = SharedClaimTable() if zenoh is not None else None
         # 1 once the child's logger cannot write (disk full / I/O error): a shared int, no lock (one
         # writer; the loop reads it every cycle for LOG_WRITE_FAILED)
         self.log_health: Any = _CTX.Value("i", 0, lock=False)
@@ -254,6 +265,8 @@ class IOProcess:
                 _registered_observers(),
                 self._cmd_stop,
                 self.log_health,
+                self.claims.name if self.claims is not None else "",
+                self.claims.slots if self.claims is not None else 0,
             ),
             name="anklebot-io",
             daemon=False,
@@ -281,13 +294,14 @@ class IOProcess:
 
         def relay(q: Any = self._cmd) -> None:
             put = self._cmd_reply.put
+            claims = self.claims
             while (item := q.get()) is not None:
                 k, verb, payload, apply_by = item  # apply_by: the gate's deadline (io/command_gate.py)
 
                 def answer(rep: dict, k: Any = k) -> None:
                     put((k, rep))
 
-                now = inbox.submit_async(verb, payload, apply_by, answer)
+                now = inbox.submit_async(verb, payload, apply_by, answer, claims=claims, k=k)
                 if now is not None:  # rejected or expired before it reached the loop
                     put((k, now))
 
@@ -341,4 +355,6 @@ class IOProcess:
         self.ring.close()
         if self.can is not None:
             self.can.close()
+        if self.claims is not None:
+            self.claims.close()  # a late mark (a command still in the inbox) then goes nowhere
         return self.result

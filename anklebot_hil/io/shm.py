@@ -8,6 +8,7 @@ block too, and is advanced only after the row is complete.
 
 from __future__ import annotations
 
+import contextlib
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -163,5 +164,45 @@ class SharedCanLog:
     def close(self) -> None:
         del self._head, self._t, self._meta, self._data
         self.shm.close()
+        if self._owner:
+            self.shm.unlink()
+
+
+class SharedClaimTable:
+    """What the loop did with each gate command, in shared memory: ``slots`` int64 words, command
+    ``k`` in word ``k % slots`` as ``(k << 2) | state`` (states in :mod:`anklebot_hil.loop.commands`:
+    CLAIMED, APPLIED, REFUSED, DROPPED; -1 = never written).
+
+    One writer (the loop thread, :meth:`mark`: one aligned 8-byte store, no lock, per command only),
+    one reader (the command gate, :meth:`state`). A word is reused only ``slots`` commands later; the
+    gate refuses a command whose word's previous owner is still waiting for its reply.
+    """
+
+    def __init__(self, slots: int = 1 << 16, name: str | None = None) -> None:
+        self._owner = name is None
+        self.slots = slots
+        self.shm = shared_memory.SharedMemory(create=True, size=8 * slots) if name is None else _attach(name)
+        self._a = np.ndarray((slots,), dtype=np.int64, buffer=self.shm.buf)
+        if self._owner:
+            self._a[:] = -1
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    def mark(self, k: int, state: int) -> None:
+        self._a[k % self.slots] = (k << 2) | state
+
+    def state(self, k: int) -> int:
+        """The state of command ``k``, or UNCLAIMED (-1) when its word holds another command."""
+        v = int(self._a[k % self.slots])
+        return v & 3 if v >= 0 and v >> 2 == k else -1
+
+    def close(self) -> None:
+        """Release the block; later marks and reads use a private table (a command still queued in
+        the inbox when the I/O process closes must not crash the loop)."""
+        self._a = np.full(self.slots, -1, dtype=np.int64)
+        with contextlib.suppress(BufferError):  # a mark in flight on the old view: unmapped at exit
+            self.shm.close()
         if self._owner:
             self.shm.unlink()

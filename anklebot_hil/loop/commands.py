@@ -8,6 +8,12 @@ once per cycle; one ``if not deque`` when empty), applies it through :class:`Dae
 hands the reply back. A command the loop did not take before the timeout is withdrawn (never
 applied late) and answered with a timeout error.
 
+Commands from the daemon's command gate (``submit_async`` with ``claims``) are also *claimed*: the
+loop marks a command's slot in a shared claim table (:class:`ClaimSlots`) before its last deadline
+check, then its outcome (applied / refused) or "dropped" if that check failed. The gate reads the
+slot when the loop's reply is slow, so applied-vs-expired is decided once, by the loop, and the
+gate's reply agrees with it (io/command_gate.py).
+
 Replies are JSON objects ``{"ok": bool, "verb": str, "error": reason?, "result": {...}?}``.
 """
 
@@ -40,6 +46,14 @@ def __getattr__(name: str) -> object:
 
 #: Stop-class verbs: a priority lane in the inbox, their own queryable (never behind other commands).
 STOP_VERBS: frozenset[str] = frozenset({"disable_motor", "stop_experiment"})
+
+#: States of a command's slot in a claim table (``(k << 2) | state``; :data:`UNCLAIMED` when the slot
+#: holds another command or nothing). Written by the loop only, read by the command gate.
+UNCLAIMED = -1
+CLAIMED = 0  # the loop took it and is about to re-check its deadline / is applying it
+APPLIED = 1
+REFUSED = 2  # refused by the daemon or failed with an exception: nothing changed
+DROPPED = 3  # the deadline re-check after the claim failed: never applied
 
 #: Upper bound of an experiment's duration (s).
 MAX_DURATION_S = 3600.0
@@ -144,6 +158,12 @@ class DaemonControl(Protocol):
     def set_observer_param(self, observer: str, param: str, value: float) -> tuple[bool, str]: ...
 
 
+class ClaimSlots(Protocol):
+    """Where the loop marks what it did with command ``k`` (``io.shm.SharedClaimTable``)."""
+
+    def mark(self, k: int, state: int) -> None: ...
+
+
 class CommandError(ValueError):
     """A command rejected before it reached the loop; the message is the reason."""
 
@@ -200,7 +220,19 @@ def reply(verb: str, ok: bool, *, error: str | None = None, result: Any = None) 
 
 
 class _Pending:
-    __slots__ = ("verb", "cmd", "done", "reply", "state", "lock", "submitted", "deadline", "callback")
+    __slots__ = (
+        "verb",
+        "cmd",
+        "done",
+        "reply",
+        "state",
+        "lock",
+        "submitted",
+        "deadline",
+        "callback",
+        "claims",
+        "k",
+    )
 
     def __init__(
         self,
@@ -208,6 +240,9 @@ class _Pending:
         cmd: _Cmd,
         deadline: float | None = None,
         callback: Callable[[dict], None] | None = None,
+        claims: ClaimSlots | None = None,
+        k: int = -1,
+        submitted: float = 0.0,
     ) -> None:
         self.verb = verb
         self.cmd = cmd
@@ -215,9 +250,11 @@ class _Pending:
         self.reply: dict | None = None
         self.state = 0  # 0 queued, 1 taken by the loop, 2 withdrawn by the submitter
         self.lock = threading.Lock()
-        self.submitted = time.monotonic()
+        self.submitted = submitted
         self.deadline = deadline  # time.monotonic() after which the loop must not apply it
         self.callback = callback  # submit_async: called with the reply (loop thread)
+        self.claims = claims  # submit_async from the gate: slot ``k`` of the shared claim table
+        self.k = k
 
 
 class CommandInbox:
@@ -225,10 +262,18 @@ class CommandInbox:
 
     ``submit`` (any thread, blocking) validates and waits for the loop; ``poll`` (loop thread, once
     per cycle) applies what is queued. ``audit`` is a bounded deque of applied/refused commands
-    (``(t_s, verb, args, reply)``) that the MCAP logger drains into ``/operator``.
+    (``(t_s, verb, args, reply)``) that the MCAP logger drains into ``/operator``. ``clock``: the
+    monotonic clock deadlines are compared with (system-wide ``time.monotonic``; tests inject one).
     """
 
-    def __init__(self, timeout_s: float = 1.0, max_pending: int = 32, audit_len: int = 4096) -> None:
+    def __init__(
+        self,
+        timeout_s: float = 1.0,
+        max_pending: int = 32,
+        audit_len: int = 4096,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._clock = clock
         self.timeout_s = timeout_s
         self.max_pending = max_pending
         self._q: deque[_Pending] = deque()
@@ -271,12 +316,13 @@ class CommandInbox:
             return admitted
         cmd, urgent = admitted
         timeout = self.timeout_s if timeout_s is None else timeout_s
+        now = self._clock()
         if deadline is not None:
-            timeout = min(timeout, deadline - time.monotonic())
+            timeout = min(timeout, deadline - now)
             if timeout <= 0:
                 self._count("expired")
                 return reply(verb, False, error="expired: its deadline passed before it reached the loop")
-        p = _Pending(verb, cmd, deadline)
+        p = _Pending(verb, cmd, deadline, submitted=now)
         (self._urgent if urgent else self._q).append(p)
         if not p.done.wait(timeout):
             with p.lock:
@@ -297,17 +343,26 @@ class CommandInbox:
         payload: bytes | bytearray | str | None,
         deadline: float,
         callback: Callable[[dict], None],
+        *,
+        claims: ClaimSlots | None = None,
+        k: int = -1,
     ) -> dict | None:
         """Like :meth:`submit` without waiting: returns the reply of a command rejected at once, else
-        None and the loop calls ``callback(reply)`` when it applies, refuses or drops it (expired)."""
+        None and the loop calls ``callback(reply)`` when it applies, refuses or drops it (expired).
+
+        ``claims``, ``k``: the gate's claim table and command number; the loop marks slot ``k``
+        (:data:`CLAIMED`, then :data:`APPLIED` / :data:`REFUSED` / :data:`DROPPED`) before replying.
+        A command rejected here is never marked (the gate reads it as unclaimed)."""
         admitted = self._admit(verb, payload)
         if isinstance(admitted, dict):
             return admitted
         cmd, urgent = admitted
-        if deadline <= time.monotonic():
+        now = self._clock()
+        if deadline <= now:
             self._count("expired")
             return reply(verb, False, error="expired: its deadline passed before it reached the loop")
-        (self._urgent if urgent else self._q).append(_Pending(verb, cmd, deadline, callback))
+        p = _Pending(verb, cmd, deadline, callback, claims, k, now)
+        (self._urgent if urgent else self._q).append(p)
         return None
 
     def submit_json(
@@ -323,10 +378,20 @@ class CommandInbox:
         n = 0
         while self._urgent or self._q:
             p = self._urgent.popleft() if self._urgent else self._q.popleft()
+            claims = p.claims
             with p.lock:
                 if p.state != 0:
                     continue  # withdrawn after a timeout
-                if p.deadline is not None and time.monotonic() > p.deadline:
+                late = p.deadline is not None and self._clock() > p.deadline
+                if not late and claims is not None and p.deadline is not None:
+                    # claim first, THEN re-read the clock: the claim is in shared memory before the
+                    # decision to apply, so a gate that finds the slot unclaimed after the deadline
+                    # knows the loop never applied it (io/command_gate.py: why this is sound)
+                    claims.mark(p.k, CLAIMED)
+                    late = self._clock() > p.deadline
+                    if late:
+                        claims.mark(p.k, DROPPED)
+                if late:
                     p.state = 2  # its sender can no longer get the reply: never apply it late
                     self._count("expired")
                     p.reply = reply(p.verb, False, error="expired: the loop took it after its deadline")
@@ -341,6 +406,8 @@ class CommandInbox:
             except Exception as exc:  # the loop must survive a buggy handler
                 ok, reason = False, f"internal error applying {p.verb}: {type(exc).__name__}: {exc}"
                 self._count("errors")
+            if claims is not None:  # the outcome before the reply: the gate may answer from it
+                claims.mark(p.k, APPLIED if ok else REFUSED)
             if ok:
                 p.reply = reply(p.verb, True, result={"args": args, "message": reason})
                 self._count("accepted")
