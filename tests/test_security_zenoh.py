@@ -287,17 +287,23 @@ class _ArrivalInbox(CommandInbox):
         super().__init__()
         self.cycle_of: Callable[[], int] = lambda: -1
         self.stop_arrivals: list[tuple[str, int]] = []
+        self.other_arrivals = 0  # flood commands that reached the inbox so far
 
     def submit_async(self, verb, payload, deadline, callback, **kw):  # noqa: ANN001, ANN003, ANN201
         if verb in STOP_VERBS:
             self.stop_arrivals.append((verb, self.cycle_of()))
+        else:
+            self.other_arrivals += 1
         return super().submit_async(verb, payload, deadline, callback, **kw)
 
 
-@pytest.mark.stress
 def test_flood_is_rate_limited_and_stop_gets_through(tmp_path: Path) -> None:
     """1 000 valid set_mode/s for 5 s from one operator source; the operator's disable_motor in the
-    middle is answered and puts zero torque on the wire within 100 cycles of reaching the loop."""
+    middle is answered and puts zero torque on the wire within 100 cycles of reaching the loop.
+
+    Robust on a loaded host: the loop is lockstep (cycles, not wall time), the stop is sent once the
+    flood is under way (its commands are reaching the inbox), and the rate-limit bound uses the
+    flood's real sending time (a starved sender takes longer than 5 s)."""
     inbox = _ArrivalInbox()
     d = SecureDaemon(tmp_path, inbox=inbox)
     inbox.cycle_of = lambda: d.rig.k
@@ -312,24 +318,33 @@ def test_flood_is_rate_limited_and_stop_gets_through(tmp_path: Path) -> None:
         stdout=subprocess.PIPE,
     )
     stop_reply: dict = {}
+    t_stop: list[float] = []
 
     def operator_stop() -> None:
         session = zenoh.open(operator_zenoh_config(d.endpoint, d.creds))
         try:
-            time.sleep(2.5)  # in the middle of the flood
+            deadline = time.monotonic() + 60.0
+            while inbox.other_arrivals < 10 and time.monotonic() < deadline:
+                time.sleep(0.01)  # the flood is under way (its sender may start slowly on a busy host)
+            time.sleep(1.0)  # well inside the flood: 5 s of sending
+            t_stop.append(time.monotonic())  # system-wide clock, as the sender's sent_t
             stop_reply.update(send_command(session, DEVICE, "disable_motor", timeout_s=2.0))
         finally:
             session.close()
 
     op = threading.Thread(target=operator_stop)
     op.start()
+    # the sender prints ~200 kB of replies at the end: read them meanwhile, or it blocks on a full pipe
+    printed: list[bytes] = []
+    reader = threading.Thread(target=lambda: printed.append(proc.communicate()[0]))
+    reader.start()
     k0 = d.rig.k
-    while proc.poll() is None:  # the loop, in lockstep, paced like a 2 kHz loop that sleeps
+    while reader.is_alive():  # the loop, in lockstep, paced like a 2 kHz loop that sleeps
         d.rig.step(1)
         time.sleep(0.0005)
     op.join(10)
     d.rig.step(10)
-    out = orjson.loads(proc.stdout.read().strip().splitlines()[-1])
+    out = orjson.loads(printed[0].strip().splitlines()[-1])
     k1 = d.rig.k
     audit = d.close()
     gate = d.result["command_gate"]
@@ -349,8 +364,12 @@ def test_flood_is_rate_limited_and_stop_gets_through(tmp_path: Path) -> None:
     flood_gate = gate["received"] - 1  # minus the operator's stop
     assert flood_gate == sent
     assert gate["applied"] + gate["refused"] + gate["rejected"] + gate["expired"] == gate["received"]
-    assert gate["applied"] - 1 <= 20 * (seconds + 2) + 20  # 20/s (+ burst), the stop exempt
-    assert gate["rate_limited"] >= sent - (20 * (seconds + 2) + 20)
+    sent_t = out["flood"]["sent_t"]
+    assert sent_t[0] < t_stop[0] < sent_t[-1]  # the stop went out while the flood was being sent
+    span = sent_t[-1] - sent_t[0]  # >= 5 s; longer when the sender is starved
+    allowed = 20 * (span + 2) + 20  # 20/s sustained (+ burst, + 2 s of margin), the stop exempt
+    assert gate["applied"] - 1 <= allowed
+    assert gate["rate_limited"] >= sent - allowed
     limited = [r for r in replies.values() if r["reply"].get("error", "").startswith("rate limit")]
     assert len(limited) >= 0.9 * gate["rate_limited"]  # the senders were told why
     assert sum(a["outcome"] == "rejected" for a in audit) == gate["rejected"]
