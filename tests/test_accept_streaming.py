@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from anklebot_hil.io.mcap_recover import read_session_info
 from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
@@ -52,6 +55,7 @@ def test_realtime_demo_subscriber_gets_every_cycle(tmp_path: Path) -> None:
             [CLI, "monitor", "--connect", endpoint, "--device-id", DEVICE, "--plain", "--duration", "120"],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
+            env=os.environ | {"PYTHONFAULTHANDLER": "1"},  # SIGABRT dumps its stacks (below)
         )
         procs.append(mon)
         demo = subprocess.Popen(
@@ -66,7 +70,12 @@ def test_realtime_demo_subscriber_gets_every_cycle(tmp_path: Path) -> None:
         assert ready.exists()
         sub_out, sub_err = sub.communicate(timeout=60)  # exits once the demo's alive token is gone
         mon.send_signal(signal.SIGINT)
-        mon_out, _ = mon.communicate(timeout=30)
+        try:
+            mon_out, _ = mon.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # seen once in a CI run at load ~17: say where it hangs
+            mon.send_signal(signal.SIGABRT)
+            _, mon_err = mon.communicate(timeout=10)
+            pytest.fail(f"monitor alive 60 s after SIGINT; its stacks:\n{mon_err.decode()[-5000:]}")
     finally:
         for p in procs:
             if p.poll() is None:
