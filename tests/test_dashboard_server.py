@@ -23,7 +23,7 @@ from aiohttp.test_utils import TestServer
 
 from anklebot_hil.app.dashboard.feed import ZenohFeed, dashboard_config
 from anklebot_hil.app.dashboard.run import DashboardError, run_dashboard
-from anklebot_hil.app.dashboard.server import Dashboard
+from anklebot_hil.app.dashboard.server import Dashboard, Page
 from anklebot_hil.app.dashboard.window import Window, estimators_of
 from anklebot_hil.core.record import COL, N_FIELDS, RecordRing
 from anklebot_hil.evaluation.metrics import nrmse
@@ -274,6 +274,73 @@ def test_a_page_that_stops_reading_has_frames_dropped_and_counted_memory_bounded
         finally:
             stuck.close()
             await server.close()
+
+    asyncio.run(main())
+
+
+def test_twenty_pages_each_get_every_frame_contiguous_none_dropped(
+    stack: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """20 pages (WebSocket clients, as 20 tabs) read at once, 150 data frames each: every page gets
+    contiguous decimated cycles (every delta after its snapshot, no gap), none is dropped or disconnected, and
+    each push is serialised once for all pages (one string object offered to every queue)."""
+    n_pages, n_frames = 20, 150
+    offered: list[int] = []
+    per_push: list[int] = []  # distinct strings offered per broadcast to the connected pages
+    real_offer = Page.offer
+    monkeypatch.setattr(
+        Page, "offer", lambda page, text: (offered.append(id(text)), real_offer(page, text))[1]
+    )
+
+    async def main() -> None:
+        dash = Dashboard(stack["feed"])
+        real_broadcast = dash._broadcast
+
+        def broadcast(msg: dict[str, Any]) -> None:
+            start = len(offered)
+            real_broadcast(msg)
+            if len(offered) - start == n_pages:
+                per_push.append(len(set(offered[start:])))
+
+        dash._broadcast = broadcast  # type: ignore[method-assign]
+        server = await _serve(dash)
+        finished = asyncio.Event()
+        done = [False] * n_pages
+
+        async def page(s: aiohttp.ClientSession, i: int) -> list[int]:
+            cycles: list[int] = []
+            async with s.ws_connect(server.make_url("/ws")) as ws:
+                frames = 0
+                while not finished.is_set():  # keeps reading until every page has its frames
+                    try:
+                        msg = await ws.receive(timeout=0.5)
+                    except TimeoutError:
+                        continue
+                    assert msg.type == aiohttp.WSMsgType.TEXT, msg  # not closed by the server
+                    m = json.loads(msg.data)
+                    if m["type"] != "data" or done[i]:
+                        continue
+                    frames += 1
+                    cycles = m["cycle"] if m["reset"] else cycles + m["cycle"]
+                    done[i] = frames >= n_frames
+            return cycles
+
+        try:
+            async with aiohttp.ClientSession() as s:
+                tasks = [asyncio.create_task(page(s, i)) for i in range(n_pages)]
+                await _until(lambda: all(done) or any(t.done() for t in tasks), timeout_s=120)
+                stats = dash.stats()
+                finished.set()
+                got = await asyncio.gather(*tasks)
+        finally:
+            await server.close()
+        assert len(stats["pages"]) == n_pages, stats
+        assert all(p["dropped"] == 0 for p in stats["pages"]), stats
+        for cycles in got:  # decimated rows (every 10th cycle at 2 kHz), none missing
+            step = cycles[1] - cycles[0]
+            assert len(cycles) > n_frames and cycles == list(range(cycles[0], cycles[-1] + 1, step))
+        assert max(c[0] for c in got) < min(c[-1] for c in got)  # the same stream, overlapping
+        assert len(per_push) >= n_frames and set(per_push) == {1}  # serialised once per push
 
     asyncio.run(main())
 
