@@ -56,6 +56,8 @@ def test_realtime_demo_subscriber_gets_every_cycle(tmp_path: Path) -> None:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             env=os.environ | {"PYTHONFAULTHANDLER": "1"},  # SIGABRT dumps its stacks (below)
+            # as a background job of a script: SIGINT inherited ignored; the monitor must still stop
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
         )
         procs.append(mon)
         demo = subprocess.Popen(
@@ -72,7 +74,7 @@ def test_realtime_demo_subscriber_gets_every_cycle(tmp_path: Path) -> None:
         mon.send_signal(signal.SIGINT)
         try:
             mon_out, _ = mon.communicate(timeout=60)
-        except subprocess.TimeoutExpired:  # seen once in a CI run at load ~17: say where it hangs
+        except subprocess.TimeoutExpired:  # say where it hangs
             mon.send_signal(signal.SIGABRT)
             _, mon_err = mon.communicate(timeout=10)
             pytest.fail(f"monitor alive 60 s after SIGINT; its stacks:\n{mon_err.decode()[-5000:]}")

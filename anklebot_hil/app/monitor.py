@@ -22,6 +22,7 @@ import zenoh
 from anklebot_hil.core.record import estimate_fields
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.session import client_config
+from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 
 WINDOW_S = 1.0
 
@@ -221,17 +222,43 @@ def run_monitor(
     out: TextIO | None = None,
     config: zenoh.Config | None = None,
 ) -> dict:
-    """Run the dashboard until ``duration_s`` (None: until Ctrl-C). Returns the final summary."""
+    """Run the dashboard until ``duration_s`` (None: until Ctrl-C / SIGTERM). Returns the final summary.
+
+    SIGINT and SIGTERM set a flag the loops poll (installed explicitly: a monitor started in the
+    background by a non-interactive shell inherits SIGINT ignored, and Python then never raises
+    KeyboardInterrupt, so Ctrl-C-by-signal from a script did nothing)."""
     keys = Keys(device_id)
     state = MonitorState(device_id)
     out = out or sys.stdout
     t_end = None if duration_s is None else time.monotonic() + duration_s
+    stop = StopFlag()
+    restore_handlers = install_stop_handlers(stop)
+    try:
+        return _monitor(keys, state, out, t_end, stop, connect, device_id, plain, config)
+    finally:
+        restore_handlers()
+
+
+def _monitor(
+    keys: Keys,
+    state: MonitorState,
+    out: TextIO,
+    t_end: float | None,
+    stop: StopFlag,
+    connect: str,
+    device_id: str,
+    plain: bool,
+    config: zenoh.Config | None,
+) -> dict:
+    def running() -> bool:
+        return not stop.is_set() and (t_end is None or time.monotonic() < t_end)
+
     while True:  # a client needs the daemon up: wait for it
         try:
             session = zenoh.open(config or client_config(connect))
             break
         except zenoh.ZError as exc:
-            if t_end is not None and time.monotonic() >= t_end:
+            if not running():
                 print(f"[{device_id}] no daemon at {connect}: {exc}", file=out, flush=True)
                 return state.summary()
             print(f"[{device_id}] waiting for a daemon at {connect} ...", file=out, flush=True)
@@ -260,7 +287,7 @@ def run_monitor(
 
     try:
         if plain:
-            while t_end is None or time.monotonic() < t_end:
+            while running():
                 pump()
                 if time.monotonic() >= next_print:
                     print(state.plain_line(), file=out, flush=True)
@@ -271,7 +298,7 @@ def run_monitor(
             from rich.live import Live
 
             with Live(state.render(), console=Console(file=out), refresh_per_second=4) as live:
-                while t_end is None or time.monotonic() < t_end:
+                while running():
                     pump()
                     live.update(state.render())
                     time.sleep(0.1)
