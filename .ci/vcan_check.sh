@@ -199,7 +199,7 @@ note() { echo "guest: \$* at \$(ts) s" | tee -a "$W/timing.txt" >&2; }
 export PYTHONUNBUFFERED=1
 [ -e /dev/fd ] || ln -s /proc/self/fd /dev/fd # the guest's fresh devtmpfs lacks it (needed for >(...))
 # Frames are dropped SILENTLY when a socket's receive buffer overflows: raise it for every socket.
-sysctl -qw net.core.rmem_default=4194304 net.core.rmem_max=8388608
+sysctl -qw net.core.rmem_default=33554432 net.core.rmem_max=67108864 # ~1 KiB per queued CAN frame
 ip -details link show vcan0 >"$W/ip-link.txt" 2>&1
 candump -L vcan0 >"$W/candump.log" 2>"$W/candump.err" &
 CD=\$!
@@ -311,7 +311,9 @@ if latched:
     bad.append(f"stop-level flags latched: {latched}")
 
 frames = s.get("frames") or {}
-print("vcan_check:   frames " + ", ".join(f"{k}={frames.get(k)}" for k in ("sent", "received", "dropped", "malformed")))
+print("vcan_check:   frames " + ", ".join(f"{k}={frames.get(k)}" for k in ("sent", "received", "dropped", "malformed", "dropped_before_loop")))
+# dropped = lost while the loop ran; dropped_before_loop = lost in the start-up backlog (the firmware
+# sends from boot, the daemon drains at loop start; a slow guest can overflow a socket buffer then)
 for key in ("dropped", "malformed"):
     if frames.get(key) != 0:
         bad.append(f"frames.{key} = {frames.get(key)!r} (want 0)")

@@ -116,3 +116,43 @@ def test_firmware_clock_config_names_file_field_and_reason(tmp_path):
         load_config(bad)
     msg = str(exc.value)
     assert "bad.toml" in msg and "loop.sync_frame" in msg and "LOAD_CELL" in msg, msg
+
+
+def test_frames_lost_before_the_loop_are_counted_apart_from_the_loops_own():
+    """`run` drains the backlog that piled up during start-up (on a slow host a receive buffer can
+    overflow then): those losses are `dropped_before_loop`; `dropped` counts what the loop lost."""
+    d_bus, f_bus, _, _, _ = virtual_buses()
+    fw = Firmware(PROFILE, 1, f_bus, seed=0, rate_hz=RATE)
+    daemon = Daemon(PROFILE, d_bus, rate_hz=RATE, experiment=1, user=1, duration_s=60.0, sim_link=fw)
+    enc = daemon.proto.ids["ENCODER"]
+
+    def tick_losing_one_encoder_frame() -> None:  # the firmware sends; one ENCODER never arrives
+        fw.tick()
+        fw.tick()
+        msgs = []
+        while (m := d_bus.recv(0.0)) is not None:
+            msgs.append(m)
+        lost = [i for i, m in enumerate(msgs) if m.arbitration_id == enc][-2]  # the next one shows the gap
+        for i, m in enumerate(msgs):
+            if i != lost:
+                f_bus.send(m)  # back to the daemon's socket (virtual: every other node receives it)
+
+    try:
+        for _ in range(5):
+            fw.tick()
+        tick_losing_one_encoder_frame()  # start-up backlog with a gap
+        assert daemon.wait_for_firmware(timeout_s=5.0)
+        daemon.counters.mark_loop_start()
+        c = daemon.counters.as_dict()
+        assert (c["dropped_before_loop"], c["seq_gaps_before_loop"], c["dropped"]) == (1, 1, 0), c
+        for k in range(10):
+            fw.tick()
+            daemon.cycle(k * daemon.ts)
+        tick_losing_one_encoder_frame()  # a loss while the loop runs
+        daemon.cycle(10 * daemon.ts)
+        c = daemon.counters.as_dict()
+        assert (c["dropped"], c["seq_gaps"]["encoder"], c["dropped_before_loop"]) == (1, 1, 1), c
+    finally:
+        daemon.close()
+        d_bus.shutdown()
+        f_bus.shutdown()

@@ -161,8 +161,12 @@ def run_service(
         # not in cycle 0 (a long first cycle = overrun streak + clock jump latched); ages restart at 0.
         n_queued = daemon.counters.received
         daemon.wait_for_firmware(timeout_s=5.0)
+        daemon.counters.mark_loop_start()  # losses in that backlog are counted apart
         log.info(
-            "loop starting at %g Hz (%d queued frames drained)", rate, daemon.counters.received - n_queued
+            "loop starting at %g Hz (%d queued frames drained, %d lost before the loop)",
+            rate,
+            daemon.counters.received - n_queued,
+            daemon.counters.lost_before_loop,
         )
         clock: RealtimeClock | LockstepClock | FirmwareClock
         if realtime:

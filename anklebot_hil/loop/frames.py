@@ -34,12 +34,26 @@ class FrameCounters:
     stale_cycles: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SENSORS, 0))
     duplicates: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SENSORS, 0))
     out_of_order: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SENSORS, 0))
+    lost_before_loop: int = 0
+    seq_gaps_before_loop: int = 0
+
+    def mark_loop_start(self) -> None:
+        """Frames lost before the loop's first cycle (kernel receive-buffer overflow while the daemon
+        was starting and the firmware already sending; the backlog is drained at loop start) are
+        counted apart, so ``dropped`` and ``seq_gaps`` count what the control loop itself lost."""
+        self.lost_before_loop += sum(self.lost.values())
+        self.seq_gaps_before_loop += sum(self.seq_gaps.values())
+        for counts in (self.lost, self.seq_gaps):
+            for k in counts:
+                counts[k] = 0
 
     def as_dict(self) -> dict:
         return {
             "sent": self.sent,
             "received": self.received,
             "dropped": sum(self.lost.values()),
+            "dropped_before_loop": self.lost_before_loop,
+            "seq_gaps_before_loop": self.seq_gaps_before_loop,
             "malformed": self.malformed,
             "unknown_id": self.unknown,
             "send_failures": self.send_failures,
