@@ -30,14 +30,17 @@ set -uo pipefail
 
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 
-# A failed attempt (exit 1: assertions) is retried ONCE at half the rate, and said so loudly: a guest
+# A failed attempt (exit 1: assertions) is retried ONCE (unpaced: at half the rate), and said so loudly: a guest
 # slowed by a loaded host must not refuse good work, a broken daemon fails both attempts
 # (.ci/vcan_negative.sh shows it). NO_RETRY=1: one attempt only.
 if [ -z "${VCAN_ATTEMPT:-}" ]; then
 	VCAN_ATTEMPT=1 bash "${BASH_SOURCE[0]}" "$@"
 	rc=$?
 	[ "$rc" = 1 ] && [ "${NO_RETRY:-0}" != 1 ] || exit $rc
-	r2=$(( ${RATE:-100} / 2 < 50 ? 50 : ${RATE:-100} / 2 ))
+	# Paced (the default), the guest's speed does not matter, and half the rate would make the 20 ms
+	# watchdog one tick instead of two (at 50 Hz a single late command trips it: seen 2026-12-17):
+	# the retry keeps the rate. Unpaced (PACED=0), half the rate (floor 50 Hz) as before.
+	if [ "${PACED:-1}" = 1 ]; then r2=${RATE:-100}; else r2=$(( ${RATE:-100} / 2 < 50 ? 50 : ${RATE:-100} / 2 )); fi
 	echo "################################################################################" >&2
 	echo "## vcan_check: RETRY: attempt 1 failed its assertions; attempt 2 at RATE=$r2 Hz" >&2
 	echo "################################################################################" >&2
