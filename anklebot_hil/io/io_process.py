@@ -33,6 +33,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from anklebot_hil.io.heap import fix_mmap_threshold
 from anklebot_hil.io.shm import SharedCanLog, SharedClaimTable, SharedRecordRing
 from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
@@ -86,6 +87,7 @@ def _child(
     # parent stops us in order through ``stop`` once its loop has ramped down. Never set a
     # multiprocessing primitive from a signal handler (issue #16: it deadlocked on the Event's lock).
     ignore_stop_signals()
+    fix_mmap_threshold()  # the logger's 512 KiB chunk buffers go back to the kernel (io/heap.py)
     parent = os.getppid()
     ring = SharedRecordRing.attach(ring_name, ring_cap)
     logger = publisher = session = None

@@ -43,6 +43,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from anklebot_hil.core.record import COL, RecordRing, record_fields
+from anklebot_hil.io.mcap_packed_index import pack_chunk_indexes
 from anklebot_hil.io.ports import AuditSource, FrameSource
 from anklebot_hil.io.streaming.fields import (
     TRUTH_FIELDS,
@@ -270,6 +271,7 @@ class McapLogger:
         self.path = path
         self._fh = open(path, "wb")  # noqa: SIM115 - closed in close()
         w = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
+        pack_chunk_indexes(w)  # ~150 B per chunk in RAM instead of ~1 kB (io/mcap_packed_index.py)
         w.start(profile="", library=f"anklebot-hil/{_pkg_version('anklebot-hil')}")
         schemas = build_schemas()
 

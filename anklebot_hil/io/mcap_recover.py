@@ -21,6 +21,7 @@ from mcap.writer import Writer
 
 from anklebot_hil.core.record import COL, n_fields
 from anklebot_hil.io.mcap_log import pick_compression
+from anklebot_hil.io.mcap_packed_index import pack_chunk_indexes
 from anklebot_hil.io.streaming.fields import mcap_row_topics
 
 
@@ -136,6 +137,7 @@ def recover(path: str | Path, out_path: str | Path, compression: str = "auto") -
     complete, error = False, None
     with open(out_path, "wb") as fh:
         w = Writer(fh, compression=pick_compression(compression))
+        pack_chunk_indexes(w)
         w.start(library="anklebot-hil/mcap_recover")
         try:
             for rec in iter_raw(path):

@@ -1,0 +1,31 @@
+"""Keep a long-running writer process's heap from creeping: a fixed glibc mmap threshold.
+
+glibc raises its mmap threshold each time a large block (> 128 KiB) that came from ``mmap`` is
+freed, so later blocks of that size come from the heap instead. The MCAP logger builds and frees a
+512 KiB chunk, its compressed copy and their ``BytesIO`` buffers every ~150 ms; from the heap they
+fragment it, and the I/O process's RSS rose ~3 MB per 10 simulated minutes with no Python object
+behind it (measured with ``benchmarks/mcap_writer_memory.py``: flat with the threshold fixed, or
+with ``malloc_trim``). Fixing the threshold (``mallopt(M_MMAP_THRESHOLD, ...)``, which also turns the
+dynamic adjustment off) gives such blocks back to the kernel on free. Called once in the I/O process,
+not in the daemon's loop process (whose allocations are small and reused).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+M_MMAP_THRESHOLD = -3  # glibc <malloc.h>
+DEFAULT_THRESHOLD = 128 * 1024  # glibc's own starting value
+
+
+def fix_mmap_threshold(nbytes: int = DEFAULT_THRESHOLD) -> bool:
+    """Set glibc's mmap threshold to ``nbytes`` (no dynamic adjustment). False where it cannot (not glibc)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # musl, macOS: no mallopt; nothing to do
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    return mallopt(M_MMAP_THRESHOLD, nbytes) == 1

@@ -1,0 +1,108 @@
+"""The MCAP writer's chunk indexes kept packed (issue #16, I/O process memory): same file, less RAM."""
+
+from __future__ import annotations
+
+import io
+import platform
+import subprocess
+import sys
+import tracemalloc
+from pathlib import Path
+
+import orjson
+from mcap.reader import SeekingReader
+from mcap.records import ChunkIndex
+from mcap.writer import CompressionType, Writer
+from test_mcap_logger import DT, fill, metadata
+
+from anklebot_hil.core.record import RecordRing
+from anklebot_hil.io.mcap_log import McapLogger
+from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
+
+
+def _write(packed: bool, n: int = 3000) -> bytes:
+    buf = io.BytesIO()
+    w = Writer(buf, chunk_size=4096, compression=CompressionType.ZSTD)
+    if packed:
+        assert pack_chunk_indexes(w)
+    w.start(profile="", library="test")
+    sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+    chans = [w.register_channel(topic=f"/t{k}", message_encoding="json", schema_id=sid) for k in range(4)]
+    for i in range(n):
+        data = orjson.dumps({"i": i, "x": i * 0.001})
+        w.add_message(chans[i % 4], i * 500_000, data, i * 500_000, i)
+    w.finish()
+    return buf.getvalue()
+
+
+def test_packed_writer_writes_the_same_bytes_and_the_index_reads_back() -> None:
+    plain, packed = _write(False), _write(True)
+    assert packed == plain
+    r = SeekingReader(io.BytesIO(packed))
+    s = r.get_summary()
+    assert s is not None and s.statistics is not None
+    assert s.statistics.chunk_count > 30  # 4 KiB chunks: many index records
+    assert len(s.chunk_indexes) == s.statistics.chunk_count
+    seen = [m.sequence for _, _, m in r.iter_messages(topics=["/t1", "/t3"])]  # reads via the index
+    assert seen == [i for i in range(3000) if i % 4 in (1, 3)]
+
+
+def _chunk_index(i: int) -> ChunkIndex:
+    return ChunkIndex(
+        message_start_time=10**15 + i,
+        message_end_time=10**15 + i + 5,
+        chunk_start_offset=10**9 + i,
+        chunk_length=100_000 + i,
+        message_index_offsets={k: 10**9 + 8 * i + k for k in range(1, 9)},  # 8 channels, as a session
+        message_index_length=5_000 + i,
+        compression="zstd",
+        compressed_size=97_000 + i,
+        uncompressed_size=524_000 + i,
+    )
+
+
+def test_a_packed_chunk_index_costs_a_fifth_of_the_object() -> None:
+    def traced(store: list | PackedChunkIndexes) -> float:
+        tracemalloc.start()
+        base = tracemalloc.get_traced_memory()[0]
+        for i in range(2000):
+            store.append(_chunk_index(i))
+        per = (tracemalloc.get_traced_memory()[0] - base) / 2000
+        tracemalloc.stop()
+        return per
+
+    packed = PackedChunkIndexes()
+    per_packed, per_object = traced(packed), traced([])
+    assert len(packed) == 2000 and packed.nbytes / 2000 < 200  # the record itself: ~150 B
+    assert per_packed < 250, per_packed
+    assert per_object > 5 * per_packed, (per_object, per_packed)
+
+
+def test_session_logger_packs_its_writer(tmp_path: Path) -> None:
+    ring = RecordRing(1 << 14)
+    logger = McapLogger(ring, tmp_path, "dev", metadata(), chunk_size=8 * 1024).start()
+    assert isinstance(logger._writer._Writer__chunk_indices, PackedChunkIndexes)  # type: ignore[union-attr]
+    for k in range(3000):
+        fill(ring, k, truth=True)
+    path = logger.close()
+    assert path is not None
+    with open(path, "rb") as fh:
+        r = SeekingReader(fh)
+        s = r.get_summary()
+        assert s is not None and s.statistics is not None and s.statistics.chunk_count > 20
+        assert len(s.chunk_indexes) == s.statistics.chunk_count
+        last = max(m.log_time for _, _, m in r.iter_messages(topics=["/state"]))
+    assert last == round(2999 * DT * 1e9)
+
+
+def test_writer_of_another_layout_is_left_alone() -> None:
+    class Other:
+        pass
+
+    assert pack_chunk_indexes(Other()) is False  # type: ignore[arg-type]
+
+
+def test_mmap_threshold_is_fixed_on_glibc() -> None:
+    code = "from anklebot_hil.io.heap import fix_mmap_threshold; print(fix_mmap_threshold())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == ("True" if platform.libc_ver()[0] == "glibc" else "False")
