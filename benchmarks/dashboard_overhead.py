@@ -1,6 +1,7 @@
 """Cost of ``anklebot-hil dashboard`` + open pages for the realtime loop: A/B in one invocation.
 
     python benchmarks/dashboard_overhead.py [--seconds 10] [--reps 2] [--pages 3] [--ws-pages]
+        [--rt-priority 10]
 
 Both modes run ``run_emulated(realtime=True)`` with the usual outputs (MCAP logger process + Zenoh
 publisher on a free loopback port):
@@ -136,7 +137,8 @@ def run_once(dash: bool, a: argparse.Namespace, tmp: Path, k: int) -> dict:
         pages = Pages(m.group(1), a.pages, browser=not a.ws_pages and Path(CHROMIUM).exists())
         cpu0 = cpu_s(proc.pid)
     try:
-        res = run_emulated(prof, experiment=1, duration_s=a.seconds, realtime=True, outputs=outputs)
+        kw = {"realtime": True, "outputs": outputs, "rt_priority": a.rt_priority}
+        res = run_emulated(prof, experiment=1, duration_s=a.seconds, **kw)
     finally:
         outputs.close()
         if proc is not None and pages is not None:
@@ -162,12 +164,19 @@ def main() -> None:
     ap.add_argument(
         "--ws-pages", action="store_true", help="plain WebSocket clients instead of Chromium tabs"
     )
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        help="SCHED_FIFO priority of the loop, as deploy/anklebot-hil.service sets (10); needs root",
+    )
     a = ap.parse_args()
     load0 = os.getloadavg()[0]
     unit = loop_unit_s()
     kind = "ws clients" if a.ws_pages or not Path(CHROMIUM).exists() else "Chromium tabs"
     print(
-        f"{a.seconds:g} s per run, {a.reps} x (none, dash), {a.pages} {kind}, loop unit {unit * 1e3:.1f} ms"
+        f"{a.seconds:g} s per run, {a.reps} x (none, dash), {a.pages} {kind}, loop unit {unit * 1e3:.1f} ms,"
+        f" loop {'SCHED_FIFO ' + str(a.rt_priority) if a.rt_priority is not None else 'SCHED_OTHER'}"
     )
     print(
         f"{'run':<10} {'p50_us':>8} {'p99_us':>8} {'p99.9_us':>9} {'max_us':>10} "

@@ -235,6 +235,44 @@ def test_several_tabs_all_get_data(rig: dict[str, Any]) -> None:
         ctx.close()
 
 
+@pytest.mark.stress
+def test_twenty_tabs_all_get_data(rig: dict[str, Any]) -> None:
+    """The issue's 20 tabs, real renderers (19 here + the rig's page): every one gets data and keeps
+    advancing, the server counts 20 pages, and the first page stays live. Needs a quiet host (20
+    Chromium renderers on 2 cores): ``pytest -m stress tests/test_dashboard_browser.py``."""
+    import json
+    import urllib.request
+
+    browser = rig["browser"]
+    ctx = browser.new_context(viewport={"width": 900, "height": 700})
+    try:
+        ctx.set_default_timeout(300_000)  # never wall-timed: a loaded host only makes it slower
+        t0 = time.monotonic()
+        tabs = [ctx.new_page() for _ in range(19)]
+        for t in tabs:
+            t.goto(rig["url"], wait_until="commit")
+        for t in tabs:
+            t.wait_for_function("window.dash && window.dash.cycle.length > 5", polling=250)
+        t_all = time.monotonic() - t0
+        first = [t.evaluate("dash.cycle[dash.cycle.length - 1]") for t in tabs]
+        for t, c in zip(tabs, first, strict=True):
+            t.wait_for_function(f"dash.cycle[dash.cycle.length - 1] > {c}", polling=250)
+        with urllib.request.urlopen(rig["url"] + "stats", timeout=30) as r:
+            stats = json.load(r)
+        pages = stats["pages"]
+        assert len(pages) >= 20, len(pages)
+        assert all(p["sent"] > 0 for p in pages)
+        assert all(p["queued"] <= 32 for p in pages)  # Page.queue is bounded: slow pages drop, counted
+        assert rig["page"].evaluate("dash.alive")
+        print(
+            f"20 tabs: all showing data {t_all:.1f} s after opening; per page sent "
+            f"{min(p['sent'] for p in pages)}-{max(p['sent'] for p in pages)}, dropped "
+            f"{sum(p['dropped'] for p in pages)} in all"
+        )
+    finally:
+        ctx.close()
+
+
 def test_reset_faults_asks_for_confirmation_and_shows_the_reply(rig: dict[str, Any]) -> None:
     page = rig["page"]
     t_clear = rig["sub"].estop_t + 1.0  # the E-stop lasts 0.5 s

@@ -20,11 +20,13 @@ from anklebot_hil.io.mcap_log import McapLogger
 from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
 
 
-def _write(packed: bool, n: int = 3000) -> bytes:
+def _write(packed: bool, n: int = 3000, spill_dir: Path | None = None) -> bytes:
     buf = io.BytesIO()
     w = Writer(buf, chunk_size=4096, compression=CompressionType.ZSTD)
+    index = pack_chunk_indexes(w, spill_dir) if packed else None
     if packed:
-        assert pack_chunk_indexes(w)
+        assert index is not None
+        index.spill_at = 1000  # spill every few chunks
     w.start(profile="", library="test")
     sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
     chans = [w.register_channel(topic=f"/t{k}", message_encoding="json", schema_id=sid) for k in range(4)]
@@ -32,12 +34,16 @@ def _write(packed: bool, n: int = 3000) -> bytes:
         data = orjson.dumps({"i": i, "x": i * 0.001})
         w.add_message(chans[i % 4], i * 500_000, data, i * 500_000, i)
     w.finish()
+    if index is not None:
+        assert (index.in_memory < 1000) == (spill_dir is not None)
+        index.close()
     return buf.getvalue()
 
 
-def test_packed_writer_writes_the_same_bytes_and_the_index_reads_back() -> None:
-    plain, packed = _write(False), _write(True)
-    assert packed == plain
+def test_packed_writer_writes_the_same_bytes_and_the_index_reads_back(tmp_path: Path) -> None:
+    plain, packed, spilled = _write(False), _write(True), _write(True, spill_dir=tmp_path)
+    assert packed == plain and spilled == plain
+    assert list(tmp_path.iterdir()) == []  # the spill file is unnamed and gone
     r = SeekingReader(io.BytesIO(packed))
     s = r.get_summary()
     assert s is not None and s.statistics is not None
@@ -81,10 +87,17 @@ def test_a_packed_chunk_index_costs_a_fifth_of_the_object() -> None:
 def test_session_logger_packs_its_writer(tmp_path: Path) -> None:
     ring = RecordRing(1 << 14)
     logger = McapLogger(ring, tmp_path, "dev", metadata(), chunk_size=8 * 1024).start()
-    assert isinstance(logger._writer._Writer__chunk_indices, PackedChunkIndexes)  # type: ignore[union-attr]
+    index = logger._writer._Writer__chunk_indices  # type: ignore[union-attr]
+    assert isinstance(index, PackedChunkIndexes)
+    index.spill_at = 4096  # the default 64 KiB is ~400 chunks
     for k in range(3000):
         fill(ring, k, truth=True)
+        if k % 500 == 0:
+            logger.drain()
+    logger.drain()
+    assert index.nbytes > index.in_memory  # spilled to disk during the session
     path = logger.close()
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no spill file left beside the log
     assert path is not None
     with open(path, "rb") as fh:
         r = SeekingReader(fh)
@@ -99,7 +112,7 @@ def test_writer_of_another_layout_is_left_alone() -> None:
     class Other:
         pass
 
-    assert pack_chunk_indexes(Other()) is False  # type: ignore[arg-type]
+    assert pack_chunk_indexes(Other()) is None  # type: ignore[arg-type]
 
 
 def test_mmap_threshold_is_fixed_on_glibc() -> None:

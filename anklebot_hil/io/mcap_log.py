@@ -43,7 +43,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from anklebot_hil.core.record import COL, RecordRing, record_fields
-from anklebot_hil.io.mcap_packed_index import pack_chunk_indexes
+from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
 from anklebot_hil.io.ports import AuditSource, FrameSource
 from anklebot_hil.io.streaming.fields import (
     TRUTH_FIELDS,
@@ -237,6 +237,7 @@ class McapLogger:
         self.path: Path | None = None
         self._fh: Any = None  # the open .mcap file (binary), None until start()
         self._writer: Writer | None = None
+        self._index: PackedChunkIndexes | None = None
         self._ch: dict[str, int] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -271,7 +272,8 @@ class McapLogger:
         self.path = path
         self._fh = open(path, "wb")  # noqa: SIM115 - closed in close()
         w = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
-        pack_chunk_indexes(w)  # ~150 B per chunk in RAM instead of ~1 kB (io/mcap_packed_index.py)
+        # ~150 B per chunk, spilled to a hidden temporary file in the log dir, not ~1 kB in RAM
+        self._index = pack_chunk_indexes(w, spill_dir=self.logdir)  # (io/mcap_packed_index.py)
         w.start(profile="", library=f"anklebot-hil/{_pkg_version('anklebot-hil')}")
         schemas = build_schemas()
 
@@ -325,6 +327,8 @@ class McapLogger:
             if self._fh is not None:
                 with contextlib.suppress(OSError):  # what was flushed stays (recoverable)
                     self._fh.close()
+            if self._index is not None:
+                self._index.close()
             self._writer = None
             self.closed = True
         return self.path

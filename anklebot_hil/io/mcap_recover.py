@@ -137,7 +137,7 @@ def recover(path: str | Path, out_path: str | Path, compression: str = "auto") -
     complete, error = False, None
     with open(out_path, "wb") as fh:
         w = Writer(fh, compression=pick_compression(compression))
-        pack_chunk_indexes(w)
+        index = pack_chunk_indexes(w, spill_dir=out_path.parent)
         w.start(library="anklebot-hil/mcap_recover")
         try:
             for rec in iter_raw(path):
@@ -166,6 +166,8 @@ def recover(path: str | Path, out_path: str | Path, compression: str = "auto") -
         except _Truncated as exc:
             error = str(exc)
         w.finish()
+        if index is not None:
+            index.close()
     return RecoveryReport(out_path, counts, complete, error)
 
 
