@@ -1,6 +1,6 @@
 """``demo --realtime`` timing: empty loop vs daemon + emulator thread vs daemon + emulator process.
 
-    python benchmarks/realtime_demo.py [--seconds 30] [--rate 2000]
+    python benchmarks/realtime_demo.py [--seconds 30] [--rate 2000] [--rt-priority 10]
 
 Runs, one after the other in one process (the same host state, as far as a shared host allows):
   empty       - an empty loop on the daemon's RealtimeClock: what the host does to any Python loop;
@@ -11,7 +11,9 @@ Runs, one after the other in one process (the same host state, as far as a share
   empty again - the host may drift during the run: a second empty loop at the end shows by how much.
 Each at Experiment 1, default safety config, no log. Prints lateness p50/p99, compute p50, overruns,
 stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the ratios of overruns and
-lateness p99 to the first empty loop's (issue #11 acceptance: <= 1.5x, and nothing latched). Timings
+lateness p99 to the first empty loop's (issue #11 acceptance: <= 1.5x, and nothing latched). With
+``--rt-priority P`` every loop (the empty ones too) runs SCHED_FIFO P and the emulator P-1, as
+deploy/anklebot-hil.service (FIFO 10) and a firmware would on the lab PC (needs root). Timings
 also in loop units (1 lu = a 10^6-iteration ``s += i`` loop timed in this run). Not a test.
 """
 
@@ -32,15 +34,25 @@ from anklebot_hil.device.profile import load_profile  # noqa: E402
 from anklebot_hil.loop.clock import RealtimeClock  # noqa: E402
 
 
-def empty_loop(seconds: float, rate: float) -> dict:
+def empty_loop(seconds: float, rate: float, rt_priority: int | None = None) -> dict:
+    import os
+
+    from anklebot_hil.loop.rt import set_fifo
+
     ts = 1.0 / rate
     clock = RealtimeClock(ts)
     timing = LoopTiming(ts)
+    old = (os.sched_getscheduler(0), os.sched_getparam(0))
+    if rt_priority is not None:
+        set_fifo(rt_priority)
     clock.start()
     c0, w0 = time.thread_time(), time.perf_counter()
-    for _ in range(int(seconds * rate)):
-        _, late = clock.wait_next()
-        timing.add(ts, late, 0.0)
+    try:
+        for _ in range(int(seconds * rate)):
+            _, late = clock.wait_next()
+            timing.add(ts, late, 0.0)
+    finally:
+        os.sched_setscheduler(0, *old)
     c1, w1 = time.thread_time(), time.perf_counter()
     timing.skipped_deadlines = clock.skipped
     out = timing.summary()
@@ -50,7 +62,7 @@ def empty_loop(seconds: float, rate: float) -> dict:
     return out
 
 
-def daemon_with(emulator: str, seconds: float, rate: float) -> dict:
+def daemon_with(emulator: str, seconds: float, rate: float, rt_priority: int | None = None) -> dict:
     marks: list[tuple[float, float]] = []  # (loop-thread CPU, wall) once a second, from the loop thread
 
     def progress(_t: float, _total: float) -> None:
@@ -64,6 +76,7 @@ def daemon_with(emulator: str, seconds: float, rate: float) -> dict:
         realtime=True,
         emulator=emulator,
         progress=progress,
+        rt_priority=rt_priority,
     )
     out = dict(res.summary["timing"])
     if len(marks) >= 2:  # the loop thread's CPU per cycle (its compute, clock spin and waits)
@@ -83,14 +96,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--rate", type=float, default=2000.0)
+    ap.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority of the loops (root)")
     a = ap.parse_args()
     lu0 = loop_unit()
-    print(f"{a.seconds:g} s per loop at {a.rate:g} Hz, {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    rt = a.rt_priority
+    policy = f"SCHED_FIFO {rt}" if rt is not None else "SCHED_OTHER"
+    print(f"{a.seconds:g} s per loop at {a.rate:g} Hz, {policy}, {time.strftime('%Y-%m-%d %H:%M:%S')}")
     runs = {
-        "empty": empty_loop(a.seconds, a.rate),
-        "fw-thread": daemon_with("thread", a.seconds, a.rate),
-        "fw-process": daemon_with("process", a.seconds, a.rate),
-        "empty again": empty_loop(a.seconds, a.rate),
+        "empty": empty_loop(a.seconds, a.rate, rt),
+        "fw-thread": daemon_with("thread", a.seconds, a.rate, rt),
+        "fw-process": daemon_with("process", a.seconds, a.rate, rt),
+        "empty again": empty_loop(a.seconds, a.rate, rt),
     }
     lu = (lu0 + loop_unit()) / 2
     print(f"loop unit: {lu:.3f} s (start {lu0:.3f} s); latency figures in us and in micro-lu (1e-6 lu)")
@@ -113,18 +129,26 @@ def main() -> None:
                 f"{name}: loop thread CPU {s['loop_cpu_per_cycle_us']:.0f} us per cycle "
                 f"({100 * s['loop_cpu_share']:.0f} % of a core){fw_share}"
             )
-    base = runs["empty"]
-    b_over = max(base["overruns"], 1)
-    b_p99 = base["lateness"]["p99_us"] or 1.0
+    first, again = runs["empty"], runs["empty again"]
+    bases = {  # the host drifts: compare with the first empty loop, and with the mean of both
+        "the first empty loop's": (first["overruns"], first["lateness"]["p99_us"]),
+        "the mean of both empty loops'": (
+            (first["overruns"] + again["overruns"]) / 2,
+            (first["lateness"]["p99_us"] + again["lateness"]["p99_us"]) / 2,
+        ),
+    }
     for name in ("fw-thread", "fw-process", "empty again"):
         s = runs[name]
-        r_over = s["overruns"] / b_over
-        r_p99 = s["lateness"]["p99_us"] / b_p99
-        ok = r_over <= 1.5 and r_p99 <= 1.5 and not s["latched"]
-        print(
-            f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x the empty loop's; "
-            f"latched {len(s['latched'])} -> {'within' if ok else 'outside'} the 1.5x acceptance"
-        )
+        for what, (b_over, b_p99) in bases.items():
+            if name == "empty again" and what != "the first empty loop's":
+                continue
+            r_over = s["overruns"] / max(b_over, 1)
+            r_p99 = s["lateness"]["p99_us"] / (b_p99 or 1.0)
+            ok = r_over <= 1.5 and r_p99 <= 1.5 and not s["latched"]
+            print(
+                f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x {what}; "
+                f"latched {len(s['latched'])} -> {'within' if ok else 'outside'} the 1.5x acceptance"
+            )
 
 
 if __name__ == "__main__":
