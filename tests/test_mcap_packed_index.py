@@ -115,7 +115,22 @@ def test_writer_of_another_layout_is_left_alone() -> None:
     assert pack_chunk_indexes(Other()) is None  # type: ignore[arg-type]
 
 
-def test_mmap_threshold_is_fixed_on_glibc() -> None:
-    code = "from anklebot_hil.io.heap import fix_mmap_threshold; print(fix_mmap_threshold())"
+def test_mmap_threshold_is_fixed_and_the_heap_trimmed_on_glibc() -> None:
+    """In a child (the I/O process does this, not the test runner): both calls work on glibc, and a
+    trim after freeing a fragmented 100 MB heap gives pages back (RSS drops)."""
+    code = (
+        "import numpy as np\n"
+        "from anklebot_hil.io.heap import fix_mmap_threshold, trim_heap\n"
+        "rss = lambda: int(open('/proc/self/statm').read().split()[1]) * 4096\n"
+        "ok = fix_mmap_threshold()\n"
+        "a = [np.ones(5000) for _ in range(2500)]\n"  # 40 kB blocks: from the heap, not mmap
+        "del a[::2]\n"
+        "before = rss(); t = trim_heap(); after = rss()\n"
+        "print(ok, t, (before - after) / 1e6)\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == ("True" if platform.libc_ver()[0] == "glibc" else "False")
+    ok, trimmed, freed_mb = out.split()
+    glibc = platform.libc_ver()[0] == "glibc"
+    assert (ok, trimmed) == (str(glibc), str(glibc))
+    if glibc:
+        assert float(freed_mb) > 20  # about half of the 100 MB was freed between live blocks

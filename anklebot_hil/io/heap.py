@@ -29,3 +29,24 @@ def fix_mmap_threshold(nbytes: int = DEFAULT_THRESHOLD) -> bool:
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
     return mallopt(M_MMAP_THRESHOLD, nbytes) == 1
+
+
+def trim_heap() -> bool:
+    """Give free heap pages back to the kernel (glibc ``malloc_trim(0)``, all arenas). False where absent.
+
+    The I/O process calls it every :data:`TRIM_PERIOD_S`: its logger and publisher threads allocate
+    row copies and JSON of varying sizes in their own arenas, which fragment slowly; without it the
+    process's RSS rose ~1.8 MB per 10 simulated minutes with the threshold fixed (docs/memory.md).
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        fn = libc.malloc_trim
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_size_t]
+    fn.restype = ctypes.c_int
+    fn(0)
+    return True
+
+
+TRIM_PERIOD_S = 10.0

@@ -33,7 +33,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from anklebot_hil.io.heap import fix_mmap_threshold
+from anklebot_hil.io.heap import TRIM_PERIOD_S, fix_mmap_threshold, trim_heap
 from anklebot_hil.io.shm import SharedCanLog, SharedClaimTable, SharedRecordRing
 from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
@@ -184,8 +184,12 @@ def _child(
     # interest before the first batch, or they miss it (Zenoh keeps no history for them)
     time.sleep(max(0.0, (zen or {}).get("startup_grace_s", 0.0) - (time.monotonic() - t_listen)))
     replies.put(("started", str(logger.path) if logger is not None else None))
+    next_trim = time.monotonic() + TRIM_PERIOD_S
     while not stop.wait(0.02):
         ring.consumer_tail = min(r.tail for r in readers) if readers else ring.head  # back-pressure
+        if time.monotonic() >= next_trim:  # free heap pages back to the kernel (io/heap.py)
+            trim_heap()
+            next_trim = time.monotonic() + TRIM_PERIOD_S
         if os.getppid() != parent:  # parent died (SIGKILL): finish what is in shared memory
             break
     out: dict = {}
