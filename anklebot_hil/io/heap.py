@@ -13,22 +13,31 @@ not in the daemon's loop process (whose allocations are small and reused).
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
+import functools
+from collections.abc import Callable
+
+from anklebot_hil.loop.rt import libc
 
 M_MMAP_THRESHOLD = -3  # glibc <malloc.h>
 DEFAULT_THRESHOLD = 128 * 1024  # glibc's own starting value
 
 
+@functools.cache
+def _glibc(name: str, *argtypes: type) -> Callable[..., int] | None:
+    """glibc's ``name`` with its argument types set (looked up once), or None where it is absent."""
+    try:
+        fn = getattr(libc(), name)
+    except (OSError, AttributeError):  # musl, macOS: no mallopt / malloc_trim; nothing to do
+        return None
+    fn.argtypes = list(argtypes)
+    fn.restype = ctypes.c_int
+    return fn
+
+
 def fix_mmap_threshold(nbytes: int = DEFAULT_THRESHOLD) -> bool:
     """Set glibc's mmap threshold to ``nbytes`` (no dynamic adjustment). False where it cannot (not glibc)."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # musl, macOS: no mallopt; nothing to do
-        return False
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    mallopt.restype = ctypes.c_int
-    return mallopt(M_MMAP_THRESHOLD, nbytes) == 1
+    mallopt = _glibc("mallopt", ctypes.c_int, ctypes.c_int)
+    return mallopt is not None and mallopt(M_MMAP_THRESHOLD, nbytes) == 1
 
 
 def trim_heap() -> bool:
@@ -38,14 +47,10 @@ def trim_heap() -> bool:
     row copies and JSON of varying sizes in their own arenas, which fragment slowly; without it the
     process's RSS rose ~1.8 MB per 10 simulated minutes with the threshold fixed (docs/memory.md).
     """
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        fn = libc.malloc_trim
-    except (OSError, AttributeError):
+    malloc_trim = _glibc("malloc_trim", ctypes.c_size_t)
+    if malloc_trim is None:
         return False
-    fn.argtypes = [ctypes.c_size_t]
-    fn.restype = ctypes.c_int
-    fn(0)
+    malloc_trim(0)
     return True
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import errno
+import functools
 import logging
 import os
 import resource
@@ -53,7 +54,9 @@ class RtReport:
         return f"{self.sched} prio {self.priority}, cpus {cpus}, mlock {self.memory_locked}"
 
 
-def _libc() -> ctypes.CDLL:
+@functools.cache
+def libc() -> ctypes.CDLL:
+    """The C library this process already has loaded (one handle, looked up once)."""
     return ctypes.CDLL(None, use_errno=True)
 
 
@@ -97,7 +100,7 @@ def lock_memory(future: bool | None = None) -> str:
     if future is None:
         future = soft == resource.RLIM_INFINITY or soft >= MIN_MEMLOCK_FOR_FUTURE or _has_cap(14)
     flags = MCL_CURRENT | (MCL_FUTURE if future else 0)
-    if _libc().mlockall(flags) != 0:
+    if libc().mlockall(flags) != 0:
         err = ctypes.get_errno()
         raise OSError(err, os.strerror(err))
     return "current+future" if future else "current"
@@ -105,7 +108,7 @@ def lock_memory(future: bool | None = None) -> str:
 
 def set_timer_slack(ns: int = 1) -> int:
     """prctl(PR_SET_TIMERSLACK): SCHED_OTHER threads otherwise oversleep by up to 50 µs."""
-    if _libc().prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
+    if libc().prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
         err = ctypes.get_errno()
         raise OSError(err, os.strerror(err))
     return ns
