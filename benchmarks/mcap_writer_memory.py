@@ -8,7 +8,7 @@ RSS and Python's allocated-block count each simulated minute, the chunk count, a
 slope of RSS after the first minute, in MB per 10 simulated minutes (the issue's limit: 1).
 
 - ``old``: chunk indexes as mcap's objects, glibc's dynamic mmap threshold (the code before);
-- ``packed``: chunk indexes packed (io/mcap_packed_index.py), dynamic threshold;
+- ``packed``: chunk indexes packed and spilled to a file (io/mcap_packed_index.py), dynamic threshold;
 - ``new``: packed and the threshold fixed (io/heap.py): what the I/O process does now.
 
 Run: ``python benchmarks/mcap_writer_memory.py [--minutes 6]`` (about 12 s of wall per simulated
@@ -19,22 +19,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+from summary_memory import rss_mb, slope_per_10min  # this script's directory is on sys.path
 
-PAGE = os.sysconf("SC_PAGE_SIZE")
 CONFIGS = {"old": (False, False), "packed": (True, False), "new": (True, True)}
 CYCLES_PER_MIN = 120_000
-
-
-def rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * PAGE / 1e6
 
 
 def child(minutes: float, pack: bool, fix_threshold: bool, logdir: str) -> dict:
@@ -46,7 +40,7 @@ def child(minutes: float, pack: bool, fix_threshold: bool, logdir: str) -> dict:
     if fix_threshold:
         fix_mmap_threshold()
     if not pack:
-        mcap_log.pack_chunk_indexes = lambda _w: False  # type: ignore[assignment]
+        mcap_log.pack_chunk_indexes = lambda _w, **_kw: None  # type: ignore[assignment]
     ring = RecordRing(1 << 15)
     can = mcap_log.CanFrameLog()
     md = mcap_log.build_session_metadata(load_profile(), user=1, experiment=1, device_id="mem", config={})
@@ -80,14 +74,6 @@ def child(minutes: float, pack: bool, fix_threshold: bool, logdir: str) -> dict:
     return {"samples": samples, "chunks": chunks}
 
 
-def slope_per_10min(samples: list) -> float:
-    pts = [(m, r) for m, r, _ in samples if m > 1]
-    if len(pts) < 2:
-        return float("nan")
-    x, y = np.array(pts).T
-    return float(np.polyfit(x, y, 1)[0] * 10)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=6.0)
@@ -116,7 +102,7 @@ def main() -> None:
         blocks = s[-1][2] - s[0][2] if len(s) > 1 else 0
         print(
             f"{name:7s} chunks {res['chunks']:6d}  RSS MB per min: {rss}  "
-            f"blocks +{blocks} after min 1  slope {slope_per_10min(s):+.2f} MB / 10 sim min"
+            f"blocks +{blocks} after min 1  slope {slope_per_10min(s, 2.0):+.2f} MB / 10 sim min"
         )
 
 
