@@ -92,6 +92,9 @@ class Firmware:
 
     ``Firmware(profile, user_id, bus, sim_bus=None, seed=0, rate_hz=2000.0, faults=None)``; ``tick()``
     once per period (lockstep) or ``run_realtime(stop_event)``. ``truth`` gives the plant's ground truth.
+    ``seed`` draws the true plant (the seeded identification error), the patient's effort and the sensor
+    noise; ``plant_seed``, when given, draws the true plant instead, so that sessions with different
+    ``seed`` share one robot and user (a study on the robot ``identify --seed S`` measured).
     """
 
     def __init__(
@@ -114,6 +117,7 @@ class Firmware:
         end_stops: bool = True,
         heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
         foot_attached: bool = True,
+        plant_seed: int | None = None,
     ) -> None:
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError("rate_hz must be a positive finite number")
@@ -131,6 +135,8 @@ class Firmware:
             faults = FaultPlan(faults, seed=seed)
         self.faults = faults
         r_plant, r_patient, r_sensors = child_rngs(seed, 3)
+        if plant_seed is not None:  # the same robot and users in every session (identify --seed S)
+            r_plant = child_rngs(plant_seed, 3)[0]
         self.params: PlantParams = true_parameters(prof, user_id, r_plant, identification_error)
         if not foot_attached:  # unloaded robot (friction identification): no foot, no gravity, no patient
             self.params = dc_replace(

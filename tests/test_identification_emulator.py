@@ -1,11 +1,13 @@
 """Identification through the lockstep stack (emulator <-> CAN <-> daemon <-> supervisor).
 
-Kept short (the emulator costs several times real time on a busy machine): the accuracy figures of the
-full protocol are in the identification report (docs/identification.md).
+The accuracy tests run the paper's protocol for user 1 on two emulator seeds (friction, then 60 s
+passive and resistive perturbations, as `identify all` does); the figures for every user are in the
+identification report (docs/identification.md).
 """
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -45,9 +47,14 @@ def test_safety_stop_aborts_the_run_ramps_to_zero_and_keeps_the_log(profile, tmp
     assert run.cleared  # the e-stop was released: reset accepted, the protocol may go on
 
 
+@functools.cache
+def _friction(seed: int) -> ident.FrictionResult:
+    return ident.identify_friction(load_profile(), seed=seed)
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_friction_ramps_recover_true_friction_within_10_percent(profile, seed):
-    fr = ident.identify_friction(profile, seed=seed)
+    fr = _friction(seed)
     assert not fr.error and not fr.run.stopped
     assert fr.paper is not None and fr.direct is not None
     br = profile.robot.damping_nms_per_rad
@@ -57,3 +64,28 @@ def test_friction_ramps_recover_true_friction_within_10_percent(profile, seed):
         assert est.viscous_total_nms - br == pytest.approx(fr.truth["viscous_nms_per_rad"], rel=0.10)
     assert len(fr.ramps) == 2 * len(ident.DEFAULT_SLOPES)
     assert np.max(np.abs(fr.run.records[:, COL["theta_rad"]])) < profile.range_of_motion.soft_max_rad
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("mode", ["passive", "resistive"])
+def test_impedance_recovers_the_emulators_truth_within_5_percent(profile, seed, mode):
+    """Passive: the plant's I_hr, B_hr, K_hr (robot + foot). Resistive: the effective impedance (foot +
+    the patient's delayed resistance, linearised), as the issue defines it. 15 % seeded parameter
+    error and sensor noise on, friction compensated with the identified Coulomb level."""
+    fr = _friction(seed)
+    assert fr.paper is not None
+    r = ident.identify_impedance(
+        profile,
+        1,
+        mode,
+        coulomb_nm=fr.paper.coulomb_nm,
+        viscous_nms=fr.paper.viscous_total_nms - profile.robot.damping_nms_per_rad,
+        duration_s=60.0,
+        seed=seed,
+    )
+    assert not r.error and not r.run.stopped
+    ref = r.effective if mode == "resistive" else r.truth
+    assert ref
+    for key in ("I_hr", "B_hr", "K_hr"):
+        assert r.values[key] == pytest.approx(ref[key], rel=0.05), key
+    assert r.foot_fit is not None and r.foot_fit.captures > 20 * 60  # the joint stuck and slipped

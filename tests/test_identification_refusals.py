@@ -86,17 +86,23 @@ def _fitted(profile):
 
 def test_identified_profile_round_trips_through_the_loader(profile, tmp_path: Path):
     fric, users = _fitted(profile)
-    prof, prov = identified_profile(profile, fric, users)
+    prof, prov = identified_profile(profile, fric, users, robot_inertia=0.0115)
     path = tmp_path / "identified.toml"
     path.write_text(to_toml(prof))
     back = load_profile(path)
     assert back.model_dump(exclude={"source"}) == prof.model_dump(exclude={"source"})
     u3 = back.user(3)
     assert u3.passive.stiffness_nm_per_rad == pytest.approx(21.0)
-    assert u3.foot_inertia_kgm2 == pytest.approx(0.028 - profile.robot.inertia_kgm2)
+    assert back.robot.inertia_kgm2 == pytest.approx(0.0115)  # the robot-side fit's I_r
+    assert u3.foot_inertia_kgm2 == pytest.approx(0.027 - 0.0115)  # passive I_hr - I_r
     assert u3.passive.damping_nms_per_rad == pytest.approx(0.7 - profile.robot.damping_nms_per_rad)
     assert back.friction.viscous_nms_per_rad == pytest.approx(0.65 - profile.robot.damping_nms_per_rad)
-    assert "input profile" in prov["robot.inertia_kgm2"]
+    assert "identified" in prov["robot.inertia_kgm2"]
+    assert "input profile" in prov["robot.damping_nms_per_rad"]
+    # without a robot-side fit the input profile's I_r stays, and says so
+    prof2, prov2 = identified_profile(profile, fric, users)
+    assert prof2.robot.inertia_kgm2 == profile.robot.inertia_kgm2
+    assert "input profile" in prov2["robot.inertia_kgm2"]
 
 
 def test_incomplete_identification_writes_no_profile(profile):

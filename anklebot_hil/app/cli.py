@@ -243,6 +243,13 @@ def study(
         Path | None,
         typer.Option(help="profile the emulator's true plant derives from (default: --profile)"),
     ] = None,
+    plant_seed: Annotated[
+        int | None,
+        typer.Option(
+            help="emulated robot and users drawn from this seed in every session: the ones "
+            "'identify --seed S' measured (default: drawn per session)"
+        ),
+    ] = None,
 ) -> None:
     """The paper's protocol (users x Experiments 1-3) on the emulator in lockstep, then the report."""
     import time
@@ -282,6 +289,7 @@ def study(
                 write_logs=logs,
                 progress=progress,
                 emulator_profile_path=emulator_profile,
+                plant_seed=plant_seed,
             )
         except (ValueError, KeyError) as exc:
             _fail(f"study: {exc}")

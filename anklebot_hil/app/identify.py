@@ -21,7 +21,9 @@ from anklebot_hil.core.experiments import Experiment, Segment
 from anklebot_hil.core.record import COL
 from anklebot_hil.core.trajectory import SineComponent
 from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.identification import foot_iv
 from anklebot_hil.identification import frf as frfmod
+from anklebot_hil.identification.foot_iv import fit_foot
 from anklebot_hil.identification.frf import FitFailed
 from anklebot_hil.identification.friction import FrictionEstimate, Ramp, direct_estimate, paper_estimate
 from anklebot_hil.identification.robot_side import RobotSide, robot_side_ls
@@ -361,8 +363,7 @@ class ImpedanceResult:
     error: str = ""
     closed_loop: dict[str, float] = field(default_factory=dict)  # paper's Eq. 6 on theta/tau_rand
     closed_loop_error: str = ""
-    foot_frf: frfmod.Frf | None = None
-    foot_fit: frfmod.SecondOrderFit | None = None
+    foot_fit: foot_iv.FootFit | None = None
     robot: RobotSide | None = None
 
 
@@ -386,9 +387,10 @@ def identify_impedance(
     (tau_s ~ tau_c ~ half the perturbation's peak) the joint sticks and slips at every velocity reversal
     and the closed-loop fit is off by tens of percent even with friction compensation (measured; kept in
     the report and Fig. 4). The identified values therefore come from the two sides of the AFO load
-    cell: the foot ``theta / (-tau_int)`` through the instrument tau_rand (friction-free: the foot side
-    has no friction) and the robot's inertia from the robot-side equation by least squares; I_hr = both
-    inertias, B_hr = foot damping + the input profile's B_r, K_hr = foot stiffness.
+    cell: the foot side (no friction there) by filtered instrumental variables on ``-tau_lc`` with
+    tau_rand as the instrument (:mod:`~anklebot_hil.identification.foot_iv`: stick-capture impulses and
+    the held command modelled), and the robot's inertia from the robot-side equation by least squares;
+    I_hr = both inertias, B_hr = foot damping + the input profile's B_r, K_hr = foot stiffness.
 
     ``coulomb_nm``/``viscous_nms``: the (identified) friction used for compensation and, for the viscous
     part (left uncompensated), subtracted from the fitted damping; default: the profile's.
@@ -435,12 +437,12 @@ def identify_impedance(
     except FitFailed as exc:
         res.closed_loop_error = str(exc)
     try:
-        foot_frf, foot = frfmod.identify_ratio(x, y, -tau_lc, fs)
         robot = robot_side_ls(y, tau_r, tau_lc, fs)
+        foot = fit_foot(x, y, -tau_lc, fs, robot=(robot.inertia, robot.viscous_total))
     except FitFailed as exc:
         res.error = str(exc)
         return res
-    res.foot_frf, res.foot_fit, res.robot = foot_frf, foot, robot
+    res.foot_fit, res.robot = foot, robot
     br = profile.robot.damping_nms_per_rad
     res.values = {"I_hr": foot.inertia + robot.inertia, "B_hr": foot.damping + br, "K_hr": foot.stiffness}
     res.ci95 = {
@@ -449,7 +451,7 @@ def identify_impedance(
         "K_hr": foot.ci95.get("stiffness", float("nan")),
     }
     if effective is not None:
-        effective.update(_effective_fit(run, m, foot_frf, foot))
+        effective.update(_effective_fit(run, m, x, y, fs))
     return res
 
 
@@ -460,21 +462,27 @@ def impedance_truth(run: Run, mode: Mode) -> tuple[dict[str, float], dict[str, f
     return truth, ({} if mode == Mode.RESISTIVE else None)
 
 
-def _effective_fit(run: Run, mode: Mode, frf: frfmod.Frf, fit: frfmod.SecondOrderFit) -> dict[str, float]:
-    """Foot + the patient's delayed resistance ``(k_r + b_r s) e^{-s tau}`` (+ the robot's true I_r, B_r),
-    best second-order fit on the identification's own frequency bins and weights."""
+def _effective_fit(run: Run, mode: Mode, x: np.ndarray, theta: np.ndarray, fs: float) -> dict[str, float]:
+    """Foot + the patient's delayed resistance ``(k_r + b_r s) e^{-s tau}`` (+ the robot's true I_r, B_r):
+    the second-order model the foot fit itself returns for a foot that is exactly that, i.e.
+    :func:`fit_foot` on the torque those true constants give for the measured angle (report only)."""
     fw = run.fw
     truth, _ = impedance_truth(run, mode)
+    p = fw.params  # type: ignore[attr-defined]
     pat = fw.patient  # type: ignore[attr-defined]
-    tau = pat.delay_samples * fw.dt  # type: ignore[attr-defined]
+    b_h, k_h = p.impedance[mode]
+    a, v = foot_iv.derivatives(theta, fs)
+    n = pat.delay_samples
     kr, br = pat._kr, pat.pp.resist_damping_nms
-    sel = frfmod.band_selection(frf, fit.band_hz, 0.8)
-    f = frf.f[sel]
-    s = 2j * np.pi * f
-    z = truth["I_hr"] * s**2 + truth["B_hr"] * s + truth["K_hr"] + (kr + br * s) * np.exp(-s * tau)
-    g = np.clip(frf.coherence[sel], 0.0, 0.999)
-    i, b, k = frfmod.best_second_order(f, z, np.sqrt(g / (1.0 - g)) * np.abs(frf.h[sel]))
-    return {"I_hr": i, "B_hr": b, "K_hr": k}
+    delayed = np.zeros_like(theta)
+    delayed[n:] = kr * theta[:-n] + br * v[:-n] if n else kr * theta + br * v
+    y_eff = p.foot_inertia * a + b_h * v + k_h * theta + delayed
+    fit = fit_foot(x, theta, y_eff, fs, n_split=0)
+    return {
+        "I_hr": fit.inertia + p.robot_inertia,
+        "B_hr": fit.damping + p.robot_damping,
+        "K_hr": fit.stiffness,
+    }
 
 
 # ----------------------------------------------------------------------------------------- whole protocol

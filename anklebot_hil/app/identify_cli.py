@@ -115,6 +115,17 @@ def all_(
     duration: Annotated[float, typer.Option(help="perturbation length per run, s (paper: 60)")] = 60.0,
     user: Annotated[list[str] | None, typer.Option(help="users (default: all in the profile)")] = None,
     seed: int = 0,
+    compare_study: Annotated[
+        bool,
+        typer.Option(
+            "--compare-study/--no-compare-study",
+            help="then run the study with the input and with the identified profile (same seeds, the "
+            "same emulated robot) and add the NRMSE comparison to report.md",
+        ),
+    ] = False,
+    study_duration: Annotated[
+        float | None, typer.Option(min=0.5, help="seconds per study session (default: the protocol's)")
+    ] = None,
 ) -> None:
     """Friction once, then every user x passive, resistive; writes identified.toml + report.md."""
     from anklebot_hil.app.identify import IdentifyError, identify_all
@@ -137,3 +148,40 @@ def all_(
     typer.echo(f"wall time {proto.wall_s:.0f} s; " + ", ".join(f"{k}: {v}" for k, v in written.items()))
     if "profile" not in written:
         raise typer.Exit(1)
+    if compare_study:
+        _compare(profile, Path(written["profile"]), output, seed, user, study_duration)
+
+
+def _compare(
+    profile: Path, identified: Path, output: Path, seed: int, users: list[str] | None, duration: float | None
+) -> None:
+    """Both studies, then the comparison section appended to report.md."""
+    import time
+
+    from anklebot_hil.app.identify_compare import comparison_section, run_comparison
+
+    t0 = time.perf_counter()
+    tasks: dict[str, int] = {}
+    with _bar() as bar:
+
+        def progress(name: str, done: int, total: int) -> None:
+            if name not in tasks:
+                tasks[name] = bar.add_task(f"study, {name} profile", total=total)
+            bar.update(tasks[name], completed=done)
+
+        c = run_comparison(
+            profile,
+            identified,
+            output,
+            plant_seed=seed,
+            seed=seed,
+            users=[int(u) for u in users] if users else range(1, 7),
+            duration_s=duration,
+            progress=progress,
+        )
+    with (output / "report.md").open("a") as f:
+        f.write("\n" + "\n".join(comparison_section(c, seed, seed)) + "\n")
+    typer.echo(
+        f"study comparison ({time.perf_counter() - t0:.0f} s): mean NRMSE ratio identified/default "
+        f"{c.mean_ratio:.2f}, never worse: {c.never_worse}; report: {output / 'report.md'}"
+    )

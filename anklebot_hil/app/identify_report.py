@@ -56,9 +56,11 @@ def impedance_section(results: list[ImpedanceResult]) -> list[str]:
     out = [
         "## Impedance (Section 2.3.1, Eq. 6; Table 2-like)",
         "",
-        "I_hr kg m^2, B_hr N m s/rad, K_hr N m/rad = robot + foot. Resistive 'effective' truth = "
-        "foot + the simulated patient's delayed resistance (k_r + b_r s) e^{-s tau}, best second-order "
-        "fit over the fitted band.",
+        "I_hr kg m^2, B_hr N m s/rad, K_hr N m/rad = robot + foot. Foot side by filtered instrumental "
+        "variables on the load cell (stick captures and the held command modelled), robot inertia from "
+        "the robot-side fit, B_r from the input profile. Resistive 'effective' truth = foot + the "
+        "simulated patient's delayed resistance (k_r + b_r s) e^{-s tau}, linearised: what the same fit "
+        "returns for that impedance applied to the measured angle.",
         "",
         "| user | mode | param | identified | 95 % CI | truth (plant) | error | effective truth "
         "| error vs effective |",
@@ -98,13 +100,23 @@ def impedance_section(results: list[ImpedanceResult]) -> list[str]:
             f"| {r.user} | {r.mode.name.lower()} | {c['I_hr']:.4g} | {c['B_hr']:.4g} "
             f"| {c['K_hr']:.4g} | {errs} |"
         )
-    out += ["", "Robot-side least squares (I_r, c_v, tau_c from tau_r + tau_int while sliding):", ""]
+    out += [
+        "",
+        "Robot-side least squares (I_r, c_v, tau_c from tau_r + tau_int while sliding) and the foot fit's "
+        "stick captures (gamma ~ I_h x mean speed at capture):",
+        "",
+    ]
     for r in results:
         if r.robot is not None:
+            foot = (
+                f"; foot: {r.foot_fit.captures} stick captures, gamma {r.foot_fit.gamma:.2e} N m s"
+                if r.foot_fit is not None
+                else ""
+            )
             out.append(
                 f"- user {r.user} {r.mode.name.lower()}: I_r {r.robot.inertia:.4g} kg m^2, "
                 f"c_v {r.robot.viscous_total:.3g} N m s/rad, tau_c {r.robot.coulomb:.3g} N m "
-                f"({r.robot.n_samples} samples)"
+                f"({r.robot.n_samples} samples){foot}"
             )
     return out + [""]
 
@@ -203,7 +215,10 @@ def write_outputs(proto: Protocol, profile: Profile, out_dir: Path, duration_s: 
         if r.values:
             users.setdefault(r.user, {})[r.mode.name.lower()] = r.values
     try:
-        prof, prov = identified_profile(profile, fric, users)
+        inertias = [r.robot.inertia for r in proto.impedance if r.robot is not None and r.values]
+        prof, prov = identified_profile(
+            profile, fric, users, float(np.median(inertias)) if inertias else None
+        )
     except IncompleteIdentification as exc:
         lines += ["", f"**identified.toml not written**: {exc}"]
     else:

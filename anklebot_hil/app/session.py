@@ -168,6 +168,7 @@ def run_emulated(
     stop: Callable[[], bool] | None = None,
     emulator: EmulatorKind = "process",
     keep_records: bool = True,
+    plant_seed: int | None = None,
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
 
@@ -180,7 +181,9 @@ def run_emulated(
     on shared memory (``emulator`` below); see :func:`make_bus_pair`.
 
     ``emulator_profile``: the profile the emulator derives its true plant from (default: ``profile``); a
-    daemon running an identified profile against the lab's original robot passes the original here.
+    daemon running an identified profile against the lab's original robot passes the original here;
+    ``plant_seed`` (lockstep and the threaded demo): the emulator's true plant from this seed instead of
+    ``seed`` (see :class:`~firmware_sim.firmware.Firmware`).
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
@@ -198,6 +201,8 @@ def run_emulated(
 
     if emulator not in ("process", "thread"):
         raise ValueError(f"emulator {emulator!r}: expected 'process' or 'thread'")
+    if plant_seed is not None and realtime and emulator == "process":
+        raise ValueError("plant_seed is for in-process emulators (lockstep or emulator='thread')")
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     fw: Firmware | EmulatorProcess
     d_bus: can.BusABC
@@ -228,6 +233,7 @@ def run_emulated(
             seed=seed,
             rate_hz=rate_hz,
             faults=plan,
+            plant_seed=plant_seed,
         )
     daemon = Daemon(
         profile,

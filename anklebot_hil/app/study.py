@@ -106,6 +106,7 @@ def run_session(
     drop_s: float,
     log_dir: str | None,
     emulator_profile_path: str | None = None,
+    plant_seed: int | None = None,
 ) -> dict:
     """One study session (in a worker process)."""
     from anklebot_hil.app.session import run_emulated
@@ -119,6 +120,7 @@ def run_session(
         duration_s=spec.duration_s,
         rate_hz=rate_hz,
         seed=spec.seed,
+        plant_seed=plant_seed,
     )
     ts = 1.0 / rate_hz
     out = {
@@ -164,8 +166,12 @@ def run_study(
     write_logs: bool = True,
     progress: Callable[[int, int, str], None] | None = None,
     emulator_profile_path: Path | None = None,
+    plant_seed: int | None = None,
 ) -> Path:
-    """Run the sessions, write ``out_dir/report.md`` (+ figures, observations.csv, logs/)."""
+    """Run the sessions, write ``out_dir/report.md`` (+ figures, observations.csv, logs/).
+
+    ``plant_seed``: every session's emulator draws its true robot and users from this seed (the robot
+    ``identify --seed S`` measured) instead of from the session's own seed."""
     from anklebot_hil.evaluation.report import write_report
 
     profile: Profile = load_profile(profile_path)
@@ -190,6 +196,7 @@ def run_study(
                 drop_s,
                 str(log_dir) if log_dir else None,
                 str(emulator_profile_path) if emulator_profile_path else None,
+                plant_seed,
             )
             for s in specs
         ]
@@ -211,6 +218,7 @@ def run_study(
         "profile": str(profile_path),
         "emulator_profile": str(emulator_profile_path or profile_path),
         "seed": seed,
+        "plant_seed": "per session" if plant_seed is None else plant_seed,
         "tuning_seeds": tuning_seeds(),
         "sessions": len(results),
         "rate_hz": rate_hz,

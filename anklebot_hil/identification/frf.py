@@ -109,12 +109,13 @@ def fit_second_order(
             f"(need {min_bins})"
         )
     i, b, k = _solve(frf, sel)
-    _check_physical(i, b, k)
+    check_physical(i, b, k)
     used = frf.f[sel]
     return SecondOrderFit(float(i), float(b), float(k), (float(used[0]), float(used[-1])), n)
 
 
-def _check_physical(i: float, b: float, k: float) -> None:
+def check_physical(i: float, b: float, k: float) -> None:
+    """Raise :class:`FitFailed` unless inertia and stiffness are > 0 and damping >= 0 (all finite)."""
     if not (np.isfinite(i) and np.isfinite(b) and np.isfinite(k)):
         raise FitFailed("non-finite fit")
     if i <= 0:
@@ -255,10 +256,13 @@ def _fit_with_cis(
             except FitFailed:
                 continue
             parts.append((p.inertia, p.damping, p.stiffness))
-    return frf, SecondOrderFit(fit.inertia, fit.damping, fit.stiffness, fit.band_hz, fit.n_bins, _ci(parts))
+    return frf, SecondOrderFit(
+        fit.inertia, fit.damping, fit.stiffness, fit.band_hz, fit.n_bins, segment_ci(parts)
+    )
 
 
-def _ci(parts: list[tuple[float, float, float]]) -> dict[str, float]:
+def segment_ci(parts: list[tuple[float, float, float]]) -> dict[str, float]:
+    """95 % CI half-widths (Student t) of the mean of per-segment (I, B, K) fits; {} for < 2 segments."""
     if len(parts) < 2:
         return {}
     arr = np.array(parts)

@@ -1,9 +1,12 @@
 """identified.toml: a complete device profile (same pydantic schema) with the identified values. Pure.
 
-Mapping (design notes): Eq. 6 gives robot + foot totals; the profile stores the foot's part, so
-``foot_inertia = I_hr - I_r`` and ``damping = B_hr - B_r`` with the input profile's robot constants
-(not separable from one FRF; stated per field in the provenance). The ramp's total viscous term
-``c_v = tau_v + B_r`` gives ``tau_v = c_v - B_r`` the same way. Cooperative = mean of passive and
+Mapping (design notes): the fits give robot + foot totals; the profile stores the foot's part, so
+``foot_inertia = I_hr(passive) - I_r`` with the robot-side fit's I_r (median over the runs; the
+input profile's when none is given) and ``damping = B_hr - B_r`` with the input profile's B_r (not
+separable from tau_v; stated per field in the provenance). The foot's inertia is a body constant: it
+comes from the passive runs, where the relaxed foot is the plant; the resistive I_hr is an effective
+value (the patient's delayed resistance, linearised, lowers it by ~10 %). The ramp's total viscous
+term ``c_v = tau_v + B_r`` gives ``tau_v = c_v - B_r`` the same way. Cooperative = mean of passive and
 resistive (paper Section 2.3.1; the profile's default when ``cooperative`` is unset).
 """
 
@@ -20,11 +23,13 @@ def identified_profile(
     base: Profile,
     friction: dict[str, float] | None,
     users: dict[str, dict[str, dict[str, float]]],
+    robot_inertia: float | None = None,
 ) -> tuple[Profile, dict[str, str]]:
     """(new profile, provenance ``field -> "identified" | "input profile: why"``).
 
     ``friction``: {static_nm, coulomb_nm, viscous_total_nms}; ``users``: user -> mode -> {I_hr, B_hr, K_hr}
-    for "passive" and "resistive". Raises :class:`IncompleteIdentification` naming what is missing.
+    for "passive" and "resistive"; ``robot_inertia``: I_r from the robot-side fits (None: the input
+    profile's). Raises :class:`IncompleteIdentification` naming what is missing.
     """
     missing = []
     if friction is None:
@@ -39,9 +44,16 @@ def identified_profile(
         )
     assert friction is not None
     d = base.model_dump(exclude={"source"})
-    ir, br = base.robot.inertia_kgm2, base.robot.damping_nms_per_rad
+    br = base.robot.damping_nms_per_rad
+    if robot_inertia is not None and robot_inertia > 0:
+        ir = robot_inertia
+        d["robot"]["inertia_kgm2"] = ir
+        ir_src = "identified (robot-side fit of the perturbation runs, median)"
+    else:
+        ir = base.robot.inertia_kgm2
+        ir_src = "input profile (no robot-side fit)"
     prov: dict[str, str] = {
-        "robot.inertia_kgm2": "input profile (I_r not separable from I_hr)",
+        "robot.inertia_kgm2": ir_src,
         "robot.damping_nms_per_rad": "input profile (B_r not separable from B_hr / tau_v)",
         "friction.stiction_velocity_rad_s": "input profile (below the encoder's velocity resolution)",
         "gravity": "input profile",
@@ -57,15 +69,14 @@ def identified_profile(
         if u not in d["users"]:
             continue
         du = d["users"][u]
-        inertias = [modes[m]["I_hr"] for m in ("passive", "resistive")]
-        du["foot_inertia_kgm2"] = max(sum(inertias) / 2.0 - ir, 1e-6)
-        prov[f"users.{u}.foot_inertia_kgm2"] = "identified (mean I_hr of passive, resistive) - input I_r"
+        du["foot_inertia_kgm2"] = max(modes["passive"]["I_hr"] - ir, 1e-6)
+        prov[f"users.{u}.foot_inertia_kgm2"] = "identified (passive I_hr - I_r)"
         for m in ("passive", "resistive"):
             du[m] = {
                 "damping_nms_per_rad": max(modes[m]["B_hr"] - br, 0.0),
                 "stiffness_nm_per_rad": modes[m]["K_hr"],
             }
-            prov[f"users.{u}.{m}"] = "identified (Eq. 6 fit); damping = B_hr - input B_r"
+            prov[f"users.{u}.{m}"] = "identified (load-cell fit); damping = B_hr - input B_r"
         du["cooperative"] = None
         prov[f"users.{u}.cooperative"] = "mean of passive and resistive (paper)"
         prov[f"users.{u}.mass_kg, com_m"] = "input profile"
