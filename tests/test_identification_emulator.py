@@ -89,3 +89,20 @@ def test_impedance_recovers_the_emulators_truth_within_5_percent(profile, seed, 
     for key in ("I_hr", "B_hr", "K_hr"):
         assert r.values[key] == pytest.approx(ref[key], rel=0.05), key
     assert r.foot_fit is not None and r.foot_fit.captures > 20 * 60  # the joint stuck and slipped
+
+
+def test_report_and_figures_of_one_short_run(profile, tmp_path):
+    """report.md tabulates the run (CI n/a for a short record), Fig. 4 is drawn, and no identified.toml
+    is written for an incomplete protocol, saying what is missing."""
+    from anklebot_hil.app.identify_report import write_outputs
+
+    r = ident.identify_impedance(profile, 1, "passive", duration_s=10.0, seed=3, log_dir=tmp_path / "logs")
+    assert not r.error and r.foot_frf is not None
+    written = write_outputs(ident.Protocol(impedance=[r]), profile, tmp_path, 10.0)
+    text = (tmp_path / "report.md").read_text()
+    assert "| 1 | passive | K_hr |" in text and "n/a (< 4 segments of 4 s)" in text
+    assert "stick captures" in text
+    assert "identified.toml not written" in text and "friction" in text
+    assert "profile" not in written and not (tmp_path / "identified.toml").exists()
+    assert (tmp_path / "fig4_frf.png").stat().st_size > 10_000
+    assert list((tmp_path / "logs").glob("*.mcap"))

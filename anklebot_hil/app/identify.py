@@ -364,6 +364,7 @@ class ImpedanceResult:
     closed_loop: dict[str, float] = field(default_factory=dict)  # paper's Eq. 6 on theta/tau_rand
     closed_loop_error: str = ""
     foot_fit: foot_iv.FootFit | None = None
+    foot_frf: frfmod.Frf | None = None  # theta / foot torque (Fig. 4)
     robot: RobotSide | None = None
 
 
@@ -443,6 +444,9 @@ def identify_impedance(
         res.error = str(exc)
         return res
     res.foot_fit, res.robot = foot, robot
+    # for Fig. 4: the foot's theta / torque through the instrument, stick-capture impulses taken out
+    corrected = -tau_lc - foot.gamma * foot_iv.capture_impulses(y, fs)
+    res.foot_frf = frfmod.instrumented_ratio(x, y, corrected, fs)
     br = profile.robot.damping_nms_per_rad
     res.values = {"I_hr": foot.inertia + robot.inertia, "B_hr": foot.damping + br, "K_hr": foot.stiffness}
     res.ci95 = {

@@ -75,8 +75,10 @@ def impedance_section(results: list[ImpedanceResult]) -> list[str]:
             eff = r.effective.get(p) if r.effective else None
             e_s = f"{eff:.4g}" if eff is not None else "-"
             e_err = _rel(v, eff) if eff is not None else "-"
+            ci = r.ci95[p]
+            ci_s = f"±{ci:.2g}" if np.isfinite(ci) else "n/a (< 4 segments of 4 s)"
             out.append(
-                f"| {r.user} | {r.mode.name.lower()} | {p} | {v:.4g} | ±{r.ci95[p]:.2g} | {t:.4g} | "
+                f"| {r.user} | {r.mode.name.lower()} | {p} | {v:.4g} | {ci_s} | {t:.4g} | "
                 f"{_rel(v, t)} | {e_s} | {e_err} |"
             )
     out += [
@@ -152,7 +154,7 @@ def fig4(results: list[ImpedanceResult], path: Path) -> None:
     ok = [r for r in results if r.frf is not None and r.fit is not None]
     if not ok:
         return
-    fig, axes = plt.subplots(3, len(ok), figsize=(4 * len(ok), 8), squeeze=False)
+    fig, axes = plt.subplots(4, len(ok), figsize=(4 * len(ok), 10.5), squeeze=False)
     for j, r in enumerate(ok):
         assert r.frf is not None and r.fit is not None
         sel = (r.frf.f > 0.3) & (r.frf.f < 100)
@@ -164,14 +166,25 @@ def fig4(results: list[ImpedanceResult], path: Path) -> None:
         axes[1, j].semilogx(f, np.degrees(np.angle(yinv)), lw=0.8)
         axes[1, j].semilogx(f, np.degrees(np.angle(model)), "r", lw=1.0)
         axes[2, j].semilogx(f, r.frf.coherence[sel], lw=0.8)
-        for a in axes[:, j]:
+        for a in axes[:3, j]:
             a.axvspan(*r.fit.band_hz, color="0.9")
+        if r.foot_frf is not None and r.foot_fit is not None:
+            ff = r.foot_frf.f[sel]
+            s = 2j * np.pi * ff
+            ft = r.foot_fit
+            axes[3, j].loglog(ff, np.abs(1.0 / r.foot_frf.h[sel]), lw=0.8, label="load cell")
+            axes[3, j].loglog(
+                ff, np.abs(ft.inertia * s**2 + ft.damping * s + ft.stiffness), "r", lw=1.0, label="foot fit"
+            )
+            axes[3, j].legend(fontsize=7)
+        axes[3, j].set_xlabel("Hz")
         axes[0, j].set_title(f"user {r.user} {r.mode.name.lower()}")
         axes[0, j].legend(fontsize=7)
     axes[0, 0].set_ylabel("|Y^-1| (N m/rad)")
     axes[1, 0].set_ylabel("phase (deg)")
     axes[2, 0].set_ylabel("coherence")
-    fig.suptitle("Y^-1(jw) (cf. paper Fig. 4); shaded: fitted band")
+    axes[3, 0].set_ylabel("foot |Z_h| (N m/rad)")
+    fig.suptitle("cf. paper Fig. 4: Y^-1 (shaded: fit band)\nbottom: the foot side, identified", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
