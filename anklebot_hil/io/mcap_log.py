@@ -43,6 +43,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from anklebot_hil.core.record import COL, RecordRing, record_fields
+from anklebot_hil.io.mcap_fast_add import AddMessage, fast_add_message
 from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
 from anklebot_hil.io.ports import AuditSource, FrameSource
 from anklebot_hil.io.streaming.fields import (
@@ -237,6 +238,7 @@ class McapLogger:
         self.path: Path | None = None
         self._fh: Any = None  # the open .mcap file (binary), None until start()
         self._writer: Writer | None = None
+        self._add_message: AddMessage | None = None
         self._index: PackedChunkIndexes | None = None
         self._ch: dict[str, int] = {}
         self._stop = threading.Event()
@@ -275,6 +277,7 @@ class McapLogger:
         # ~150 B per chunk, spilled to a hidden temporary file in the log dir, not ~1 kB in RAM
         self._index = pack_chunk_indexes(w, spill_dir=self.logdir)  # (io/mcap_packed_index.py)
         w.start(profile="", library=f"anklebot-hil/{_pkg_version('anklebot-hil')}")
+        self._add_message = fast_add_message(w)  # same bytes, ~1/3 the cost (io/mcap_fast_add.py)
         schemas = build_schemas()
 
         def channel(topic: str, schema_file: str) -> None:
@@ -330,6 +333,7 @@ class McapLogger:
             if self._index is not None:
                 self._index.close()
             self._writer = None
+            self._add_message = None
             self.closed = True
         return self.path
 
@@ -415,8 +419,8 @@ class McapLogger:
         return n
 
     def _add(self, topic: str, log_ns: int, data: bytes, seq: int = 0) -> None:
-        assert self._writer is not None
-        self._writer.add_message(self._ch[topic], log_ns, data, log_ns, seq & 0xFFFFFFFF)
+        assert self._add_message is not None
+        self._add_message(self._ch[topic], log_ns, data, log_ns, seq & 0xFFFFFFFF)
         self.counts[topic] += 1
 
     def _write_rows(self, rows: np.ndarray) -> None:
@@ -435,8 +439,8 @@ class McapLogger:
                         continue
                     sub, ns, cyc = sub[m], ns[m], cyc[m]
                 cid = self._ch[topic]
-                assert self._writer is not None
-                add = self._writer.add_message
+                add = self._add_message
+                assert add is not None
                 for lt, c, vals in zip(
                     ns.tolist(), cyc.tolist(), zip(*columns_json(sub, fields), strict=True), strict=True
                 ):
