@@ -39,7 +39,7 @@ def test_instrumented_ratio_removes_the_feedback_loop():
     inertia, damping, stiffness, kv = 0.016, 0.6, 20.0, 5.0
     theta = _zoh_response(u, inertia, damping, stiffness + kv, method="bilinear")  # no sampling lag
     tau_in = u - kv * theta
-    _, fit = F.identify_ratio(u, theta, tau_in, FS)
+    fit = F.fit_second_order(F.instrumented_ratio(u, theta, tau_in, FS))
     assert fit.stiffness == pytest.approx(stiffness, rel=0.01)
     assert fit.damping == pytest.approx(damping, rel=0.02)
 

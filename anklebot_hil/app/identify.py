@@ -471,7 +471,6 @@ def _effective_fit(run: Run, mode: Mode, x: np.ndarray, theta: np.ndarray, fs: f
     the second-order model the foot fit itself returns for a foot that is exactly that, i.e.
     :func:`fit_foot` on the torque those true constants give for the measured angle (report only)."""
     fw = run.fw
-    truth, _ = impedance_truth(run, mode)
     p = fw.params  # type: ignore[attr-defined]
     pat = fw.patient  # type: ignore[attr-defined]
     b_h, k_h = p.impedance[mode]

@@ -148,24 +148,6 @@ def identify_eq6(
     )
 
 
-def best_second_order(
-    f: np.ndarray, z: np.ndarray, weights: np.ndarray | None = None
-) -> tuple[float, float, float]:
-    """Least-squares (I, B, K) of ``I s^2 + B s + K`` to a known impedance ``z(j 2 pi f)``.
-
-    Used for the report's "effective truth"."""
-    w = 2.0 * np.pi * np.asarray(f)
-    wt = np.ones_like(w) if weights is None else np.asarray(weights)
-    a = np.zeros((2 * len(w), 3))
-    a[: len(w), 0] = -(w**2)
-    a[: len(w), 2] = 1.0
-    a[len(w) :, 1] = w
-    b = np.concatenate([z.real, z.imag])
-    ww = np.concatenate([wt, wt])
-    sol, *_ = np.linalg.lstsq(a * ww[:, None], b * ww, rcond=None)
-    return float(sol[0]), float(sol[1]), float(sol[2])
-
-
 def random_perturbation(
     duration_s: float,
     fs: float,
@@ -210,28 +192,6 @@ def instrumented_ratio(x: np.ndarray, y: np.ndarray, z: np.ndarray, fs: float, n
     with np.errstate(divide="ignore", invalid="ignore"):
         h = hy.h / hz.h
     return Frf(hy.f, h, np.minimum(hy.coherence, hz.coherence))
-
-
-def identify_ratio(
-    x: np.ndarray,
-    y: np.ndarray,
-    z: np.ndarray,
-    fs: float,
-    *,
-    nperseg: int = 8192,
-    band_hz: tuple[float, float] = (1.0, 30.0),
-    min_coherence: float = 0.8,
-    n_split: int = 4,
-) -> tuple[Frf, SecondOrderFit]:
-    """:func:`instrumented_ratio` + second-order fit, 95 % CIs from ``n_split`` segments."""
-    return _fit_with_cis(
-        lambda sl, nps: instrumented_ratio(x[sl], y[sl], z[sl], fs, nps),
-        len(x),
-        nperseg,
-        band_hz,
-        min_coherence,
-        n_split,
-    )
 
 
 def _fit_with_cis(
