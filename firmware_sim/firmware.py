@@ -42,6 +42,7 @@ from typing import NamedTuple
 from typing import Protocol as TypingProtocol
 
 import can
+import numpy as np
 
 from anklebot_hil.device.profile import Mode, Profile, load_profile
 from anklebot_hil.device.protocol import (
@@ -85,6 +86,13 @@ class Truth(NamedTuple):
     tau_friction: float
     mode: int
     stuck: bool
+
+
+def plant_rng(seed: int | None) -> np.random.Generator:
+    """The stream an emulator seeded ``seed`` draws its true plant from (the first of its three child
+    streams: plant, patient, sensors). ``Firmware(plant_seed=S)`` and reports that rebuild the plant of
+    ``identify --seed S`` use this one rule."""
+    return child_rngs(seed, 3)[0]
 
 
 class Firmware:
@@ -136,7 +144,7 @@ class Firmware:
         self.faults = faults
         r_plant, r_patient, r_sensors = child_rngs(seed, 3)
         if plant_seed is not None:  # the same robot and users in every session (identify --seed S)
-            r_plant = child_rngs(plant_seed, 3)[0]
+            r_plant = plant_rng(plant_seed)
         self.params: PlantParams = true_parameters(prof, user_id, r_plant, identification_error)
         if not foot_attached:  # unloaded robot (friction identification): no foot, no gravity, no patient
             self.params = dc_replace(

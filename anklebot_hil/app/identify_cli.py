@@ -155,7 +155,8 @@ def all_(
 def _compare(
     profile: Path, identified: Path, output: Path, seed: int, users: list[str] | None, duration: float | None
 ) -> None:
-    """Both studies, then the comparison section appended to report.md."""
+    """The three studies (input, identified, emulator-truth profile), then the comparison section
+    appended to report.md."""
     import time
 
     from anklebot_hil.app.identify_compare import comparison_section, run_comparison

@@ -60,17 +60,18 @@ def compare_tables(
 def true_profile(base: Profile, plant_seed: int) -> Profile:
     """The input profile with the emulator's true robot, friction and user impedances for
     ``plant_seed`` (what a perfect identification would write; gravity stays the profile's average)."""
-    from firmware_sim.noise import child_rngs
+    from firmware_sim.firmware import plant_rng
     from firmware_sim.plant import true_parameters
 
     d = base.model_dump(exclude={"source"})
     for u in base.users:
-        p = true_parameters(base, u, child_rngs(plant_seed, 3)[0])
+        p = true_parameters(base, u, plant_rng(plant_seed))
         du = d["users"][u]
         du["foot_inertia_kgm2"] = p.foot_inertia
         for m in Mode:
             b, k = p.impedance[m]
             du[m.name.lower()] = {"damping_nms_per_rad": b, "stiffness_nm_per_rad": k}
+    # robot and friction: the same for every user (one draw from the same stream); the last user's
     d["robot"].update(inertia_kgm2=p.robot_inertia, damping_nms_per_rad=p.robot_damping)
     d["friction"].update(
         static_nm=p.static_friction, coulomb_nm=p.coulomb_friction, viscous_nms_per_rad=p.viscous_friction

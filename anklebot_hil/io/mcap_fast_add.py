@@ -30,7 +30,6 @@ log = logging.getLogger(__name__)
 AddMessage = Callable[[int, int, bytes, int, int], None]
 
 _HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
-_OPCODE_MESSAGE = 0x05
 _FIXED = 2 + 4 + 8 + 8  # the record's fields before the data
 
 
@@ -49,22 +48,23 @@ class PackedMessageIndex(MessageIndex):
 
 def fast_add_message(writer: Writer) -> AddMessage:
     """``add(channel_id, log_time, data, publish_time, sequence)`` for a started chunked ``writer``."""
-    try:
+    try:  # the layout this function relies on (mcap 1.x)
         stats = writer._Writer__statistics  # type: ignore[attr-defined]
         builder = writer._Writer__chunk_builder  # type: ignore[attr-defined]
         chunk_size = writer._Writer__chunk_size  # type: ignore[attr-defined]
         maybe_finalize = writer._Writer__maybe_finalize_chunk  # type: ignore[attr-defined]
+        counts = stats.channel_message_counts
+        stats.message_count  # noqa: B018
         if builder is not None:
             indices = builder.message_indices
-            builder.record_writer._buffer.tell  # noqa: B018 - the layout check
-            stats.channel_message_counts, stats.message_count  # noqa: B018
+            builder.record_writer._buffer.tell  # noqa: B018
     except AttributeError:
         log.warning("mcap Writer layout not recognised: plain add_message (slower)")
         return writer.add_message
-    if builder is None:
+    if builder is None:  # no chunking
         return writer.add_message
-    counts = stats.channel_message_counts
     pack = _HEAD.pack
+    opcode = int(Opcode.MESSAGE)
 
     def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         # Writer.add_message: statistics
@@ -85,7 +85,7 @@ def fast_add_message(writer: Writer) -> AddMessage:
             index = indices[channel_id] = PackedMessageIndex(channel_id=channel_id, records=[])
         index.records.append((log_time, buf.tell()))
         builder.num_messages += 1
-        buf.write(pack(_OPCODE_MESSAGE, _FIXED + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(pack(opcode, _FIXED + len(data), channel_id, sequence, log_time, publish_time))
         buf.write(data)
         if buf.tell() > chunk_size:
             maybe_finalize()
