@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from anklebot_hil.core.controller import ImpedanceController
 from anklebot_hil.core.model import active_model, interaction_model
 from anklebot_hil.device.profile import Friction, Mode, load_profile
 from anklebot_hil.observers import GMO, KFMomentum, KFSine
@@ -29,20 +30,27 @@ def profile():
     return load_profile()
 
 
-def simulate(profile, seconds, tau_a_of_t, friction=True, amp=0.1745, kv=30.0, bv=5.0, mode=Mode.PASSIVE):
-    """Impedance control (Eq. 1, damping sign of Eq. 6) of the nominal plant on a sine reference.
+def simulate(
+    profile, seconds, tau_a_of_t, friction=True, amp=0.1745, kv=30.0, bv=5.0, mode=Mode.PASSIVE, ff=False
+):
+    """Impedance control (Eq. 1, damping sign of Eq. 6) of the nominal plant on a sine reference;
+    ``ff``: with the daemon's gravity and friction feed-forward (the profile's, as in the study).
 
     Returns (theta, dtheta, tau_r, tau_int, tau_a, stuck) arrays, one sample per cycle.
     """
     params = true_parameters(profile, 1, identification_error=0.0)
     plant = Plant(params, mode=mode, friction=friction)
+    ctrl = ImpedanceController(profile)
     n = int(round(seconds / TS))
     out = np.zeros((n, 6))
     th, dth = 0.0, 0.0
     for k in range(n):
         t = k * TS
         ref = amp * math.sin(W * t)
-        tau_r = kv * (ref - th) - bv * dth
+        if ff:
+            tau_r = ctrl.torque(ref, amp * W * math.cos(W * t), th, dth, kv, bv)[0]
+        else:
+            tau_r = kv * (ref - th) - bv * dth
         tau_a = tau_a_of_t(t)
         s = plant.step(tau_r, tau_a, TS)
         out[k] = (th, dth, tau_r, s.tau_int, tau_a, float(s.stuck))
@@ -130,7 +138,7 @@ def test_fast_path_allocates_nothing_and_is_deterministic(profile):
 
 def test_parameters_have_bounds():
     with pytest.raises(ValueError):
-        ObserverParams(sakf_gamma=-1.0)
+        ObserverParams(sakf_friction_s=-1.0)
     with pytest.raises(ValueError):
         ObserverParams(sakf_hold_s=5.0)
 
@@ -155,3 +163,132 @@ def test_the_default_bank_runs_it_in_a_lockstep_session_and_replays_bit_exact(pr
     setup = ReplaySetup(profile, 1.0 / 2000.0, bank.default_params())
     again = replay_records(rec, setup)
     assert np.array_equal(again, rec[:, cols])  # all eight estimates, bit for bit
+
+
+# ---------------------------------------------------------------- friction fit and reference following
+def effort_noise(sigma: float = 0.15, seed: int = 3):
+    """The relaxed patient's effort: 4 Hz low-pass noise (the emulator's), as a function of time."""
+    from firmware_sim.noise import LowPassNoise
+
+    noise = LowPassNoise(np.random.default_rng(seed), sigma, 4.0, TS)
+    cache: dict[float, float] = {}
+    return lambda t: cache.setdefault(t, noise.next())
+
+
+def reference_of(n: int, amp: float = 0.1745) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(n) * TS
+    return amp * np.sin(W * t), amp * W * np.cos(W * t)
+
+
+def run_ref(obs, data, ref, dref):
+    out = np.empty(len(data))
+    for k, (a, b, c) in enumerate(data[:, :3]):
+        obs.reference(float(ref[k]), float(dref[k]))
+        out[k] = obs.update(float(a), float(b), float(c))
+    return out
+
+
+def test_coulomb_fit_finds_the_plant_level_through_the_patients_effort_noise(profile):
+    from anklebot_hil.observers.coulomb_fit import CoulombFit
+
+    # the daemon's controller (with feed-forward) on the nominal plant, Coulomb level the profile's 3.76 N m
+    data = simulate(profile, 20.0, effort_noise(), ff=True)
+    ref, dref = reference_of(len(data))
+    m = active_model(profile, 1, Mode.PASSIVE)
+    fit = CoulombFit(TS, 30.0, m.inertia, m.gravity_mgx)
+    delta = m.friction.stiction_velocity_rad_s
+    seen = []
+    for k, (th, dth, tau) in enumerate(data[:, :3]):
+        fit.step(float(th), float(dth), float(tau), float(ref[k]), float(dref[k]), abs(dth) <= delta)
+        if k % 4000 == 0:
+            seen.append(fit.tau_c)
+    assert seen[1] is None  # 2 s of sliding data before the first estimate
+    assert fit.tau_c is not None and abs(fit.tau_c - profile.friction.coulomb_nm) < 0.15  # 4 %
+
+
+def test_sakf_learns_a_mismatched_coulomb_level_under_the_passive_model(profile):
+    data = simulate(profile, 20.0, effort_noise(), ff=True)
+    ref, dref = reference_of(len(data))
+    f = profile.friction
+    high = Friction(  # the observer's nominal level 12 % above the plant's
+        static_nm=f.static_nm * 1.12,
+        coulomb_nm=f.coulomb_nm * 1.12,
+        viscous_nms_per_rad=f.viscous_nms_per_rad,
+        stiction_velocity_rad_s=f.stiction_velocity_rad_s,
+    )
+    learnt = sakf(profile, "active", friction=high)
+    est = run_ref(learnt, data, ref, dref)
+    assert learnt.coulomb_correction_nm == pytest.approx(-0.12 * f.coulomb_nm, abs=0.1)
+    fixed = sakf(profile, "active", friction=high, sakf_friction_s=0.0)
+    est_fixed = run_ref(fixed, data, ref, dref)
+    assert fixed.coulomb_correction_nm == 0.0
+    k = slice(int(10.0 / TS), None)  # after the fit has its data; true tau_a is the effort noise
+    rms = np.sqrt(np.mean((est[k] - data[k, 4]) ** 2))
+    rms_fixed = np.sqrt(np.mean((est_fixed[k] - data[k, 4]) ** 2))
+    assert rms < 0.6 * rms_fixed, (rms, rms_fixed)
+
+
+def test_cooperative_stick_phase_follows_the_reference_where_holding_does_not(profile):
+    # a patient pushing with the reference (2 N m/rad x theta_ref) on a robot that sticks at reversals
+    g = 12.0
+    amp = 0.15
+    data = simulate(profile, 16.0, lambda t: g * amp * math.sin(W * t), amp=amp, mode=Mode.COOPERATIVE)
+    ref, dref = reference_of(len(data), amp)
+    stuck = data[:, 5] > 0.5
+    tau_int = data[:, 3]
+    sel = stuck & (np.abs(tau_int) > 0.5)
+    sel[: int(4.0 / TS)] = False
+    assert sel.sum() > 1000, "need long stick phases"
+    m_co = active_model(profile, 1, Mode.COOPERATIVE)
+    m_int = interaction_model(profile)
+
+    def frac_within(**params) -> float:
+        obs = StickAwareKF(m_int, ObserverParams(**params), TS, (W,), lumped=m_co, follow_in=[m_co])
+        est = run_ref(obs, data, ref, dref)
+        return float(np.mean(np.abs(est[sel] - tau_int[sel]) <= 0.2 * np.abs(tau_int[sel])))
+
+    following = frac_within()
+    holding = frac_within(sakf_follow_s=0.0)
+    assert following > 0.9, following
+    assert holding < 0.6, holding
+
+
+def test_a_retired_parameter_is_refused_with_its_replacement_and_dropped_from_old_logs(profile):
+    import orjson
+
+    from anklebot_hil.evaluation.replay import setup_from_log
+    from anklebot_hil.observers import bank
+
+    with pytest.raises(ValueError, match="sakf_friction_s"):
+        ObserverParams.model_validate({"sakf_gamma": 1e-3})
+    old = {**ObserverParams().model_dump(), "sakf_gamma": 1e-3}
+    del old["sakf_friction_s"], old["sakf_follow_s"]  # a log written before issue #14's fit
+    md = {
+        "profile": orjson.dumps(profile.model_dump(mode="json")).decode(),
+        "observer_params": orjson.dumps({name: old for name in bank.names()}).decode(),
+        "ts_s": "0.0005",
+    }
+    setup = setup_from_log(md, np.zeros((0, 1)))
+    assert setup.params[6].sakf_friction_s == ObserverParams().sakf_friction_s  # today's default
+
+
+def test_the_daemon_gives_it_the_reference_in_all_three_modes_and_replay_matches_bit_for_bit(profile):
+    from anklebot_hil.app.session import run_emulated
+    from anklebot_hil.core.record import COL
+    from anklebot_hil.evaluation.replay import ReplaySetup, replay_records
+    from anklebot_hil.observers import bank
+
+    # Exp 1 in 18 s: 6 s each of passive (the Coulomb fit), resistive, cooperative (following)
+    rec = run_emulated(profile, experiment=1, user=3, duration_s=18.0, seed=4).records
+    assert set(np.unique(rec[:, COL["mode"]]).astype(int)) == {0, 1, 2}
+    cols = [COL[c] for c in bank.columns()]
+    again = replay_records(rec, ReplaySetup(profile, 1.0 / 2000.0, bank.default_params()))
+    assert np.array_equal(again, rec[:, cols])  # the daemon fed the reference the replay reads
+    plain = ObserverParams(sakf_friction_s=0.0, sakf_follow_s=0.0)
+    without = replay_records(rec, ReplaySetup(profile, 1.0 / 2000.0, bank.default_params(plain)))
+    j = bank.columns().index("est_sakf_int_nm")
+    t = rec[:, COL["t_s"]]
+    for lo, hi in ((4.0, 6.0), (14.0, 18.0)):  # the fit's level in use; following in the cooperative
+        k = (t >= lo) & (t < hi)
+        assert np.max(np.abs(again[k, j] - without[k, j])) > 0.05, (lo, hi)
+    assert np.array_equal(again[:, :6], without[:, :6])  # the paper's six never see it

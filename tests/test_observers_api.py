@@ -17,6 +17,7 @@ from anklebot_hil.observers import (
     ESTIMATE_COLUMNS,
     GMO,
     INPUT_FIELDS,
+    TRAJECTORY_FIELDS,
     KFMomentum,
     KFSine,
     ObserverParams,
@@ -56,7 +57,8 @@ def test_default_set_order_matches_record_columns(profile):
     assert obs[3].model == active_model(profile, 1, Mode.PASSIVE)
     for o in obs:
         assert all(f in RECORD_FIELDS for f in o.inputs_used)
-        assert o.inputs_used == INPUT_FIELDS
+        # the SAKF also reads the daemon's reference (cooperative stick phases), the paper's three do not
+        assert o.inputs_used == (INPUT_FIELDS + TRAJECTORY_FIELDS if o.name == "sakf" else INPUT_FIELDS)
         json.dumps(o.describe())  # log metadata is plain data
     assert obs[1].n == 4 and default_observers(profile, 1, Mode.PASSIVE, W_GAIT, TS)[1].n == 8
 

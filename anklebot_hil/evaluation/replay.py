@@ -35,7 +35,15 @@ from anklebot_hil.io.mcap_damage import LogError, usable_note
 from anklebot_hil.io.mcap_recover import load_records, read_session_info
 from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import SetObserverParam
-from anklebot_hil.observers import INPUT_FIELDS, Observer, ObserverParams, ObserverSet, bank
+from anklebot_hil.observers import (
+    INPUT_FIELDS,
+    TRAJECTORY_FIELDS,
+    Observer,
+    ObserverParams,
+    ObserverSet,
+    bank,
+)
+from anklebot_hil.observers.base import RETIRED_PARAMS
 
 
 class ReplayError(ValueError):
@@ -120,6 +128,13 @@ def session_period(md: Mapping[str, str], records: np.ndarray, describe: list | 
     return 1.0 / round(1.0 / float(np.median(dt)))  # as the daemon: ts = 1 / rate_hz
 
 
+def _current(params: Any) -> Any:
+    """A log's parameter dict without the parameters retired since (:data:`RETIRED_PARAMS`)."""
+    if isinstance(params, Mapping):
+        return {k: v for k, v in params.items() if k not in RETIRED_PARAMS}
+    return params
+
+
 def setup_from_log(md: Mapping[str, str], records: np.ndarray, profile: Profile | None = None) -> ReplaySetup:
     """Profile, period, parameters and KF frequencies from a session's ``session`` metadata."""
     if profile is None:
@@ -139,14 +154,14 @@ def setup_from_log(md: Mapping[str, str], records: np.ndarray, profile: Profile 
     per_obs = _json(md, "observer_params")
     try:
         if describe:
-            params = bank.coerce_params([d["params"] for d in describe])
+            params = bank.coerce_params([_current(d["params"]) for d in describe])
         elif isinstance(per_obs, dict) and all(k in per_obs for k in names):
-            params = bank.coerce_params([per_obs[k] for k in names])
+            params = bank.coerce_params([_current(per_obs[k]) for k in names])
         else:
             cfg = _json(md, "configuration")
             # the service writes DaemonConfig.observers; older demo/session configs observer_params
             common = (cfg.get("observer_params") or cfg.get("observers")) if isinstance(cfg, dict) else None
-            params = bank.default_params(ObserverParams.model_validate(common or {}))
+            params = bank.default_params(ObserverParams.model_validate(_current(common or {})))
     except ValidationError as exc:
         raise ReplayError(f"the log's observer parameters do not validate: {exc}") from None
     omegas: dict[int, tuple[float, ...]] = {}
@@ -193,6 +208,7 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
     if n == 0:
         return out
     th_c, dth_c, tau_c = (COL[f] for f in INPUT_FIELDS)
+    ref_c, dref_c = (COL[f] for f in TRAJECTORY_FIELDS)
     users = records[:, COL["user"]]
     exps = records[:, COL["experiment"]]
     modes = records[:, COL["mode"]]
@@ -217,7 +233,9 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
         if m != mode:
             mode = Mode(int(m))
             observers.set_mode(mode)
-        out[k] = observers.step(float(row[th_c]), float(row[dth_c]), float(row[tau_c]))
+        out[k] = observers.step(
+            float(row[th_c]), float(row[dth_c]), float(row[tau_c]), float(row[ref_c]), float(row[dref_c])
+        )
     return out
 
 
@@ -308,7 +326,7 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
         note = usable_note(path, len(records))
     except LogError as exc:
         raise ReplayError(str(exc)) from None
-    for f in (*INPUT_FIELDS, "user", "mode", "experiment"):
+    for f in (*INPUT_FIELDS, *TRAJECTORY_FIELDS, "user", "mode", "experiment"):
         if not np.isfinite(records[:, COL[f]]).any():
             raise ReplayError(f"{path}: column {f} is missing")
     try:

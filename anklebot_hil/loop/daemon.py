@@ -536,7 +536,8 @@ class Daemon:
         self._receive(t)  # CAN in: decode, sequence numbers, freshness
         theta, dtheta, tau_r, tau_lc = self._sense()  # encoder, velocity filter, current, load cell
         mode, kv, bv, theta_ref, dtheta_ref = self._schedule(t)  # protocol segment and reference
-        ests = self.observers.step(theta, dtheta, tau_r)  # observers (never fed back into control)
+        # observers (never fed back into control); the SAKF also reads the reference
+        ests = self.observers.step(theta, dtheta, tau_r, theta_ref, dtheta_ref)
         if self.running:  # impedance controller + feed-forward (Eq. 1)
             tau_req, tau_ff = self.ctrl.torque(theta_ref, dtheta_ref, theta, dtheta, kv, bv)
         else:

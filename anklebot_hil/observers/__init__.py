@@ -15,6 +15,7 @@ from anklebot_hil.observers import bank
 from anklebot_hil.observers.bank import ObserverSet, all_active_models
 from anklebot_hil.observers.base import (
     INPUT_FIELDS,
+    TRAJECTORY_FIELDS,
     Observer,
     ObserverParams,
     run_offline,
@@ -30,6 +31,7 @@ __all__ = [
     "INPUT_FIELDS",
     "KFMomentum",
     "KFSine",
+    "TRAJECTORY_FIELDS",
     "Observer",
     "ObserverParams",
     "ObserverSet",

@@ -34,7 +34,7 @@ from pydantic import BaseModel, Field, create_model
 from anklebot_hil.core import record
 from anklebot_hil.core.model import NominalModel, active_model, interaction_model
 from anklebot_hil.device.profile import Mode, Profile
-from anklebot_hil.observers.base import Observer, ObserverParams
+from anklebot_hil.observers.base import TRAJECTORY_FIELDS, Observer, ObserverParams
 from anklebot_hil.observers.gmo import GMO
 from anklebot_hil.observers.kf_momentum import KFMomentum
 from anklebot_hil.observers.kf_sine import KFSine
@@ -282,6 +282,7 @@ class ObserverSet(list[Observer]):
         super().__init__(observers)
         self.active = dict(active)
         self.switching: list[Observer] = [o for o in self if o.kind == "active" or o.follows_user_model]
+        self.referenced: list[Observer] = [o for o in self if TRAJECTORY_FIELDS[0] in o.inputs_used]
 
     def set_mode(self, mode: Mode) -> None:
         """Switch the active-model observers to ``mode`` (call before the cycle's :meth:`step`)."""
@@ -289,8 +290,14 @@ class ObserverSet(list[Observer]):
         for obs in self.switching:
             obs.set_model(act)
 
-    def step(self, theta: float, dtheta: float, tau_r: float) -> list[float]:
-        """One cycle of every observer (Fig. 2 "observers"): the estimates in column order."""
+    def step(
+        self, theta: float, dtheta: float, tau_r: float, theta_ref: float = 0.0, dtheta_ref: float = 0.0
+    ) -> list[float]:
+        """One cycle of every observer (Fig. 2 "observers"): the estimates in column order.
+
+        The cycle's reference (Eq. 2) goes first to the observers that read it (the SAKF)."""
+        for obs in self.referenced:
+            obs.reference(theta_ref, dtheta_ref)
         return [obs.update(theta, dtheta, tau_r) for obs in self]
 
     def describe(self) -> list[dict[str, Any]]:
@@ -342,14 +349,24 @@ def _kf_factory(
 def _sakf_factory(
     model: NominalModel, params: Any, ts: float, omegas: Sequence[float], models: UserModels
 ) -> Observer:
-    """SAKF on either model; it learns the Coulomb level under every user's passive model."""
+    """SAKF on either model; it learns the Coulomb level under every user's passive model and follows
+    the reference through stick phases under every user's cooperative model."""
     passive = [m for (_, mode), m in models.items() if mode == Mode.PASSIVE]
+    coop = [m for (_, mode), m in models.items() if mode == Mode.COOPERATIVE]
     lumped = None if model.kind == "active" else next(iter(models.values()))
-    return StickAwareKF(model, params, ts, omegas, models=models, lumped=lumped, learn_friction_in=passive)
+    return StickAwareKF(
+        model, params, ts, omegas, models=models, lumped=lumped, learn_friction_in=passive, follow_in=coop
+    )
 
 
 #: the stick-aware KF's operator parameters (``set_observer_param sakf_int q 1e-3``)
-SAKF_PARAMS = {"q": "sakf_q", "r": "sakf_r", "hold_s": "sakf_hold_s", "gamma": "sakf_gamma"}
+SAKF_PARAMS = {
+    "q": "sakf_q",
+    "r": "sakf_r",
+    "hold_s": "sakf_hold_s",
+    "friction_s": "sakf_friction_s",
+    "follow_s": "sakf_follow_s",
+}
 
 
 def _register_builtins() -> None:

@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import scipy.linalg
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from anklebot_hil.core.model import NominalModel, eq4
 
@@ -34,6 +34,16 @@ from anklebot_hil.core.model import NominalModel, eq4
 #: cycle (record columns ``user`` and ``mode`` + the profile), the :meth:`Observer.describe` dict and
 #: the reset cycles, they are everything needed to replay an observer bit for bit.
 INPUT_FIELDS: tuple[str, str, str] = ("theta_rad", "dtheta_rad_s", "tau_r_nm")
+#: The reference columns an observer may also read (:meth:`Observer.reference`, before each update): the
+#: daemon's own reference trajectory (Eq. 2), known on the loop and recorded, so replay stays bit for bit
+TRAJECTORY_FIELDS: tuple[str, str] = ("theta_ref_rad", "dtheta_ref_rad_s")
+
+#: Parameters an earlier version had, with what replaced them. A configuration naming one is refused
+#: with this reason; replay drops them from an old log's metadata (the algorithm they tuned is gone).
+RETIRED_PARAMS: dict[str, str] = {
+    "sakf_gamma": "the SAKF's innovation LMS of the Coulomb level was replaced by an instrumented fit "
+    "(issue #14): set sakf_friction_s, its memory in seconds, instead",
+}
 
 
 class ObserverParams(BaseModel):
@@ -51,6 +61,15 @@ class ObserverParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _refuse_retired(cls, data: Any) -> Any:
+        if isinstance(data, Mapping):
+            for name in data:
+                if name in RETIRED_PARAMS:
+                    raise ValueError(f"{name} is no longer a parameter: {RETIRED_PARAMS[name]}")
+        return data
+
     gmo_k_i: float = Field(
         default=4.0, ge=0.1, le=100.0, description="GMO gain K_I (1/s), the residual's cut-off (Eq. 10)"
     )
@@ -62,12 +81,21 @@ class ObserverParams(BaseModel):
         default=0.0, ge=-100.0, le=0.0, description="KF-M disturbance dynamics A_d (1/s), 0 = random walk"
     )
     sakf_q: float = Field(default=1e-3, ge=1e-12, le=1e6, description="SAKF disturbance process noise")
-    sakf_r: float = Field(default=1e-6, ge=1e-15, le=1e3, description="SAKF momentum measurement noise")
+    sakf_r: float = Field(default=3e-6, ge=1e-15, le=1e3, description="SAKF momentum measurement noise")
     sakf_hold_s: float = Field(
         default=0.03, ge=0.0, le=1.0, description="SAKF smoothing (s) of the value held while stuck"
     )
-    sakf_gamma: float = Field(
-        default=1e-3, ge=0.0, le=1.0, description="SAKF Coulomb adaptation gain (0 = fixed Eq. 4 level)"
+    sakf_friction_s: float = Field(
+        default=30.0,
+        ge=0.0,
+        le=3600.0,
+        description="SAKF memory (s) of the online Coulomb fit under passive models (0 = the Eq. 4 level)",
+    )
+    sakf_follow_s: float = Field(
+        default=2.0,
+        ge=0.0,
+        le=60.0,
+        description="SAKF memory (s) of the cooperative torque-vs-reference fit used while stuck (0 = hold)",
     )
     fast_path: bool = Field(default=True, description="steady-state fixed-gain Kalman update (validated)")
 
@@ -268,6 +296,10 @@ class Observer(ABC):
     def update(self, theta: float, dtheta: float, tau_r: float) -> float:
         """One cycle: return ``d_hat`` (N m). Non-finite inputs are ignored (last estimate held)."""
 
+    def reference(self, theta_ref: float, dtheta_ref: float) -> None:  # noqa: B027 - optional hook
+        """The daemon's reference of this cycle (rad, rad/s), given before :meth:`update` to an observer
+        whose :attr:`inputs_used` include :data:`TRAJECTORY_FIELDS` (the others never get it)."""
+
     @abstractmethod
     def reset(self) -> None:
         """Forget the estimator state; the next update re-initialises from its inputs (``d_hat = 0``)."""
@@ -351,19 +383,27 @@ def run_offline(
     tau_r: Sequence[float] | np.ndarray,
     models: Sequence[NominalModel] | None = None,
     reset: bool = True,
+    theta_ref: Sequence[float] | np.ndarray | None = None,
+    dtheta_ref: Sequence[float] | np.ndarray | None = None,
 ) -> np.ndarray:
     """Re-run ``observer`` over recorded inputs; bit-identical to the loop given the same models.
 
     ``models[k]`` is the model in force at cycle k (None: keep the current one). The observer is
-    reset first unless ``reset`` is False.
+    reset first unless ``reset`` is False. ``theta_ref``, ``dtheta_ref`` (the record's reference) are
+    given to an observer that reads them (:data:`TRAJECTORY_FIELDS` in its ``inputs_used``), before
+    each update.
     """
     if reset:
         observer.reset()
     n = len(theta)
     out = np.empty(n)
     upd = observer.update
+    reads = theta_ref is not None and dtheta_ref is not None and TRAJECTORY_FIELDS[0] in observer.inputs_used
+    ref = observer.reference if reads else None
     for k in range(n):
         if models is not None:
             observer.set_model(models[k])
+        if ref is not None:
+            ref(float(theta_ref[k]), float(dtheta_ref[k]))  # type: ignore[index]
         out[k] = upd(float(theta[k]), float(dtheta[k]), float(tau_r[k]))
     return out

@@ -22,11 +22,28 @@ What it does (one algorithm for both nominal models):
   fixed-gain maps, chosen per cycle.
 * **Set-membership clamp while stuck.** Quasi-statically, a stuck joint bounds the disturbance:
   ``|tau_bar_nf + d| <= tau_s``. The published estimate is clamped into that interval.
+* **Following the reference while stuck (cooperative models only).** A patient asked to follow the
+  screen moves the ankle's torque with the reference, also while the joint is stuck, where the joint
+  tells nothing. While sliding, exponentially weighted moments (memory ``sakf_follow_s``) fit
+  ``tau_a ~ a + g theta_ref`` (the daemon's own reference, :meth:`reference`); through a stick phase
+  the held value moves by ``g (theta_ref - theta_ref at stick entry)``, then the clamp above. Measured
+  (issue #14, study seed 0, Exp 1 cooperative, six users, before the Coulomb fit below): NRMSE
+  0.118 -> 0.083, median lag 98 -> 9 ms; a fixed ``g = K_h`` (the equilibrium-point view) gave the
+  same 0.084, the fitted ``g`` needs no assumption about the patient. Not under the passive or
+  resistive models: there the patient is not asked to track, and the regression would read the
+  tracking controller's correlation as intent.
+* **Coulomb level learnt online (passive models only).**
+  :class:`~anklebot_hil.observers.coulomb_fit.CoulombFit`: an instrumental-variable fit of the
+  passive lumped model, instrumented by the reference, memory ``sakf_friction_s``; the level is used
+  under every model (friction belongs to the robot). Measured (study seed 7, Exp 1, six users,
+  interaction model): NRMSE passive 0.062 -> 0.044, cooperative 0.142 -> 0.101 against the
+  innovation LMS used before (the emulator's true level would give 0.035 and 0.088); the passive
+  median lag 74 -> 5 ms.
 * **Interaction output.** On the interaction model the same filter runs on the user's lumped model
-  and publishes ``tau_int = tau_a - (I_h theta'' + B_h dtheta + K_h theta + G(theta))`` (the foot
-  side of the design notes' coupled system), with ``theta''`` from the filter's own momentum
-  derivative. Its reference is the load cell, like the other interaction observers; the foot's
-  nominal impedance comes from the same profile entries as the active model's.
+  and publishes ``tau_int = tau_a - (B_h dtheta + K_h theta + G(theta))`` (the foot side of the
+  design notes' coupled system; ``I_h theta''`` is left out: it amplifies noise and is < 1 % here).
+  Its reference is the load cell, like the other interaction observers; the foot's nominal impedance
+  comes from the same profile entries as the active model's.
 
 Fast path as the KF (:mod:`anklebot_hil.observers.kf_sine`): with ``v = [x_prior; u; p_meas]`` one
 preallocated matrix-vector product per cycle gives the next prior and ``tau_a`` (two maps: sliding
@@ -44,12 +61,22 @@ from typing import Any
 import numpy as np
 
 from anklebot_hil.core.model import NominalModel
-from anklebot_hil.observers.base import ModelConsts, Observer, ObserverParams, steady_state_gain
+from anklebot_hil.observers.base import (
+    INPUT_FIELDS,
+    TRAJECTORY_FIELDS,
+    ModelConsts,
+    Observer,
+    ObserverParams,
+    steady_state_gain,
+)
+from anklebot_hil.observers.coulomb_fit import CoulombFit
 from anklebot_hil.observers.kf_sine import disturbance_companion
 
 #: ``anklebot-hil study --seed`` values the SAKF was developed and tuned on (the study report states
 #: them; other seeds are an evaluation)
-TUNED_ON_STUDY_SEEDS: tuple[int, ...] = (0,)
+TUNED_ON_STUDY_SEEDS: tuple[int, ...] = (0, 7)
+#: reference variance (rad^2) below which the reference has not moved enough to fit a slope on
+_MIN_REF_VAR = 1e-8
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +88,7 @@ class SAKFPlan:
     G_slide: np.ndarray  # (n + 1, n + 2): [x_prior_next; tau_a] from [x_prior; u; p]
     G_stick: np.ndarray
     learn_friction: bool  # adapt the Coulomb level under this model (the passive ones: tau_a ~ 0)
+    follow_reference: bool  # carry the torque-vs-reference fit through stick (the cooperative ones)
 
 
 def sakf_matrices(
@@ -107,6 +135,7 @@ class StickAwareKF(Observer):
 
     name = "sakf"
     follows_user_model = True
+    inputs_used = (*INPUT_FIELDS, *TRAJECTORY_FIELDS)
 
     def __init__(
         self,
@@ -117,8 +146,14 @@ class StickAwareKF(Observer):
         models: Iterable[NominalModel] | Mapping[Any, NominalModel] = (),
         lumped: NominalModel | None = None,
         learn_friction_in: Iterable[NominalModel] = (),
+        follow_in: Iterable[NominalModel] = (),
     ) -> None:
         self._learn_in = frozenset(learn_friction_in)
+        self._follow_in = frozenset(follow_in)
+        self._follow = False
+        self._ref = 0.0
+        self._dref = 0.0
+        self._coulomb: CoulombFit | None = None
         self.omegas = tuple(float(w) for w in omegas)
         self.n = 2 + 2 * len(self.omegas)
         self._output_kind = model.kind
@@ -174,6 +209,7 @@ class StickAwareKF(Observer):
             _fast_map(F, B, K, H),
             _fast_map(f_stick, B, k_stick, H),
             model in self._learn_in,
+            model in self._follow_in,
         )
 
     def _on_model(self, old: SAKFPlan | None, new: SAKFPlan) -> None:
@@ -182,8 +218,18 @@ class StickAwareKF(Observer):
         self._plan_g = (new.G_slide, new.G_stick)
         self._b_h = new.foot_damping
         self._hold_alpha = self.ts / (self.params.sakf_hold_s + self.ts)
-        self._gamma = self.params.sakf_gamma / self.ts if new.learn_friction else 0.0
         self._dc_max = 0.5 * c.coulomb_nm
+        self._learn = new.learn_friction and self.params.sakf_friction_s > 0.0
+        key = (c.inertia, c.gravity_mgx, self.params.sakf_friction_s)
+        if self._learn and (self._coulomb is None or self._coulomb.key != key):
+            # another user's passive model, or a new memory: the fit starts from its own data
+            self._coulomb = CoulombFit(self.ts, self.params.sakf_friction_s, c.inertia, c.gravity_mgx)
+        follow_s = self.params.sakf_follow_s
+        follow = new.follow_reference and follow_s > 0.0
+        if follow and not self._follow:
+            self._forget_follow()  # a new cooperative segment: the fit starts from its own data
+        self._follow = follow
+        self._follow_a = self.ts / follow_s if follow else 0.0
         if old is not None and old.consts.inertia != c.inertia and not self._fresh:
             self._v[0] *= c.inertia / old.consts.inertia  # momentum in the new inertia (bumpless)
 
@@ -195,11 +241,40 @@ class StickAwareKF(Observer):
         self._tau_a = 0.0
         self._held = 0.0
         self._dc = 0.0
+        self._was_stuck = False
+        self._ref0 = 0.0
+        self._g = 0.0
+        self._forget_follow()
+        if self._coulomb is not None:
+            self._coulomb.reset()
+
+    def _forget_follow(self) -> None:
+        # exponentially weighted moments of (theta_ref, tau_a) and their total weight
+        self._mw = self._mr = self._mt = self._mrr = self._mrt = 0.0
+
+    def reference(self, theta_ref: float, dtheta_ref: float) -> None:
+        if math.isfinite(theta_ref) and math.isfinite(dtheta_ref):
+            self._ref = theta_ref
+            self._dref = dtheta_ref
+
+    @property
+    def follow_gain_nm_per_rad(self) -> float:
+        """The fitted ``g`` of ``tau_a ~ a + g theta_ref`` used in the current or last stick phase."""
+        return self._g
 
     @property
     def coulomb_correction_nm(self) -> float:
         """The learnt Coulomb level minus the profile's (N m)."""
         return self._dc
+
+    def _follow_gain(self) -> float:
+        """Weighted least-squares slope of tau_a on theta_ref (0 until the reference has moved)."""
+        w = self._mw
+        if w <= 0.0:
+            return 0.0
+        mr, mt = self._mr / w, self._mt / w
+        var = self._mrr / w - mr * mr
+        return (self._mrt / w - mr * mt) / var if var > _MIN_REF_VAR else 0.0
 
     def update(self, theta: float, dtheta: float, tau_r: float) -> float:
         if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
@@ -225,9 +300,13 @@ class StickAwareKF(Observer):
         else:
             s = 1.0 if dtheta > 0.0 else -1.0
             f = (c.coulomb_nm + self._dc) * s + c.viscous * dtheta
-            # Coulomb level adapted online (LMS on the momentum innovation, regressor sgn(dtheta))
-            dc = self._dc - self._gamma * s * (p - v[0])
-            self._dc = self._dc_max if dc > self._dc_max else -self._dc_max if dc < -self._dc_max else dc
+        coulomb = self._coulomb if self._learn else None
+        if coulomb is not None:  # the Coulomb level, fitted under the passive models (coulomb_fit)
+            coulomb.step(theta, dtheta, tau_r, self._ref, self._dref, stuck)
+            tc = coulomb.tau_c
+            if tc is not None:
+                dc = tc - c.coulomb_nm
+                self._dc = self._dc_max if dc > self._dc_max else -self._dc_max if dc < -self._dc_max else dc
         u = nf - f
         v[n] = u
         v[n + 1] = p
@@ -238,13 +317,28 @@ class StickAwareKF(Observer):
         self._v_head, self._w_head = w_head, self._v_head
         self._tau_a = tau_a
         if stuck:
-            # publish the smoothed value from before the stick phase, held, clamped to the set
-            # that a stuck joint allows: |nf + tau_a| <= tau_s
+            # publish the smoothed value from before the stick phase, held (moved with the reference
+            # under a cooperative model), clamped to the set that a stuck joint allows:
+            # |nf + tau_a| <= tau_s
             lo, hi = -c.static_nm - nf, c.static_nm - nf
             h = self._held
+            if self._follow:
+                if not self._was_stuck:  # stick entry: the fit so far, and where the reference was
+                    self._ref0 = self._ref
+                    self._g = self._follow_gain()
+                h += self._g * (self._ref - self._ref0)
             tau_a = lo if h < lo else hi if h > hi else h
         else:
             self._held += self._hold_alpha * (tau_a - self._held)
+            if self._follow:
+                a = self._follow_a
+                r = self._ref
+                self._mw += a * (1.0 - self._mw)
+                self._mr += a * (r - self._mr)
+                self._mt += a * (tau_a - self._mt)
+                self._mrr += a * (r * r - self._mrr)
+                self._mrt += a * (r * tau_a - self._mrt)
+        self._was_stuck = stuck
         # interaction output: minus the foot side; I_h theta'' is left out (module docstring)
         d = tau_a - self._foot_w * (self._b_h * dtheta + c.stiffness * theta + g)
         self.d_hat = d
