@@ -92,3 +92,31 @@ def test_inproc_and_compiled_codecs_give_bit_identical_records(faults):
     assert old.shape == new.shape and old.shape[0] == 3000
     assert np.array_equal(old[:, keep], new[:, keep], equal_nan=True)
     assert np.isfinite(new[:, COL["est_kfm_int_nm"]]).all() and np.abs(new[:, COL["theta_rad"]]).max() > 0.05
+
+
+def test_the_packed_record_row_holds_every_column_where_record_fields_says():
+    from anklebot_hil.core.record import COL, RECORD_FIELDS
+    from anklebot_hil.loop.daemon import record_row
+    from anklebot_hil.observers import bank
+
+    rec = _session("inproc", compiled=True, seconds=0.5)
+    n = len(rec)
+    assert rec.shape[1] == len(RECORD_FIELDS) == record_row(len(RECORD_FIELDS)).size // 8
+    assert np.array_equal(rec[:, COL["cycle"]], np.arange(n))
+    assert np.allclose(np.diff(rec[:, COL["t_s"]]), 1 / 2000.0)
+    assert set(rec[:, COL["experiment"]]) == {1.0} and set(rec[:, COL["user"]]) == {1.0}
+    assert np.all(rec[:, COL["compute_s"]] > 0) and np.all(rec[:, COL["lateness_s"]] == 0)
+    assert np.all((rec[:, COL["seq_enc"]] >= 0) & (rec[:, COL["seq_enc"]] <= 255))
+    for c in bank.columns():  # the paper's six in the middle, the SAKF's after compute_s: all filled
+        assert np.isfinite(rec[:, COL[c]]).all() and np.ptp(rec[:, COL[c]]) > 0, c
+
+
+def test_record_row_refuses_a_layout_it_does_not_pack(monkeypatch):
+    from anklebot_hil.core.record import RECORD_FIELDS
+    from anklebot_hil.loop.daemon import record_row
+    from anklebot_hil.observers import bank
+
+    cols = bank.columns()
+    monkeypatch.setattr(bank, "columns", lambda: (cols[1], cols[0], *cols[2:]))
+    with pytest.raises(RuntimeError, match="layout"):
+        record_row(len(RECORD_FIELDS))

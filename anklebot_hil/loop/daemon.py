@@ -12,6 +12,7 @@ reads through shared memory.
 from __future__ import annotations
 
 import errno
+import struct
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -187,7 +188,8 @@ class Daemon:
         self._staging_failed = 0  # failures since the last cycle (SafetyInput.staging_failures)
         self.log_health: Any = None  # Outputs.attach: shared int, 1 = the MCAP log cannot be written
         self.staging_last_error: str | None = None
-        self._est_cols: slice | list[int] = slice(0)
+        self._row = record_row(self.ring.buf.shape[1])
+        self._no_estimates = (NAN,) * len(bank.columns())
         # experiment
         self.experiment: Experiment | None = None
         self.user = user
@@ -227,7 +229,6 @@ class Daemon:
             trajectory = exp.make_trajectory(self._ramp_s)
             mode0 = exp.segments[0].mode
             observers = bank.build(self.profile, user, mode0, trajectory.omegas, self.ts, self.obs_params)
-            est_cols = _column_index([COL[c] for c in bank.columns()])
 
             def apply() -> None:
                 self.experiment = exp
@@ -237,7 +238,6 @@ class Daemon:
                 self._mode = mode0
                 self.active = observers.active
                 self.observers = observers
-                self._est_cols = est_cols
                 self.exp_t0 = self.t_now
                 self.running = start_now
                 self.finished = False
@@ -552,34 +552,21 @@ class Daemon:
         tau_cmd = dec.tau_out if enable else 0.0
         self.tau_cmd = tau_cmd
         self._transmit(t, tau_cmd, enable, theta_ref, mode)  # CAN out: command, heartbeat, display
-        row = self.ring.slot()
-        row[COL["cycle"]] = self.cycle_no
-        row[COL["t_s"]] = t
-        row[COL["experiment"]] = self.experiment.number if self.experiment is not None else 0
-        row[COL["user"]] = self.user
-        row[COL["mode"]] = int(mode)
-        row[COL["theta_ref_rad"]] = theta_ref
-        row[COL["dtheta_ref_rad_s"]] = dtheta_ref
-        row[COL["theta_rad"]] = theta
-        row[COL["dtheta_rad_s"]] = dtheta
-        row[COL["tau_r_nm"]] = tau_r
-        row[COL["tau_cmd_nm"]] = tau_cmd
-        row[COL["tau_ff_nm"]] = tau_ff
-        row[COL["tau_lc_nm"]] = tau_lc
-        row[COL["motor_enabled"]] = 1.0 if enable else 0.0
-        row[COL["kv_nm_per_rad"]] = kv
-        row[COL["bv_nms_per_rad"]] = bv
-        row[self._est_cols] = ests
-        row[COL["true_theta_rad"] : COL["true_tau_a_nm"] + 1] = self.truth
-        row[COL["flags"]] = dec.flags
-        row[COL["severity"]] = dec.severity
-        row[COL["seq_enc"]] = self._slots["encoder"].seq
-        row[COL["seq_cur"]] = self._slots["current"].seq
-        row[COL["seq_lc"]] = self._slots["load_cell"].seq
-        row[COL["seq_cmd"]] = self.cmd_seq
-        row[COL["lateness_s"]] = lateness
+        # record: the whole row in one struct.pack_into (RECORD_FIELDS order: the paper's six estimates
+        # in the middle, the others after compute_s); no estimates before an experiment: NaN
+        e = ests if ests else self._no_estimates
+        tr = self.truth
+        slots = self._slots
         compute = time.perf_counter() - c0
-        row[COL["compute_s"]] = compute
+        self._row.pack_into(
+            self.ring.slot(), 0,  # type: ignore[arg-type]  # an ndarray row is a writable buffer
+            self.cycle_no, t, self.experiment.number if self.experiment is not None else 0, self.user,
+            int(mode), theta_ref, dtheta_ref, theta, dtheta, tau_r, tau_cmd, tau_ff, tau_lc,
+            1.0 if enable else 0.0, kv, bv, e[0], e[1], e[2], e[3], e[4], e[5],
+            tr[0], tr[1], tr[2], tr[3], dec.flags, dec.severity,
+            slots["encoder"].seq, slots["current"].seq, slots["load_cell"].seq, self.cmd_seq,
+            lateness, compute, *e[6:],
+        )  # fmt: skip
         self.ring.commit()
         self.cycle_no += 1
         if self.inbox is not None:
@@ -689,8 +676,13 @@ class Daemon:
             self.sim_link.display(theta_ref, int(mode))
 
 
-def _column_index(cols: list[int]) -> slice | list[int]:
-    """A slice when the estimate columns are contiguous (the built-in six), else the index list."""
-    if cols and cols == list(range(cols[0], cols[0] + len(cols))):
-        return slice(cols[0], cols[0] + len(cols))
-    return cols
+def record_row(width: int) -> struct.Struct:
+    """The packer of one record row (float64 x ``width``), after checking the layout it assumes: the
+    bank's estimates are the paper's six in RECORD_FIELDS' middle, then every column after
+    ``compute_s`` (the SAKF's and any registered observer's, in bank order)."""
+    cols = [COL[c] for c in bank.columns()]
+    head = COL["compute_s"] + 1
+    paper = list(range(COL["est_gmo_int_nm"], COL["est_kfm_act_nm"] + 1))
+    if cols[:6] != paper or cols[6:] != list(range(head, width)):
+        raise RuntimeError(f"record layout {cols} (width {width}) is not the one Daemon.cycle packs")
+    return struct.Struct(f"={width}d")
