@@ -77,12 +77,14 @@ def sakf(profile, kind, friction=None, **params):
 def test_zero_disturbance_stays_at_zero_through_stick_and_slip(profile):
     data = simulate(profile, 12.0, lambda t: 0.0)
     assert 0.1 < data[:, 5].mean() < 0.9, "the robot must both stick and slide in this run"
-    est = run(sakf(profile, "active"), data)
+    obs = sakf(profile, "active")
+    est = run_ref(obs, data, *reference_of(len(data)))  # as the daemon runs it: the Coulomb fit on
     after = est[int(2.0 / TS) :]
     # N m, against a +-4.7 N m motor torque; brief transients (a few ms) at each breakaway
     assert np.sqrt(np.mean(after**2)) < 0.05
     assert np.percentile(np.abs(after), 99) < 0.2
     assert np.max(np.abs(after)) < 0.5
+    assert abs(obs.coulomb_correction_nm) < 0.1  # the plant has the profile's level
 
 
 def test_sine_disturbance_tracked_on_a_friction_free_plant(profile):
@@ -117,7 +119,7 @@ def test_stick_phase_estimate_stays_near_the_interaction_torque_where_the_paper_
     def frac_within(est: np.ndarray) -> float:
         return float(np.mean(np.abs(est[sel] - ref[sel]) <= 0.2 * np.abs(ref[sel])))
 
-    ours = frac_within(run(sakf(profile, "interaction"), data))
+    ours = frac_within(run_ref(sakf(profile, "interaction"), data, *reference_of(len(data), 0.15)))
     m_int = interaction_model(profile)
     paper = {
         "gmo": frac_within(run(GMO(m_int, ObserverParams(), TS), data)),
