@@ -255,14 +255,20 @@ def test_cooperative_stick_phase_follows_the_reference_where_holding_does_not(pr
     assert holding < 0.6, holding
 
 
-def test_a_retired_parameter_is_refused_with_its_replacement_and_dropped_from_old_logs(profile):
+def test_a_retired_parameter_is_refused_with_its_replacement_and_dropped_from_old_logs(profile, tmp_path):
     import orjson
 
+    from anklebot_hil.device.config import load_config
+    from anklebot_hil.device.profile import ProfileError
     from anklebot_hil.evaluation.replay import setup_from_log
     from anklebot_hil.observers import bank
 
     with pytest.raises(ValueError, match="sakf_friction_s"):
         ObserverParams.model_validate({"sakf_gamma": 1e-3})
+    cfg = tmp_path / "daemon.toml"  # the service's configuration: refused at start, file and field named
+    cfg.write_text("[observers]\nsakf_gamma = 0.001\n")
+    with pytest.raises(ProfileError, match=r"daemon\.toml: observers: .*sakf_gamma.*sakf_friction_s"):
+        load_config(cfg)
     old = {**ObserverParams().model_dump(), "sakf_gamma": 1e-3}
     del old["sakf_friction_s"], old["sakf_follow_s"]  # a log written before issue #14's fit
     md = {
