@@ -260,7 +260,7 @@ def test_a_retired_parameter_is_refused_with_its_replacement_and_dropped_from_ol
 
     from anklebot_hil.device.config import load_config
     from anklebot_hil.device.profile import ProfileError
-    from anklebot_hil.evaluation.replay import setup_from_log
+    from anklebot_hil.evaluation.replay import changes_from_log, setup_from_log
     from anklebot_hil.observers import bank
 
     with pytest.raises(ValueError, match="sakf_friction_s"):
@@ -278,6 +278,9 @@ def test_a_retired_parameter_is_refused_with_its_replacement_and_dropped_from_ol
     }
     setup = setup_from_log(md, np.zeros((0, 1)))
     assert setup.params[6].sakf_friction_s == ObserverParams().sakf_friction_s  # today's default
+    applied = {"verb": "observer_param_applied", "args": {"observer": "sakf_int", "cycle": 10, "value": 0.01}}
+    log = [{**applied, "args": {**applied["args"], "field": f}} for f in ("sakf_gamma", "sakf_q")]
+    assert changes_from_log(log) == [(10, 6, "sakf_q", 0.01)]  # a retired field's change is left out
 
 
 def test_the_daemon_gives_it_the_reference_in_all_three_modes_and_replay_matches_bit_for_bit(profile):

@@ -249,12 +249,14 @@ def _apply_change(observers: Sequence[Observer], change: tuple[int, int, str, fl
 
 
 def changes_from_log(operator: Iterable[Mapping[str, Any]]) -> list[tuple[int, int, str, float]]:
-    """The ``observer_param_applied`` entries of a session's ``/operator`` channel (loop/param_log.py)."""
+    """The ``observer_param_applied`` entries of a session's ``/operator`` channel (loop/param_log.py);
+    changes of a parameter retired since (:data:`RETIRED_PARAMS`) are left out, as in the metadata."""
     out = []
     for m in operator:
         a = m.get("args") or {}
         names = bank.names()
-        if m.get("verb") == param_log.APPLIED and a.get("observer") in names:
+        retired = a.get("field") in RETIRED_PARAMS
+        if m.get("verb") == param_log.APPLIED and a.get("observer") in names and not retired:
             out.append((int(a["cycle"]), names.index(a["observer"]), str(a["field"]), float(a["value"])))
     return out
 
