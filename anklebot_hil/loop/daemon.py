@@ -189,7 +189,6 @@ class Daemon:
         self.log_health: Any = None  # Outputs.attach: shared int, 1 = the MCAP log cannot be written
         self.staging_last_error: str | None = None
         self._row = record_row(self.ring.buf.shape[1])
-        self._no_estimates = (NAN,) * len(bank.columns())
         # experiment
         self.experiment: Experiment | None = None
         self.user = user
@@ -553,8 +552,8 @@ class Daemon:
         self.tau_cmd = tau_cmd
         self._transmit(t, tau_cmd, enable, theta_ref, mode)  # CAN out: command, heartbeat, display
         # record: the whole row in one struct.pack_into (RECORD_FIELDS order: the paper's six estimates
-        # in the middle, the others after compute_s); no estimates before an experiment: NaN
-        e = ests if ests else self._no_estimates
+        # in the middle, the others after compute_s)
+        e = ests
         tr = self.truth
         slots = self._slots
         compute = time.perf_counter() - c0
