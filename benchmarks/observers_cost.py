@@ -52,7 +52,7 @@ def _time(observers, samples) -> tuple[np.ndarray, np.ndarray]:
     total = np.empty(n)
     ups = [o.update for o in observers]
     # the reference hook, for the observers that read it (timed with their update), else None
-    refs = [o.reference if o in observers.referenced else None for o in observers]
+    refs = [o.reference if o.reads_reference else None for o in observers]
     clock = time.perf_counter_ns
     gc.disable()
     try:

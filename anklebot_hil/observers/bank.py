@@ -34,7 +34,7 @@ from pydantic import BaseModel, Field, create_model
 from anklebot_hil.core import record
 from anklebot_hil.core.model import NominalModel, active_model, interaction_model
 from anklebot_hil.device.profile import Mode, Profile
-from anklebot_hil.observers.base import TRAJECTORY_FIELDS, Observer, ObserverParams
+from anklebot_hil.observers.base import Observer, ObserverParams
 from anklebot_hil.observers.gmo import GMO
 from anklebot_hil.observers.kf_momentum import KFMomentum
 from anklebot_hil.observers.kf_sine import KFSine
@@ -282,7 +282,7 @@ class ObserverSet(list[Observer]):
         super().__init__(observers)
         self.active = dict(active)
         self.switching: list[Observer] = [o for o in self if o.kind == "active" or o.follows_user_model]
-        self.referenced: list[Observer] = [o for o in self if TRAJECTORY_FIELDS[0] in o.inputs_used]
+        self.referenced: list[Observer] = [o for o in self if o.reads_reference]
 
     def set_mode(self, mode: Mode) -> None:
         """Switch the active-model observers to ``mode`` (call before the cycle's :meth:`step`)."""

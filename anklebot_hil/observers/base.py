@@ -300,6 +300,11 @@ class Observer(ABC):
         """The daemon's reference of this cycle (rad, rad/s), given before :meth:`update` to an observer
         whose :attr:`inputs_used` include :data:`TRAJECTORY_FIELDS` (the others never get it)."""
 
+    @property
+    def reads_reference(self) -> bool:
+        """Whether :meth:`reference` is called: :attr:`inputs_used` include :data:`TRAJECTORY_FIELDS`."""
+        return TRAJECTORY_FIELDS[0] in self.inputs_used
+
     @abstractmethod
     def reset(self) -> None:
         """Forget the estimator state; the next update re-initialises from its inputs (``d_hat = 0``)."""
@@ -398,7 +403,7 @@ def run_offline(
     n = len(theta)
     out = np.empty(n)
     upd = observer.update
-    reads = theta_ref is not None and dtheta_ref is not None and TRAJECTORY_FIELDS[0] in observer.inputs_used
+    reads = theta_ref is not None and dtheta_ref is not None and observer.reads_reference
     ref = observer.reference if reads else None
     for k in range(n):
         if models is not None:
