@@ -71,7 +71,7 @@ def true_profile(base: Profile, plant_seed: int) -> Profile:
         for m in Mode:
             b, k = p.impedance[m]
             du[m.name.lower()] = {"damping_nms_per_rad": b, "stiffness_nm_per_rad": k}
-    # robot and friction: the same for every user (one draw from the same stream); the last user's
+    # robot and friction: the same for every user (one draw from the same stream), so the last user's p
     d["robot"].update(inertia_kgm2=p.robot_inertia, damping_nms_per_rad=p.robot_damping)
     d["friction"].update(
         static_nm=p.static_friction, coulomb_nm=p.coulomb_friction, viscous_nms_per_rad=p.viscous_friction
