@@ -89,8 +89,9 @@ def test_random_payloads_decode_equal(name, data):
 @given(data=st.data())
 @pytest.mark.parametrize("name", NAMES)
 def test_out_of_range_rejected_exactly_as_before(name, data):
-    """Any float, any signal: the compiled packer refuses a value iff the cantools path did (DBC range
-    with cantools' 1e-6 LSB tolerance, then cantools encode), and encodes the same bytes otherwise."""
+    """Any float, int or bool, any signal: the compiled packer refuses a value iff the cantools path
+    did (DBC range with cantools' 1e-6 LSB tolerance, then cantools encode), and encodes the same
+    bytes otherwise."""
     msg = MESSAGES[name]
     base = [0 if (s.minimum or 0) <= 0 <= (s.maximum or 0) else s.minimum for s in msg.signals]
     i = data.draw(st.integers(0, len(base) - 1))
@@ -100,6 +101,9 @@ def test_out_of_range_rejected_exactly_as_before(name, data):
         st.one_of(
             st.floats(s.minimum - span, s.maximum + span),
             st.sampled_from([s.minimum - abs(s.scale) * 2e-6, s.maximum + abs(s.scale) * 2e-6]),
+            # exact ints and bools (the compiled packer's one-test path for unscaled signals)
+            st.integers(math.floor(s.minimum - span), math.ceil(s.maximum + span)),
+            st.booleans(),
         )
     )
     base[i] = v

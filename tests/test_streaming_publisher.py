@@ -346,9 +346,24 @@ def test_default_config_is_loopback_without_multicast() -> None:
 
 def test_publisher_survives_torn_rows(rig) -> None:
     ring, pub, rx, _ = rig
+    # warm up first: on a loaded host a fresh subscriber's route may still lose the first batch (see
+    # assert_contiguous), which would look like the torn row stopping the publisher
+    k = 0
+    deadline = time.monotonic() + 10
+    while not rx.msgs["state"]:
+        assert time.monotonic() < deadline, "no batch ever arrived"
+        fill(ring, k)
+        k += 1
+        time.sleep(0.02)
+    n0 = -1
+    while n0 != (n0 := sum(m["count"] for m in rx.msgs["state"])):  # the warm-up's batches in flight
+        time.sleep(0.3)
     row = ring.slot()
     row[:] = np.nan
     ring.commit()
-    fill(ring, 1)
-    wait_rows(rx, "state", 2)
-    assert sum(m["count"] for m in rx.msgs["state"]) == 2 and pub.put_errors == 0
+    fill(ring, k + 1)
+    deadline = time.monotonic() + 10
+    while sum(m["count"] for m in rx.msgs["state"]) < n0 + 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert sum(m["count"] for m in rx.msgs["state"]) == n0 + 2 and pub.put_errors == 0
+    assert rx.msgs["state"][-1]["seq_first"] == k + 1  # the row after the torn one, in its own batch

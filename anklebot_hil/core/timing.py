@@ -11,7 +11,9 @@ class Histogram:
     def __init__(self, bin_s: float = 5e-6, max_s: float = 0.05) -> None:
         self.bin_s = bin_s
         self.nbins = int(round(max_s / bin_s))
-        self.counts = np.zeros(self.nbins + 1, dtype=np.int64)  # last bin = overflow
+        # last bin = overflow; a list: incrementing a numpy element costs ~3x a list item (two numpy
+        # scalars per add), and this runs three times per cycle
+        self.counts: list[int] = [0] * (self.nbins + 1)
         self.n = 0
         self.max = 0.0
         self.sum = 0.0

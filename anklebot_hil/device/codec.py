@@ -8,7 +8,9 @@ functions for it:
 - ``pack(v0, v1, ...) -> bytes``: signals positional in wire order, each checked against the same
   bounds :mod:`anklebot_hil.device.protocol` used before (the DBC range widened by cantools' 1e-6 LSB
   tolerance, isinstance int/float), scaled exactly as cantools scales (same expressions, same
-  rounding), masked into one integer and written with ``int.to_bytes`` (little-endian);
+  rounding), masked into one integer and written with ``int.to_bytes`` (little-endian). An exact
+  ``int`` for an unscaled signal (flags, counters) inside both its ranges takes one test instead
+  (its raw value is itself: the same bytes, a third of the time);
 - ``unpack(data) -> dict``: ``int.from_bytes`` once, shift/mask/sign-extend per signal, scaled with
   cantools' own expression ``raw * scale + offset`` (so values are equal, type included).
 
@@ -18,6 +20,7 @@ stay on cantools. The tests compare every frame against cantools on range limits
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -68,6 +71,15 @@ def _raw_expr(conv: Any, v: str, k: int) -> str:
     return f"round(({v} - OFF{k}) / SC{k})"
 
 
+def _identity_int_range(conv: Any, lo: float, hi: float, rmin: int, rmax: int) -> tuple[int, int] | None:
+    """For an identity conversion, the ints ``v`` the general path accepts with raw ``round(v) == v``:
+    ``lo <= v <= hi`` and ``rmin <= v <= rmax`` (None: no such fast path for this signal)."""
+    if type(conv) is not IdentityConversion or not (math.isfinite(lo) and math.isfinite(hi)):
+        return None
+    a, b = max(math.ceil(lo), rmin), min(math.floor(hi), rmax)
+    return (a, b) if a <= b else None
+
+
 def _int_raw(value: float, offset: int, scale: int) -> int:
     raw = value - offset
     quotient, remainder = divmod(raw, scale)
@@ -95,13 +107,23 @@ def compile_codec(msg: DbcMessage, bounds: tuple[tuple[float, float], ...]) -> C
         ns.update({f"LO{k}": lo, f"HI{k}": hi, f"SC{k}": conv.scale, f"OFF{k}": conv.offset})
         ns[f"N{k}"] = s.name
         v = args[k]
-        pack_lines += [
-            f"    if not (isinstance({v}, (int, float)) and LO{k} <= {v} <= HI{k}):",
-            f"        raise _Err(N{k}, {v}, LO{k}, HI{k})",
-            f"    r{k} = {_raw_expr(conv, v, k)}",
-            f"    if not {rmin} <= r{k} <= {rmax}:",
-            f"        raise _Err(N{k}, {v}, LO{k}, HI{k})",
+        general = [
+            f"if not (isinstance({v}, (int, float)) and LO{k} <= {v} <= HI{k}):",
+            f"    raise _Err(N{k}, {v}, LO{k}, HI{k})",
+            f"r{k} = {_raw_expr(conv, v, k)}",
+            f"if not {rmin} <= r{k} <= {rmax}:",
+            f"    raise _Err(N{k}, {v}, LO{k}, HI{k})",
         ]
+        int_range = _identity_int_range(conv, lo, hi, rmin, rmax)
+        if int_range is None:
+            pack_lines += ["    " + line for line in general]
+        else:  # an exact int inside both ranges is its own raw value (flags, counters): one test
+            pack_lines += [
+                f"    if type({v}) is int and {int_range[0]} <= {v} <= {int_range[1]}:",
+                f"        r{k} = {v}",
+                "    else:",
+                *("        " + line for line in general),
+            ]
         words.append(f"(r{k} & {mask:#x}) << {start}" if start else f"(r{k} & {mask:#x})")
         shifted = f"(w >> {start})" if start else "w"
         unpack_lines.append(f"    r{k} = {shifted} & {mask:#x}")

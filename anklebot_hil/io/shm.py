@@ -9,6 +9,7 @@ block too, and is advanced only after the row is complete.
 from __future__ import annotations
 
 import contextlib
+import struct
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -28,6 +29,13 @@ def _attach(name: str) -> shared_memory.SharedMemory:
     return shared_memory.SharedMemory(name=name)
 
 
+def _mapped(shm: shared_memory.SharedMemory) -> memoryview:
+    """The block's mapping (typed Optional in the stubs: None only after ``close``)."""
+    buf = shm.buf
+    assert buf is not None
+    return buf
+
+
 class SharedRecordRing(RecordRing):
     """A :class:`RecordRing` whose rows and head counter are in a named shared-memory block."""
 
@@ -37,36 +45,37 @@ class SharedRecordRing(RecordRing):
         self._owner = name is None
         self.shm = shared_memory.SharedMemory(create=True, size=size) if name is None else _attach(name)
         self.capacity = capacity
-        self._head = np.ndarray((1,), dtype=np.int64, buffer=self.shm.buf, offset=0)
-        self._tail = np.ndarray((1,), dtype=np.int64, buffer=self.shm.buf, offset=8)
+        # [0] head (rows written), [1] the consumer's tail; a memoryview store is a third of a numpy
+        # scalar store, and the loop does two per cycle
+        self._words = _mapped(self.shm)[:_HEADER].cast("q")
         self.buf = np.ndarray((capacity, width), dtype=np.float64, buffer=self.shm.buf, offset=_HEADER)
         if self._owner:
-            self._head[0] = 0
-            self._tail[0] = 0
+            self._words[0] = 0
+            self._words[1] = 0
             self.buf[:] = 0.0
 
     @property
     def head(self) -> int:  # type: ignore[override]
-        return int(self._head[0])
+        return self._words[0]
 
     @head.setter
     def head(self, value: int) -> None:
-        self._head[0] = value
+        self._words[0] = value
 
     def slot(self) -> np.ndarray:
-        return self.buf[int(self._head[0]) % self.capacity]
+        return self.buf[self._words[0] % self.capacity]
 
     def commit(self) -> None:
-        self._head[0] += 1
+        self._words[0] += 1
 
     @property
     def consumer_tail(self) -> int:
         """Rows the other process has consumed (it publishes its cursor here)."""
-        return int(self._tail[0])
+        return self._words[1]
 
     @consumer_tail.setter
     def consumer_tail(self, value: int) -> None:
-        self._tail[0] = value
+        self._words[1] = value
 
     @property
     def name(self) -> str:
@@ -77,37 +86,45 @@ class SharedRecordRing(RecordRing):
         return cls(capacity, name=name)
 
     def close(self) -> None:
-        del self._head, self._tail, self.buf
+        del self.buf
+        self._words.release()
         self.shm.close()
         if self._owner:
             self.shm.unlink()
 
 
+_TX = 1 << 40  # direction bit of a logged frame's meta word
+
+
 class SharedCanLog:
     """Raw CAN frames (direction, time, id, payload) in a shared ring; same API as ``CanFrameLog``.
 
-    Loop side: :meth:`log_rx` / :meth:`log_tx` (a few numpy stores, no allocation). Logger side:
-    :meth:`drain` returns what is new; frames overwritten before they were read are counted in
-    ``dropped``.
+    Loop side: :meth:`log_rx` / :meth:`log_tx`, one ``struct.pack_into`` of a 24-byte slot
+    (``<d q 8s``: controller time, id | dlc << 32 | direction << 40, payload padded with zeros) and
+    one 8-byte store of the head, no allocation. (Four numpy stores and an ``np.frombuffer`` per
+    frame had been 13 % of a lockstep demo's loop, 2026-12-17.) Logger side: :meth:`drain` returns
+    what is new; frames overwritten before they were read are counted in ``dropped``.
     """
 
+    SLOT = struct.Struct("<dq8s")
+
     def __init__(self, capacity: int = 1 << 16, name: str | None = None) -> None:
-        size = _HEADER + capacity * (8 + 8 + 8)
+        size = _HEADER + capacity * self.SLOT.size
         self._owner = name is None
         self.shm = shared_memory.SharedMemory(create=True, size=size) if name is None else _attach(name)
         self.capacity = capacity
-        self._head = np.ndarray((1,), dtype=np.int64, buffer=self.shm.buf, offset=0)
-        self._t = np.ndarray((capacity,), dtype=np.float64, buffer=self.shm.buf, offset=_HEADER)
-        # meta: id (bits 0-28) | dlc << 32 | direction (1 = tx) << 40
-        self._meta = np.ndarray(
-            (capacity,), dtype=np.int64, buffer=self.shm.buf, offset=_HEADER + 8 * capacity
-        )
-        self._data = np.ndarray(
-            (capacity, 8), dtype=np.uint8, buffer=self.shm.buf, offset=_HEADER + 16 * capacity
+        buf = _mapped(self.shm)
+        self._words = buf[:_HEADER].cast("q")  # [0]: head (frames written, the loop's only store)
+        self._slots = buf[_HEADER : _HEADER + capacity * self.SLOT.size]
+        self._view = np.ndarray(
+            (capacity,),
+            dtype=np.dtype([("t", "<f8"), ("meta", "<i8"), ("data", "u1", (8,))]),
+            buffer=self._slots,
         )
         if self._owner:
-            self._head[0] = 0
-        self._tail = int(self._head[0])
+            self._words[0] = 0
+        self._h = self._tail = int(self._words[0])
+        self._pack = self.SLOT.pack_into
         self.dropped = 0
 
     @property
@@ -115,54 +132,57 @@ class SharedCanLog:
         return self.shm.name
 
     def _log(self, tx: int, t: float, arb_id: int, data: bytes | bytearray) -> None:
-        h = int(self._head[0])
-        i = h % self.capacity
-        n = len(data)
-        if n > 8:
-            n = 8
-        self._t[i] = t
-        self._meta[i] = arb_id | (n << 32) | (tx << 40)
-        self._data[i, :n] = np.frombuffer(data, dtype=np.uint8, count=n)
-        self._head[0] = h + 1
+        h = self._h
+        n = len(data)  # "8s" pads a shorter payload with zeros and cuts a longer one to 8 bytes
+        self._pack(self._slots, (h % self.capacity) * 24, t, arb_id | ((n if n < 8 else 8) << 32) | tx, data)
+        self._h = h + 1
+        self._words[0] = h + 1  # published after the slot (one aligned store; x86-64 TSO, as ShmBus)
 
+    # the loop's two entry points repeat _log's body: a Python call per frame saved (5 frames a cycle)
     def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
-        self._log(0, t, arb_id, data)
+        h = self._h
+        n = len(data)
+        self._pack(self._slots, (h % self.capacity) * 24, t, arb_id | ((n if n < 8 else 8) << 32), data)
+        self._h = h + 1
+        self._words[0] = h + 1
 
     def log_tx(self, t: float, arb_id: int, data: bytes) -> None:
-        self._log(1, t, arb_id, data)
+        h = self._h
+        n = len(data)
+        self._pack(self._slots, (h % self.capacity) * 24, t, arb_id | ((n if n < 8 else 8) << 32) | _TX, data)
+        self._h = h + 1
+        self._words[0] = h + 1
 
     def log_can_frame(self, direction: str, t: float, arb_id: int, data: bytes) -> None:
-        self._log(1 if direction == "tx" else 0, t, arb_id, data)
+        self._log(_TX if direction == "tx" else 0, t, arb_id, data)
 
     def __len__(self) -> int:
-        return int(self._head[0]) - self._tail
+        return int(self._words[0]) - self._tail
 
     def drain(self, max_frames: int = 1 << 20) -> list[tuple[str, float, int, bytes]]:
-        head = int(self._head[0])
+        head = int(self._words[0])
         behind = head - self._tail
         if behind > self.capacity - 1:
             lost = behind - (self.capacity - 1)
             self.dropped += lost
             self._tail += lost
         n = min(head - self._tail, max_frames)
-        out = []
-        for k in range(self._tail, self._tail + n):
-            i = k % self.capacity
-            meta = int(self._meta[i])
-            dlc = (meta >> 32) & 0xFF
-            out.append(
-                (
-                    "tx" if meta >> 40 else "rx",
-                    float(self._t[i]),
-                    meta & 0x1FFFFFFF,
-                    self._data[i, :dlc].tobytes(),
-                )
-            )
+        idx = np.arange(self._tail, self._tail + n) % self.capacity
+        recs = self._view[idx]  # a copy: the loop may overwrite the slots after this
+        ts = recs["t"].tolist()
+        metas = recs["meta"].tolist()
+        data = recs["data"]
+        out = [
+            ("tx" if meta >> 40 else "rx", t, meta & 0x1FFFFFFF, data[i, : (meta >> 32) & 0xFF].tobytes())
+            for i, (t, meta) in enumerate(zip(ts, metas, strict=True))
+        ]
         self._tail += n
         return out
 
     def close(self) -> None:
-        del self._head, self._t, self._meta, self._data
+        self._words.release()
+        del self._view
+        self._slots.release()
         self.shm.close()
         if self._owner:
             self.shm.unlink()
