@@ -545,7 +545,7 @@ class Firmware:
 
     def _send(self, name: str, data: bytes, af: ActiveFaults, sim: bool) -> None:
         bus = self.sim_bus if sim else self.bus
-        if af:
+        if af.faults:  # (not `if af:`, a Python __bool__ call per frame)
             if af.silence and not sim:
                 return
             p = af.drop_tx.get(name)

@@ -272,3 +272,13 @@ def test_logger_survives_bad_rows(tmp_path: Path) -> None:
     path = logger.close()
     assert logger.errors == 0
     assert len(read_session(path)["/state"]) == 1
+
+
+def test_the_message_builder_gives_the_dict_of_the_fields_in_their_order() -> None:
+    from anklebot_hil.io.streaming.fields import mcap_row_topics, message_builder
+
+    for fields in (*mcap_row_topics().values(), ("it's", 'a "quoted"', "\\n")):
+        vals = [float(i) * 0.5 if i % 3 else None for i in range(len(fields))]
+        got = message_builder(fields)(*vals)
+        assert list(got.items()) == list(zip(fields, vals, strict=True))
+        assert orjson.dumps(got) == orjson.dumps(dict(zip(fields, vals, strict=True)))

@@ -51,6 +51,7 @@ from anklebot_hil.io.streaming.fields import (
     columns_json,
     flag_names_of,
     mcap_row_topics,
+    message_builder,
     severity_name,
 )
 from anklebot_hil.io.streaming.schema import build_schemas
@@ -290,6 +291,7 @@ class McapLogger:
             self.counts[topic] = 0
 
         self._topics = mcap_row_topics()  # the record layout at open (incl. registered observers)
+        self._builders = {topic: message_builder(fields) for topic, fields in self._topics.items()}
         for topic in self._topics:
             channel(topic, f"mcap_{topic.strip('/')}.json")
         channel("/safety", "safety.json")
@@ -440,11 +442,12 @@ class McapLogger:
                     sub, ns, cyc = sub[m], ns[m], cyc[m]
                 cid = self._ch[topic]
                 add = self._add_message
+                build = self._builders[topic]
                 assert add is not None
                 for lt, c, vals in zip(
                     ns.tolist(), cyc.tolist(), zip(*columns_json(sub, fields), strict=True), strict=True
                 ):
-                    add(cid, lt, orjson.dumps(dict(zip(fields, vals, strict=True))), lt, c & 0xFFFFFFFF)
+                    add(cid, lt, orjson.dumps(build(*vals)), lt, c & 0xFFFFFFFF)
                 self.counts[topic] += len(sub)
             time.sleep(0)
         self._write_safety(rows, cycles, t)

@@ -8,6 +8,9 @@ functions (the layout at call time); the old constant names still resolve, to th
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 
 from anklebot_hil.core.record import BASE_FIELDS, COL, estimate_fields, record_fields
@@ -48,6 +51,20 @@ def mcap_row_topics() -> dict[str, tuple[str, ...]]:
     }
     assigned = {f for fs in topics.values() for f in fs}
     return {"/state": (*_KEY, *(f for f in fields if f not in assigned)), **topics}
+
+
+def message_builder(fields: tuple[str, ...]) -> Callable[..., dict[str, Any]]:
+    """``build(v0, v1, ...) -> {fields[0]: v0, ...}`` (field order kept): one MCAP message per cycle
+    and channel. A dict display generated once per channel, with the names as constants, costs a
+    quarter of ``dict(zip(fields, values))`` per message (0.7 vs 2.6 µs for /state's 16 fields), and
+    the logger builds five messages per cycle."""
+    args = [f"v{i}" for i in range(len(fields))]
+    items = ", ".join(f"{f!r}: {a}" for f, a in zip(fields, args, strict=True))
+    ns: dict[str, Any] = {}
+    exec(f"def build({', '.join(args)}):\n    return {{{items}}}\n", ns)  # noqa: S102 - names are repr'd
+    build = ns["build"]
+    build.__qualname__ = build.__name__ = "build_message"
+    return build
 
 
 def __getattr__(name: str) -> object:
