@@ -281,6 +281,9 @@ def test_lockstep_demo_log_valid(tmp_path: Path) -> None:
     proc, _ = start_demo(tmp_path, 3, zenoh_on=False, lockstep=True)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err.decode()[-2000:]
+    # nothing left for the interpreter's teardown: e.g. a shared-memory block still mapped under a
+    # view ("Exception ignored in: <function SharedMemory.__del__ ...> BufferError")
+    assert b"Exception ignored" not in err and b"Traceback" not in err, err.decode()[-2000:]
     summary = json.loads(out)
     info = read_session_info(the_mcap(tmp_path))
     assert info.complete

@@ -211,6 +211,12 @@ def _child(
         out["mcap_stats"] = logger.stats()
     if claims is not None:
         claims.close()
+    # unmap the attached blocks before the interpreter's teardown does it in SharedMemory.__del__,
+    # which cannot close a mapping while the ring's views of it exist (a BufferError printed at exit)
+    for block in (ring, can if log is not None else None):
+        if block is not None:
+            with contextlib.suppress(BufferError):
+                block.close()
     replies.put(("closed", out))
 
 
