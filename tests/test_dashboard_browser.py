@@ -274,8 +274,13 @@ def test_twenty_tabs_all_get_data(rig: dict[str, Any]) -> None:
 
 
 def test_reset_faults_asks_for_confirmation_and_shows_the_reply(rig: dict[str, Any]) -> None:
-    page = rig["page"]
-    t_clear = rig["sub"].estop_t + 1.0  # the E-stop lasts 0.5 s
+    page, sub = rig["page"], rig["sub"]
+    # not only after the E-stop test (pytest -k, xdist --dist load): wait for it here
+    deadline = time.monotonic() + 20 * FAULT_T
+    while sub.estop_t is None:
+        assert time.monotonic() < deadline, "FW_ESTOP never appeared in the stream"
+        time.sleep(0.05)
+    t_clear = sub.estop_t + 1.0  # the E-stop lasts 0.5 s
     page.wait_for_function(f"dash.cols.t_s[dash.cols.t_s.length - 1] > {t_clear}", timeout=60_000)
     page.click("#btn-reset")
     assert page.locator("#confirm").is_visible()  # nothing sent before the operator confirms
