@@ -346,6 +346,10 @@ def test_default_config_is_loopback_without_multicast() -> None:
 
 def test_publisher_survives_torn_rows(rig) -> None:
     ring, pub, rx, _ = rig
+
+    def received() -> int:
+        return sum(m["count"] for m in rx.msgs["state"])
+
     # warm up first: on a loaded host a fresh subscriber's route may still lose the first batch (see
     # assert_contiguous), which would look like the torn row stopping the publisher
     k = 0
@@ -355,15 +359,17 @@ def test_publisher_survives_torn_rows(rig) -> None:
         fill(ring, k)
         k += 1
         time.sleep(0.02)
-    n0 = -1
-    while n0 != (n0 := sum(m["count"] for m in rx.msgs["state"])):  # the warm-up's batches in flight
+    n0 = received()
+    time.sleep(0.3)
+    while received() != n0:  # the warm-up's batches still in flight
+        n0 = received()
         time.sleep(0.3)
     row = ring.slot()
     row[:] = np.nan
     ring.commit()
     fill(ring, k + 1)
     deadline = time.monotonic() + 10
-    while sum(m["count"] for m in rx.msgs["state"]) < n0 + 2 and time.monotonic() < deadline:
+    while received() < n0 + 2 and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert sum(m["count"] for m in rx.msgs["state"]) == n0 + 2 and pub.put_errors == 0
+    assert received() == n0 + 2 and pub.put_errors == 0
     assert rx.msgs["state"][-1]["seq_first"] == k + 1  # the row after the torn one, in its own batch

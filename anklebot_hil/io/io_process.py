@@ -213,10 +213,10 @@ def _child(
         claims.close()
     # unmap the attached blocks before the interpreter's teardown does it in SharedMemory.__del__,
     # which cannot close a mapping while the ring's views of it exist (a BufferError printed at exit)
-    for block in (ring, can if log is not None else None):
-        if block is not None:
-            with contextlib.suppress(BufferError):
-                block.close()
+    with contextlib.suppress(BufferError):
+        ring.close()
+        if log is not None:
+            can.close()
     replies.put(("closed", out))
 
 

@@ -94,6 +94,7 @@ class SharedRecordRing(RecordRing):
 
 
 _TX = 1 << 40  # direction bit of a logged frame's meta word
+_SLOT = struct.Struct("<dq8s")  # one logged frame: time, id | dlc << 32 | direction, payload
 
 
 class SharedCanLog:
@@ -106,16 +107,14 @@ class SharedCanLog:
     what is new; frames overwritten before they were read are counted in ``dropped``.
     """
 
-    SLOT = struct.Struct("<dq8s")
-
     def __init__(self, capacity: int = 1 << 16, name: str | None = None) -> None:
-        size = _HEADER + capacity * self.SLOT.size
+        size = _HEADER + capacity * _SLOT.size
         self._owner = name is None
         self.shm = shared_memory.SharedMemory(create=True, size=size) if name is None else _attach(name)
         self.capacity = capacity
         buf = _mapped(self.shm)
         self._words = buf[:_HEADER].cast("q")  # [0]: head (frames written, the loop's only store)
-        self._slots = buf[_HEADER : _HEADER + capacity * self.SLOT.size]
+        self._slots = buf[_HEADER : _HEADER + capacity * _SLOT.size]
         self._view = np.ndarray(
             (capacity,),
             dtype=np.dtype([("t", "<f8"), ("meta", "<i8"), ("data", "u1", (8,))]),
@@ -124,7 +123,7 @@ class SharedCanLog:
         if self._owner:
             self._words[0] = 0
         self._h = self._tail = int(self._words[0])
-        self._pack = self.SLOT.pack_into
+        self._pack = _SLOT.pack_into
         self.dropped = 0
 
     @property
@@ -134,24 +133,16 @@ class SharedCanLog:
     def _log(self, tx: int, t: float, arb_id: int, data: bytes | bytearray) -> None:
         h = self._h
         n = len(data)  # "8s" pads a shorter payload with zeros and cuts a longer one to 8 bytes
-        self._pack(self._slots, (h % self.capacity) * 24, t, arb_id | ((n if n < 8 else 8) << 32) | tx, data)
+        meta = arb_id | ((n if n < 8 else 8) << 32) | tx
+        self._pack(self._slots, (h % self.capacity) * _SLOT.size, t, meta, data)
         self._h = h + 1
         self._words[0] = h + 1  # published after the slot (one aligned store; x86-64 TSO, as ShmBus)
 
-    # the loop's two entry points repeat _log's body: a Python call per frame saved (5 frames a cycle)
     def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
-        h = self._h
-        n = len(data)
-        self._pack(self._slots, (h % self.capacity) * 24, t, arb_id | ((n if n < 8 else 8) << 32), data)
-        self._h = h + 1
-        self._words[0] = h + 1
+        self._log(0, t, arb_id, data)
 
     def log_tx(self, t: float, arb_id: int, data: bytes) -> None:
-        h = self._h
-        n = len(data)
-        self._pack(self._slots, (h % self.capacity) * 24, t, arb_id | ((n if n < 8 else 8) << 32) | _TX, data)
-        self._h = h + 1
-        self._words[0] = h + 1
+        self._log(_TX, t, arb_id, data)
 
     def log_can_frame(self, direction: str, t: float, arb_id: int, data: bytes) -> None:
         self._log(_TX if direction == "tx" else 0, t, arb_id, data)
