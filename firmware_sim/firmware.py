@@ -52,6 +52,7 @@ from anklebot_hil.device.protocol import (
     FwState,
     MalformedFrame,
     Protocol,
+    to_message,
 )
 from firmware_sim.faults import ActiveFaults, Fault, FaultPlan
 from firmware_sim.noise import child_rngs
@@ -241,6 +242,12 @@ class Firmware:
             int(self.patient.mode),
             s.stuck,
         )
+
+    def truth_sample(self) -> tuple[float, float, float, float]:
+        """``(theta, dtheta, tau_int, tau_a)`` of :attr:`truth` without building it (the daemon's
+        in-process :class:`~anklebot_hil.loop.daemon.SimLink`, every cycle)."""
+        s = self.plant.state
+        return s.theta, s.dtheta, s.tau_int, s.tau_a
 
     def stats(self) -> dict[str, object]:
         """Counters (rx/malformed/fault/watchdog/tx errors), state and the true parameter factors."""
@@ -535,7 +542,7 @@ class Firmware:
             )
         if af.unknown and not af.silence:
             for fid, dlc in af.unknown:
-                self._tx(self.bus, can.Message(arbitration_id=fid, data=bytes(dlc), is_extended_id=False))
+                self._tx(self.bus, to_message(fid, bytes(dlc)))
         if self._delayed:
             now = self.total_ticks
             while self._delayed and self._delayed[0][0] <= now:
@@ -556,7 +563,7 @@ class Firmware:
             if dlc is not None:
                 n = len(data) - 1 if dlc < 0 else dlc
                 data = (data + bytes(8))[: max(0, min(8, n))]
-            msg = can.Message(arbitration_id=self._ids[name], data=data, is_extended_id=False)
+            msg = to_message(self._ids[name], data)
             n_send = 1 + af.dup_tx.get(name, 0)
             delay = af.delay_tx.get(name)
             if delay is not None:  # only the delayed type waits; the others are not blocked behind it
@@ -567,7 +574,7 @@ class Firmware:
             for _ in range(n_send):
                 self._tx(bus, msg)
             return
-        self._tx(bus, can.Message(arbitration_id=self._ids[name], data=data, is_extended_id=False))
+        self._tx(bus, to_message(self._ids[name], data))
 
     def _tx(self, bus: can.BusABC | None, msg: can.Message) -> None:
         if bus is None:

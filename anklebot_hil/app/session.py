@@ -20,7 +20,7 @@ from anklebot_hil.core.record import RecordRing, RingReader, n_fields
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.evaluation.streaming_summary import StreamingSummary, SummaryFigures
-from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
+from anklebot_hil.evaluation.summary import bus_load_dict, figures_from_records, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon
@@ -172,9 +172,11 @@ def run_emulated(
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
 
-    The summary's figures come from a :class:`StreamingSummary` fed as the records are read, so with
-    ``keep_records=False`` (demo) no record is held and memory stays flat whatever the session length;
-    ``SessionResult.records`` is then empty.
+    With ``keep_records=False`` (demo) the summary's figures come from a :class:`StreamingSummary` fed
+    as the records are read, no record is held and memory stays flat whatever the session length
+    (``SessionResult.records`` is then empty). With every record kept they are computed from the records
+    at the end (:func:`~anklebot_hil.evaluation.summary.figures_from_records`, the batch reference of the
+    streaming path; ``extras["figures"]``), which costs half as much.
 
     Lockstep runs on the zero-copy :class:`~anklebot_hil.device.inproc_bus.InprocBus`, the threaded
     realtime demo on python-can ``virtual`` (thread-safe copies), the realtime demo's emulator process
@@ -253,9 +255,12 @@ def run_emulated(
     )
     # refuses (BusLoadError) above the profile's limit, as the service does
     daemon.bus_load = bus_load_dict(check_profile_bus_load(profile.can, rate_hz))
-    collector = Collector(ring, keep=keep_records, summary=StreamingSummary(daemon.ts))
-    if outputs is not None:
-        outputs.attach(daemon)
+    # with every record kept the figures are computed from them at the end (the batch reference, and the
+    # study reuses its estimator table); otherwise streamed, memory flat (#16)
+    streamed = None if keep_records else StreamingSummary(daemon.ts)
+    collector = Collector(ring, keep=keep_records, summary=streamed)
+    if outputs is not None:  # lockstep: the loop may start while the I/O process is still importing
+        outputs.attach(daemon, wait=realtime)
     assert daemon.experiment is not None  # autostart/experiment set by the caller
     total = daemon.experiment.duration_s
     n_cycles = int(round(total * rate_hz))
@@ -275,8 +280,9 @@ def run_emulated(
             assert isinstance(fw, Firmware)  # lockstep: always in-process
             run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
+        collector.stop()
         records = collector.records()
-        figures = collector.figures()
+        figures = figures_from_records(records, daemon.ts) if keep_records else collector.figures()
     finally:
         daemon.close()
         for b in buses:
@@ -294,7 +300,7 @@ def run_emulated(
         seed=seed,
     )
     summary["firmware"] = fw.stats() if isinstance(fw, Firmware) else fw.stats
-    return SessionResult(records, summary, {"daemon": daemon, "firmware": fw})
+    return SessionResult(records, summary, {"daemon": daemon, "firmware": fw, "figures": figures})
 
 
 def run_lockstep(

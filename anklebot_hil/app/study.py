@@ -60,11 +60,17 @@ class SessionSpec:
 
 
 def observations_from_records(
-    records: np.ndarray, ts: float, user: int, experiment: int, drop_s: float = DEFAULT_DROP_S
+    records: np.ndarray,
+    ts: float,
+    user: int,
+    experiment: int,
+    drop_s: float = DEFAULT_DROP_S,
+    table: list[dict] | None = None,
 ) -> list[dict]:
-    """Tidy NRMSE/lag rows (the report's input) for one session's records."""
+    """Tidy NRMSE/lag rows (the report's input) for one session's records (``table``: their
+    :func:`estimator_table` with this ``drop_s``, if already computed)."""
     rows = []
-    for r in estimator_table(records, ts, drop_s):
+    for r in table if table is not None else estimator_table(records, ts, drop_s):
         rows.append(
             {
                 "user": user,
@@ -123,9 +129,11 @@ def run_session(
         plant_seed=plant_seed,
     )
     ts = 1.0 / rate_hz
+    figures = res.extras["figures"]  # computed from the records: its estimator table is the report's
+    table = figures.estimators if figures.drop_s == drop_s else None
     out = {
         "key": spec.key,
-        "observations": observations_from_records(res.records, ts, spec.user, spec.experiment, drop_s),
+        "observations": observations_from_records(res.records, ts, spec.user, spec.experiment, drop_s, table),
         "diagnostics": diagnostics_from_records(res.records, profile, spec.user, spec.experiment, drop_s),
         "figure": figure_frame(res.records),
         "tracking": res.summary["tracking_rms_rad"],

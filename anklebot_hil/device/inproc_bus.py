@@ -61,8 +61,11 @@ class InprocBus(can.BusABC):
         """Non-blocking for ``timeout=0`` (the loop's case); otherwise polls until ``timeout``."""
         rx = self.rx
         filters = self._filters
-        if rx and not filters:  # the hot path: one popleft, no lock, no copy
-            return rx.popleft()
+        if not filters and self._open:  # the hot path: one popleft, no lock, no copy
+            if rx:
+                return rx.popleft()
+            if timeout == 0.0:  # the drain's last call: nothing waiting
+                return None
         if not self._open:
             raise can.CanOperationError(f"{self.channel_info}: bus closed")
         deadline = None if timeout is None else time.monotonic() + timeout

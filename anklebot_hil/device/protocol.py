@@ -233,9 +233,46 @@ def _make_packer(msg: DbcMessage, codec: CompiledCodec | None) -> Callable[..., 
 _BYTES_TYPES = (bytes, bytearray, memoryview)  # payloads the compiled codecs read; others go to cantools
 
 
-def to_message(frame_id: int, data: bytes, timestamp: float = 0.0) -> can.Message:
-    """Wrap a packed payload into a classic 11-bit :class:`can.Message`."""
+#: The attributes ``can.Message.__init__`` sets (python-can 4.x); :func:`to_message` sets them itself.
+_MESSAGE_SLOTS = frozenset(
+    ("arbitration_id", "bitrate_switch", "channel", "data", "dlc", "error_state_indicator",
+     "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame", "is_rx", "timestamp")
+)  # fmt: skip
+_new_message = can.Message.__new__
+
+
+def _set_message(frame_id: int, data: bytes | bytearray, timestamp: float = 0.0) -> can.Message:
+    m = _new_message(can.Message)
+    m.timestamp = timestamp
+    m.arbitration_id = frame_id
+    m.is_extended_id = False
+    m.is_remote_frame = False
+    m.is_error_frame = False
+    m.channel = None
+    m.is_fd = False
+    m.is_rx = True
+    m.bitrate_switch = False
+    m.error_state_indicator = False
+    m.data = data if isinstance(data, bytearray) else bytearray(data)
+    m.dlc = len(m.data)
+    return m
+
+
+def _construct_message(frame_id: int, data: bytes | bytearray, timestamp: float = 0.0) -> can.Message:
     return can.Message(timestamp=timestamp, arbitration_id=frame_id, data=data, is_extended_id=False)
+
+
+def message_slots() -> frozenset[str]:
+    """The attributes of python-can's ``Message`` (its ``__slots__``, without ``__weakref__``)."""
+    slots = (s for c in can.Message.__mro__ for s in getattr(c, "__slots__", ()))
+    return frozenset(s for s in slots if s != "__weakref__")
+
+
+#: ``to_message(frame_id, data, timestamp=0.0)``: a packed payload as a classic 11-bit
+#: :class:`can.Message`, what ``can.Message(timestamp=..., arbitration_id=..., data=...,
+#: is_extended_id=False)`` builds. On the python-can this was written against the attributes are set
+#: directly (0.4 vs 1.0 µs; the emulator sends five frames a tick); on another, the constructor.
+to_message = _set_message if message_slots() == _MESSAGE_SLOTS else _construct_message
 
 
 class Protocol:
@@ -306,7 +343,7 @@ class Protocol:
             fn = self._packers[name]
         except (KeyError, TypeError):
             raise EncodeFailed(f"unknown frame {name!r}") from None
-        return can.Message(arbitration_id=self.ids[name], data=fn(**signals), is_extended_id=False)
+        return to_message(self.ids[name], fn(**signals))
 
     def decode(self, msg_or_id: can.Message | int, data: Any = None) -> tuple[str, dict[str, float | int]]:
         """Decode a received frame to ``(name, {signal: physical value})``.

@@ -16,6 +16,7 @@ the NRMSE; a segment with no finite pair, or a flat reference, gives NaN. Pure n
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,42 +105,59 @@ def xcorr_lag(ref: ArrayLike, est: ArrayLike, dt: float, max_lag_s: float = 2.0)
     Pairs with a non-finite sample are left out of every lag's sums. NaN if either signal is flat
     or has fewer than two finite samples.
     """
+    return xcorr_lags(ref, [est], dt, max_lag_s)[0]
+
+
+def xcorr_lags(ref: ArrayLike, ests: Sequence[ArrayLike], dt: float, max_lag_s: float = 2.0) -> list[float]:
+    """:func:`xcorr_lag` of each of ``ests`` against one ``ref``, the same numbers: the correlations
+    that do not depend on an estimate's values (its pair counts and the reference's sums over its
+    finite samples) are computed once per pattern of finite samples, not once per estimate (half of
+    the correlations of the study's eight estimates per segment)."""
     if not dt > 0:
         raise ValueError("dt must be > 0")
-    y = np.asarray(ref, dtype=float)
-    yh = np.asarray(est, dtype=float)
-    if y.shape != yh.shape or y.ndim != 1:
+    y0 = np.asarray(ref, dtype=float)
+    if y0.ndim != 1:
         raise ValueError("ref and est must be 1-D arrays of the same length")
-    oy, oe = np.isfinite(y), np.isfinite(yh)
-    if oy.sum() < 2 or oe.sum() < 2:
-        return float("nan")
-    y = np.where(oy, y - y[oy].mean(), 0.0)
-    yh = np.where(oe, yh - yh[oe].mean(), 0.0)
-    wy, we = oy.astype(float), oe.astype(float)
-    # c[l] = sum_n est[n + l] ref[n] peaks at l = +D when est(n) = ref(n - D). Each lag is
-    # normalised to a Pearson coefficient over the finite pairs of its own overlap, so a pure
-    # shift gives exactly 1 at l = D: no pull towards 0 from the shrinking overlap, no bias from
-    # partial periods of slow signals or from missing samples.
-    n = y.size
+    oy = np.isfinite(y0)
+    y = np.where(oy, y0 - y0[oy].mean(), 0.0) if oy.sum() >= 2 else None
+    wy = oy.astype(float)
     import scipy.signal  # here, not at module level: the daemon imports this module, never this function
 
     def xc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return scipy.signal.correlate(a, b, mode="full", method="auto")
 
+    n = y0.size
     lags = scipy.signal.correlation_lags(n, n, mode="full")
-    m = np.rint(xc(we, wy))
-    sxy = xc(yh, y)
-    se, see = xc(yh, wy), xc(yh * yh, wy)
-    sy, syy = xc(we, y), xc(we, y * y)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        var = np.maximum(see - se * se / m, 0.0) * np.maximum(syy - sy * sy / m, 0.0)
-        c = np.where((m >= 2) & (var > 0.0), (sxy - se * sy / m) / np.sqrt(var), -np.inf)
     max_lag = min(int(np.floor(max_lag_s / dt + 1e-9)), n // 2)  # keep at least half the overlap
     sel = np.abs(lags) <= max_lag
-    cs = c[sel]
-    if not np.isfinite(cs).any():
-        return float("nan")
-    return float(lags[sel][int(np.argmax(cs))] * dt)
+    by_mask: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    out = []
+    for est in ests:
+        yh = np.asarray(est, dtype=float)
+        if yh.shape != y0.shape:
+            raise ValueError("ref and est must be 1-D arrays of the same length")
+        oe = np.isfinite(yh)
+        if y is None or oe.sum() < 2:
+            out.append(float("nan"))
+            continue
+        yh = np.where(oe, yh - yh[oe].mean(), 0.0)
+        we = oe.astype(float)
+        # c[l] = sum_n est[n + l] ref[n] peaks at l = +D when est(n) = ref(n - D). Each lag is
+        # normalised to a Pearson coefficient over the finite pairs of its own overlap, so a pure
+        # shift gives exactly 1 at l = D: no pull towards 0 from the shrinking overlap, no bias from
+        # partial periods of slow signals or from missing samples.
+        key = oe.tobytes()
+        if key not in by_mask:
+            by_mask[key] = (np.rint(xc(we, wy)), xc(we, y), xc(we, y * y))
+        m, sy, syy = by_mask[key]
+        sxy = xc(yh, y)
+        se, see = xc(yh, wy), xc(yh * yh, wy)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            var = np.maximum(see - se * se / m, 0.0) * np.maximum(syy - sy * sy / m, 0.0)
+            c = np.where((m >= 2) & (var > 0.0), (sxy - se * sy / m) / np.sqrt(var), -np.inf)
+        cs = c[sel]
+        out.append(float(lags[sel][int(np.argmax(cs))] * dt) if np.isfinite(cs).any() else float("nan"))
+    return out
 
 
 def segment_lag(

@@ -84,17 +84,24 @@ def tracking_by_mode(records: np.ndarray, drop_s: float = DEFAULT_DROP_S) -> dic
 
 
 def estimator_table(records: np.ndarray, ts: float, drop_s: float = DEFAULT_DROP_S) -> list[dict]:
-    """NRMSE (Eq. 16) and cross-correlation lag per estimator and mode segment."""
-    from anklebot_hil.evaluation.metrics import nrmse, xcorr_lag
+    """NRMSE (Eq. 16) and cross-correlation lag per estimator and mode segment (the lags of the
+    estimates that share a reference in one :func:`~anklebot_hil.evaluation.metrics.xcorr_lags`)."""
+    from anklebot_hil.evaluation.metrics import nrmse, xcorr_lags
 
+    table = estimators()
     rows = []
     for mode, mask in mode_segments(records, drop_s):
         if mask.sum() < 10:
             continue
-        for col, (alg, model, ref_col) in estimators().items():
+        lag_of: dict[str, float] = {}
+        for ref_col in dict.fromkeys(r for _, _, r in table.values()):
             ref = records[mask, COL[ref_col]]
-            est = records[mask, COL[col]]
-            if not np.all(np.isfinite(ref)):
+            if np.all(np.isfinite(ref)):
+                cols = [c for c, (_, _, r) in table.items() if r == ref_col]
+                lags = xcorr_lags(ref, [records[mask, COL[c]] for c in cols], ts)
+                lag_of.update(zip(cols, lags, strict=True))
+        for col, (alg, model, ref_col) in table.items():
+            if col not in lag_of:
                 continue
             rows.append(
                 {
@@ -102,8 +109,8 @@ def estimator_table(records: np.ndarray, ts: float, drop_s: float = DEFAULT_DROP
                     "estimator": alg,
                     "model": model,
                     "reference": "load cell" if ref_col == "tau_lc_nm" else "true active torque",
-                    "nrmse": float(nrmse(ref, est)),
-                    "lag_s": float(xcorr_lag(ref, est, ts)),
+                    "nrmse": float(nrmse(records[mask, COL[ref_col]], records[mask, COL[col]])),
+                    "lag_s": float(lag_of[col]),
                 }
             )
     return rows

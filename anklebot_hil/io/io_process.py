@@ -301,6 +301,13 @@ class IOProcess:
         self.mcap_path = Path(path) if path else None
         return self.mcap_path
 
+    def started(self) -> bool:
+        """True once the child has reported that it is up (never blocks; :meth:`wait_started` then
+        returns at once)."""
+        if not self._started and not self._replies.empty():
+            self.wait_started()
+        return self._started
+
     def serve(self, inbox: CommandInbox, status: Any, status_period_s: float = 0.5) -> None:
         """Parent side: relay commands to ``inbox`` (the loop polls it) and send ``status()`` snapshots."""
 

@@ -36,6 +36,7 @@ class Outputs:
         self._stop = threading.Event()
         self._forwarder: threading.Thread | None = None
         self._status_of: Callable[[], dict] | None = None
+        self._daemon = None  # set between a deferred attach() and finish_attach()
         if log_dir is not None or zenoh:
             from anklebot_hil.io.io_process import IOProcess
 
@@ -59,10 +60,25 @@ class Outputs:
             self.ring = RecordRing(ring_capacity)
             self.can = None
 
-    def attach(self, daemon) -> None:  # noqa: ANN001 - anklebot_hil.loop.daemon.Daemon
-        """Wait for the I/O process; relay commands to the daemon's inbox and send status snapshots."""
+    def attach(self, daemon, wait: bool = True) -> None:  # noqa: ANN001 - anklebot_hil.loop.daemon.Daemon
+        """Wait for the I/O process; relay commands to the daemon's inbox and send status snapshots.
+
+        ``wait=False`` (lockstep without Zenoh: no command can arrive, and lockstep waits for the
+        logger anyway) lets the loop start while the child is still importing; rows wait in the shared
+        ring and the child logs them from the first. :meth:`finish_attach` completes it (each block;
+        it blocks once the ring is a quarter full, and at close)."""
         if self.io is None:
             return
+        self._daemon = daemon
+        if wait or self.inbox is not None or self.io.started():
+            self.finish_attach(block=True)
+
+    def finish_attach(self, block: bool) -> None:
+        """Complete a deferred :meth:`attach` (``block``: wait for the child; else only if it is up)."""
+        daemon = self._daemon
+        if daemon is None or self.io is None or not (block or self.io.started()):
+            return
+        self._daemon = None
         self.io.wait_started()
         daemon.log_health = self.io.log_health  # LOG_WRITE_FAILED, status "log"
         self._status_of = daemon.status  # the final snapshot goes into the MCAP at close
@@ -84,12 +100,17 @@ class Outputs:
 
     def wait_caught_up(self, max_behind: int, timeout_s: float = 10.0) -> None:
         """Lockstep runs faster than real time: let the consumers keep up instead of dropping rows."""
+        self.finish_attach(block=self.readers_behind() > self.ring.capacity // 4)
         deadline = time.monotonic() + timeout_s
         while self.readers_behind() > max_behind and time.monotonic() < deadline:
             time.sleep(0.001)
 
     def close(self) -> dict:
         """Finish the log, stop streaming; returns {"mcap": path, "mcap_stats": ..., "zenoh": stats}."""
+        try:
+            self.finish_attach(block=True)
+        except RuntimeError as exc:  # the child never came up (wait_started has closed it): say why
+            return {"error": str(exc)}
         self._stop.set()
         if self._forwarder is not None:
             self._forwarder.join(1.0)

@@ -64,8 +64,9 @@ class SimLink(TypingProtocol):
     Never read for control: the truth only goes into the record for evaluation.
     """
 
-    @property
-    def truth(self): ...  # noqa: ANN201 - has theta, dtheta, tau_int, tau_a
+    def truth_sample(self) -> tuple[float, float, float, float]:
+        """``(theta, dtheta, tau_int, tau_a)`` of the plant now (what SIM_TRUTH_A/B carry)."""
+        ...
 
     def display(self, theta_ref: float, mode: int) -> None: ...
 
@@ -579,9 +580,7 @@ class Daemon:
         if self.sim_bus is not None:
             self._drain(self.sim_bus, self._sim_decoders, t)
         elif self.sim_link is not None:
-            tr = self.sim_link.truth
-            truth = self.truth
-            truth[0], truth[1], truth[2], truth[3] = tr.theta, tr.dtheta, tr.tau_int, tr.tau_a
+            self.truth[:] = self.sim_link.truth_sample()
         self.fw_status_age += 1
         self.freshness.end_drain()
 

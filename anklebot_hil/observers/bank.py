@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from math import isfinite
 from typing import Any
 
 from pydantic import BaseModel, Field, create_model
@@ -34,7 +35,7 @@ from pydantic import BaseModel, Field, create_model
 from anklebot_hil.core import record
 from anklebot_hil.core.model import NominalModel, active_model, interaction_model
 from anklebot_hil.device.profile import Mode, Profile
-from anklebot_hil.observers.base import Observer, ObserverParams
+from anklebot_hil.observers.base import Observer, ObserverParams, gravity_friction
 from anklebot_hil.observers.gmo import GMO
 from anklebot_hil.observers.kf_momentum import KFMomentum
 from anklebot_hil.observers.kf_sine import KFSine
@@ -295,10 +296,27 @@ class ObserverSet(list[Observer]):
     ) -> list[float]:
         """One cycle of every observer (Fig. 2 "observers"): the estimates in column order.
 
-        The cycle's reference (Eq. 2) goes first to the observers that read it (the SAKF)."""
+        The cycle's reference (Eq. 2) goes first to the observers that read it (the SAKF). Observers
+        with ``shares_known_torque`` get G(theta) and tau_f (Eq. 4) computed once per run of
+        observers on one nominal model (the bank's order groups them), not once each: the same
+        floats, as each would compute them itself."""
         for obs in self.referenced:
             obs.reference(theta_ref, dtheta_ref)
-        return [obs.update(theta, dtheta, tau_r) for obs in self]
+        if not (isfinite(theta) and isfinite(dtheta) and isfinite(tau_r)):
+            return [obs.update(theta, dtheta, tau_r) for obs in self]  # each holds its last estimate
+        out: list[float] = []
+        model: NominalModel | None = None
+        g = f = 0.0
+        for obs in self:
+            # an instance whose update() was replaced (a wrapper, a fault injection) gets update()
+            if obs.shares_known_torque and "update" not in obs.__dict__:
+                if obs._model is not model:
+                    model = obs._model
+                    g, f = gravity_friction(obs._c, theta, dtheta, tau_r)
+                out.append(obs.update_known(theta, dtheta, tau_r, g, f))
+            else:
+                out.append(obs.update(theta, dtheta, tau_r))
+        return out
 
     def describe(self) -> list[dict[str, Any]]:
         return [o.describe() for o in self]

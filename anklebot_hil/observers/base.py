@@ -192,6 +192,12 @@ class Observer(ABC):
     #: True if :meth:`set_model` takes the user's active model on a mode/user change even when the
     #: instance runs on the interaction model (the bank's :class:`~anklebot_hil.observers.bank.ObserverSet`)
     follows_user_model: ClassVar[bool] = False
+    #: True if :meth:`update` is its finiteness test, then ``(g, f) = gravity_friction(self._c, ...)``,
+    #: then :meth:`update_known`: the bank (:meth:`~anklebot_hil.observers.bank.ObserverSet.step`) then
+    #: computes G and tau_f once per nominal model and cycle for all such observers on it
+    shares_known_torque: ClassVar[bool] = False
+    #: the model in force flattened to floats (set by every algorithm when its model is bound)
+    _c: ModelConsts
 
     def __init__(
         self,
@@ -295,6 +301,11 @@ class Observer(ABC):
     @abstractmethod
     def update(self, theta: float, dtheta: float, tau_r: float) -> float:
         """One cycle: return ``d_hat`` (N m). Non-finite inputs are ignored (last estimate held)."""
+
+    def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
+        """:meth:`update` for finite inputs, given ``(g, f)`` = :func:`gravity_friction` of the model in
+        force (observers with :attr:`shares_known_torque`)."""
+        raise NotImplementedError(f"{type(self).__name__} does not take a shared known torque")
 
     def reference(self, theta_ref: float, dtheta_ref: float) -> None:  # noqa: B027 - optional hook
         """The daemon's reference of this cycle (rad, rad/s), given before :meth:`update` to an observer

@@ -30,6 +30,7 @@ class GMO(Observer):
     """Generalized momentum observer (Eqs. 7-10). Plain floats only; no numpy on the hot path."""
 
     name = "gmo"
+    shares_known_torque = True
 
     def _check_params(self, params: ObserverParams) -> None:
         if params.gmo_k_i * self.ts >= 1.0:
@@ -61,13 +62,16 @@ class GMO(Observer):
     def update(self, theta: float, dtheta: float, tau_r: float) -> float:
         if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
             return self.d_hat
+        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
+        return self.update_known(theta, dtheta, tau_r, g, f)
+
+    def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
         p = self._i * dtheta
         if self._fresh:
             self._p_hat = p
             self._fresh = False
         r = self._k_i * (p - self._p_hat)
         # tau_bar, as NominalModel.known_torque (same operation order, bit-identical)
-        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
         tau_bar = tau_r - self._b * dtheta - self._k * theta - g - f
         self._p_hat += self.ts * (tau_bar + r)
         self._dtheta_last = dtheta

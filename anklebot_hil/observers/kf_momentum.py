@@ -68,6 +68,7 @@ class KFMomentum(LazyFilterpy, Observer):
     """KF-M (Eqs. 13-15)."""
 
     name = "kfm"
+    shares_known_torque = True
     #: initial covariance of the full recursion after a reset: ``p0 * I`` (filterpy's default,
     #: ``p0 = 1``), or the steady-state prior covariance (the DARE solution) when None
     p0: float | None = 1.0
@@ -141,10 +142,13 @@ class KFMomentum(LazyFilterpy, Observer):
     def update(self, theta: float, dtheta: float, tau_r: float) -> float:
         if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
             return self.d_hat
+        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
+        return self.update_known(theta, dtheta, tau_r, g, f)
+
+    def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
         c = self._c
         p_meas = c.inertia * dtheta
         # u = tau_bar, as NominalModel.known_torque (same operation order, bit-identical)
-        g, f = gravity_friction(c, theta, dtheta, tau_r)
         u = tau_r - c.damping * dtheta - c.stiffness * theta - g - f
         ts = self.ts
         if self._fast_state:

@@ -124,6 +124,7 @@ class KFSine(LazyFilterpy, Observer):
     """KF with a sinusoidal disturbance model (Eqs. 11-12, 18-20); ``omegas`` in rad/s."""
 
     name = "kf"
+    shares_known_torque = True
     #: initial covariance of the full recursion after a reset: ``p0 * I`` (filterpy's default,
     #: ``p0 = 1``), or the steady-state prior covariance (the DARE solution) when None
     p0: float | None = 1.0
@@ -207,8 +208,10 @@ class KFSine(LazyFilterpy, Observer):
     def update(self, theta: float, dtheta: float, tau_r: float) -> float:
         if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
             return self.d_hat
-        c = self._c
-        g, f = gravity_friction(c, theta, dtheta, tau_r)
+        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
+        return self.update_known(theta, dtheta, tau_r, g, f)
+
+    def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
         u = tau_r - g - f
         n = self.n
         if self._fast_state:
