@@ -110,3 +110,22 @@ def test_time_response_from_dict_without_active(tmp_path):
     out = figures.plot_time_response(arrays, tmp_path / "a.png", "dict input")
     assert out.stat().st_size > 5000
     assert figures.decimate_stride(120_000) == 30 and figures.decimate_stride(10) == 1
+
+
+def test_figures_drawn_in_a_worker_pool_are_the_same_files(tmp_path):
+    """The study draws the figures in its worker pool (issue #11): the same PNGs and text."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    df = stats.synthetic_observations(seed=4)
+    meta = {"drop_initial_s": 2.0, "seed": 4}
+    alone = report.write_report(tmp_path / "alone", df, _sessions(), meta)
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        pooled = report.write_report(tmp_path / "pool", df, _sessions(), meta, executor=pool)
+    pngs = sorted(p.name for p in (alone.parent / "figures").glob("*.png"))
+    assert len(pngs) == 8 and pngs == sorted(p.name for p in (pooled.parent / "figures").glob("*.png"))
+    for name in pngs:
+        assert (alone.parent / "figures" / name).read_bytes() == (
+            pooled.parent / "figures" / name
+        ).read_bytes()
+    strip = lambda t: [line for line in t.splitlines() if not line.startswith("Generated ")]  # noqa: E731
+    assert strip(alone.read_text()) == strip(pooled.read_text())

@@ -8,7 +8,9 @@ computes the statistics of Section 3.3 and sets them next to the paper's.
 
 from __future__ import annotations
 
+import importlib
 import os
+import threading
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -154,6 +156,25 @@ def run_session(
     return out
 
 
+#: What :func:`~anklebot_hil.evaluation.report.write_report` imports (~3 s on this project's 2-core
+#: VM: scipy.stats alone 1.3 s). :func:`run_study` imports them in a thread while the workers simulate,
+#: so the single-threaded report at the end does not wait for them.
+REPORT_MODULES = (
+    "anklebot_hil.evaluation.report",
+    "anklebot_hil.evaluation.figures",
+    "anklebot_hil.evaluation.new_observers",
+    "scipy.stats",
+    "statsmodels.stats.anova",
+    "statsmodels.formula.api",
+    "scikit_posthocs",
+)
+
+
+def _import_report_modules() -> None:
+    for name in REPORT_MODULES:
+        importlib.import_module(name)
+
+
 def study_specs(
     users: Iterable[int], experiments: Iterable[int], seed: int, duration_s: float | None
 ) -> list[SessionSpec]:
@@ -194,6 +215,7 @@ def run_study(
         log_dir.mkdir(exist_ok=True)
     workers = workers or max(1, min(len(specs), os.cpu_count() or 1))
     results: list[dict] = []
+    preload = threading.Thread(target=_import_report_modules, name="report-imports", daemon=True)
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futs = [
             pool.submit(
@@ -208,34 +230,37 @@ def run_study(
             )
             for s in specs
         ]
+        preload.start()  # after the first submit has forked every worker: none inherits a half-done import
         for i, fut in enumerate(as_completed(futs), 1):
             r = fut.result()
             results.append(r)
             if progress is not None:
                 progress(i, len(specs), r["key"])
-    results.sort(key=lambda r: r["key"])
-    obs = pd.DataFrame([o for r in results for o in r["observations"]])
-    obs.to_csv(out_dir / "observations.csv", index=False)
-    diag = pd.DataFrame([d for r in results for d in r["diagnostics"]])
-    diag.to_csv(out_dir / "diagnostics.csv", index=False)
-    series = {r["key"]: r["figure"] for r in results}
-    meta = {
-        "drop_initial_s": drop_s,
-        "synthetic_users": True,
-        "title": "anklebot-hil study: the paper's protocol on the emulator",
-        "profile": str(profile_path),
-        "emulator_profile": str(emulator_profile_path or profile_path),
-        "seed": seed,
-        "plant_seed": "per session" if plant_seed is None else plant_seed,
-        "tuning_seeds": tuning_seeds(),
-        "sessions": len(results),
-        "rate_hz": rate_hz,
-        "feedforward": f"friction {profile.controller.friction_feedforward}, "
-        f"gravity {profile.controller.gravity_feedforward}",
-        "plot_sessions": [k for k in series if k.startswith("user1_")],
-        "sessions_with_stop_flags": {r["key"]: r["stops"] for r in results if r["stops"]} or "none",
-    }
-    return write_report(out_dir, obs, series, meta, diagnostics=diag)
+        preload.join()
+        results.sort(key=lambda r: r["key"])
+        obs = pd.DataFrame([o for r in results for o in r["observations"]])
+        obs.to_csv(out_dir / "observations.csv", index=False)
+        diag = pd.DataFrame([d for r in results for d in r["diagnostics"]])
+        diag.to_csv(out_dir / "diagnostics.csv", index=False)
+        series = {r["key"]: r["figure"] for r in results}
+        meta = {
+            "drop_initial_s": drop_s,
+            "synthetic_users": True,
+            "title": "anklebot-hil study: the paper's protocol on the emulator",
+            "profile": str(profile_path),
+            "emulator_profile": str(emulator_profile_path or profile_path),
+            "seed": seed,
+            "plant_seed": "per session" if plant_seed is None else plant_seed,
+            "tuning_seeds": tuning_seeds(),
+            "sessions": len(results),
+            "rate_hz": rate_hz,
+            "feedforward": f"friction {profile.controller.friction_feedforward}, "
+            f"gravity {profile.controller.gravity_feedforward}",
+            "plot_sessions": [k for k in series if k.startswith("user1_")],
+            "sessions_with_stop_flags": {r["key"]: r["stops"] for r in results if r["stops"]} or "none",
+        }
+        # inside the pool: its idle workers draw the figures while this process writes the text
+        return write_report(out_dir, obs, series, meta, diagnostics=diag, executor=pool)
 
 
 def tuning_seeds() -> dict[str, list[int]]:

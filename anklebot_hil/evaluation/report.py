@@ -11,6 +11,7 @@ import json
 import math
 import re
 from collections.abc import Mapping
+from concurrent.futures import Executor, Future
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -587,6 +588,7 @@ def write_report(
     timeseries_by_session: Mapping[str, pd.DataFrame | Mapping[str, np.ndarray]] | None = None,
     meta: Mapping[str, Any] | None = None,
     diagnostics: pd.DataFrame | None = None,
+    executor: Executor | None = None,
 ) -> Path:
     """Write ``out_dir/report.md``, ``out_dir/figures/*.png`` and ``out_dir/stats.json``.
 
@@ -596,8 +598,18 @@ def write_report(
     the report's run-information table (``seed`` and ``tuning_seeds`` also in the comparison of the
     observers not in the paper). ``diagnostics``: the study's per-session stick-band rows
     (:func:`~anklebot_hil.evaluation.new_observers.stick_diagnostics`). Returns the path of ``report.md``.
+    ``executor`` (e.g. the study's worker pool): the figures are drawn there, beside the statistics and
+    the text (the same files; half the report's time went to drawing them one after the other).
     """
     from . import figures, new_observers
+
+    drawing: list[Future] = []
+
+    def draw(fn: Any, *args: Any, path: Path, title: str) -> Path:  # fn returns the path it was given
+        if executor is None:
+            return fn(*args, path=path, title=title)
+        drawing.append(executor.submit(fn, *args, path=path, title=title))
+        return path
 
     out = Path(out_dir)
     fig_dir = out / "figures"
@@ -606,46 +618,52 @@ def write_report(
     ts_map = dict(timeseries_by_session or {})
     p_adjust = str(meta.get("p_adjust", "bonferroni"))
     clean, input_notes = clean_observations(observations_df)
+    wanted = meta.get("plot_sessions")
+    sessions = [k for k in ts_map if wanted is None or k in set(wanted)]
+    ts_figs: list[tuple[str, Path]] = []
+    for key in sessions:  # first: they need no statistics
+        path = fig_dir / f"timeseries_{_slug(key)}.png"
+        title = f"time response: {key}"
+        ts_figs.append((str(key), draw(figures.plot_time_response, ts_map[key], path=path, title=title)))
     all_stats = analyze_all(clean, p_adjust=p_adjust)
 
     # figures
     fig_paths: dict[str, list[tuple[str, Path]]] = {}
     for model in all_stats:
-        figs = [
+        fig_paths[model] = [
             (
                 "Experiment 1 NRMSE (like Fig. 6)",
-                figures.plot_nrmse_boxes(
+                draw(
+                    figures.plot_nrmse_boxes,
                     clean,
                     model,
                     (1,),
-                    fig_dir / f"nrmse_exp1_{model}.png",
-                    f"Experiment 1 NRMSE, {model} model",
+                    path=fig_dir / f"nrmse_exp1_{model}.png",
+                    title=f"Experiment 1 NRMSE, {model} model",
                 ),
             ),
             (
                 "Experiments 2 and 3 NRMSE (like Fig. 9)",
-                figures.plot_nrmse_boxes(
+                draw(
+                    figures.plot_nrmse_boxes,
                     clean,
                     model,
                     (2, 3),
-                    fig_dir / f"nrmse_exp23_{model}.png",
-                    f"Experiments 2 and 3 NRMSE, {model} model",
+                    path=fig_dir / f"nrmse_exp23_{model}.png",
+                    title=f"Experiments 2 and 3 NRMSE, {model} model",
                 ),
             ),
             (
                 "mode × trajectory interaction (like Fig. 10)",
-                figures.plot_interaction(clean, model, fig_dir / f"interaction_{model}.png"),
+                draw(
+                    figures.plot_interaction,
+                    clean,
+                    model,
+                    path=fig_dir / f"interaction_{model}.png",
+                    title="",
+                ),
             ),
         ]
-        fig_paths[model] = figs
-    wanted = meta.get("plot_sessions")
-    sessions = [k for k in ts_map if wanted is None or k in set(wanted)]
-    ts_figs: list[tuple[str, Path]] = []
-    for key in sessions:
-        path = fig_dir / f"timeseries_{_slug(key)}.png"
-        ts_figs.append(
-            (str(key), figures.plot_time_response(ts_map[key], path, title=f"time response: {key}"))
-        )
 
     # markdown
     drop = meta.get("drop_initial_s")
@@ -758,4 +776,6 @@ def write_report(
     }
     plain = _nan_to_none(json.loads(json.dumps(payload, default=_json_default)))
     (out / "stats.json").write_text(json.dumps(plain, indent=1, allow_nan=False), encoding="utf-8")
+    for fut in drawing:  # every figure is on disk (a drawing error is raised here)
+        fut.result()
     return report
