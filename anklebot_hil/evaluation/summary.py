@@ -93,15 +93,16 @@ def estimator_table(records: np.ndarray, ts: float, drop_s: float = DEFAULT_DROP
     for mode, mask in mode_segments(records, drop_s):
         if mask.sum() < 10:
             continue
+        seg = records[mask]
         lag_of: dict[str, float] = {}
         for ref_col in dict.fromkeys(r for _, _, r in table.values()):
-            ref = records[mask, COL[ref_col]]
+            ref = seg[:, COL[ref_col]]
             if np.all(np.isfinite(ref)):
                 cols = [c for c, (_, _, r) in table.items() if r == ref_col]
-                lags = xcorr_lags(ref, [records[mask, COL[c]] for c in cols], ts)
+                lags = xcorr_lags(ref, [seg[:, COL[c]] for c in cols], ts)
                 lag_of.update(zip(cols, lags, strict=True))
         for col, (alg, model, ref_col) in table.items():
-            if col not in lag_of:
+            if col not in lag_of:  # its reference is not finite throughout the segment
                 continue
             rows.append(
                 {
@@ -109,7 +110,7 @@ def estimator_table(records: np.ndarray, ts: float, drop_s: float = DEFAULT_DROP
                     "estimator": alg,
                     "model": model,
                     "reference": "load cell" if ref_col == "tau_lc_nm" else "true active torque",
-                    "nrmse": float(nrmse(records[mask, COL[ref_col]], records[mask, COL[col]])),
+                    "nrmse": float(nrmse(seg[:, COL[ref_col]], seg[:, COL[col]])),
                     "lag_s": float(lag_of[col]),
                 }
             )

@@ -16,6 +16,7 @@ from anklebot_hil.observers.bank import ObserverSet, all_active_models
 from anklebot_hil.observers.base import (
     INPUT_FIELDS,
     TRAJECTORY_FIELDS,
+    KnownTorqueObserver,
     Observer,
     ObserverParams,
     run_offline,
@@ -31,6 +32,7 @@ __all__ = [
     "INPUT_FIELDS",
     "KFMomentum",
     "KFSine",
+    "KnownTorqueObserver",
     "TRAJECTORY_FIELDS",
     "Observer",
     "ObserverParams",

@@ -192,9 +192,9 @@ class Observer(ABC):
     #: True if :meth:`set_model` takes the user's active model on a mode/user change even when the
     #: instance runs on the interaction model (the bank's :class:`~anklebot_hil.observers.bank.ObserverSet`)
     follows_user_model: ClassVar[bool] = False
-    #: True if :meth:`update` is its finiteness test, then ``(g, f) = gravity_friction(self._c, ...)``,
-    #: then :meth:`update_known`: the bank (:meth:`~anklebot_hil.observers.bank.ObserverSet.step`) then
-    #: computes G and tau_f once per nominal model and cycle for all such observers on it
+    #: True for a :class:`KnownTorqueObserver`: the bank
+    #: (:meth:`~anklebot_hil.observers.bank.ObserverSet.step`) computes G and tau_f once per nominal
+    #: model and cycle for all such observers on it and calls their :meth:`update_known`
     shares_known_torque: ClassVar[bool] = False
     #: the model in force flattened to floats (set by every algorithm when its model is bound)
     _c: ModelConsts
@@ -334,6 +334,24 @@ class Observer(ABC):
 
     def _on_params(self) -> None:  # noqa: B027 - optional hook
         """Parameters changed (after the plan was bound)."""
+
+
+class KnownTorqueObserver(Observer):
+    """An observer driven by the known torque of Eq. 3 (GMO, KF, KF-M): :meth:`update` is the
+    finiteness test, then G(theta) and tau_f (Eq. 4) of the model in force, then
+    :meth:`update_known`, which the bank calls itself with G and tau_f computed once per model."""
+
+    shares_known_torque = True
+
+    def update(self, theta: float, dtheta: float, tau_r: float) -> float:
+        if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
+            return self.d_hat
+        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
+        return self.update_known(theta, dtheta, tau_r, g, f)
+
+    @abstractmethod
+    def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
+        """One cycle for finite inputs, ``(g, f)`` = :func:`gravity_friction` of the model in force."""
 
 
 # --------------------------------------------------------------------------- Kalman machinery

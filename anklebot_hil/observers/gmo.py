@@ -20,17 +20,14 @@ robot in +theta"), hence ``r`` is published as is.
 
 from __future__ import annotations
 
-import math
-
 from anklebot_hil.core.model import NominalModel
-from anklebot_hil.observers.base import ModelConsts, Observer, ObserverParams, gravity_friction
+from anklebot_hil.observers.base import KnownTorqueObserver, ModelConsts, ObserverParams
 
 
-class GMO(Observer):
+class GMO(KnownTorqueObserver):
     """Generalized momentum observer (Eqs. 7-10). Plain floats only; no numpy on the hot path."""
 
     name = "gmo"
-    shares_known_torque = True
 
     def _check_params(self, params: ObserverParams) -> None:
         if params.gmo_k_i * self.ts >= 1.0:
@@ -58,12 +55,6 @@ class GMO(Observer):
         self._dtheta_last = 0.0
         self._fresh = True
         self.d_hat = 0.0
-
-    def update(self, theta: float, dtheta: float, tau_r: float) -> float:
-        if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
-            return self.d_hat
-        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
-        return self.update_known(theta, dtheta, tau_r, g, f)
 
     def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
         p = self._i * dtheta

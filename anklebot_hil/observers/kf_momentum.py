@@ -22,7 +22,6 @@ Fast path: the steady-state gain in unrolled float arithmetic (no numpy); full p
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -31,11 +30,10 @@ import numpy as np
 
 from anklebot_hil.core.model import NominalModel
 from anklebot_hil.observers.base import (
+    KnownTorqueObserver,
     LazyFilterpy,
     ModelConsts,
-    Observer,
     ObserverParams,
-    gravity_friction,
     share_matrices,
     steady_state_gain,
 )
@@ -64,11 +62,10 @@ class KFMomentumPlan:
     K: np.ndarray  # (2, 1) steady-state gain
 
 
-class KFMomentum(LazyFilterpy, Observer):
+class KFMomentum(LazyFilterpy, KnownTorqueObserver):
     """KF-M (Eqs. 13-15)."""
 
     name = "kfm"
-    shares_known_torque = True
     #: initial covariance of the full recursion after a reset: ``p0 * I`` (filterpy's default,
     #: ``p0 = 1``), or the steady-state prior covariance (the DARE solution) when None
     p0: float | None = 1.0
@@ -138,12 +135,6 @@ class KFMomentum(LazyFilterpy, Observer):
         if self._fast_state:
             return np.array([self._p, self._d])
         return self._kf.x[:, 0].copy()
-
-    def update(self, theta: float, dtheta: float, tau_r: float) -> float:
-        if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
-            return self.d_hat
-        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
-        return self.update_known(theta, dtheta, tau_r, g, f)
 
     def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
         c = self._c

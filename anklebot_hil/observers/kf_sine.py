@@ -53,11 +53,10 @@ import numpy as np
 
 from anklebot_hil.core.model import NominalModel
 from anklebot_hil.observers.base import (
+    KnownTorqueObserver,
     LazyFilterpy,
     ModelConsts,
-    Observer,
     ObserverParams,
-    gravity_friction,
     share_matrices,
     steady_state_gain,
 )
@@ -120,11 +119,10 @@ def kf_sine_matrices(
     return F, B, H, q * np.eye(n), r * np.eye(2)
 
 
-class KFSine(LazyFilterpy, Observer):
+class KFSine(LazyFilterpy, KnownTorqueObserver):
     """KF with a sinusoidal disturbance model (Eqs. 11-12, 18-20); ``omegas`` in rad/s."""
 
     name = "kf"
-    shares_known_torque = True
     #: initial covariance of the full recursion after a reset: ``p0 * I`` (filterpy's default,
     #: ``p0 = 1``), or the steady-state prior covariance (the DARE solution) when None
     p0: float | None = 1.0
@@ -204,12 +202,6 @@ class KFSine(LazyFilterpy, Observer):
     def state(self) -> np.ndarray:
         """Copy of the prior state ``[dtheta, theta, x_d]`` for the next cycle."""
         return self._v[: self.n].copy() if self._fast_state else self._kf.x[:, 0].copy()
-
-    def update(self, theta: float, dtheta: float, tau_r: float) -> float:
-        if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
-            return self.d_hat
-        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
-        return self.update_known(theta, dtheta, tau_r, g, f)
 
     def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
         u = tau_r - g - f
