@@ -29,9 +29,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from anklebot_hil.core.frozen import reduce_by_constructor
 from anklebot_hil.device.profile import Mode, Profile
 from firmware_sim.noise import LowPassNoise
 from firmware_sim.plant import PlantParams
@@ -40,6 +42,9 @@ from firmware_sim.plant import PlantParams
 @dataclass(frozen=True, slots=True)
 class PatientParams:
     """Patient behaviour constants (SI units)."""
+
+    def __reduce__(self) -> tuple[type, tuple[Any, ...]]:  # copy/pickle, also when compiled
+        return reduce_by_constructor(self)
 
     delay_s: float = 0.12
     effort_noise_nm: float = 0.15

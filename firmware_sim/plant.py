@@ -43,9 +43,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
+from anklebot_hil.core.frozen import reduce_by_constructor
 from anklebot_hil.device.profile import Impedance, Mode, Profile, User
 
 
@@ -56,6 +58,9 @@ def _sgn(x: float) -> float:
 @dataclass(frozen=True, slots=True)
 class PlantParams:
     """True physical parameters of one robot + user (SI units, names as in the design notes)."""
+
+    def __reduce__(self) -> tuple[type, tuple[Any, ...]]:  # copy/pickle, also when compiled
+        return reduce_by_constructor(self)
 
     robot_inertia: float  # I_r, kg m^2
     robot_damping: float  # B_r, N m s/rad

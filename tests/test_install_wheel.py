@@ -13,6 +13,8 @@ Slow (a real ``pip install .``: builds the wheel, installs the dependencies from
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import os
@@ -137,3 +139,72 @@ def test_readme_lab_pc_install_then_demo_doctor_and_emulator_from_root(tmp_path:
     # tracking metrics drop those 2 s): 0.073 rad measured (lockstep, seed 0: deterministic)
     assert math.isfinite(t["rms"]) and t["rms"] < 0.1, t
     assert t["ref_rms"] > 0.01, t  # theta_ref moves: a zero error is not a trivial pass
+
+
+#: a session whose records depend on everything the compiled build compiles (emulator, loop, safety,
+#: frame bookkeeping under drop/duplicate/delay faults): the sha256 of its records, wall-clock column zeroed
+_RECORD_HASH = """
+import hashlib, json, numpy as np
+from anklebot_hil.app.session import run_emulated
+from anklebot_hil.core.record import COL
+from anklebot_hil.device.profile import load_profile
+from anklebot_hil.hot_path import hot_path_build
+res = run_emulated(load_profile(), experiment=2, user=1, duration_s=3.0, seed=3,
+                   faults=["drop:encoder@1.0+0.3", "duplicate:current@1.5+0.2", "delay:load_cell@2.0+0.3"])
+r = res.records.copy()
+r[:, COL["compute_s"]] = 0.0
+flags = int(np.bitwise_or.reduce(r[:, COL["flags"]].astype(np.int64)))
+print(json.dumps({"sha256": hashlib.sha256(np.ascontiguousarray(r).tobytes()).hexdigest(), "n": len(r),
+                  "flags": flags, "build": hot_path_build().kind}))
+"""
+
+
+def test_compiled_wheel_records_are_bit_identical_to_pure_python(tmp_path: Path) -> None:
+    """``ANKLEBOT_HIL_MYPYC=1 pip install .`` (docs/hot-path.md, "Compiled hot path") into a fresh venv:
+    every module of ``COMPILED_MODULES`` imports as an extension, doctor and the demo say so, and a
+    faulted 3 s session's records hash the same as this (pure-Python) checkout's."""
+    from anklebot_hil.hot_path import COMPILED_MODULES
+
+    src = tmp_path / "checkout"
+    shutil.copytree(REPO, src, symlinks=True, ignore=_IGNORE)
+    venv = tmp_path / "venv"
+    p = _run([sys.executable, "-m", "venv", str(venv)], tmp_path, 300)
+    assert p.returncode == 0, p.stderr
+    p = _run(f"ANKLEBOT_HIL_MYPYC=1 {venv}/bin/python -m pip install -q {src}", tmp_path, 1800)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-5000:]
+    site = next((venv / "lib").glob("python3*/site-packages"))
+    for name in COMPILED_MODULES:
+        path = site.joinpath(*name.split("."))
+        assert list(path.parent.glob(path.name + ".cpython-*.so")), f"{name}: not compiled in {site}"
+
+    p = _run([str(venv / "bin" / "python"), "-c", _RECORD_HASH], "/", 600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    compiled = json.loads(p.stdout)
+    out: dict[str, str] = {}
+    with contextlib.redirect_stdout(io.StringIO()) as buf:
+        exec(_RECORD_HASH, out)  # noqa: S102 - the same script, here on the pure-Python checkout
+    pure = json.loads(buf.getvalue())
+    assert pure["build"] == "python" and compiled["build"] == "mypyc"
+    assert compiled["n"] == pure["n"] == 6000
+    assert pure["flags"] != 0  # the faults showed in the flags: the hash covers the fault paths
+    assert compiled["sha256"] == pure["sha256"], "the compiled build's records differ from pure Python's"
+
+    p = _run([str(venv / "bin" / "anklebot-hil"), "doctor"], "/", 300)
+    n = len(COMPILED_MODULES)
+    assert f"[ OK ] hot path: compiled by mypyc ({n} modules)" in p.stdout, p.stdout
+    p = _run(
+        [
+            str(venv / "bin" / "anklebot-hil"),
+            "demo",
+            "--duration",
+            "1",
+            "--json",
+            "--output",
+            str(tmp_path / "run"),
+        ],
+        "/",
+        600,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = json.loads(p.stdout[p.stdout.find("{") :])
+    assert s["hot_path"] == "mypyc" and s["cycles"] == 2000 and s["safety"]["latched_now"] == []

@@ -746,6 +746,27 @@ def check_device_files(host: Host, s: Settings) -> list[Check]:
     return out
 
 
+def check_hot_path() -> Check:
+    """Which build of the loop runs (anklebot_hil/hot_path.py): compiled by mypyc, pure Python, or a
+    mix / a stale extension in a dev checkout (which would run old code)."""
+    from anklebot_hil.hot_path import COMPILED_MODULES, hot_path_build
+
+    b = hot_path_build()
+    n = len(COMPILED_MODULES)
+    how = "ANKLEBOT_HIL_MYPYC=1 pip install . (docs/hot-path.md, 'Compiled hot path')"
+    if b.stale:
+        stale = ", ".join(b.stale)
+        return Check("hot path", "warn", f"compiled module(s) older than their source: {stale}",
+                     f"rebuild ({how}) or delete the stale .so files")  # fmt: skip
+    if b.kind == "mypyc":
+        return Check("hot path", "ok", f"compiled by mypyc ({n} modules)")
+    if b.kind == "mixed":
+        some = ", ".join(b.compiled)
+        return Check("hot path", "warn", f"{len(b.compiled)} of {n} modules compiled: {some}",
+                     f"reinstall: {how}, or without ANKLEBOT_HIL_MYPYC for pure Python")  # fmt: skip
+    return Check("hot path", "ok", f"pure Python (compiled, the lockstep loop is ~1.3x faster: {how})")
+
+
 def run_checks(settings: Settings, host: Host | None = None) -> list[Check]:
     host = host or Host()
     out: list[Check] = [check_python_can(host, settings), check_socketcan(host, settings)]
@@ -756,6 +777,7 @@ def run_checks(settings: Settings, host: Host | None = None) -> list[Check]:
     out += check_zenoh(host, settings)
     out.append(check_log_dir(host, settings))
     out += check_device_files(host, settings)
+    out.append(check_hot_path())
     return out
 
 

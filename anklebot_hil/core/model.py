@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
+from anklebot_hil.core.frozen import reduce_by_constructor
 from anklebot_hil.device.profile import Friction, Mode, Profile
 
 ModelKind = Literal["interaction", "active"]
@@ -57,6 +58,9 @@ def eq4(dtheta: float, tau: float, static: float, coulomb: float, viscous: float
 @dataclass(frozen=True, slots=True)
 class NominalModel:
     """``I th'' + B th' + K th + G(th) + tau_f(th') = tau_r + d`` (Eq. 3 / robot-only variant)."""
+
+    def __reduce__(self) -> tuple[type, tuple[Any, ...]]:  # copy/pickle, also when compiled
+        return reduce_by_constructor(self)
 
     kind: ModelKind
     inertia: float

@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
+
+from anklebot_hil.core.frozen import reduce_by_constructor
 
 
 @dataclass(frozen=True, slots=True)
 class SineComponent:
     """One term a_n sin(omega_n t + phi_n) of Eq. 2; frequency in Hz as in Table 1."""
+
+    def __reduce__(self) -> tuple[type, tuple[Any, ...]]:  # copy/pickle, also when compiled
+        return reduce_by_constructor(self)
 
     amplitude_rad: float
     frequency_hz: float

@@ -11,13 +11,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
+from anklebot_hil.core.frozen import reduce_by_constructor
 from anklebot_hil.device.profile import Profile
 
 
 @dataclass(frozen=True, slots=True)
 class Units:
     """Conversions of one robot (``profile.encoder``, ``profile.actuator``, ``profile.load_cell``)."""
+
+    def __reduce__(self) -> tuple[type, tuple[Any, ...]]:  # copy/pickle, also when compiled
+        return reduce_by_constructor(self)
 
     counts_per_rev: int
     zero_offset_counts: int

@@ -1,0 +1,76 @@
+"""Which build of the loop's hot path is running: pure Python, or compiled by mypyc.
+
+``ANKLEBOT_HIL_MYPYC=1 pip install .`` compiles :data:`COMPILED_MODULES` with mypyc (``setup.py``; the
+same source, no second implementation; docs/hot-path.md "Compiled hot path"). Records are bit-identical
+either way (tests/test_install_wheel.py). ``anklebot-hil doctor`` and the demo's summary say which
+build is in use; a dev checkout with a compiled module older than its source is flagged (the import
+system would load the stale extension, not the edited ``.py``).
+"""
+
+from __future__ import annotations
+
+import importlib.machinery
+import importlib.util
+import os
+from dataclasses import dataclass
+
+#: Compiled together by ``setup.py`` (which reads this tuple without importing the package): the
+#: per-cycle code that mypyc compiles unchanged with bit-identical records. Not here (each was tried,
+#: docs/hot-path.md): the observers (compiled instances cannot be copied or pickled), the protocol
+#: module (compiled, the records changed), the codecs (generated from the DBC at start-up), the buses
+#: (python-can ``BusABC`` subclasses), the shared-memory log and the fault injector.
+COMPILED_MODULES: tuple[str, ...] = (
+    "firmware_sim.firmware",
+    "firmware_sim.noise",
+    "firmware_sim.patient",
+    "firmware_sim.plant",
+    "firmware_sim.sensors",
+    "anklebot_hil.core.controller",
+    "anklebot_hil.core.model",
+    "anklebot_hil.core.timing",
+    "anklebot_hil.core.trajectory",
+    "anklebot_hil.device.units",
+    "anklebot_hil.loop.clock",
+    "anklebot_hil.loop.daemon",
+    "anklebot_hil.loop.driver",
+    "anklebot_hil.loop.frames",
+    "anklebot_hil.safety.plausibility",
+    "anklebot_hil.safety.supervisor",
+)
+
+_EXTENSIONS = tuple(importlib.machinery.EXTENSION_SUFFIXES)
+
+
+@dataclass(frozen=True)
+class HotPathBuild:
+    compiled: tuple[str, ...]  # modules that import as mypyc extensions
+    stale: tuple[str, ...]  # ... whose extension is older than the .py beside it (a dev checkout)
+
+    @property
+    def kind(self) -> str:
+        """``"mypyc"`` (every module compiled), ``"python"`` (none) or ``"mixed"``."""
+        if not self.compiled:
+            return "python"
+        return "mypyc" if len(self.compiled) == len(COMPILED_MODULES) else "mixed"
+
+
+def _installed(path: str) -> bool:
+    return any(part in ("site-packages", "dist-packages") for part in path.split(os.sep))
+
+
+def hot_path_build() -> HotPathBuild:
+    """What :data:`COMPILED_MODULES` import as (finds each module's spec; imports only its package)."""
+    compiled: list[str] = []
+    stale: list[str] = []
+    for name in COMPILED_MODULES:
+        spec = importlib.util.find_spec(name)
+        origin = spec.origin if spec is not None else None
+        if origin is None or not origin.endswith(_EXTENSIONS):
+            continue
+        compiled.append(name)
+        if _installed(origin):
+            continue  # a wheel's files all come from one build (their mtimes are the unpacking order's)
+        source = os.path.join(os.path.dirname(origin), name.rpartition(".")[2] + ".py")
+        if os.path.exists(source) and os.path.getmtime(source) > os.path.getmtime(origin):
+            stale.append(name)
+    return HotPathBuild(tuple(compiled), tuple(stale))
