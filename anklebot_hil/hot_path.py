@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 #: Compiled together by ``setup.py`` (which reads this tuple without importing the package): the
 #: per-cycle code that mypyc compiles unchanged with bit-identical records. Not here (each was tried,
-#: docs/hot-path.md): the observers (compiled instances cannot be copied or pickled), the protocol
-#: module (compiled, the records changed), the codecs (generated from the DBC at start-up), the buses
-#: (python-can ``BusABC`` subclasses), the shared-memory log and the fault injector.
+#: docs/hot-path.md): the observers (compiled instances cannot be copied or pickled), the codecs
+#: (generated from the DBC at start-up), the buses (python-can ``BusABC`` subclasses) and the
+#: fault injector.
 COMPILED_MODULES: tuple[str, ...] = (
     "firmware_sim.firmware",
     "firmware_sim.noise",
@@ -29,7 +29,9 @@ COMPILED_MODULES: tuple[str, ...] = (
     "anklebot_hil.core.model",
     "anklebot_hil.core.timing",
     "anklebot_hil.core.trajectory",
+    "anklebot_hil.device.protocol",
     "anklebot_hil.device.units",
+    "anklebot_hil.io.shm",
     "anklebot_hil.loop.clock",
     "anklebot_hil.loop.daemon",
     "anklebot_hil.loop.driver",
@@ -45,6 +47,9 @@ _EXTENSIONS = tuple(importlib.machinery.EXTENSION_SUFFIXES)
 class HotPathBuild:
     compiled: tuple[str, ...]  # modules that import as mypyc extensions
     stale: tuple[str, ...]  # ... whose extension is older than the .py beside it (a dev checkout)
+    #: extensions of modules not in COMPILED_MODULES (e.g. left in build/ by an earlier build and
+    #: packed into this wheel): Python imports them instead of the source
+    unexpected: tuple[str, ...] = ()
 
     @property
     def kind(self) -> str:
@@ -73,4 +78,23 @@ def hot_path_build() -> HotPathBuild:
         source = os.path.join(os.path.dirname(origin), name.rpartition(".")[2] + ".py")
         if os.path.exists(source) and os.path.getmtime(source) > os.path.getmtime(origin):
             stale.append(name)
-    return HotPathBuild(tuple(compiled), tuple(stale))
+    return HotPathBuild(tuple(compiled), tuple(stale), _unexpected_extensions())
+
+
+def _unexpected_extensions() -> tuple[str, ...]:
+    """Extension modules in the packages of :data:`COMPILED_MODULES` that the list does not name."""
+    listed = set(COMPILED_MODULES)
+    found: list[str] = []
+    for package in dict.fromkeys(m.partition(".")[0] for m in COMPILED_MODULES):
+        spec = importlib.util.find_spec(package)
+        tops = (spec.submodule_search_locations or ()) if spec is not None else ()
+        for top in tops:
+            for folder, dirs, files in os.walk(top):
+                dirs[:] = [d for d in dirs if d != "__pycache__"]
+                rel = os.path.relpath(folder, top)
+                prefix = package if rel == "." else package + "." + rel.replace(os.sep, ".")
+                for f in files:
+                    suffix = next((x for x in _EXTENSIONS if f.endswith(x)), None)
+                    if suffix is not None and (name := f"{prefix}.{f[: -len(suffix)]}") not in listed:
+                        found.append(name)
+    return tuple(sorted(found))

@@ -28,10 +28,9 @@ from loopunit import loop_unit
 REPO = Path(__file__).resolve().parents[1]
 
 WORKER = r"""
-import hashlib, json, sys, time
-import numpy as np
+import json, sys, time
 from anklebot_hil.app.session import run_emulated
-from anklebot_hil.core.record import COL
+from anklebot_hil.core.record import records_digest
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.hot_path import hot_path_build
 prof = load_profile()
@@ -40,9 +39,7 @@ for line in sys.stdin:
     t0 = time.perf_counter()
     res = run_emulated(prof, duration_s=float(line), keep_records=True)
     wall = time.perf_counter() - t0
-    r = res.records.copy()
-    r[:, COL["compute_s"]] = 0.0
-    digest = hashlib.sha256(np.ascontiguousarray(r).tobytes()).hexdigest()[:16]
+    digest = records_digest(res.records)[:16]
     print(json.dumps({"wall": wall, "sha": digest, "build": hot_path_build().kind}), flush=True)
 """
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ast
 import copy
 import importlib
+import importlib.machinery
 import os
 import pickle
 import sys
@@ -82,6 +83,44 @@ def test_compiled_and_stale_modules_are_detected(
     monkeypatch.setattr(hot_path, "COMPILED_MODULES", (f"{name}.mod",))
     assert hot_path.hot_path_build().kind == "mypyc"
     sys.modules.pop(name, None)
+
+
+def test_an_extension_the_list_does_not_name_is_flagged_by_doctor(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A wheel built where an earlier build left another module's extension in build/ (it happened:
+    an experiment's compiled bus shipped in a later wheel) runs that extension, not the source."""
+    name = "fakepkg_unexpected"
+    pkg = _fake_package(tmp_path, name)
+    (pkg / "sub").mkdir()
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / f"bus{importlib.machinery.EXTENSION_SUFFIXES[0]}").write_bytes(b"")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(hot_path, "COMPILED_MODULES", (f"{name}.mod",))
+    b = hot_path.hot_path_build()
+    assert b.kind == "mypyc" and b.unexpected == (f"{name}.sub.bus",)
+    c = doctor.check_hot_path()
+    assert c.status == "warn" and f"{name}.sub.bus" in c.detail and "build/" in c.fix, c
+    sys.modules.pop(name, None)
+
+
+def test_build_backend_removes_extensions_an_earlier_build_left_in_build_lib(tmp_path: Path) -> None:
+    sys.path.insert(0, str(REPO / "_build"))
+    try:
+        backend = importlib.import_module("anklebot_build")
+    finally:
+        sys.path.remove(str(REPO / "_build"))
+    ext = importlib.machinery.EXTENSION_SUFFIXES[0]
+    lib = tmp_path / "build" / "lib.linux-x86_64-cpython-311"
+    (lib / "anklebot_hil" / "device").mkdir(parents=True)
+    old = [lib / "anklebot_hil" / "device" / f"inproc_bus{ext}", lib / f"24dfd6fdf901a1f350ea__mypyc{ext}"]
+    keep = [lib / "anklebot_hil" / "device" / "inproc_bus.py", tmp_path / "build" / "temp.x" / f"a{ext}"]
+    keep[1].parent.mkdir(parents=True)
+    for f in old + keep:
+        f.write_bytes(b"x")
+    assert sorted(backend.drop_stale_extensions(tmp_path)) == sorted(old)
+    assert [f.exists() for f in old + keep] == [False, False, True, True]
+    assert backend.drop_stale_extensions(tmp_path / "no-build-here") == []
 
 
 @pytest.mark.parametrize(

@@ -144,18 +144,16 @@ def test_readme_lab_pc_install_then_demo_doctor_and_emulator_from_root(tmp_path:
 #: a session whose records depend on everything the compiled build compiles (emulator, loop, safety,
 #: frame bookkeeping under drop/duplicate/delay faults): the sha256 of its records, wall-clock column zeroed
 _RECORD_HASH = """
-import hashlib, json, numpy as np
+import json, numpy as np
 from anklebot_hil.app.session import run_emulated
-from anklebot_hil.core.record import COL
+from anklebot_hil.core.record import COL, records_digest
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.hot_path import hot_path_build
 res = run_emulated(load_profile(), experiment=2, user=1, duration_s=3.0, seed=3,
                    faults=["drop:encoder@1.0+0.3", "duplicate:current@1.5+0.2", "delay:load_cell@2.0+0.3"])
-r = res.records.copy()
-r[:, COL["compute_s"]] = 0.0
+r = res.records
 flags = int(np.bitwise_or.reduce(r[:, COL["flags"]].astype(np.int64)))
-print(json.dumps({"sha256": hashlib.sha256(np.ascontiguousarray(r).tobytes()).hexdigest(), "n": len(r),
-                  "flags": flags, "build": hot_path_build().kind}))
+print(json.dumps({"sha256": records_digest(r), "n": len(r), "flags": flags, "build": hot_path_build().kind}))
 """
 
 

@@ -758,6 +758,10 @@ def check_hot_path() -> Check:
         stale = ", ".join(b.stale)
         return Check("hot path", "warn", f"compiled module(s) older than their source: {stale}",
                      f"rebuild ({how}) or delete the stale .so files")  # fmt: skip
+    if b.unexpected:
+        extra = ", ".join(b.unexpected)
+        return Check("hot path", "warn", f"extension module(s) not in the compiled list: {extra}",
+                     f"reinstall from a checkout without a stale build/ directory ({how})")  # fmt: skip
     if b.kind == "mypyc":
         return Check("hot path", "ok", f"compiled by mypyc ({n} modules)")
     if b.kind == "mixed":

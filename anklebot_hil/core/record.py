@@ -8,6 +8,7 @@ that falls more than ``capacity`` rows behind loses rows: they are counted, neve
 
 from __future__ import annotations
 
+import hashlib
 import threading
 
 import numpy as np
@@ -103,6 +104,14 @@ def adopt_fields(fields: tuple[str, ...] | list[str]) -> None:
     if fields != record_fields():
         remove_fields(list(_extra))
         append_fields(fields[len(BASE_FIELDS) :])
+
+
+def records_digest(records: np.ndarray) -> str:
+    """sha256 (hex) of a session's records with the wall-clock ``compute_s`` column zeroed: equal for
+    two runs whose every other value is bit-identical (pure vs compiled build, replay, determinism)."""
+    r = np.array(records, dtype=np.float64, order="C")  # a copy: the caller's array is not touched
+    r[:, COL["compute_s"]] = 0.0
+    return hashlib.sha256(r.tobytes()).hexdigest()
 
 
 def __getattr__(name: str) -> object:

@@ -352,7 +352,9 @@ class Protocol:
         (compare with :class:`FwState`, :class:`FaultBit`, ...). Raises :class:`MalformedFrame` only.
         """
         if isinstance(msg_or_id, can.Message):
-            m = msg_or_id
+            # Any: python-can annotates Message.data bytearray, and senders set bytes too (compiled
+            # code would check the annotation)
+            m: Any = msg_or_id
             if m.is_extended_id or m.is_remote_frame or m.is_error_frame:
                 raise MalformedFrame(
                     MalformedKind.FRAME_TYPE,

@@ -86,7 +86,7 @@ class SharedRecordRing(RecordRing):
         return cls(capacity, name=name)
 
     def close(self) -> None:
-        del self.buf
+        self.buf = self.buf[:0].copy()  # no view of the block left: it can be unmapped
         self._words.release()
         self.shm.close()
         if self._owner:
@@ -106,6 +106,8 @@ class SharedCanLog:
     frame had been 13 % of a lockstep demo's loop, 2026-12-17.) Logger side: :meth:`drain` returns
     what is new; frames overwritten before they were read are counted in ``dropped``.
     """
+
+    __deletable__ = ("_view",)  # close() drops the view before unmapping (mypyc: a deletable attribute)
 
     def __init__(self, capacity: int = 1 << 16, name: str | None = None) -> None:
         size = _HEADER + capacity * _SLOT.size
@@ -141,10 +143,10 @@ class SharedCanLog:
     def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
         self._log(0, t, arb_id, data)
 
-    def log_tx(self, t: float, arb_id: int, data: bytes) -> None:
+    def log_tx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
         self._log(_TX, t, arb_id, data)
 
-    def log_can_frame(self, direction: str, t: float, arb_id: int, data: bytes) -> None:
+    def log_can_frame(self, direction: str, t: float, arb_id: int, data: bytes | bytearray) -> None:
         self._log(_TX if direction == "tx" else 0, t, arb_id, data)
 
     def __len__(self) -> int:
