@@ -9,6 +9,7 @@ system would load the stale extension, not the edited ``.py``).
 
 from __future__ import annotations
 
+import functools
 import importlib.machinery
 import importlib.util
 import os
@@ -64,7 +65,20 @@ def _installed(path: str) -> bool:
 
 
 def hot_path_build() -> HotPathBuild:
-    """What :data:`COMPILED_MODULES` import as (finds each module's spec; imports only its package)."""
+    """What :data:`COMPILED_MODULES` import as (finds each module's spec; imports only its package),
+    and any unlisted extension in their packages (a walk of the package tree: doctor's check)."""
+    return HotPathBuild(*_compiled_and_stale(), _unexpected_extensions())
+
+
+@functools.cache
+def build_kind() -> str:
+    """:attr:`HotPathBuild.kind` of this process, found once (a session summary's ``"hot_path"``): the
+    build a process runs does not change, and the summary needs neither the stale check's mtimes nor
+    the package walk."""
+    return HotPathBuild(*_compiled_and_stale()).kind
+
+
+def _compiled_and_stale() -> tuple[tuple[str, ...], tuple[str, ...]]:
     compiled: list[str] = []
     stale: list[str] = []
     for name in COMPILED_MODULES:
@@ -78,7 +92,7 @@ def hot_path_build() -> HotPathBuild:
         source = os.path.join(os.path.dirname(origin), name.rpartition(".")[2] + ".py")
         if os.path.exists(source) and os.path.getmtime(source) > os.path.getmtime(origin):
             stale.append(name)
-    return HotPathBuild(tuple(compiled), tuple(stale), _unexpected_extensions())
+    return tuple(compiled), tuple(stale)
 
 
 def _unexpected_extensions() -> tuple[str, ...]:

@@ -50,7 +50,8 @@ def test_setup_py_compiles_exactly_the_listed_modules_and_each_exists() -> None:
 
 def test_this_checkout_runs_pure_python() -> None:
     b = hot_path.hot_path_build()
-    assert b.kind == "python" and b.compiled == () and b.stale == ()
+    assert b.kind == "python" and b.compiled == () and b.stale == () and b.unexpected == ()
+    assert hot_path.build_kind() == "python"  # what a session summary reports
 
 
 def _fake_package(root: Path, name: str) -> Path:

@@ -9,7 +9,7 @@ import numpy as np
 
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode
-from anklebot_hil.hot_path import hot_path_build
+from anklebot_hil.hot_path import build_kind
 from anklebot_hil.observers import bank
 
 if TYPE_CHECKING:
@@ -170,7 +170,7 @@ def session_summary(
         "user": daemon.user,
         "seed": seed,
         "clock": "realtime" if realtime else "lockstep",
-        "hot_path": hot_path_build().kind,  # "mypyc" or "python" (anklebot_hil/hot_path.py)
+        "hot_path": build_kind(),  # "mypyc" or "python" (anklebot_hil/hot_path.py)
         "rate_hz": daemon.rate_hz,
         "cycles": fig.cycles,
         "simulated_s": sim_s,
