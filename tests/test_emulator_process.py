@@ -45,8 +45,10 @@ def made_links(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     another pytest-xdist worker, may have links of their own in /dev/shm at the same time)."""
     names: list[str] = []
 
-    def recording(capacity: int = emulator_process.DEFAULT_CAPACITY) -> tuple[ShmBus, ShmLinkSpec]:
-        bus, spec = create_link(capacity)
+    def recording(
+        capacity: int = emulator_process.DEFAULT_CAPACITY, rx_pool: int = 0
+    ) -> tuple[ShmBus, ShmLinkSpec]:
+        bus, spec = create_link(capacity, rx_pool=rx_pool)
         names.append(spec.name)
         return bus, spec
 

@@ -74,3 +74,9 @@ def test_the_record_ring_head_and_consumer_tail_are_shared() -> None:
     finally:
         other.close()
         ring.close()
+
+
+def test_the_frame_log_slot_size_is_the_literal_the_loop_uses() -> None:
+    from anklebot_hil.io import shm
+
+    assert shm._SLOT.size == shm._SLOT_BYTES == 24

@@ -67,6 +67,52 @@ def test_frames_round_trip_byte_identical_in_order_both_ways():
         b.shutdown()
 
 
+def test_a_pooled_end_rewrites_its_messages_in_turn_and_decodes_every_frame_as_a_fresh_one():
+    a, b = shm_pair(capacity=16, rx_pool=3)
+    try:
+        sent = _frames()
+        for m in sent:
+            a.send(m)
+        got = []
+        for s in sent:
+            g = b.recv(0.0)
+            assert (
+                g is not None and _same_frame(g, s) and g.is_rx and g.timestamp > 0
+            )  # checked before the next
+            got.append(g)
+        classic = [
+            g for g, s in zip(got, sent, strict=True) if not (s.is_extended_id or s.is_fd or s.is_error_frame)
+        ]
+        assert len(classic) == 3 and len({id(g) for g in classic}) == 3  # the pool's three, in turn
+        others = [g for g in got if g not in classic]
+        assert all(o is not p for o in others for p in classic)  # a flagged frame is a new Message
+        for k in range(7):  # the fourth classic frame after a message rewrites it
+            a.send(can.Message(arbitration_id=0x200 + k, data=bytes([k]), is_extended_id=False))
+            g = b.recv(0.0)
+            assert (
+                g is classic[k % 3]
+                and g.arbitration_id == 0x200 + k
+                and g.data == bytearray([k])
+                and g.dlc == 1
+            )
+        a.send(can.Message(arbitration_id=0x300, data=b"", is_extended_id=False))
+        g = b.recv(0.0)
+        assert g is not None and g.dlc == 0 and g.data == bytearray() and not g.is_extended_id
+        a2, b2 = shm_pair(capacity=4)  # the default: a new Message per frame
+        try:
+            for _ in range(2):
+                a2.send(sent[0])
+            assert b2.recv(0.0) is not b2.recv(0.0)
+        finally:
+            a2.shutdown()
+            b2.shutdown()
+    finally:
+        a.shutdown()
+        b.shutdown()
+    with pytest.raises(ValueError, match="rx_pool"):
+        ShmBus("anklebot-can-x", rx_pool=-1)
+
+
 def test_full_ring_raises_and_counts_then_recovers():
     a, b = shm_pair(capacity=4)
     try:

@@ -26,7 +26,14 @@ from collections.abc import Callable
 from typing import Any
 
 from anklebot_hil.device.profile import Profile
-from anklebot_hil.device.shm_bus import DEFAULT_CAPACITY, ShmBus, ShmLinkSpec, attach_link, create_link
+from anklebot_hil.device.shm_bus import (
+    DEFAULT_CAPACITY,
+    RX_POOL,
+    ShmBus,
+    ShmLinkSpec,
+    attach_link,
+    create_link,
+)
 from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
 
 _CTX = mp.get_context("spawn")
@@ -75,8 +82,8 @@ def _child(
     from firmware_sim.firmware import Firmware
 
     stopped = _StopOrOrphaned(stop)
-    bus = attach_link(ctl)
-    sim_bus = attach_link(sim)
+    bus = attach_link(ctl, rx_pool=RX_POOL)  # the firmware decodes each frame before the next
+    sim_bus = attach_link(sim, rx_pool=RX_POOL)
     try:
         try:
             fw = Firmware(
@@ -146,9 +153,9 @@ class EmulatorProcess:
         from firmware_sim.faults import FaultPlan
 
         FaultPlan.parse(faults or [])  # a bad spec fails here, in the parent, before a child exists
-        self.bus, ctl = create_link(capacity)
+        self.bus, ctl = create_link(capacity, rx_pool=RX_POOL)  # the daemon keeps no received message
         try:
-            self.sim_bus, sim = create_link(capacity)
+            self.sim_bus, sim = create_link(capacity, rx_pool=RX_POOL)
         except BaseException:
             self.bus.shutdown()
             raise

@@ -27,7 +27,11 @@ and the head store are no barrier on weakly ordered CPUs (ARM), where this trans
   ``can_filters`` behave as in python-can (non-matching frames are consumed and dropped);
 - the timestamp is stamped with ``time.time()`` at send (as python-can's ``virtual`` does);
 - per frame, ``send`` allocates nothing (one ``struct.pack_into``), ``recv`` only the returned
-  :class:`can.Message` and its data.
+  :class:`can.Message` and its data; with ``rx_pool=N`` it rewrites one of N preallocated messages
+  instead (a classic 11-bit frame, the protocol's kind), so a received message is valid only until N
+  more have been received. Building a ``can.Message`` costs about five times as many instructions as
+  rewriting one; the daemon and the emulator, which decode a frame before they receive the next and
+  keep no message, use a pool (:data:`RX_POOL`).
 
 Ownership: :func:`create_link` makes the block and returns this process's end (side 0, which unlinks
 the block on ``shutdown``) and a picklable :class:`ShmLinkSpec`; the peer (e.g. a ``spawn`` child)
@@ -47,6 +51,7 @@ from typing import Any
 import can
 
 DEFAULT_CAPACITY = 1024  # slots per direction: ~0.25 s of the emulator's frames at 2 kHz
+RX_POOL = 4  # received messages the daemon's and the emulator's ends rewrite in turn (module docstring)
 NAME_PREFIX = "anklebot-can-"
 
 _SLOT = struct.Struct("<dIBBBx64s")  # timestamp, id, flags, dlc, length, pad, data
@@ -82,12 +87,15 @@ class ShmBus(can.BusABC):
         capacity: int = DEFAULT_CAPACITY,
         create: bool = False,
         can_filters: can.typechecking.CanFilters | None = None,
+        rx_pool: int = 0,
         **kwargs: Any,
     ) -> None:
         if side not in (0, 1):
             raise ValueError(f"shm link {channel!r}: side must be 0 or 1, not {side!r}")
         if capacity < 2:
             raise ValueError(f"shm link {channel!r}: capacity must be >= 2, not {capacity!r}")
+        if rx_pool < 0:
+            raise ValueError(f"shm link {channel!r}: rx_pool must be >= 0, not {rx_pool!r}")
         rb = _ring_bytes(capacity)
         if create:
             self.shm = shared_memory.SharedMemory(name=channel, create=True, size=2 * rb)  # zero-filled
@@ -116,6 +124,11 @@ class ShmBus(can.BusABC):
         self._rx_slots = rx_off + _RING_HDR
         self._tx_head = int(self._tx_idx[_HEAD])  # this side is the only writer of these two
         self._rx_tail = int(self._rx_idx[_TAIL])
+        # the classic frames recv rewrites in turn (rx_pool > 0): only timestamp, id, dlc and data change
+        self._rx_pool = [
+            can.Message(is_extended_id=False, channel=channel, is_rx=True) for _ in range(rx_pool)
+        ]
+        self._rx_next = 0
         self._open = True
         super().__init__(channel, can_filters=can_filters, **kwargs)
 
@@ -163,6 +176,15 @@ class ShmBus(can.BusABC):
         data = bytearray(self._buf[off + _DATA_OFF : off + _DATA_OFF + n])
         self._rx_tail = t + 1
         self._rx_idx[_TAIL] = t + 1  # the slot may now be rewritten
+        if not flags and self._rx_pool:  # a classic 11-bit frame into the next pooled message
+            i = self._rx_next
+            self._rx_next = (i + 1) % len(self._rx_pool)
+            m = self._rx_pool[i]
+            m.timestamp = ts
+            m.arbitration_id = arb
+            m.dlc = dlc
+            m.data = data
+            return m
         if not flags:  # the protocol's frames (classic, 11-bit): fewer keywords, same Message
             return can.Message(
                 timestamp=ts, arbitration_id=arb, is_extended_id=False, channel=self.channel, dlc=dlc,
@@ -227,23 +249,28 @@ class ShmBus(can.BusABC):
         super().shutdown()
 
 
-def create_link(capacity: int = DEFAULT_CAPACITY, name: str | None = None) -> tuple[ShmBus, ShmLinkSpec]:
-    """Create a link; returns this process's end (side 0, owns the block) and the peer's spec."""
+def create_link(
+    capacity: int = DEFAULT_CAPACITY, name: str | None = None, rx_pool: int = 0
+) -> tuple[ShmBus, ShmLinkSpec]:
+    """Create a link; returns this process's end (side 0, owns the block) and the peer's spec.
+    ``rx_pool``: this end's pool of received messages (:class:`ShmBus`, 0 = a new one per frame)."""
     name = name or NAME_PREFIX + secrets.token_hex(6)
-    bus = ShmBus(name, side=0, capacity=capacity, create=True)
+    bus = ShmBus(name, side=0, capacity=capacity, create=True, rx_pool=rx_pool)
     return bus, ShmLinkSpec(name, capacity)
 
 
-def attach_link(spec: ShmLinkSpec, can_filters: can.typechecking.CanFilters | None = None) -> ShmBus:
+def attach_link(
+    spec: ShmLinkSpec, can_filters: can.typechecking.CanFilters | None = None, rx_pool: int = 0
+) -> ShmBus:
     """The peer's end (side 1) of a link made by :func:`create_link` (in any process on the host)."""
-    return ShmBus(spec.name, side=1, capacity=spec.capacity, can_filters=can_filters)
+    return ShmBus(spec.name, side=1, capacity=spec.capacity, can_filters=can_filters, rx_pool=rx_pool)
 
 
-def shm_pair(capacity: int = DEFAULT_CAPACITY) -> tuple[ShmBus, ShmBus]:
+def shm_pair(capacity: int = DEFAULT_CAPACITY, rx_pool: int = 0) -> tuple[ShmBus, ShmBus]:
     """Both ends in this process ``(a, b)``: what ``a`` sends ``b`` receives, and back (tests)."""
-    a, spec = create_link(capacity)
+    a, spec = create_link(capacity, rx_pool=rx_pool)
     try:
-        return a, attach_link(spec)
+        return a, attach_link(spec, rx_pool=rx_pool)
     except BaseException:
         a.shutdown()
         raise

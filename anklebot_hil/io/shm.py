@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import struct
 from multiprocessing import shared_memory
+from typing import Final
 
 import numpy as np
 
@@ -95,6 +96,7 @@ class SharedRecordRing(RecordRing):
 
 _TX = 1 << 40  # direction bit of a logged frame's meta word
 _SLOT = struct.Struct("<dq8s")  # one logged frame: time, id | dlc << 32 | direction, payload
+_SLOT_BYTES: Final = 24  # _SLOT.size as a literal, which a compiled build folds (tests/test_shm.py checks it)
 
 
 class SharedCanLog:
@@ -136,7 +138,7 @@ class SharedCanLog:
         h = self._h
         n = len(data)  # "8s" pads a shorter payload with zeros and cuts a longer one to 8 bytes
         meta = arb_id | ((n if n < 8 else 8) << 32) | tx
-        self._pack(self._slots, (h % self.capacity) * _SLOT.size, t, meta, data)
+        self._pack(self._slots, (h % self.capacity) * _SLOT_BYTES, t, meta, data)
         self._h = h + 1
         self._words[0] = h + 1  # published after the slot (one aligned store; x86-64 TSO, as ShmBus)
 

@@ -276,7 +276,8 @@ class ObserverSet(list[Observer]):
     """The running instances (a list in estimate order) and how they switch models.
 
     :meth:`set_mode` is the model switch on a mode change (the active-model instances get the
-    user's model for the new mode); the interaction-model instances never switch.
+    user's model for the new mode); the interaction-model instances never switch. The members are
+    fixed at construction (what each one needs per cycle is looked up once, here).
     """
 
     def __init__(self, observers: Iterable[Observer], active: Mapping[Mode, NominalModel]) -> None:
@@ -284,6 +285,8 @@ class ObserverSet(list[Observer]):
         self.active = dict(active)
         self.switching: list[Observer] = [o for o in self if o.kind == "active" or o.follows_user_model]
         self.referenced: list[Observer] = [o for o in self if o.reads_reference]
+        # per member its class's shares_known_torque, looked up once instead of every cycle
+        self._members: list[tuple[Observer, bool]] = [(o, o.shares_known_torque) for o in self]
 
     def set_mode(self, mode: Mode) -> None:
         """Switch the active-model observers to ``mode`` (call before the cycle's :meth:`step`)."""
@@ -307,11 +310,12 @@ class ObserverSet(list[Observer]):
         out: list[float] = []
         model: NominalModel | None = None
         g = f = 0.0
-        for obs in self:
+        for obs, shares in self._members:
             # an instance whose update() was replaced (a wrapper, a fault injection) gets update()
-            if obs.shares_known_torque and "update" not in obs.__dict__:
-                if obs._model is not model:
-                    model = obs._model
+            if shares and "update" not in obs.__dict__:
+                m = obs._model
+                if m is not model:
+                    model = m
                     g, f = gravity_friction(obs._c, theta, dtheta, tau_r)
                 out.append(obs.update_known(theta, dtheta, tau_r, g, f))
             else:

@@ -45,6 +45,7 @@ fixed. The full covariance recursion (``fast_path = False``) runs filterpy's ``K
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -60,6 +61,10 @@ from anklebot_hil.observers.base import (
     share_matrices,
     steady_state_gain,
 )
+
+#: ``v[n:n + 3] = (u, dtheta, theta)`` of the fast path in one C call (three numpy item stores cost
+#: about 1.6x as many instructions); the same doubles, native float64 as the array
+_STORE_INPUTS = struct.Struct("=3d").pack_into
 
 
 def disturbance_companion(omegas: Sequence[float]) -> np.ndarray:
@@ -143,6 +148,7 @@ class KFSine(LazyFilterpy, KnownTorqueObserver):
         self._w = np.zeros(n + 3)
         self._v_head = self._v[: n + 1]
         self._w_head = self._w[: n + 1]
+        self._inputs_at = 8 * n  # byte offset of u in v (float64)
         self._kf_dims = (n, 2)
         self._z = np.zeros((2, 1))
         super().__init__(model, params, ts, models)
@@ -212,12 +218,10 @@ class KFSine(LazyFilterpy, KnownTorqueObserver):
                 v[0] = dtheta
                 v[1] = theta
                 self._fresh = False
-            v[n] = u
-            v[n + 1] = dtheta
-            v[n + 2] = theta
+            _STORE_INPUTS(v, self._inputs_at, u, dtheta, theta)  # type: ignore[arg-type]  # an ndarray is a buffer
             w_head = self._w_head
-            np.dot(self._G, v, out=w_head)
-            d = float(w_head[n])
+            self._G.dot(v, out=w_head)  # the method: np.dot's dispatch costs more than the product
+            d = w_head.item(n)
             # swap the ping-pong buffers: w holds the next prior
             self._v, self._w = self._w, v
             self._v_head, self._w_head = w_head, self._v_head

@@ -54,6 +54,7 @@ noise of the disturbance states) and ``sakf_r`` (momentum measurement noise).
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -77,6 +78,8 @@ from anklebot_hil.observers.kf_sine import disturbance_companion
 TUNED_ON_STUDY_SEEDS: tuple[int, ...] = (0, 7)
 #: reference variance (rad^2) below which the reference has not moved enough to fit a slope on
 _MIN_REF_VAR = 1e-8
+#: ``v[n:n + 2] = (u, p)`` of the fast path in one C call (as the KF's); native float64 as the array
+_STORE_INPUTS = struct.Struct("=2d").pack_into
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,6 +175,7 @@ class StickAwareKF(Observer):
         self._w = np.zeros(n + 2)
         self._w_head = self._w[: n + 1]
         self._v_head = self._v[: n + 1]
+        self._inputs_at = 8 * n  # byte offset of u in v (float64)
         super().__init__(start, params, ts, models)
 
     @property
@@ -308,11 +312,10 @@ class StickAwareKF(Observer):
                 dc = tc - c.coulomb_nm
                 self._dc = self._dc_max if dc > self._dc_max else -self._dc_max if dc < -self._dc_max else dc
         u = nf - f
-        v[n] = u
-        v[n + 1] = p
+        _STORE_INPUTS(v, self._inputs_at, u, p)  # type: ignore[arg-type]  # an ndarray is a buffer
         w_head = self._w_head
-        np.dot(self._plan_g[1] if stuck else self._plan_g[0], v, out=w_head)
-        tau_a = float(w_head[n])
+        (self._plan_g[1] if stuck else self._plan_g[0]).dot(v, out=w_head)  # the method, as the KF
+        tau_a = w_head.item(n)
         self._v, self._w = self._w, v
         self._v_head, self._w_head = w_head, self._v_head
         self._tau_a = tau_a
