@@ -29,7 +29,7 @@ and the head store are no barrier on weakly ordered CPUs (ARM), where this trans
 - per frame, ``send`` allocates nothing (one ``struct.pack_into``), ``recv`` only the returned
   :class:`can.Message` and its data; with ``rx_pool=N`` it rewrites one of N preallocated messages
   instead (a classic 11-bit frame, the protocol's kind), so a received message is valid only until N
-  more have been received. Building a ``can.Message`` costs about five times as many instructions as
+  more have been received. Building a ``can.Message`` costs about six times as many instructions as
   rewriting one; the daemon and the emulator, which decode a frame before they receive the next and
   keep no message, use a pool (:data:`RX_POOL`).
 
