@@ -86,9 +86,16 @@ class Sub:
 
         return cb
 
-    def row(self, kind: str, cycle: int) -> dict[str, Any] | None:
-        with self._lock:
-            return (self.est if kind == "est" else self.state).get(cycle)
+    def row(self, kind: str, cycle: int, wait_s: float = 10.0) -> dict[str, Any] | None:
+        """The row of ``cycle`` as this subscriber received it, waiting up to ``wait_s`` for it: the page
+        may show a sample before this process's callback has stored the same one (a loaded host)."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            with self._lock:
+                got = (self.est if kind == "est" else self.state).get(cycle)
+            if got is not None or time.monotonic() >= deadline:
+                return got
+            time.sleep(0.02)
 
     def close(self) -> None:
         for s in self.subs:
