@@ -29,38 +29,58 @@ class LockstepClock:
 class RealtimeClock:
     """Absolute deadlines t0 + k ts: sleep until shortly before, then spin (yielding the GIL).
 
-    A cycle later than ``resync_periods`` periods (a host stall) re-anchors the schedule instead of
-    bursting to catch up; the skipped deadlines are counted, not hidden.
+    A cycle that starts more than ``resync_periods`` periods after its deadline (a host stall)
+    re-anchors the schedule: the deadlines that already passed are skipped and counted
+    (``skipped``), and the next cycle waits for the next deadline still ahead. The default, one
+    period, never runs cycles back to back to catch up. A catch-up burst re-runs the controller on
+    the one sample the stall left behind and sends a command per cycle within microseconds. Worse, it
+    ages the sensor slots by a cycle each time although no time passed: after a 7 ms stall, 14 cycles
+    in 0.3 ms (a 20 us cycle) count as 14 periods without a frame, and ``*_MISSING`` (10 cycles)
+    stops the session. Slower cycles (300 us) drain a 9 ms backlog in 45 late cycles in a row:
+    ``OVERRUN_STREAK`` (40). ``tests/test_clock_stall.py`` shows both in simulated time. The
+    firmware clock also drops missed ticks (:class:`FirmwareClock`).
+
+    ``now`` and ``sleep`` (defaults ``time.perf_counter``, ``time.sleep``) are the time source, for
+    tests that run the loop in simulated time.
     """
 
     realtime = True
 
-    def __init__(self, ts: float, spin_s: float = 150e-6, resync_periods: int = 20) -> None:
+    def __init__(
+        self,
+        ts: float,
+        spin_s: float = 150e-6,
+        resync_periods: float = 1.0,
+        now: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         self.ts = ts
         self.spin_s = spin_s
         self.resync = resync_periods * ts
-        self.t0 = time.perf_counter()
+        self._clock = now
+        self._sleep = sleep
+        self.t0 = now()
         self.k = 0
         self.skipped = 0
 
     def start(self) -> None:
-        self.t0 = time.perf_counter()
+        self.t0 = self._clock()
         self.k = 0
 
     def now(self) -> float:
-        return time.perf_counter() - self.t0
+        return self._clock() - self.t0
 
     def wait_next(self) -> tuple[float, float]:
+        clock, sleep = self._clock, self._sleep
         deadline = self.t0 + self.k * self.ts
-        now = time.perf_counter()
-        remaining = deadline - now
+        remaining = deadline - clock()
         if remaining > self.spin_s:
-            time.sleep(remaining - self.spin_s)
-        while time.perf_counter() < deadline:
-            time.sleep(0)
-        now = time.perf_counter()
+            sleep(remaining - self.spin_s)
+        while clock() < deadline:
+            sleep(0)
+        now = clock()
         late = now - deadline
-        if late > self.resync:
+        if late > self.resync:  # skip the deadlines that passed: the next one is ahead of now
             missed = int(late / self.ts)
             self.skipped += missed
             self.k += missed
