@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gc
 import math
+import sys
 from pathlib import Path
 
 import can
@@ -112,6 +114,35 @@ def test_an_instance_with_its_own_update_is_stepped_through_it() -> None:
     assert kf.shares_known_torque
     kf.update = lambda theta, dtheta, tau_r: 42.0  # a wrapper or a fault injection on one instance
     assert bank.step(0.1, 0.2, 0.3)[1] == 42.0
+
+
+def test_a_bound_update_of_another_instance_is_not_taken_for_its_own() -> None:
+    bank = _bank()
+    kf, kf_act = bank[1], bank[4]
+    assert type(kf) is type(kf_act)
+    kf.update = kf_act.update  # as a wrapper: the bank calls it, not kf's own update_known
+    for k in range(3):
+        got = bank.step(0.1 + 0.01 * k, 0.2, 0.3)
+    assert kf.d_hat == 0.0  # kf's own update never ran
+    assert got[1] != 0.0 and kf_act.d_hat != 0.0  # kf_act's ran through kf's slot (and its own)
+
+
+@pytest.mark.skipif(sys.version_info[:2] != (3, 11), reason="CPython 3.11's inline attribute values")
+def test_stepping_leaves_the_observers_attributes_inline() -> None:
+    # Reading an instance's __dict__ makes CPython 3.11 move its attributes into a dict for good, and
+    # every attribute access in its update() slower (22k more instructions per step of this set):
+    # the bank tells a replaced update() without reading it. gc.get_referents shows the dict once made.
+    def inline(obs: object) -> bool:
+        return not any(isinstance(r, dict) and "d_hat" in r for r in gc.get_referents(obs))
+
+    bank = _bank()
+    before = [inline(o) for o in bank]
+    assert sum(before) == 6  # the paper's six; the SAKF has more attributes than 3.11 keeps inline
+    for k in range(5):
+        bank.step(0.1 + k * 1e-3, 0.2, 0.3, 0.05, 0.1)
+    assert [inline(o) for o in bank] == before
+    bank[0].__dict__  # noqa: B018  # the check itself can fail
+    assert not inline(bank[0])
 
 
 def test_update_known_is_refused_by_an_observer_that_does_not_share() -> None:

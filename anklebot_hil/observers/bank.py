@@ -28,6 +28,7 @@ import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from math import isfinite
+from types import MethodType
 from typing import Any
 
 from pydantic import BaseModel, Field, create_model
@@ -285,8 +286,12 @@ class ObserverSet(list[Observer]):
         self.active = dict(active)
         self.switching: list[Observer] = [o for o in self if o.kind == "active" or o.follows_user_model]
         self.referenced: list[Observer] = [o for o in self if o.reads_reference]
-        # per member its class's shares_known_torque, looked up once instead of every cycle
-        self._members: list[tuple[Observer, bool]] = [(o, o.shares_known_torque) for o in self]
+        # per member: its class's shares_known_torque, looked up once instead of every cycle, and (for
+        # those that share) its class's update() bound to it, to tell a replaced update() per cycle
+        self._members: list[tuple[Observer, bool, MethodType | None]] = [
+            (o, o.shares_known_torque, MethodType(type(o).update, o) if o.shares_known_torque else None)
+            for o in self
+        ]
 
     def set_mode(self, mode: Mode) -> None:
         """Switch the active-model observers to ``mode`` (call before the cycle's :meth:`step`)."""
@@ -310,9 +315,12 @@ class ObserverSet(list[Observer]):
         out: list[float] = []
         model: NominalModel | None = None
         g = f = 0.0
-        for obs, shares in self._members:
-            # an instance whose update() was replaced (a wrapper, a fault injection) gets update()
-            if shares and "update" not in obs.__dict__:
+        for obs, shares, own_update in self._members:
+            # an instance whose update() was replaced (a wrapper, a fault injection) gets update().
+            # Not tested with `obs.__dict__`: reading it makes CPython 3.11 move the instance's
+            # attributes from its inline values into a dict for good, and every attribute access in
+            # the observers' updates slower (22k of 98k instructions per step of the default set)
+            if shares and obs.update == own_update:
                 m = obs._model
                 if m is not model:
                     model = m
