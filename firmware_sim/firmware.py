@@ -51,6 +51,7 @@ from anklebot_hil.device.protocol import (
     FaultBit,
     FwState,
     MalformedFrame,
+    MessagePool,
     Protocol,
     to_message,
 )
@@ -181,6 +182,8 @@ class Firmware:
         self._id_cmd = ids["MOTOR_CMD"]
         self._ids = dict(ids)
         self._pk = {name: p.packer(name) for name in ids}
+        # every frame it sends without a fault in force is a rewritten preallocated Message
+        self._tx_pool = MessagePool({fid: p.lengths[name] for name, fid in ids.items()})
         self.counters: dict[str, int] = {}
         self.total_ticks = 0  # never reset (emulator time)
         self._reset_node()
@@ -574,7 +577,7 @@ class Firmware:
             for _ in range(n_send):
                 self._tx(bus, msg)
             return
-        self._tx(bus, to_message(self._ids[name], data))
+        self._tx(bus, self._tx_pool.message(self._ids[name], data))
 
     def _tx(self, bus: can.BusABC | None, msg: can.Message) -> None:
         if bus is None:

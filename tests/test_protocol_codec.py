@@ -22,6 +22,7 @@ from anklebot_hil.device.protocol import (
     FwState,
     MalformedFrame,
     MalformedKind,
+    MessagePool,
     Protocol,
     ProtocolError,
     counts_to_rad,
@@ -164,6 +165,26 @@ def test_encode_returns_standard_can_message():
     assert to_message(0x100, m.data).data == m.data
     # the positional packer is the same codec
     assert PROTO.packer("MOTOR_CMD")(1.5, 1, 0, 42) == bytes(m.data)
+
+
+def test_message_pool_rewrites_its_frames_in_turn():
+    cmd, hb = PROTO.ids["MOTOR_CMD"], PROTO.ids["DAEMON_HEARTBEAT"]
+    pool = MessagePool({cmd: PROTO.lengths["MOTOR_CMD"]}, depth=3)
+    pack = PROTO.packer("MOTOR_CMD")
+    sent = [pool.message(cmd, pack(0.5 * k, 1, 0, k)) for k in range(7)]
+    assert len({id(m) for m in sent}) == 3 and sent[0] is sent[3] is sent[6]  # three, in turn
+    # the last three are intact when the next one is written: a peer may lag depth - 1 frames
+    for k, m in zip(range(4, 7), sent[4:], strict=True):
+        assert (m.arbitration_id, m.dlc, m.is_extended_id) == (cmd, 4, False)
+        assert PROTO.decode(m) == (
+            "MOTOR_CMD",
+            {"torque_setpoint_nm": 0.5 * k, "enable": 1, "reset_faults": 0, "seq": k},
+        )
+    # an id without a pool gets a new message each time
+    a, b = pool.message(hb, b"\x01\x02"), pool.message(hb, b"\x01\x02")
+    assert a is not b and a.arbitration_id == hb and bytes(a.data) == b"\x01\x02"
+    with pytest.raises(ValueError, match="depth"):
+        MessagePool({cmd: 4}, depth=0)
 
 
 def test_limit_tolerance_is_cantools_strict():

@@ -230,9 +230,13 @@ def test_ring_overrun_is_counted_and_visible(rig) -> None:
 
 def test_discontinuous_cycles_split_batches(rig) -> None:
     ring, pub, rx, _ = rig
+    pub._stop.set()  # one drain by hand, of all 20 rows (the thread's drains split them by timing)
+    pub._thread.join(2)
     for k in list(range(0, 10)) + list(range(15, 25)):  # the loop skipped cycles 10..14
         fill(ring, k)
+    assert pub.drain() == 20
     wait_rows(rx, "state", 20)
+    assert [(m["seq_first"], m["count"]) for m in rx.msgs["state"]] == [(0, 10), (15, 10)]
     msgs = rx.msgs["state"]
     for m in msgs:
         assert m["t_s"] == pytest.approx([(m["seq_first"] + i) * DT for i in range(m["count"])])

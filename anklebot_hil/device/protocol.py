@@ -275,6 +275,40 @@ def message_slots() -> frozenset[str]:
 to_message = _set_message if message_slots() == _MESSAGE_SLOTS else _construct_message
 
 
+class MessagePool:
+    """Preallocated classic frames per frame id, rewritten in turn instead of built for every send.
+
+    :meth:`message` rewrites the payload and DLC of the next of ``depth`` messages of that id (1.3k
+    instructions, against ~4.5k for :func:`to_message`); an id without a pool gets a new message. On
+    a zero-copy bus (:mod:`~anklebot_hil.device.inproc_bus`) the peer receives the object itself, so
+    it may lag ``depth - 1`` frames of one type before the one it holds is rewritten: the lockstep
+    receiver drains every cycle, and the other transports copy the frame (``virtual``, shared memory,
+    SocketCAN). A sender that keeps a frame (a delayed one of a fault injection) takes
+    :func:`to_message` instead. The payload is stored as given (the packers' ``bytes``).
+    """
+
+    def __init__(self, lengths: Mapping[int, int], depth: int = 4) -> None:
+        if depth < 1:
+            raise ValueError(f"message pool depth {depth}: expected >= 1")
+        self.depth = depth
+        self._pools: dict[int, list[Any]] = {
+            fid: [0, *(to_message(fid, bytes(n)) for _ in range(depth))] for fid, n in lengths.items()
+        }
+
+    def message(self, frame_id: int, data: bytes) -> can.Message:
+        pool = self._pools.get(frame_id)
+        if pool is None:
+            return to_message(frame_id, data)
+        i: int = pool[0] + 1
+        if i > self.depth:
+            i = 1
+        pool[0] = i
+        msg: can.Message = pool[i]
+        msg.data = data  # type: ignore[assignment]  # bytes: every decoder here reads both
+        msg.dlc = len(data)
+        return msg
+
+
 class Protocol:
     """Build once at start: cantools messages cached by name and frame id, IDs, DLCs, periods, packers.
 

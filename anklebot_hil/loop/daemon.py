@@ -30,8 +30,8 @@ from anklebot_hil.device.protocol import (
     EncodeFailed,
     FaultBit,
     MalformedFrame,
+    MessagePool,
     Protocol,
-    to_message,
 )
 from anklebot_hil.device.units import Units
 from anklebot_hil.loop import param_log
@@ -167,10 +167,9 @@ class Daemon:
         self._id_cmd, self._pack_cmd = p.id.MOTOR_CMD, p.packer("MOTOR_CMD")
         self._id_hb, self._pack_hb = p.id.DAEMON_HEARTBEAT, p.packer("DAEMON_HEARTBEAT")
         self._id_disp, self._pack_disp = p.id.SIM_DISPLAY, p.packer("SIM_DISPLAY")
-        self._tx_pool: dict[int, list] = {  # [next index, 4 reused can.Message] per sent frame type
-            fid: [0, *(to_message(fid, bytes(p.lengths[p.names[fid]])) for _ in range(4))]
-            for fid in (self._id_cmd, self._id_hb, self._id_disp)
-        }
+        self._tx_pool = MessagePool(  # 4 reused can.Message per sent frame type
+            {fid: p.lengths[p.names[fid]] for fid in (self._id_cmd, self._id_hb, self._id_disp)}
+        )
         self._decoders = {
             self.proto.id.ENCODER: self._on_encoder,
             self.proto.id.MOTOR_CURRENT: self._on_current,
@@ -502,16 +501,9 @@ class Daemon:
         except EncodeFailed:
             self.counters.encode_failures += 1
             return False
-        # reuse a preallocated Message (no allocation per send); a pool of 4 per frame type lets a peer on a
-        # zero-copy bus (device/inproc_bus.py) lag a few frames behind before an object is rewritten
-        pool = self._tx_pool.get(frame_id)
-        if pool is None:
-            msg = to_message(frame_id, data)
-        else:
-            i = pool[0] = (pool[0] + 1) & 3
-            msg = pool[i + 1]
-            msg.data = data
-            msg.dlc = len(data)
+        # a preallocated Message rewritten (no allocation per send): a peer on a zero-copy bus
+        # (device/inproc_bus.py) may lag 3 frames of a type behind before its object is rewritten
+        msg = self._tx_pool.message(frame_id, data)
         try:
             bus.send(msg, timeout=0.0)
         except can.CanError as exc:
