@@ -175,7 +175,7 @@ def test_message_pool_rewrites_its_frames_in_turn():
     assert len({id(m) for m in sent}) == 3 and sent[0] is sent[3] is sent[6]  # three, in turn
     # the last three are intact when the next one is written: a peer may lag depth - 1 frames
     for k, m in zip(range(4, 7), sent[4:], strict=True):
-        assert (m.arbitration_id, m.dlc, m.is_extended_id) == (cmd, 4, False)
+        assert (m.arbitration_id, m.dlc, m.is_extended_id, type(m.data)) == (cmd, 4, False, bytearray)
         assert PROTO.decode(m) == (
             "MOTOR_CMD",
             {"torque_setpoint_nm": 0.5 * k, "enable": 1, "reset_faults": 0, "seq": k},

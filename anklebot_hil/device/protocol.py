@@ -284,7 +284,8 @@ class MessagePool:
     it may lag ``depth - 1`` frames of one type before the one it holds is rewritten: the lockstep
     receiver drains every cycle, and the other transports copy the frame (``virtual``, shared memory,
     SocketCAN). A sender that keeps a frame (a delayed one of a fault injection) takes
-    :func:`to_message` instead. The payload is stored as given (the packers' ``bytes``).
+    :func:`to_message` instead. The payload is copied into the message's own ``bytearray``
+    (python-can's type: a receiver compiled with python-can's annotations in view checks it).
     """
 
     def __init__(self, lengths: Mapping[int, int], depth: int = 4) -> None:
@@ -304,7 +305,7 @@ class MessagePool:
             i = 1
         pool[0] = i
         msg: can.Message = pool[i]
-        msg.data = data  # type: ignore[assignment]  # bytes: every decoder here reads both
+        msg.data[:] = data  # in place: python-can's type (bytearray), no new object
         msg.dlc = len(data)
         return msg
 
