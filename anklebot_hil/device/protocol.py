@@ -278,8 +278,9 @@ to_message = _set_message if message_slots() == _MESSAGE_SLOTS else _construct_m
 class MessagePool:
     """Preallocated classic frames per frame id, rewritten in turn instead of built for every send.
 
-    :meth:`message` rewrites the payload and DLC of the next of ``depth`` messages of that id (1.3k
-    instructions, against ~4.5k for :func:`to_message`); an id without a pool gets a new message. On
+    :meth:`message` rewrites the payload and DLC of the next of ``depth`` messages of that id (about
+    half the instructions of :func:`to_message`: 3.1k vs 6.0k, compiled, called from Python); an id
+    without a pool gets a new message. On
     a zero-copy bus (:mod:`~anklebot_hil.device.inproc_bus`) the peer receives the object itself, so
     it may lag ``depth - 1`` frames of one type before the one it holds is rewritten: the lockstep
     receiver drains every cycle, and the other transports copy the frame (``virtual``, shared memory,
