@@ -280,13 +280,13 @@ class MessagePool:
 
     :meth:`message` rewrites the payload and DLC of the next of ``depth`` messages of that id (about
     half the instructions of :func:`to_message`: 3.1k vs 6.0k, compiled, called from Python); an id
-    without a pool gets a new message. On
-    a zero-copy bus (:mod:`~anklebot_hil.device.inproc_bus`) the peer receives the object itself, so
-    it may lag ``depth - 1`` frames of one type before the one it holds is rewritten: the lockstep
-    receiver drains every cycle, and the other transports copy the frame (``virtual``, shared memory,
-    SocketCAN). A sender that keeps a frame (a delayed one of a fault injection) takes
-    :func:`to_message` instead. The payload is copied into the message's own ``bytearray``
-    (python-can's type: a receiver compiled with python-can's annotations in view checks it).
+    without a pool gets a new message. On a zero-copy bus (:mod:`~anklebot_hil.device.inproc_bus`)
+    the peer receives the object itself, so it may lag ``depth - 1`` frames of one type before the
+    one it holds is rewritten: the lockstep receiver drains every cycle, and the other transports
+    copy the frame (``virtual``, shared memory, SocketCAN). A sender that keeps a frame (a delayed
+    one of a fault injection) takes :func:`to_message` instead. The payload is copied into the
+    message's own ``bytearray`` (python-can's type: a receiver compiled with python-can's
+    annotations in view checks it).
     """
 
     def __init__(self, lengths: Mapping[int, int], depth: int = 4) -> None:

@@ -286,11 +286,10 @@ class ObserverSet(list[Observer]):
         self.active = dict(active)
         self.switching: list[Observer] = [o for o in self if o.kind == "active" or o.follows_user_model]
         self.referenced: list[Observer] = [o for o in self if o.reads_reference]
-        # per member: its class's shares_known_torque, looked up once instead of every cycle, and (for
-        # those that share) its class's update() bound to it, to tell a replaced update() per cycle
-        self._members: list[tuple[Observer, bool, MethodType | None]] = [
-            (o, o.shares_known_torque, MethodType(type(o).update, o) if o.shares_known_torque else None)
-            for o in self
+        # per member: for those whose class has shares_known_torque (looked up once instead of every
+        # cycle), its class's update() bound to it, to tell a replaced update() per cycle; else None
+        self._members: list[tuple[Observer, MethodType | None]] = [
+            (o, MethodType(type(o).update, o) if o.shares_known_torque else None) for o in self
         ]
 
     def set_mode(self, mode: Mode) -> None:
@@ -315,12 +314,12 @@ class ObserverSet(list[Observer]):
         out: list[float] = []
         model: NominalModel | None = None
         g = f = 0.0
-        for obs, shares, own_update in self._members:
+        for obs, own_update in self._members:
             # an instance whose update() was replaced (a wrapper, a fault injection) gets update().
             # Not tested with `obs.__dict__`: reading it makes CPython 3.11 move the instance's
             # attributes from its inline values into a dict for good, and every attribute access in
             # the observers' updates slower (22k of 98k instructions per step of the default set)
-            if shares and obs.update == own_update:
+            if own_update is not None and obs.update == own_update:
                 m = obs._model
                 if m is not model:
                     model = m
