@@ -16,3 +16,15 @@ def loop_unit() -> float:
     for i in range(1_000_000):
         s += i
     return time.perf_counter() - t0
+
+
+_MODULE_LOOP = compile("s = 0\nfor i in range(1_000_000):\n    s += i\n", "<module loop>", "exec")
+
+
+def module_loop_unit() -> float:
+    """Seconds for the same loop at module level (``python -c``'s or a script's top level): ``s`` and
+    ``i`` are names in a dict, so it takes ~2.3x :func:`loop_unit`'s time on CPython 3.11."""
+    ns: dict[str, object] = {}
+    t0 = time.perf_counter()
+    exec(_MODULE_LOOP, ns)  # noqa: S102 - a constant loop
+    return time.perf_counter() - t0

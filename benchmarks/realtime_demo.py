@@ -14,7 +14,10 @@ stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the r
 lateness p99 to the first empty loop's (issue #11 acceptance: <= 1.5x, and nothing latched). With
 ``--rt-priority P`` every loop (the empty ones too) runs SCHED_FIFO P and the emulator P-1, as
 deploy/anklebot-hil.service (FIFO 10) and a firmware would on the lab PC (needs root). Timings
-also in loop units (1 lu = a 10^6-iteration ``s += i`` loop timed in this run). Not a test.
+also in loop units (1 lu = a 10^6-iteration ``s += i`` loop timed in this run). A ``*_MISSING`` latch that
+the emulator process's own longest tick lateness explains (its frames stopped for longer than the
+missing-frame limit) is said so, and still counts as latched. ``--repeat N`` runs the sequence N times
+and prints how many were within the acceptance (``--no-thread`` leaves the fw-thread run out). Not a test.
 """
 
 from __future__ import annotations
@@ -86,38 +89,58 @@ def daemon_with(emulator: str, seconds: float, rate: float, rt_priority: int | N
     out["latched"] = res.summary["safety"]["latched_now"]
     fw = res.summary["firmware"]
     out["fw_overruns"] = int(fw.get("counters", {}).get("rt_overruns", 0))
+    late_max = fw.get("timing", {}).get("late_max_s")  # the emulator process's longest tick lateness
+    if late_max is not None:
+        out["fw_late_max_s"] = float(late_max)
     fw_cpu = fw.get("timing", {}).get("cpu_s")  # the emulator process reports its CPU time
     if fw_cpu is not None:
         out["fw_cpu_share"] = fw_cpu / seconds
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--rate", type=float, default=2000.0)
-    ap.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority of the loops (root)")
-    a = ap.parse_args()
-    lu0 = loop_unit()
+def missing_explained(run: dict, missing_after_cycles: int, rate: float) -> str | None:
+    """Why ``*_MISSING`` latched, when the emulator's own timing explains it: its longest tick lateness
+    exceeds the daemon's missing-frame limit, so its frames really stopped for longer (a host stall of
+    the emulator process, not the daemon's loop). None: not latched, or not explained so."""
+    late = run.get("fw_late_max_s")
+    if late is None or not any(f.endswith("_MISSING") for f in run["latched"]):
+        return None
+    limit = missing_after_cycles / rate
+    if late <= limit:
+        return None
+    return (
+        f"the emulator process's longest tick lateness {late * 1e3:.1f} ms > the missing-frame limit "
+        f"({missing_after_cycles} cycles = {limit * 1e3:.1f} ms): its frames stopped, "
+        "a host stall of the emulator"
+    )
+
+
+def run_round(a: argparse.Namespace) -> dict[str, dict]:
+    """One sequence: empty loop, the daemon arrangements, empty loop again (see the module docstring)."""
     rt = a.rt_priority
-    policy = f"SCHED_FIFO {rt}" if rt is not None else "SCHED_OTHER"
-    print(f"{a.seconds:g} s per loop at {a.rate:g} Hz, {policy}, {time.strftime('%Y-%m-%d %H:%M:%S')}")
-    runs = {
-        "empty": empty_loop(a.seconds, a.rate, rt),
-        "fw-thread": daemon_with("thread", a.seconds, a.rate, rt),
-        "fw-process": daemon_with("process", a.seconds, a.rate, rt),
-        "empty again": empty_loop(a.seconds, a.rate, rt),
-    }
-    lu = (lu0 + loop_unit()) / 2
-    print(f"loop unit: {lu:.3f} s (start {lu0:.3f} s); latency figures in us and in micro-lu (1e-6 lu)")
+    runs = {"empty": empty_loop(a.seconds, a.rate, rt)}
+    if not a.no_thread:
+        runs["fw-thread"] = daemon_with("thread", a.seconds, a.rate, rt)
+    runs["fw-process"] = daemon_with("process", a.seconds, a.rate, rt)
+    runs["empty again"] = empty_loop(a.seconds, a.rate, rt)
+    return runs
+
+
+def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, bool]:
+    """Print one sequence's table and verdicts; returns, per daemon arrangement, whether it is within the
+    acceptance against the mean of both empty loops (and against the first one, ``<name> vs first``)."""
+    from anklebot_hil.safety.config import SafetyConfig
+
+    missing_after = SafetyConfig().missing_after_cycles
     print(
-        f"{'loop':<12} {'late p50':>9} {'p99':>9} {'p99 ulu':>8} {'cpu p50':>8} {'cpu ulu':>8} "
+        f"{'loop':<12} {'late p50':>9} {'p99':>9} {'p99 ulu':>8} {'max':>8} {'cpu p50':>8} {'cpu ulu':>8} "
         f"{'overruns':>9} {'stalls':>7} {'skipped':>8} {'fw overr.':>9}  latched"
     )
     for name, s in runs.items():
         lt, cp = s["lateness"], s["compute"]
         print(
             f"{name:<12} {lt['p50_us']:>9.0f} {lt['p99_us']:>9.0f} {lt['p99_us'] / lu:>8.0f} "
+            f"{lt['max_us']:>8.0f} "
             f"{cp['p50_us']:>8.0f} {cp['p50_us'] / lu:>8.0f} {s['overruns']:>9d} "
             f"{s['stalls_over_10_periods']:>7d} {s['skipped_deadlines']:>8d} "
             f"{s.get('fw_overruns', 0):>9d}  {','.join(s['latched']) or '-'}"
@@ -137,7 +160,8 @@ def main() -> None:
             (first["lateness"]["p99_us"] + again["lateness"]["p99_us"]) / 2,
         ),
     }
-    for name in ("fw-thread", "fw-process", "empty again"):
+    verdicts: dict[str, bool] = {}
+    for name in (n for n in runs if n != "empty"):
         s = runs[name]
         for what, (b_over, b_p99) in bases.items():
             if name == "empty again" and what != "the first empty loop's":
@@ -145,10 +169,42 @@ def main() -> None:
             r_over = s["overruns"] / max(b_over, 1)
             r_p99 = s["lateness"]["p99_us"] / (b_p99 or 1.0)
             ok = r_over <= 1.5 and r_p99 <= 1.5 and not s["latched"]
+            verdicts[name if what.startswith("the mean") else f"{name} vs first"] = ok
             print(
                 f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x {what}; "
                 f"latched {len(s['latched'])} -> {'within' if ok else 'outside'} the 1.5x acceptance"
             )
+        why = missing_explained(s, missing_after, rate)
+        if why is not None:
+            print(f"{name}: latched because {why}")
+    return verdicts
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--rate", type=float, default=2000.0)
+    ap.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority of the loops (root)")
+    ap.add_argument("--repeat", type=int, default=1, help="run the whole sequence N times, then a tally")
+    ap.add_argument("--no-thread", action="store_true", help="leave out the fw-thread arrangement")
+    a = ap.parse_args()
+    if a.repeat < 1:
+        ap.error("--repeat must be >= 1")
+    policy = f"SCHED_FIFO {a.rt_priority}" if a.rt_priority is not None else "SCHED_OTHER"
+    tally: dict[str, list[bool]] = {}
+    for k in range(a.repeat):
+        lu0 = loop_unit()
+        print(f"\n{a.seconds:g} s per loop at {a.rate:g} Hz, {policy}, {time.strftime('%Y-%m-%d %H:%M:%S')}"
+              + (f", sequence {k + 1} of {a.repeat}" if a.repeat > 1 else ""))  # fmt: skip
+        runs = run_round(a)
+        lu = (lu0 + loop_unit()) / 2
+        print(f"loop unit: {lu:.3f} s (start {lu0:.3f} s); latency figures in us and in micro-lu (1e-6 lu)")
+        for name, ok in report_round(runs, lu, a.rate).items():
+            tally.setdefault(name, []).append(ok)
+    if a.repeat > 1:
+        print(f"\ntally of {a.repeat} sequences (within the 1.5x acceptance, nothing latched):")
+        for name, oks in tally.items():
+            print(f"  {name:<24} {sum(oks)} of {len(oks)}")
 
 
 if __name__ == "__main__":

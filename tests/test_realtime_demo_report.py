@@ -1,0 +1,73 @@
+"""benchmarks/realtime_demo.py's verdicts (issue #11's realtime acceptance), on synthetic runs.
+
+The benchmark itself runs on the wall clock and is not a test; what it concludes from its figures is
+checked here: the 1.5x ratios against the empty loops, a latch always counting against the run, and a
+``*_MISSING`` latch attributed to the emulator only when its own tick lateness exceeds the limit.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture(scope="module")
+def rd() -> ModuleType:
+    saved = list(sys.path)  # the script puts the checkout first on sys.path: undone after the import
+    sys.path.insert(0, str(BENCH))  # it imports its sibling loopunit.py
+    try:
+        return importlib.import_module("realtime_demo")
+    finally:
+        sys.path[:] = saved
+
+
+def run(overruns: int, p99_us: float, latched: tuple[str, ...] = (), fw_late_ms: float | None = None) -> dict:
+    hist = {"p50_us": 30.0, "p99_us": p99_us, "max_us": 2 * p99_us}
+    out = {
+        "lateness": hist,
+        "compute": {"p50_us": 40.0},
+        "overruns": overruns,
+        "stalls_over_10_periods": 0,
+        "skipped_deadlines": 0,
+        "latched": list(latched),
+    }
+    if fw_late_ms is not None:
+        out["fw_late_max_s"] = fw_late_ms / 1e3
+    return out
+
+
+def test_ratios_against_the_mean_and_the_first_empty_loop(rd: ModuleType, capsys) -> None:
+    runs = {"empty": run(2, 60.0), "fw-process": run(5, 80.0), "empty again": run(4, 60.0)}
+    verdicts = rd.report_round(runs, lu=0.04, rate=2000.0)
+    # 5 overruns: 1.67x the mean (3) -> outside; 2.5x the first (2) -> outside
+    assert verdicts == {"fw-process vs first": False, "fw-process": False, "empty again vs first": False}
+    runs["fw-process"] = run(4, 80.0)  # 1.33x the mean, p99 1.33x: within; 2.0x the first: outside
+    verdicts = rd.report_round(runs, lu=0.04, rate=2000.0)
+    assert verdicts["fw-process"] is True
+    assert verdicts["fw-process vs first"] is False
+    assert "overruns 1.33x, lateness p99 1.33x the mean of both empty loops'" in capsys.readouterr().out
+
+
+def test_a_latch_is_outside_even_when_the_emulator_explains_it(rd: ModuleType, capsys) -> None:
+    latched = ("ENC_MISSING", "CUR_MISSING", "LC_MISSING")
+    runs = {"empty": run(2, 60.0), "fw-process": run(2, 60.0, latched, 7.2), "empty again": run(2, 60.0)}
+    verdicts = rd.report_round(runs, lu=0.04, rate=2000.0)
+    assert verdicts["fw-process"] is False and verdicts["fw-process vs first"] is False
+    out = capsys.readouterr().out
+    assert "longest tick lateness 7.2 ms > the missing-frame limit (10 cycles = 5.0 ms)" in out
+
+
+def test_missing_explained_only_by_a_long_enough_emulator_stall(rd: ModuleType) -> None:
+    missing = ("ENC_MISSING",)
+    assert rd.missing_explained(run(0, 60.0, missing, 5.5), 10, 2000.0) is not None
+    assert rd.missing_explained(run(0, 60.0, missing, 4.0), 10, 2000.0) is None  # shorter than 5 ms
+    assert rd.missing_explained(run(0, 60.0, missing, 4.0), 4, 2000.0) is not None  # a 2 ms limit
+    assert rd.missing_explained(run(0, 60.0, ("OVERRUN_STREAK",), 9.0), 10, 2000.0) is None
+    assert rd.missing_explained(run(0, 60.0, missing), 10, 2000.0) is None  # thread: no emulator timing
+    assert rd.missing_explained(run(0, 60.0, (), 9.0), 10, 2000.0) is None  # nothing latched
