@@ -214,16 +214,31 @@ def test_ring_overrun_is_counted_and_visible(rig) -> None:
     ring, pub, rx, _ = rig
     pub._stop.set()  # stop the publisher thread; we drive drain() by hand
     pub._thread.join(2)
-    produce(ring, 0, 100, realtime=1000)
+    # until a batch reached the subscriber: the first ones may be lost while its route settles (seen
+    # on a loaded host; see assert_contiguous), which would hide the gap this test is about
+    k = 0
+    deadline = time.monotonic() + 5
+    while not rx.msgs["state"]:
+        assert time.monotonic() < deadline, "no batch reached the subscriber"
+        produce(ring, k, 100, realtime=1000)
+        k += 100
+        pub.drain()
+        time.sleep(0.05)
+    wait_rows(rx, "state", k)  # the last warm-up batch arrived
+    before = len(rx.msgs["state"])
+    assert rx.msgs["state"][-1]["seq_first"] + rx.msgs["state"][-1]["count"] == k
+    produce(ring, k, ring.capacity + 500, realtime=1000)  # overrun the publisher's reader
     pub.drain()
-    produce(ring, 100, ring.capacity + 500, realtime=1000)  # overrun the publisher's reader
-    pub.drain()
-    wait_rows(rx, "state", 100 + ring.capacity - 1, timeout=5)
-    msgs = rx.msgs["state"]
+    wait_rows(rx, "state", k + ring.capacity + 500, timeout=5)
+    msgs = rx.msgs["state"][before - 1 :]  # from the last warm-up batch on
     assert pub.reader.dropped == 501
     assert msgs[-1]["dropped_total"] == 501
+    assert [m["batch_seq"] for m in msgs] == list(
+        range(msgs[0]["batch_seq"], msgs[0]["batch_seq"] + len(msgs))
+    )
     gap = [b["seq_first"] - (a["seq_first"] + a["count"]) for a, b in zip(msgs, msgs[1:], strict=False)]
-    assert sum(gap) == 501  # the subscriber sees exactly the rows the publisher lost
+    assert gap[0] == 501 and sum(gap) == 501  # the subscriber sees exactly the rows the publisher lost
+    assert msgs[-1]["seq_first"] + msgs[-1]["count"] == k + ring.capacity + 500
     st = rx.get(Keys("bench1").status)
     assert st["streaming"]["dropped"] == 501
 
