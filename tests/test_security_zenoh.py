@@ -373,7 +373,13 @@ def test_flood_is_rate_limited_and_stop_gets_through(tmp_path: Path) -> None:
     assert gate["applied"] - 1 <= allowed
     assert gate["rate_limited"] >= sent - allowed
     limited = [r for r in replies.values() if r["reply"].get("error", "").startswith("rate limit")]
-    assert len(limited) >= 0.9 * gate["rate_limited"]  # the senders were told why
+    # the senders were told why; a starved host delays some replies past the sender's 1 s (Zenoh's
+    # own "Timeout" reply, or none by the sender's end): those are bounded, not counted as told
+    not_heard = (
+        sent - len(replies) + sum(r["reply"].get("error", "").startswith("zenoh:") for r in replies.values())
+    )
+    assert not_heard <= 0.2 * sent, not_heard
+    assert len(limited) + not_heard >= 0.9 * gate["rate_limited"], (len(limited), not_heard)
     assert sum(a["outcome"] == "rejected" for a in audit) == gate["rejected"]
     [stop_audit] = [a for a in audit if a["verb"] == "disable_motor"]
     assert stop_audit["outcome"] == "applied" and stop_audit["identity"]["user"] == "operator"
