@@ -46,7 +46,8 @@ CHROME_ARGS = [
 ]
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 DEVICE = "anklebot01"
-FAULT_T = 20.0  # emulator time of the E-stop (late enough for a slow start on a busy machine)
+FAULT_T = 40.0  # emulator time of the E-stop: late enough for a slow start on a busy machine (at 20 s the
+# page was once ready after the fault, under two CPU hogs beside CI's other test worker)
 ESTOP_MASK = MASK["FW_ESTOP"]
 
 
