@@ -87,6 +87,41 @@ def test_pin_cpu_in_thread():
     assert os.sched_getaffinity(0) == allowed
 
 
+def test_split_cpus_gives_the_loop_the_last_cpu_and_the_emulator_the_rest():
+    assert rt.split_cpus({0, 1}) == ({1}, {0})
+    assert rt.split_cpus({0, 2, 5}) == ({5}, {0, 2})
+    assert rt.split_cpus({3}) is None  # one CPU: nothing to split, nobody pinned
+
+
+def test_pin_python_threads_moves_running_threads_and_restore_undoes_it():
+    allowed = os.sched_getaffinity(0)
+    target = {max(allowed)}
+    ready, done = threading.Event(), threading.Event()
+    helper = threading.Thread(target=lambda: (ready.set(), done.wait(10)), daemon=True)
+    helper.start()
+    ready.wait(5)
+    seen: dict[str, set[int]] = {}
+
+    def body():
+        old = rt.pin_python_threads(target)
+        try:
+            seen["self"] = os.sched_getaffinity(0)
+            seen["helper"] = os.sched_getaffinity(helper.native_id)
+            late = threading.Thread(target=lambda: seen.setdefault("late", os.sched_getaffinity(0)))
+            late.start()  # started after the pin: inherits the mask of the thread that starts it
+            late.join()
+        finally:
+            rt.restore_affinity(old)
+        return old
+
+    old = _in_thread(body)
+    assert seen == {"self": target, "helper": target, "late": target}
+    assert helper.native_id in old and threading.get_native_id() in old
+    assert os.sched_getaffinity(helper.native_id) == allowed and os.sched_getaffinity(0) == allowed
+    done.set()
+    helper.join(5)
+
+
 def test_mlockall_in_subprocess():
     """mlockall affects the whole process: try it in a child, never in the test runner."""
     code = (

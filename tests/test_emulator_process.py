@@ -12,7 +12,9 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -65,6 +67,7 @@ def _patient_firmware_profile() -> Profile:
 
 def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stats(made_links: list[str]):
     rate, duration = 500.0, 4.0
+    cpus_before, t_before = os.sched_getaffinity(0), time.perf_counter()
     res = run_emulated(
         PROFILE,
         experiment=2,  # gait, passive throughout
@@ -102,6 +105,41 @@ def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stat
     assert corr > 0.25, corr
     assert s["safety"]["latched_now"] == [], s["safety"]
     assert len(made_links) == 2 and not set(made_links) & _our_shm()  # both links unlinked
+    # the loop ran on this thread, its schedule anchored on CLOCK_MONOTONIC (for kernel traces)
+    assert s["timing"]["loop_tid"] == threading.get_native_id()
+    assert t_before <= s["timing"]["clock_t0_monotonic_s"] <= time.perf_counter()
+    # SCHED_OTHER: nobody pinned (the CPU split is for SCHED_FIFO, next test)
+    assert fw["cpus"] == sorted(cpus_before) and os.sched_getaffinity(0) == cpus_before
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the CPU split needs two CPUs")
+def test_fifo_session_puts_the_emulator_on_its_own_cpus_and_restores_the_loops(made_links: list[str]):
+    """``rt_priority`` (FIFO where permitted, else a warning): the emulator process ticks away from the
+    loop's CPU, on which the loop and this process's Python threads ran; every mask is back after."""
+    cpus_before = os.sched_getaffinity(0)
+    seen: dict[str, set[int]] = {}
+    helper_done = threading.Event()
+    helper = threading.Thread(target=helper_done.wait, args=(30,), daemon=True)
+    helper.start()
+
+    def progress(_t: float, _total: float) -> None:  # on the loop thread, once a second
+        seen.setdefault("loop", os.sched_getaffinity(0))
+        seen.setdefault("helper", os.sched_getaffinity(helper.native_id))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # SCHED_FIFO not permitted: the split happens all the same
+        res = run_emulated(
+            PROFILE, experiment=2, duration_s=2.0, rate_hz=500.0, realtime=True, emulator="process",
+            safety=RELAXED, emulator_profile=_patient_firmware_profile(), rt_priority=1, progress=progress,
+        )  # fmt: skip
+    fw = res.summary["firmware"]
+    assert "error" not in fw, fw
+    last = max(cpus_before)
+    assert fw["cpus"] == sorted(cpus_before - {last})
+    assert seen == {"loop": {last}, "helper": {last}}
+    assert os.sched_getaffinity(0) == cpus_before and os.sched_getaffinity(helper.native_id) == cpus_before
+    helper_done.set()
+    helper.join(5)
 
 
 def test_emulator_child_ignores_sigterm_and_is_stopped_in_order(made_links: list[str]):

@@ -76,6 +76,7 @@ def _child(
     out: Any,
     spin_s: float,
     rt_priority: int | None,
+    cpus: frozenset[int] | None,
 ) -> None:
     ignore_stop_signals()  # the parent stops this child in order (see the module docstring)
     from firmware_sim.faults import FaultPlan
@@ -105,12 +106,15 @@ def _child(
                 return
         if rt_priority is not None:
             _try_fifo(rt_priority)
+        if cpus:
+            _try_pin(cpus)
         cpu0 = time.process_time()
         timing = fw.run_realtime(stopped, spin_s=spin_s)
         timing["cpu_s"] = time.process_time() - cpu0  # what ticking cost this process (benchmarks)
         stats = fw.stats()
         stats["timing"] = timing
         stats["process"] = "spawn"
+        stats["cpus"] = sorted(os.sched_getaffinity(0))  # where it ticked (EmulatorProcess ``cpus``)
         stats["tx_ring_full"] = bus.tx_full + sim_bus.tx_full
         if stopped.orphaned:
             return  # nobody to report to
@@ -131,6 +135,15 @@ def _try_fifo(priority: int) -> None:
         warnings.warn(f"emulator: SCHED_FIFO {priority} not permitted ({exc}); SCHED_OTHER", stacklevel=2)
 
 
+def _try_pin(cpus: frozenset[int]) -> None:
+    import warnings
+
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError as exc:
+        warnings.warn(f"emulator: cannot pin to CPUs {sorted(cpus)} ({exc})", stacklevel=2)
+
+
 class EmulatorProcess:
     """Parent side: the daemon's ends of the two links and the child running the firmware.
 
@@ -149,6 +162,7 @@ class EmulatorProcess:
         spin_s: float = DEFAULT_SPIN_S,
         rt_priority: int | None = None,
         capacity: int = DEFAULT_CAPACITY,
+        cpus: frozenset[int] | None = None,
     ) -> None:
         from firmware_sim.faults import FaultPlan
 
@@ -160,6 +174,7 @@ class EmulatorProcess:
             self.bus.shutdown()
             raise
         self.channel = ctl.name
+        self.cpus = cpus  # where the child ticks (None: anywhere); the daemon's loop keeps the others
         self._go = _CTX.Event()
         self._stop = _CTX.Event()
         self._out = _CTX.Queue()
@@ -167,7 +182,7 @@ class EmulatorProcess:
         self.proc = _CTX.Process(
             target=_child,
             args=(profile, user, seed, rate_hz, list(faults or []), ctl, sim, self._go, self._stop, self._out,
-                  spin_s, rt_priority),
+                  spin_s, rt_priority, cpus),
             name="anklebot-emulator",
             daemon=False,
         )  # fmt: skip

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import signal
 import sys
+import threading
 import time
 
 import can
@@ -172,6 +173,7 @@ def run_service(
         if realtime:
             clock = RealtimeClock(daemon.ts)
             clock.start()
+            daemon.timing.anchor(clock.t0, threading.get_native_id())  # for kernel-trace correlation
         elif sync is not None:
             sync.flush()
             clock = FirmwareClock(daemon.ts, sync.wait, cfg.loop.sync_timeout_ms * 1e-3)

@@ -169,6 +169,7 @@ def run_emulated(
     emulator: EmulatorKind = "process",
     keep_records: bool = True,
     plant_seed: int | None = None,
+    split_cpus: bool = True,
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
 
@@ -196,7 +197,10 @@ def run_emulated(
     ``emulator`` (realtime only): ``"process"`` runs the firmware in a spawned child on shared-memory
     buses, truth and display on the sim bus (:mod:`anklebot_hil.app.emulator_process`); ``"thread"``
     runs it in a thread beside the loop on ``virtual`` (shares the GIL; kept for comparison).
-    Lockstep is always in-process.
+    Lockstep is always in-process. With ``rt_priority`` (SCHED_FIFO), ``split_cpus`` (the default) and
+    two or more CPUs, the emulator process ticks on CPUs of its own and the loop, with every Python
+    thread of this process, on the last one (:func:`~anklebot_hil.loop.rt.split_cpus`); on SCHED_OTHER,
+    or with False, nothing is pinned (the scheduler balances a loaded host better; benchmarks compare).
     """
     from firmware_sim.faults import FaultPlan
     from firmware_sim.firmware import Firmware
@@ -211,7 +215,10 @@ def run_emulated(
     d_sim: can.BusABC
     if realtime and emulator == "process":
         from anklebot_hil.app.emulator_process import EmulatorProcess
+        from anklebot_hil.loop.rt import split_cpus as cpu_split
 
+        split = split_cpus and rt_priority is not None  # SCHED_FIFO: partition the CPUs, as a lab PC would
+        cpus = cpu_split(os.sched_getaffinity(0)) if split else None  # (loop's, emulator's) or None
         fw = EmulatorProcess(
             emulator_profile or profile,
             user=user,
@@ -219,6 +226,7 @@ def run_emulated(
             rate_hz=rate_hz,
             faults=faults,
             rt_priority=rt_priority - 1 if rt_priority is not None else None,
+            cpus=cpus[1] if cpus is not None else None,
         )
         d_bus, d_sim, channel = fw.bus, fw.sim_bus, fw.channel
         buses: tuple[can.BusABC, ...] = ()  # the EmulatorProcess closes (and unlinks) its links
@@ -344,6 +352,7 @@ def _run_realtime(
     import sys
 
     from anklebot_hil.app.emulator_process import EmulatorProcess
+    from anklebot_hil.loop.rt import pin_python_threads, restore_affinity
 
     process = fw if isinstance(fw, EmulatorProcess) else None
     if stop_run is not None and stop_run():
@@ -354,6 +363,11 @@ def _run_realtime(
             return  # stopped while the child was starting: it is killed before its first tick
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(50e-6)  # two real-time threads in one interpreter: hand the GIL over fast
+    # with the emulator process on its own CPU(s), the loop and every thread here that takes the GIL (the
+    # drainer below inherits it) share the others: a GIL holder preempted by the emulator's ticks would
+    # stall the loop (loop.rt.split_cpus)
+    loop_cpus = os.sched_getaffinity(0) - process.cpus if process is not None and process.cpus else None
+    old_cpus = pin_python_threads(loop_cpus) if loop_cpus else {}
     stop = threading.Event()
 
     def firmware() -> None:
@@ -383,6 +397,7 @@ def _run_realtime(
         _try_fifo(rt_priority)
     clock = RealtimeClock(daemon.ts)
     clock.start()
+    daemon.timing.anchor(clock.t0, threading.get_native_id())  # to line records up with kernel traces
     assert daemon.experiment is not None  # autostart/experiment set by the caller
     total = daemon.experiment.duration_s
     every = max(1, int(daemon.rate_hz))
@@ -409,6 +424,7 @@ def _run_realtime(
         sys.setswitchinterval(old_switch)
         if rt_priority is not None:
             os.sched_setscheduler(0, *old_policy)
+        restore_affinity(old_cpus)
 
 
 def ramp_down(daemon: Daemon, tick: Callable[[], None] | None, clock: LockstepClock | RealtimeClock) -> None:

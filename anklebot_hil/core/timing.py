@@ -66,6 +66,15 @@ class LoopTiming:
         self.stalls = 0  # cycles later than 10 periods (VM/host stalls)
         self.skipped_deadlines = 0
         self.sync_timeouts = 0  # firmware clock: cycles started by the timeout, not the sync frame
+        # realtime: where the schedule is anchored, to line the records up with kernel traces (ftrace's
+        # "mono" clock, journald): cycle deadline = clock_t0 + t_s - lateness_s, on CLOCK_MONOTONIC
+        self.clock_t0: float | None = None
+        self.loop_tid: int | None = None  # the loop thread's kernel thread id
+
+    def anchor(self, clock_t0: float, loop_tid: int) -> None:
+        """Where the realtime schedule starts (CLOCK_MONOTONIC s) and which thread runs it."""
+        self.clock_t0 = clock_t0
+        self.loop_tid = loop_tid
 
     def add(self, period_s: float, lateness_s: float, compute_s: float) -> None:
         self.period.add(period_s)
@@ -91,4 +100,6 @@ class LoopTiming:
             "stalls_over_10_periods": self.stalls,
             "skipped_deadlines": self.skipped_deadlines,
             "sync_timeouts": self.sync_timeouts,
+            **({"clock_t0_monotonic_s": self.clock_t0} if self.clock_t0 is not None else {}),
+            **({"loop_tid": self.loop_tid} if self.loop_tid is not None else {}),
         }

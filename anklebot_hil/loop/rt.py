@@ -89,6 +89,44 @@ def pin_cpus(cpus: int | list[int] | tuple[int, ...]) -> tuple[int, ...]:
     return tuple(sorted(os.sched_getaffinity(0)))
 
 
+def split_cpus(allowed: set[int] | frozenset[int]) -> tuple[frozenset[int], frozenset[int]] | None:
+    """``(loop CPUs, emulator CPUs)`` for a loop that shares the host with an emulator process; None
+    with fewer than two CPUs.
+
+    The loop gets the last allowed CPU, and so must every thread of its process that takes the GIL
+    (the record drainer): a helper holding the GIL on the emulator's CPU is preempted there by the
+    emulator's SCHED_FIFO ticks, and the loop then waits for the GIL until the tick ends (a priority
+    inversion through the GIL, seen in ftrace as 150-300 µs GIL waits at the deadline:
+    docs/hot-path.md "Round 10"). On the loop's own CPU the loop preempts such a helper, which then
+    runs on as soon as the loop blocks on the GIL, and hands it over at its next bytecode boundary.
+    """
+    if len(allowed) < 2:
+        return None
+    last = max(allowed)
+    return frozenset({last}), frozenset(allowed) - {last}
+
+
+def pin_python_threads(cpus: set[int] | frozenset[int]) -> dict[int, set[int]]:
+    """Pin every running Python thread of this process (the caller too; threads started later inherit
+    the mask of the thread that starts them) to ``cpus``; returns their masks for :func:`restore_affinity`."""
+    old: dict[int, set[int]] = {}
+    for t in threading.enumerate():
+        tid = t.native_id
+        if tid is None:
+            continue
+        with contextlib.suppress(OSError):  # the thread ended meanwhile
+            old[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, cpus)
+    return old
+
+
+def restore_affinity(old: dict[int, set[int]]) -> None:
+    """Undo :func:`pin_python_threads` for the threads still running."""
+    for tid, mask in old.items():
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(tid, mask)
+
+
 def lock_memory(future: bool | None = None) -> str:
     """mlockall: MCL_CURRENT, plus MCL_FUTURE when the memlock limit is unlimited (or ``future=True``).
 
