@@ -363,11 +363,6 @@ def _run_realtime(
             return  # stopped while the child was starting: it is killed before its first tick
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(50e-6)  # two real-time threads in one interpreter: hand the GIL over fast
-    # with the emulator process on its own CPU(s), the loop and every thread here that takes the GIL (the
-    # drainer below inherits it) share the others: a GIL holder preempted by the emulator's ticks would
-    # stall the loop (loop.rt.split_cpus)
-    loop_cpus = os.sched_getaffinity(0) - process.cpus if process is not None and process.cpus else None
-    old_cpus = pin_python_threads(loop_cpus) if loop_cpus else {}
     stop = threading.Event()
 
     def firmware() -> None:
@@ -395,6 +390,11 @@ def _run_realtime(
     old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
     if rt_priority is not None:
         _try_fifo(rt_priority)
+    # with the emulator process on its own CPU(s), the loop and every Python thread here (they take the
+    # GIL; the drainer too) share the others: a GIL holder preempted by the emulator's ticks would stall
+    # the loop (loop.rt.split_cpus). Restored in the ``finally`` below.
+    loop_cpus = os.sched_getaffinity(0) - process.cpus if process is not None and process.cpus else None
+    old_cpus = pin_python_threads(loop_cpus) if loop_cpus else {}
     clock = RealtimeClock(daemon.ts)
     clock.start()
     daemon.timing.anchor(clock.t0, threading.get_native_id())  # to line records up with kernel traces
