@@ -105,14 +105,13 @@ def classify(
     ts = [e.t for e in events]
     out = []
     for deadline, late, compute in overruns:
+        start = deadline + late
         if late < late_s:  # started on time: its work ran long; blocked in it (on the GIL), or not
-            start = deadline + late
             i, j = bisect.bisect_left(ts, start), bisect.bisect_right(ts, start + compute)
             blocked, holder = _blocked(events[i:j], start, start + compute)
             out.append(f"GIL wait in the cycle (CPU to {holder})" if blocked > compute / 2 else "compute")
             continue
         due = deadline - spin_s  # when the sleep timer should wake the thread
-        start = deadline + late
         i = bisect.bisect_left(ts, due - 50e-6)
         j = bisect.bisect_right(ts, start)
         last_switch = next((events[k] for k in range(i - 1, -1, -1) if events[k].kind != "wake"), None)

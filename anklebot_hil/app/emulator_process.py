@@ -138,9 +138,11 @@ def _try_fifo(priority: int) -> None:
 def _try_pin(cpus: frozenset[int]) -> None:
     import warnings
 
+    from anklebot_hil.loop.rt import pin_cpus
+
     try:
-        os.sched_setaffinity(0, cpus)
-    except OSError as exc:
+        pin_cpus(tuple(sorted(cpus)))
+    except (OSError, ValueError) as exc:
         warnings.warn(f"emulator: cannot pin to CPUs {sorted(cpus)} ({exc})", stacklevel=2)
 
 
