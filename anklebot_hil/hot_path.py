@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 #: Compiled together by ``setup.py`` (which reads this tuple without importing the package): the
 #: per-cycle code that mypyc compiles unchanged with bit-identical records. Not here (each was tried,
-#: docs/hot-path.md): the observers (compiled instances cannot be copied or pickled), the codecs
-#: (generated from the DBC at start-up), the buses (python-can ``BusABC`` subclasses) and the
-#: fault injector.
+#: docs/hot-path.md): the observers (compiled instances cannot be copied or pickled), the codec
+#: generator (``device.codec``; its output for the package DBC, ``device.dbc_codecs``, is here), the
+#: buses (python-can ``BusABC`` subclasses) and the fault injector.
 COMPILED_MODULES: tuple[str, ...] = (
     "firmware_sim.firmware",
     "firmware_sim.noise",
@@ -30,6 +30,7 @@ COMPILED_MODULES: tuple[str, ...] = (
     "anklebot_hil.core.model",
     "anklebot_hil.core.timing",
     "anklebot_hil.core.trajectory",
+    "anklebot_hil.device.dbc_codecs",
     "anklebot_hil.device.protocol",
     "anklebot_hil.device.units",
     "anklebot_hil.io.shm",

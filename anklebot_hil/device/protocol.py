@@ -33,7 +33,8 @@ import cantools
 from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 
-from anklebot_hil.device.codec import CodecRangeError, CompiledCodec, compile_codec
+from anklebot_hil.device import dbc_codecs
+from anklebot_hil.device.codec import CodecRangeError, CompiledCodec, compile_codec, signal_bounds
 from anklebot_hil.device.resources import DEFAULT_DBC
 
 COUNTS_PER_REV = 1 << 16
@@ -161,27 +162,14 @@ class FrameIds:
     SIM_DISPLAY: int
 
 
-def _signal_bounds(sig: Any) -> tuple[float, float, bool]:
-    """(lo, hi, narrower): the DBC [min|max] within the raw range, with the same 1e-6 LSB tolerance
-    as cantools' strict encode; ``narrower`` when that is tighter than what the raw bits can hold."""
-    n, scale, offset = sig.length, sig.scale, sig.offset
-    rmin, rmax = (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
-    smin, smax = sorted((rmin * scale + offset, rmax * scale + offset))
-    tol = abs(scale) * 1e-6
-    lo = smin - tol if sig.minimum is None else max(sig.minimum, smin) - tol
-    hi = smax + tol if sig.maximum is None else min(sig.maximum, smax) + tol
-    narrower = bool(sig.is_float or lo > smin - tol or hi < smax + tol)
-    return lo, hi, narrower
-
-
 def _range_checks(msg: DbcMessage) -> tuple[tuple[str, float, float], ...]:
     """(signal, lo, hi) for the signals whose DBC [min|max] is narrower than their raw range (decode)."""
-    return tuple((s.name, *b[:2]) for s in msg.signals if (b := _signal_bounds(s))[2])
+    return tuple((s.name, *b[:2]) for s in msg.signals if (b := signal_bounds(s))[2])
 
 
 def _all_bounds(msg: DbcMessage) -> tuple[tuple[float, float], ...]:
     """(lo, hi) per signal in wire order (encode)."""
-    return tuple(_signal_bounds(s)[:2] for s in msg.signals)
+    return tuple(signal_bounds(s)[:2] for s in msg.signals)
 
 
 def _make_packer(msg: DbcMessage, codec: CompiledCodec | None) -> Callable[..., bytes]:
@@ -231,6 +219,7 @@ def _make_packer(msg: DbcMessage, codec: CompiledCodec | None) -> Callable[..., 
 
 
 _BYTES_TYPES = (bytes, bytearray, memoryview)  # payloads the compiled codecs read; others go to cantools
+_PREBUILT = vars(dbc_codecs)  # the package DBC's codecs, compiled in a mypyc build (.codec)
 
 
 #: The attributes ``can.Message.__init__`` sets (python-can 4.x); :func:`to_message` sets them itself.
@@ -339,7 +328,7 @@ class Protocol:
             ids[msg.name] = msg.frame_id
             lengths[msg.name] = msg.length
             periods[msg.name] = msg.cycle_time / 1000.0 if msg.cycle_time else None
-            codec = compile_codec(msg, _all_bounds(msg)) if compiled else None
+            codec = compile_codec(msg, _PREBUILT) if compiled else None
             self.codecs[msg.name] = codec
             self._packers[msg.name] = _make_packer(msg, codec)
             unpack = codec.unpack if codec is not None else None
@@ -381,11 +370,13 @@ class Protocol:
             raise EncodeFailed(f"unknown frame {name!r}") from None
         return to_message(self.ids[name], fn(**signals))
 
-    def decode(self, msg_or_id: can.Message | int, data: Any = None) -> tuple[str, dict[str, float | int]]:
+    def decode(self, msg_or_id: Any, data: Any = None) -> tuple[str, dict[str, float | int]]:
         """Decode a received frame to ``(name, {signal: physical value})``.
 
-        Accepts a :class:`can.Message` or ``(frame_id, data)``. Enum/flag signals come back as ints
-        (compare with :class:`FwState`, :class:`FaultBit`, ...). Raises :class:`MalformedFrame` only.
+        Accepts a :class:`can.Message` or ``(frame_id, data)`` (typed ``Any``: a compiled build would
+        refuse a bad id, None or "0x110", with a TypeError instead of :class:`MalformedFrame`). Enum/flag
+        signals come back as ints (compare with :class:`FwState`, :class:`FaultBit`, ...). Raises
+        :class:`MalformedFrame` only.
         """
         if isinstance(msg_or_id, can.Message):
             # Any: python-can annotates Message.data bytearray, and senders set bytes too (compiled
@@ -416,7 +407,13 @@ class Protocol:
                 MalformedKind.DLC, f"{name} (0x{frame_id:03X}): DLC {n} != {length}", frame_id
             )
         if unpack is not None and type(data) in _BYTES_TYPES:
-            sig = unpack(data)  # compiled from the DBC: equal to cantools' decode (tests)
+            try:  # generated from the DBC: equal to cantools' decode and the checks below (tests)
+                return name, unpack(data)
+            except CodecRangeError as exc:
+                key, v = exc.args[:2]
+                raise MalformedFrame(
+                    MalformedKind.RANGE, f"{name}.{key} = {v} outside its DBC range", frame_id
+                ) from None
         else:
             try:
                 sig = decode(data, False)  # decode_choices=False, scaling=True
