@@ -157,10 +157,45 @@ print(json.dumps({"sha256": records_digest(r), "n": len(r), "flags": flags, "bui
 """
 
 
+# The protocol's error contract in the compiled build (the unit tests run pure Python): odd values are
+# EncodeFailed, bad ids and out-of-range payloads MalformedFrame, never a TypeError or OverflowError
+# from typed compiled code; every frame's codec is the compiled dbc_codecs one.
+_COMPILED_PROTOCOL = r"""
+import json
+from anklebot_hil.device import dbc_codecs
+from anklebot_hil.device.protocol import EncodeFailed, MalformedFrame, MalformedKind, Protocol
+p = Protocol()
+wrong = []
+for v in (10**400, -(10**400), 2**70, float("nan"), float("inf"), "1", None, 1 + 0j):
+    for i in range(4):
+        args = [0.5, 1, 0, 7]
+        args[i] = v
+        try:
+            p.packer("MOTOR_CMD")(*args)
+            wrong.append(f"MOTOR_CMD {i} = {v!r:.20} encoded")
+        except EncodeFailed:
+            pass
+for fid in (None, "0x110", 1.5, [1], 0x7FF):
+    try:
+        p.decode(fid, b"\x00\x00\x00")
+        wrong.append(f"id {fid!r} decoded")
+    except MalformedFrame:
+        pass
+try:
+    p.decode(p.id.MOTOR_CURRENT, (0x7FFF).to_bytes(4, "little"))  # 32.767 A, outside [-20, 20]
+    wrong.append("32.767 A decoded")
+except MalformedFrame as exc:
+    assert exc.kind is MalformedKind.RANGE, exc.kind
+print(json.dumps({"wrong": wrong, "prebuilt": sorted(n for n, c in p.codecs.items() if c and c.prebuilt),
+                  "module": dbc_codecs.__file__, "bytes": p.packer("MOTOR_CMD")(1.234, 1, 0, 17).hex()}))
+"""
+
+
 def test_compiled_wheel_records_are_bit_identical_to_pure_python(tmp_path: Path) -> None:
     """``ANKLEBOT_HIL_MYPYC=1 pip install .`` (docs/hot-path.md, "Compiled hot path") into a fresh venv:
-    every module of ``COMPILED_MODULES`` imports as an extension, doctor and the demo say so, and a
-    faulted 3 s session's records hash the same as this (pure-Python) checkout's."""
+    every module of ``COMPILED_MODULES`` imports as an extension, doctor and the demo say so, a
+    faulted 3 s session's records hash the same as this (pure-Python) checkout's, and the protocol
+    keeps its error contract there."""
     from anklebot_hil.hot_path import COMPILED_MODULES
 
     src = tmp_path / "checkout"
@@ -186,6 +221,13 @@ def test_compiled_wheel_records_are_bit_identical_to_pure_python(tmp_path: Path)
     assert compiled["n"] == pure["n"] == 6000
     assert pure["flags"] != 0  # the faults showed in the flags: the hash covers the fault paths
     assert compiled["sha256"] == pure["sha256"], "the compiled build's records differ from pure Python's"
+
+    p = _run([str(venv / "bin" / "python"), "-c", _COMPILED_PROTOCOL], "/", 300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    proto = json.loads(p.stdout)
+    assert proto["wrong"] == []
+    assert proto["module"].endswith(".so") and len(proto["prebuilt"]) == 10
+    assert proto["bytes"] == "d2040111"  # 1.234 N m = 1234 = 0x04D2, enable, seq 17
 
     p = _run([str(venv / "bin" / "anklebot-hil"), "doctor"], "/", 300)
     n = len(COMPILED_MODULES)

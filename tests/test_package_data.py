@@ -58,3 +58,25 @@ def test_doctor_fails_on_a_dbc_without_the_protocol_frames(tmp_path):
     (c_dbc, c_prof) = check_device_files(host, Settings(profile=tmp_path / "missing.toml"))
     assert c_dbc.status == "ok" and "packaged default" in c_dbc.detail
     assert c_prof.status == "fail" and "missing.toml" in c_prof.detail
+
+
+def test_doctor_warns_when_a_compiled_install_runs_frames_of_another_dbc_interpreted(tmp_path, monkeypatch):
+    """A lab DBC with MOTOR_CMD's torque rescaled: in a compiled install, doctor says that frame's codec
+    is not the compiled one (and how to regenerate); the package DBC, or a pure-Python install, says
+    nothing."""
+    from anklebot_hil import hot_path
+
+    lab = tmp_path / "lab.dbc"
+    lab.write_text(
+        resources.DEFAULT_DBC.read_text().replace('(0.001,0) [-20|20] "N.m"', '(0.002,0) [-40|40] "N.m"')
+    )
+    host = Host(read=lambda p: lab.read_text() if p == str(lab) else None)
+    monkeypatch.setattr(hot_path, "build_kind", lambda: "mypyc")
+    checks = check_device_files(host, Settings(dbc=lab))
+    assert [c.name for c in checks] == ["DBC", "DBC codecs", "device profile"]
+    warn = checks[1]
+    assert warn.status == "warn" and "1 of 10 frames" in warn.detail and "(MOTOR_CMD)" in warn.detail
+    assert "python -m anklebot_hil.device.codec" in warn.fix
+    assert [c.name for c in check_device_files(host, Settings())] == ["DBC", "device profile"]
+    monkeypatch.setattr(hot_path, "build_kind", lambda: "python")
+    assert [c.name for c in check_device_files(host, Settings(dbc=lab))] == ["DBC", "device profile"]

@@ -28,9 +28,12 @@ import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import ValidationError
+
+if TYPE_CHECKING:
+    from anklebot_hil.device.protocol import Protocol
 
 Status = Literal["ok", "warn", "fail"]
 ARPHRD_CAN = 280
@@ -729,8 +732,10 @@ def check_device_files(host: Host, s: Settings) -> list[Check]:
             raise FileNotFoundError("file not found")
         db = cantools.database.load_string(text, database_format="dbc", strict=True)
         assert isinstance(db, cantools.database.can.Database)
-        n = len(Protocol(db=db).db.messages)
+        proto = Protocol(db=db)
+        n = len(proto.db.messages)
         out.append(Check("DBC", "ok", f"{dbc} ({n} messages)" + ("" if s.dbc else ", packaged default")))
+        out += _check_codecs(proto)
     except Exception as exc:  # cantools / ProtocolError: several types, all mean "fix the DBC"
         out.append(Check("DBC", "fail", f"{dbc}: {exc}", "fix [bus].dbc in the config (or remove it)"))
     text = host.read(str(profile)) if s.profile else _read(str(profile))
@@ -744,6 +749,20 @@ def check_device_files(host: Host, s: Settings) -> list[Check]:
     except (OSError, tomllib.TOMLDecodeError) as exc:
         out.append(Check("device profile", "fail", f"{profile}: {exc}", "fix 'profile =' in the config"))
     return out
+
+
+def _check_codecs(proto: Protocol) -> list[Check]:
+    """In a compiled build, the frames whose codecs are not the compiled ones of ``device/dbc_codecs.py``
+    (the DBC differs from the package's there): correct, but interpreted (docs/protocol.md)."""
+    from anklebot_hil.hot_path import build_kind
+
+    fresh = sorted(name for name, c in proto.codecs.items() if c is not None and not c.prebuilt)
+    if not fresh or build_kind() != "mypyc":
+        return []
+    detail = (f"{len(fresh)} of {len(proto.codecs)} frames differ from the package DBC ({', '.join(fresh)}): "
+              "their codecs are generated at start-up and run interpreted, not compiled")  # fmt: skip
+    fix = "in a checkout: python -m anklebot_hil.device.codec, then rebuild the compiled install"
+    return [Check("DBC codecs", "warn", detail, fix)]
 
 
 def check_hot_path() -> Check:
