@@ -787,7 +787,7 @@ def check_hot_path() -> Check:
         some = ", ".join(b.compiled)
         return Check("hot path", "warn", f"{len(b.compiled)} of {n} modules compiled: {some}",
                      f"reinstall: {how}, or without ANKLEBOT_HIL_MYPYC for pure Python")  # fmt: skip
-    return Check("hot path", "ok", f"pure Python (compiled, the lockstep loop is ~1.5x faster: {how})")
+    return Check("hot path", "ok", f"pure Python (compiled, the lockstep loop is ~1.7x faster: {how})")
 
 
 def run_checks(settings: Settings, host: Host | None = None) -> list[Check]:
