@@ -410,10 +410,7 @@ class Protocol:
             try:  # generated from the DBC: equal to cantools' decode and the checks below (tests)
                 return name, unpack(data)
             except CodecRangeError as exc:
-                key, v = exc.args[:2]
-                raise MalformedFrame(
-                    MalformedKind.RANGE, f"{name}.{key} = {v} outside its DBC range", frame_id
-                ) from None
+                raise _out_of_range(name, exc.args[0], exc.args[1], frame_id) from None
         else:
             try:
                 sig = decode(data, False)  # decode_choices=False, scaling=True
@@ -424,7 +421,10 @@ class Protocol:
         for key, lo, hi in checks:
             v = sig[key]
             if not lo <= v <= hi:
-                raise MalformedFrame(
-                    MalformedKind.RANGE, f"{name}.{key} = {v} outside its DBC range", frame_id
-                )
+                raise _out_of_range(name, key, v, frame_id)
         return name, sig
+
+
+def _out_of_range(name: str, key: str, value: object, frame_id: int) -> MalformedFrame:
+    # value: object, not float: a compiled build would turn an int into a float (5 -> "5.0")
+    return MalformedFrame(MalformedKind.RANGE, f"{name}.{key} = {value} outside its DBC range", frame_id)
