@@ -68,11 +68,17 @@ def _conversion(sig: Any) -> Any:
     return getattr(conv, "_conversion", conv)
 
 
+def _raw_range(sig: Any) -> tuple[int, int]:
+    """(rmin, rmax): the raw integers the signal's bits hold (two's complement when signed)."""
+    n = sig.length
+    return (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
+
+
 def signal_bounds(sig: Any) -> tuple[float, float, bool]:
     """(lo, hi, narrower): the DBC [min|max] within the raw range, with the same 1e-6 LSB tolerance
     as cantools' strict encode; ``narrower`` when that is tighter than what the raw bits can hold."""
-    n, scale, offset = sig.length, sig.scale, sig.offset
-    rmin, rmax = (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
+    scale, offset = sig.scale, sig.offset
+    rmin, rmax = _raw_range(sig)
     smin, smax = sorted((rmin * scale + offset, rmax * scale + offset))
     tol = abs(scale) * 1e-6
     lo = smin - tol if sig.minimum is None else max(sig.minimum, smin) - tol
@@ -121,8 +127,7 @@ def _identity_int_range(conv: Any, lo: float, hi: float, rmin: int, rmax: int) -
 def _pack_signal(k: int, sig: Any, lo: float, hi: float) -> list[str]:
     """The lines (indented for the function body) that check signal ``k`` and set its raw ``r<k>``."""
     conv = _conversion(sig)
-    n = sig.length
-    rmin, rmax = (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
+    rmin, rmax = _raw_range(sig)
     v, err = f"v{k}", f'raise CodecRangeError("{sig.name}", v{k}, {lo!r}, {hi!r})'
     general = [
         f"if isinstance({v}, float):",
@@ -157,8 +162,8 @@ def _unpack_signal(k: int, sig: Any, lo: float, hi: float, checked: bool) -> tup
     mask = (1 << n) - 1
     shifted = f"(w >> {start})" if start else "w"
     lines = [f"    r{k} = {shifted} & {mask:#x}"]
-    if sig.is_signed:
-        lines += [f"    if r{k} > {(1 << (n - 1)) - 1}:", f"        r{k} -= {1 << n}"]
+    if sig.is_signed:  # sign-extend: above the raw maximum is negative
+        lines += [f"    if r{k} > {_raw_range(sig)[1]}:", f"        r{k} -= {1 << n}"]
     if type(conv) is IdentityConversion:
         value = f"r{k}"
     else:
@@ -227,7 +232,7 @@ functions from here only when the loaded DBC generates the same source (``DIGEST
 gets its codecs exec-ed at start-up.
 """
 
-# ruff: noqa: E501, PLR2004, SIM108
+# ruff: noqa: E501
 # fmt: off
 from __future__ import annotations
 

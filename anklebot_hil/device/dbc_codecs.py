@@ -7,7 +7,7 @@ functions from here only when the loaded DBC generates the same source (``DIGEST
 gets its codecs exec-ed at start-up.
 """
 
-# ruff: noqa: E501, PLR2004, SIM108
+# ruff: noqa: E501
 # fmt: off
 from __future__ import annotations
 
