@@ -1,6 +1,6 @@
 """``demo --realtime`` timing: empty loop vs daemon + emulator thread vs daemon + emulator process.
 
-    python benchmarks/realtime_demo.py [--seconds 30] [--rate 2000] [--rt-priority 10]
+    python benchmarks/realtime_demo.py [--seconds 30] [--rate 2000] [--rt-priority 10] [--log]
 
 Runs, one after the other in one process (the same host state, as far as a shared host allows):
   empty       - an empty loop on the daemon's RealtimeClock: what the host does to any Python loop;
@@ -8,10 +8,12 @@ Runs, one after the other in one process (the same host state, as far as a share
                 loop, sharing its GIL, on python-can ``virtual`` (the arrangement before issue #11);
   fw-process  - ``run_emulated(realtime=True, emulator="process")``: the emulator in a spawned child on
                 the shared-memory buses (device/shm_bus.py), truth/display on the sim bus (the default);
+  demo+log    - with ``--log``: ``demo --realtime`` as the command runs it by default, the same
+                arrangement writing its MCAP log through the I/O process, the summary streamed;
   empty again - the host may drift during the run: a second empty loop at the end shows by how much.
-Each at Experiment 1, default safety config, no log. Prints lateness p50/p99, compute p50, overruns,
-stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the ratios of overruns and
-lateness p99 to the first empty loop's (issue #11 acceptance: <= 1.5x, and nothing latched). With
+Each at Experiment 1, default safety config, no log unless said. Prints lateness p50/p99, compute p50,
+overruns, stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the ratios of
+overruns and lateness p99 to the first empty loop's (issue #11 acceptance: <= 1.5x, and nothing latched). With
 ``--rt-priority P`` every loop (the empty ones too) runs SCHED_FIFO P and the emulator P-1, as
 deploy/anklebot-hil.service (FIFO 10) and a firmware would on the lab PC (needs root). Timings
 also in loop units (1 lu = a 10^6-iteration ``s += i`` loop timed in this run). A ``*_MISSING`` latch that
@@ -81,13 +83,34 @@ def daemon_with(emulator: str, seconds: float, rate: float, rt_priority: int | N
         progress=progress,
         rt_priority=rt_priority,
     )
-    out = dict(res.summary["timing"])
+    out = figures(res.summary, seconds)
     if len(marks) >= 2:  # the loop thread's CPU per cycle (its compute, clock spin and waits)
         (c0, w0), (c1, w1) = marks[0], marks[-1]
         out["loop_cpu_per_cycle_us"] = (c1 - c0) / ((w1 - w0) * rate) * 1e6
         out["loop_cpu_share"] = (c1 - c0) / (w1 - w0)
-    out["latched"] = res.summary["safety"]["latched_now"]
-    fw = res.summary["firmware"]
+    return out
+
+
+def demo_logged(seconds: float, rate: float, rt_priority: int | None = None) -> dict:
+    """``demo --realtime`` as the command runs it by default: the MCAP log written by the I/O process
+    (the shared record ring and frame log), the summary streamed (``app.demo.run_demo``)."""
+    import tempfile
+
+    from anklebot_hil.app.demo import run_demo
+
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = run_demo(
+            load_profile(), experiment=1, duration_s=seconds, rate_hz=rate, realtime=True, output=Path(tmp),
+            quiet=True, rt_priority=rt_priority,
+        )  # fmt: skip
+    return figures(summary, seconds)
+
+
+def figures(summary: dict, seconds: float) -> dict:
+    """A session summary's loop timing, latched stops and the emulator process's own figures."""
+    out = dict(summary["timing"])
+    out["latched"] = summary["safety"]["latched_now"]
+    fw = summary["firmware"]
     out["fw_overruns"] = int(fw.get("counters", {}).get("rt_overruns", 0))
     late_max = fw.get("timing", {}).get("late_max_s")  # the emulator process's longest tick lateness
     if late_max is not None:
@@ -122,6 +145,8 @@ def run_round(a: argparse.Namespace) -> dict[str, dict]:
     if not a.no_thread:
         runs["fw-thread"] = daemon_with("thread", a.seconds, a.rate, rt)
     runs["fw-process"] = daemon_with("process", a.seconds, a.rate, rt)
+    if a.log:
+        runs["demo+log"] = demo_logged(a.seconds, a.rate, rt)
     runs["empty again"] = empty_loop(a.seconds, a.rate, rt)
     return runs
 
@@ -187,6 +212,7 @@ def main() -> None:
     ap.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority of the loops (root)")
     ap.add_argument("--repeat", type=int, default=1, help="run the whole sequence N times, then a tally")
     ap.add_argument("--no-thread", action="store_true", help="leave out the fw-thread arrangement")
+    ap.add_argument("--log", action="store_true", help="also demo+log: demo --realtime with its MCAP log")
     a = ap.parse_args()
     if a.repeat < 1:
         ap.error("--repeat must be >= 1")

@@ -5,9 +5,10 @@
 Runs (``--runs``, in order) the empty loop, ``demo --realtime``'s arrangement (``fw-process``: the
 emulator process, no log) and the same without the CPU split of ``loop.rt.split_cpus``
 (``fw-unpinned``), as ``benchmarks/realtime_demo.py`` does, with the kernel tracing ``sched_switch``
-and ``sched_wakeup`` on the ``mono`` clock (CLOCK_MONOTONIC: the clock of ``time.perf_counter`` and
-of the daemon's schedule, the summary's ``clock_t0_monotonic_s`` and ``loop_tid``). Each overrun (work
-finished after the next deadline) is then put in one class:
+and ``sched_wakeup``, and the process's own user page faults (``exceptions:page_fault_user``, x86),
+on the ``mono`` clock (CLOCK_MONOTONIC: the clock of ``time.perf_counter`` and of the daemon's
+schedule, the summary's ``clock_t0_monotonic_s`` and ``loop_tid``). Each overrun (work finished after
+the next deadline) is then put in one class:
 
   compute           - the cycle started less than ``--late-us`` after its deadline: its own work (or
                       a stall during it) ran past the next deadline;
@@ -21,9 +22,15 @@ finished after the next deadline) is then put in one class:
   GIL wait          - woken and running on time, then blocked in its spin: ``time.sleep(0)`` gave the
                       GIL away and another thread of the process kept it (the task the CPU went
                       to is named: ``swapper`` means the holder runs on another CPU, or not at all);
-  stalled running   - running, not blocked, and still late: either a gap with no event of the thread
-                      (its spin makes one every ~10 us: the hypervisor took the vCPU), or it never
-                      slept because the cycle before ran into this one (that cycle is an overrun too).
+  page fault        - running, not blocked, late, and the thread took a page fault since the
+                      previous deadline (or, ``page fault in the cycle``, during a cycle that started
+                      on time): the guest kernel was mapping memory in the loop's own context. Round
+                      12 found the record ring's first touch this way: ~3 ms per 2 MiB huge page,
+                      which without the fault events reads as ``stalled running``;
+  stalled running   - running, not blocked, and still late, with no page fault: either a gap with no
+                      event of the thread (its spin makes one every ~10 us: the hypervisor took the
+                      vCPU), or it never slept because the cycle before ran into this one (that cycle
+                      is an overrun too).
 
 The empty loop's overruns fall in the same classes; the ones that only the host explains are the
 "host stalls that an empty loop also shows" of issue #11's realtime acceptance. Not a test.
@@ -34,6 +41,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import collections
+import os
 import re
 import sys
 import threading
@@ -46,30 +54,38 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 TRACEFS = Path("/sys/kernel/tracing")
 _CPU_SUFFIX = re.compile(r"/\d+$")  # swapper/0 -> swapper
-_LINE = re.compile(r"^\s*(.+?)-(\d+)\s+\[(\d+)\]\s+\S+\s+([\d.]+):\s+(sched_switch|sched_wakeup):\s*(.*)$")
+_LINE = re.compile(
+    r"^\s*(.+?)-(\d+)\s+\[(\d+)\]\s+\S+\s+([\d.]+):\s+(sched_switch|sched_wakeup|page_fault_user):\s*(.*)$"
+)
+_EVENTS = "sched:sched_switch sched:sched_wakeup"
+_FAULTS = "exceptions:page_fault_user"  # x86's tracepoint; absent elsewhere (then no "page fault" class)
 
 
 @dataclass(frozen=True, slots=True)
 class Event:
-    """One scheduler event of the loop thread: woken (``wake``), switched in (``in``) or out (``out``)."""
+    """One event of the loop thread: woken (``wake``), switched in (``in``) or out (``out``), or a user
+    page fault (``fault``)."""
 
     t: float
     kind: str
-    other: str  # "in": the task it replaced; "out": the task that replaced it
+    other: str  # "in": the task it replaced; "out": the task that replaced it; "fault": the address
 
 
 def parse(lines: Iterable[str], tid: int) -> list[Event]:
     """The loop thread's events from ftrace text (``trace`` file lines), in time order."""
-    me = f"pid={tid} "
+    me, mine = f"pid={tid} ", str(tid)
     out: list[Event] = []
     for line in lines:
-        if me not in line:
+        if me not in line and "page_fault_user" not in line:
             continue
         m = _LINE.match(line)
         if m is None:
             continue
         t, name, rest = float(m.group(4)), m.group(5), m.group(6)
-        if name == "sched_wakeup":
+        if name == "page_fault_user":
+            if m.group(2) == mine:  # the faulting task is the one the line is from
+                out.append(Event(t, "fault", rest.split("address=", 1)[-1].split(" ", 1)[0]))
+        elif name == "sched_wakeup":
             out.append(Event(t, "wake", ""))
         elif f"next_pid={tid} " in rest:
             out.append(Event(t, "in", rest.split("prev_comm=", 1)[1].split(" ", 1)[0]))
@@ -94,30 +110,45 @@ def _blocked(window: Sequence[Event], t0: float, t1: float) -> tuple[float, str]
     return blocked, _CPU_SUFFIX.sub("", holder)
 
 
+def _faulted(faults: Sequence[float], t0: float, t1: float) -> bool:
+    """Whether the thread took a page fault within ``[t0, t1]``."""
+    i = bisect.bisect_left(faults, t0)
+    return i < len(faults) and faults[i] <= t1
+
+
 def classify(
     overruns: Sequence[tuple[float, float, float]],
     events: Sequence[Event],
     spin_s: float,
     late_s: float = 300e-6,
+    period_s: float = 500e-6,
 ) -> list[str]:
     """A class per overrun ``(deadline, lateness, compute)`` (CLOCK_MONOTONIC s, s, s); see the module
     docstring. The loop sleeps until ``deadline - spin_s``, then spins; ``late_s`` counts as late."""
     ts = [e.t for e in events]
+    faults = [e.t for e in events if e.kind == "fault"]
     out = []
     for deadline, late, compute in overruns:
         start = deadline + late
         if late < late_s:  # started on time: its work ran long; blocked in it (on the GIL), or not
             i, j = bisect.bisect_left(ts, start), bisect.bisect_right(ts, start + compute)
             blocked, holder = _blocked(events[i:j], start, start + compute)
-            out.append(f"GIL wait in the cycle (CPU to {holder})" if blocked > compute / 2 else "compute")
+            if blocked > compute / 2:
+                out.append(f"GIL wait in the cycle (CPU to {holder})")
+            else:
+                out.append(
+                    "page fault in the cycle" if _faulted(faults, start, start + compute) else "compute"
+                )
             continue
+        # running and late with a fault of its own since the previous deadline: the kernel, not the host
+        faulted = _faulted(faults, deadline - period_s, start)
         due = deadline - spin_s  # when the sleep timer should wake the thread
         i = bisect.bisect_left(ts, due - 50e-6)
         j = bisect.bisect_right(ts, start)
-        last_switch = next((events[k] for k in range(i - 1, -1, -1) if events[k].kind != "wake"), None)
+        last_switch = next((events[k] for k in range(i - 1, -1, -1) if events[k].kind in ("in", "out")), None)
         window = events[i:j]
         if last_switch is not None and last_switch.kind == "in":  # spinning, not asleep, at `due`
-            out.append("stalled running")
+            out.append("page fault" if faulted else "stalled running")
             continue
         wake = next((e for e in window if e.kind == "wake"), None)
         woke = wake.t if wake is not None else start
@@ -136,6 +167,8 @@ def classify(
             cause = "held by " + _CPU_SUFFIX.sub("", switched.other if switched is not None else "?")
         elif cause == "gil":
             cause = f"GIL wait (CPU to {holder})"
+        elif cause == "stalled running" and faulted:
+            cause = "page fault"
         out.append(cause)
     return out
 
@@ -157,7 +190,10 @@ class Tracer:
         self._w("trace", "")
         self._w("trace_clock", "mono")
         self._w("buffer_size_kb", str(self.buffer_kb))
-        self._w("set_event", "sched:sched_switch sched:sched_wakeup")
+        faults = TRACEFS / "events" / _FAULTS.replace(":", "/")
+        self._w("set_event", f"{_EVENTS} {_FAULTS}" if faults.exists() else _EVENTS)
+        if faults.exists():  # this process's faults only (its loop is its main thread)
+            (faults / "filter").write_text(f"common_pid == {os.getpid()}")
         self._w("tracing_on", "1")
         return self
 
@@ -166,6 +202,9 @@ class Tracer:
         with open(TRACEFS / "trace") as f:
             self.lines = f.readlines()
         self._w("set_event", "")
+        faults = TRACEFS / "events" / _FAULTS.replace(":", "/") / "filter"
+        if faults.exists():
+            faults.write_text("0")  # clears the filter
         self._w("trace", "")
 
 
@@ -174,8 +213,6 @@ Traced = tuple[list[tuple[float, float, float]], list[Event]]  # overruns (deadl
 
 def traced_empty(seconds: float, rate: float, rt_priority: int | None) -> Traced:
     """The empty loop (the daemon's clock, nothing else) under the tracer: its overruns and events."""
-    import os
-
     from anklebot_hil.loop.clock import RealtimeClock
     from anklebot_hil.loop.rt import set_fifo
 
@@ -241,7 +278,7 @@ def main() -> None:
     for name in a.runs.split(","):
         t_start = time.strftime("%H:%M:%S")
         overruns, events = runners[name](a.seconds, a.rate, a.rt_priority)
-        classes = collections.Counter(classify(overruns, events, spin_s, a.late_us * 1e-6))
+        classes = collections.Counter(classify(overruns, events, spin_s, a.late_us * 1e-6, 1.0 / a.rate))
         parts = ", ".join(f"{k} {v}" for k, v in classes.most_common()) or "-"
         print(f"{name:<11} {t_start}  overruns {len(overruns):>4}: {parts}", flush=True)
 

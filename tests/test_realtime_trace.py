@@ -102,3 +102,36 @@ def test_blocked_for_most_of_the_cycle_is_a_gil_wait_in_it(rt: ModuleType):
     start = D + 20e-6
     blocked = [_switch(start + 40e-6, ME, ("python", 4250)), _switch(start + 0.00045, ("python", 4250), ME)]
     assert _classes(rt, blocked, 20e-6, compute=0.0005) == ["GIL wait in the cycle (CPU to python)"]
+
+
+def _fault(t: float, pid: int = TID, address: str = "0x7f3a40200000") -> str:
+    return (
+        f"          python-{pid}    [001] d.... {t:.6f}: page_fault_user: address={address} "
+        "ip=0x7f3a5c1d2e10 error_code=0x6\n"
+    )
+
+
+def test_parse_keeps_the_loop_threads_own_page_faults(rt: ModuleType):
+    lines = [_fault(D - 0.0003, pid=4250), _fault(D - 0.0002), _wake(D - 0.0001)]
+    ev = rt.parse(lines, TID)
+    assert [(e.kind, e.other) for e in ev] == [("fault", "0x7f3a40200000"), ("wake", "")]
+    assert ev[0].t == pytest.approx(D - 0.0002, abs=1e-6)
+
+
+def test_a_stall_after_its_own_page_fault_is_the_fault_not_the_host(rt: ModuleType):
+    # the cycle before wrote a record into an unmapped 2 MiB page, 3.2 ms in the kernel: no
+    # scheduler event in the gap, as for the hypervisor, but the thread faulted at its start
+    spinning = [_wake(DUE - 0.0004), _switch(DUE - 0.00039, IDLE, ME), _fault(D - 0.00039)]
+    assert _classes(rt, spinning, 0.0032) == ["page fault"]
+    another = [_wake(DUE - 0.0004), _switch(DUE - 0.00039, IDLE, ME), _fault(D - 0.00039, pid=4250)]
+    assert _classes(rt, another, 0.0032) == ["stalled running"]  # another task's fault explains nothing
+
+
+def test_a_fault_long_before_the_deadline_explains_nothing(rt: ModuleType):
+    spinning = [_fault(D - 0.002), _wake(DUE - 0.0004), _switch(DUE - 0.00039, IDLE, ME)]
+    assert _classes(rt, spinning, 0.0025) == ["stalled running"]
+
+
+def test_a_cycle_on_time_that_faulted_ran_long_in_the_kernel(rt: ModuleType):
+    start = D + 20e-6
+    assert _classes(rt, [_fault(start + 50e-6)], 20e-6, compute=0.0005) == ["page fault in the cycle"]
