@@ -24,9 +24,9 @@ the next deadline) is then put in one class:
                       to is named: ``swapper`` means the holder runs on another CPU, or not at all);
   page fault        - running, not blocked, late, and the thread took a page fault since the
                       previous deadline (or, ``page fault in the cycle``, during a cycle that started
-                      on time): the guest kernel was mapping memory in the loop's own context. Round
-                      12 found the record ring's first touch this way: ~3 ms per 2 MiB huge page,
-                      which without the fault events reads as ``stalled running``;
+                      on time): the guest kernel was mapping memory in the loop's own context (round
+                      12's record-ring first touch, ~3 ms per 2 MiB huge page, read as ``stalled
+                      running`` before the fault events were traced);
   stalled running   - running, not blocked, and still late, with no page fault: either a gap with no
                       event of the thread (its spin makes one every ~10 us: the hypervisor took the
                       vCPU), or it never slept because the cycle before ran into this one (that cycle

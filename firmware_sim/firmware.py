@@ -612,6 +612,7 @@ class Firmware:
         t0 = perf()
         n = 0
         late_max = 0.0
+        late_max_at = 0.0  # emulator time of that tick (s): when in a session the worst stall came
         overruns = 0
         rebased = 0
         paced = 0
@@ -634,6 +635,7 @@ class Firmware:
             late = perf() - deadline
             if late > late_max:
                 late_max = late
+                late_max_at = n * dt
             if late > dt:
                 overruns += 1
                 if late > max_catchup_ticks * dt:
@@ -644,7 +646,12 @@ class Firmware:
             n += 1
         self._count("rt_overruns", overruns)
         self._count("rt_rebased_ticks", rebased)
-        out = {"ticks": float(n), "late_max_s": late_max, "overruns": float(overruns)}
+        out = {
+            "ticks": float(n),
+            "late_max_s": late_max,
+            "late_max_at_s": late_max_at,
+            "overruns": float(overruns),
+        }
         out["rebased"] = float(rebased)
         if wait_command is not None:
             out["paced_ticks"] = float(paced)

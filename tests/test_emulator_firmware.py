@@ -304,5 +304,7 @@ def test_run_realtime_ticks_at_rate() -> None:
         # never ahead of wall time (absolute deadlines); a loaded machine may lose ticks (re-based)
         assert 20 <= stats["ticks"] <= elapsed * r.fw.rate_hz + 2
         assert r.fw.total_ticks == stats["ticks"] and stats["late_max_s"] >= 0.0
+        # when the worst tick came, in emulator time: one of the ticks run
+        assert 0.0 <= stats["late_max_at_s"] < stats["ticks"] / r.fw.rate_hz
     finally:
         r.close()
