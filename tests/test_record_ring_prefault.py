@@ -1,4 +1,5 @@
-"""A new record ring has every page mapped: the realtime loop's writes into it never page-fault.
+"""A new record ring, frame log or shared-memory CAN link has every page mapped: the realtime loop's
+writes into them (and reads from the link) never page-fault.
 
 np.zeros leaves a large array's pages unmapped until first written; the loop's first write into each
 2 MiB (a transparent huge page) then stalled it ~3 ms, a few late cycles each (docs/hot-path.md,
@@ -10,9 +11,11 @@ from __future__ import annotations
 import mmap
 import resource
 
+import can
 import numpy as np
 
 from anklebot_hil.core.record import RecordRing, n_fields
+from anklebot_hil.device.shm_bus import attach_link, create_link
 from anklebot_hil.io.shm import SharedCanLog, SharedRecordRing
 
 
@@ -52,6 +55,27 @@ def test_the_shared_ring_and_frame_log_of_a_logged_session_are_mapped_by_their_o
     finally:
         ring.close()
         log.close()
+
+
+def test_a_new_shm_link_is_mapped_at_both_ends() -> None:
+    """The daemon's end (the creator) and the emulator's (attached by name): a full ring of frames each
+    way, sent and received, without a fault (pooled received messages: no allocation either)."""
+    a, spec = create_link(rx_pool=4)
+    b = attach_link(spec, rx_pool=4)
+    try:
+        msg = can.Message(arbitration_id=0x110, data=bytes(range(8)), is_extended_id=False)
+        before = _minflt()
+        for tx, rx in ((a, b), (b, a)):
+            for _ in range(spec.capacity):
+                tx.send(msg)
+            got = 0
+            while rx.recv(0) is not None:
+                got += 1
+            assert got == spec.capacity
+        assert _minflt() - before <= 2
+    finally:
+        b.shutdown()
+        a.shutdown()
 
 
 def test_the_fault_count_sees_unmapped_pages() -> None:

@@ -41,6 +41,7 @@ resource tracker, so attaching registers nothing new and the owner's unlink unre
 
 from __future__ import annotations
 
+import mmap
 import secrets
 import struct
 import time
@@ -114,6 +115,13 @@ class ShmBus(can.BusABC):
         self.tx_full = 0  # sends refused because the peer's ring was full
         buf = self.shm.buf
         assert buf is not None
+        # every page of both rings mapped here, not by the loop's first frames through them (80 minor
+        # faults in its first 0.2 s; docs/hot-path.md, "Round 12"): the creator writes the zeros the
+        # kernel gave it, the peer (frames may already be in flight) reads one byte of each page
+        if create:
+            buf[: 2 * rb] = bytes(2 * rb)
+        else:
+            bytes(buf[0 : 2 * rb : mmap.PAGESIZE])
         tx_off, rx_off = (0, rb) if side == 0 else (rb, 0)
         # int64 views of the two ring headers (8-byte aligned: the block is page-aligned)
         self._hdr_mv = [buf[tx_off : tx_off + _RING_HDR], buf[rx_off : rx_off + _RING_HDR]]
