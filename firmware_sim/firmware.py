@@ -11,9 +11,10 @@ Uses the shared protocol (``anklebot_hil.device.protocol`` over ``device_profile
    ``torque_rate_limit_nm_per_s``; the motor runs only when ``enable`` = 1 and ``fault_word`` = 0;
 3. firmware watchdog (emulator time): armed by the first valid MOTOR_CMD; trips (latches ``WATCHDOG``,
    motor off at once) when no valid MOTOR_CMD arrived for ``emulator.watchdog_ms`` (20 ms = 40 ticks at
-   2 kHz); a separate liveness timeout on DAEMON_HEARTBEAT (armed by the first heartbeat, default 0.35 s
-   = 3.5 heartbeat periods) trips it too. A heartbeat does not feed the 20 ms command watchdog: it
-   carries no setpoint, and holding a stale setpoint for 100 ms is what the watchdog is there to prevent.
+   2 kHz); a separate liveness timeout on DAEMON_HEARTBEAT (armed by the first heartbeat,
+   ``emulator.heartbeat_timeout_ms``, 350 ms = 3.5 heartbeat periods) trips it too. A heartbeat does
+   not feed the 20 ms command watchdog: it carries no setpoint, and holding a stale setpoint for 100 ms
+   is what the watchdog is there to prevent.
    A DAEMON_HEARTBEAT with state FAULT or STOPPING switches the motor off (not latched);
 4. simulated patient (:mod:`firmware_sim.patient`) from the last SIM_DISPLAY (reference, instructed mode),
    then the plant (:mod:`firmware_sim.plant`) over ``Ts`` with the applied torque (torque-gain error);
@@ -63,7 +64,6 @@ from firmware_sim.sensors import Sensors
 
 STATUS_PERIOD_S = 0.010
 HEARTBEAT_PERIOD_S = 0.100
-HEARTBEAT_TIMEOUT_S = 0.35
 OVERVELOCITY_FACTOR = 2.0
 _NO_FAULTS = ActiveFaults(())
 
@@ -125,7 +125,7 @@ class Firmware:
         friction: bool = True,
         gravity: bool = True,
         end_stops: bool = True,
-        heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
+        heartbeat_timeout_s: float | None = None,
         foot_attached: bool = True,
         plant_seed: int | None = None,
     ) -> None:
@@ -173,7 +173,10 @@ class Firmware:
         self.hard_min, self.hard_max = rom.hard_min_rad, rom.hard_max_rad
         self.overvelocity = OVERVELOCITY_FACTOR * rom.velocity_limit_rad_s
         self.watchdog_ticks = max(1, round(prof.emulator.watchdog_ms * 1e-3 * self.rate_hz))
-        self.hb_timeout_ticks = max(1, round(heartbeat_timeout_s * self.rate_hz))
+        hb_s = (
+            prof.emulator.heartbeat_timeout_ms * 1e-3 if heartbeat_timeout_s is None else heartbeat_timeout_s
+        )
+        self.hb_timeout_ticks = max(1, round(hb_s * self.rate_hz))
         self.status_every = max(1, round(STATUS_PERIOD_S * self.rate_hz))
         self.heartbeat_every = max(1, round(HEARTBEAT_PERIOD_S * self.rate_hz))
 

@@ -9,6 +9,7 @@ from collections.abc import Iterator
 
 import can
 import pytest
+from pydantic import ValidationError
 
 from anklebot_hil.device.profile import Mode, load_profile
 from anklebot_hil.device.protocol import FaultBit, FwState, MalformedFrame, MalformedKind, Protocol
@@ -135,6 +136,40 @@ def test_watchdog_disables_motor_within_20_ms_of_silence(rig: Rig) -> None:
     rig.step(1.0, reset=1)
     rig.step(1.0, reset=1)
     assert rig.fw.fault_word == 0 and rig.fw.enabled
+
+
+def test_heartbeat_silence_trips_the_watchdog_after_the_profiles_timeout() -> None:
+    """Commands keep coming (the 20 ms watchdog is fed), heartbeats stop: the liveness timeout trips it
+    after ``emulator.heartbeat_timeout_ms`` of emulator time, counted in ticks (50 ms = 100 at 2 kHz)."""
+    prof = PROFILE.model_copy(
+        update={"emulator": PROFILE.emulator.model_copy(update={"heartbeat_timeout_ms": 50.0})}
+    )
+    tag = uuid.uuid4().hex
+    d, fwb = (can.Bus(interface="virtual", channel=f"hb-{tag}") for _ in range(2))
+    try:
+        fw = Firmware(prof, 1, fwb, None)
+        assert fw.hb_timeout_ticks == 100
+        hb = PROTO.encode("DAEMON_HEARTBEAT", counter=0, state=1)
+        for k in range(100 + 5):
+            if k == 0:
+                d.send(hb)  # the only heartbeat: arms the timeout at tick 0
+            d.send(PROTO.encode("MOTOR_CMD", torque_setpoint_nm=1.0, enable=1, reset_faults=0, seq=k & 255))
+            fw.tick()
+            tripped = bool(fw.fault_word & FaultBit.WATCHDOG)
+            assert tripped == (k >= 100), k  # on for ticks 0..99, off from tick 100
+            while d.recv(0.0) is not None:
+                pass
+        assert fw.counters["watchdog_trips_heartbeat"] == 1 and not fw.enabled
+        assert "watchdog_trips_cmd" not in fw.counters
+        assert Firmware(PROFILE, 1, fwb, None).hb_timeout_ticks == 700  # the default, 350 ms
+    finally:
+        d.shutdown()
+        fwb.shutdown()
+
+
+def test_a_profile_refuses_a_heartbeat_timeout_that_is_not_positive() -> None:
+    with pytest.raises(ValidationError, match="heartbeat_timeout_ms"):
+        PROFILE.emulator.model_validate({**PROFILE.emulator.model_dump(), "heartbeat_timeout_ms": 0.0})
 
 
 def test_watchdog_counts_emulator_ticks_at_other_rates() -> None:

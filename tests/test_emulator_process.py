@@ -59,9 +59,14 @@ def made_links(monkeypatch: pytest.MonkeyPatch) -> list[str]:
 
 
 def _patient_firmware_profile() -> Profile:
-    """The emulator's watchdog at 1 s instead of 20 ms: a host stall must not disable the motor here."""
+    """The emulator's watchdog at 1 s instead of 20 ms, and its heartbeat timeout at 2 s instead of
+    0.35 s: a host stall must not disable the motor here (CI under load once tripped the heartbeat)."""
     return PROFILE.model_copy(
-        update={"emulator": PROFILE.emulator.model_copy(update={"watchdog_ms": 1000.0})}
+        update={
+            "emulator": PROFILE.emulator.model_copy(
+                update={"watchdog_ms": 1000.0, "heartbeat_timeout_ms": 2000.0}
+            )
+        }
     )
 
 

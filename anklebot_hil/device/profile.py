@@ -163,6 +163,8 @@ class Emulator(_Strict):
 
     substeps: int = Field(default=4, ge=1, le=64)
     watchdog_ms: float = Field(default=20.0, gt=0)
+    #: DAEMON_HEARTBEAT liveness: once one has arrived, none for this long trips the watchdog (3.5 periods)
+    heartbeat_timeout_ms: float = Field(default=350.0, gt=0)
     identification_error: float = Field(default=0.15, ge=0, le=0.9)
     muscle_delay_ms: float = Field(default=120.0, ge=0, le=500)
     effort_noise_nm: float = Field(default=0.15, ge=0)
