@@ -115,9 +115,7 @@ def figures(summary: dict, seconds: float) -> dict:
     late_max = fw.get("timing", {}).get("late_max_s")  # the emulator process's longest tick lateness
     if late_max is not None:
         out["fw_late_max_s"] = float(late_max)
-        out["fw_late_max_at_s"] = float(
-            fw["timing"].get("late_max_at_s", float("nan"))
-        )  # when, emulator time
+        out["fw_late_max_at_s"] = float(fw["timing"]["late_max_at_s"])  # when (emulator time)
     fw_cpu = fw.get("timing", {}).get("cpu_s")  # the emulator process reports its CPU time
     if fw_cpu is not None:
         out["fw_cpu_share"] = fw_cpu / seconds
@@ -137,7 +135,7 @@ def missing_explained(run: dict, missing_after_cycles: int, rate: float) -> str 
     at = run.get("fw_late_max_at_s")
     return (
         f"the emulator process's longest tick lateness {late * 1e3:.1f} ms"
-        + (f" (at {at:.2f} s)" if at is not None and at == at else "")
+        + (f" (at {at:.2f} s)" if at is not None else "")
         + f" > the missing-frame limit ({missing_after_cycles} cycles = {limit * 1e3:.1f} ms): its frames "
         "stopped, a host stall of the emulator"
     )

@@ -125,7 +125,6 @@ class Firmware:
         friction: bool = True,
         gravity: bool = True,
         end_stops: bool = True,
-        heartbeat_timeout_s: float | None = None,
         foot_attached: bool = True,
         plant_seed: int | None = None,
     ) -> None:
@@ -173,10 +172,7 @@ class Firmware:
         self.hard_min, self.hard_max = rom.hard_min_rad, rom.hard_max_rad
         self.overvelocity = OVERVELOCITY_FACTOR * rom.velocity_limit_rad_s
         self.watchdog_ticks = max(1, round(prof.emulator.watchdog_ms * 1e-3 * self.rate_hz))
-        hb_s = (
-            prof.emulator.heartbeat_timeout_ms * 1e-3 if heartbeat_timeout_s is None else heartbeat_timeout_s
-        )
-        self.hb_timeout_ticks = max(1, round(hb_s * self.rate_hz))
+        self.hb_timeout_ticks = max(1, round(prof.emulator.heartbeat_timeout_ms * 1e-3 * self.rate_hz))
         self.status_every = max(1, round(STATUS_PERIOD_S * self.rate_hz))
         self.heartbeat_every = max(1, round(HEARTBEAT_PERIOD_S * self.rate_hz))
 
