@@ -49,6 +49,7 @@ DEVICE = "anklebot01"
 FAULT_T = 40.0  # emulator time of the E-stop: late enough for a slow start on a busy machine (at 20 s the
 # page was once ready after the fault, under two CPU hogs beside CI's other test worker)
 ESTOP_MASK = MASK["FW_ESTOP"]
+WAIT_MS = 180_000  # the page's default timeout
 
 
 class Sub:
@@ -144,8 +145,11 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROME_ARGS)
             page = browser.new_page(viewport={"width": 1500, "height": 1180})
+            # every wait below is for something that comes; a loaded host only makes it come later (CI
+            # under two CPU hogs once took over 30 s for a full-page screenshot). Never wall-timed.
+            page.set_default_timeout(WAIT_MS)
             page.goto(rig["url"])
-            page.wait_for_function("window.dash && window.dash.cycle.length > 20", timeout=120_000)
+            page.wait_for_function("window.dash && window.dash.cycle.length > 20")
             rig.update(browser=browser, page=page)
             yield rig
             browser.close()
@@ -167,8 +171,11 @@ def test_theta_plot_data_advances_and_matches_the_stream(rig: dict[str, Any]) ->
         " {n: n, t: d[0][n - 1], theta: d[1][n - 1], cycle: dash.cycle[dash.cycle.length - 1]}; })()"
     )
     a = page.evaluate(read)
-    last_t = "dash.plots.theta.u.data[0][dash.plots.theta.u.data[0].length - 1]"
-    page.wait_for_function(f"{last_t} > {a['t']} + 0.5", timeout=30_000)
+    n_t = "dash.plots.theta.u.data[0].length"
+    last_t = f"dash.plots.theta.u.data[0][{n_t} - 1]"
+    # 0.5 s of daemon time is 100 points at the page's 200 Hz, fewer when the realtime loop skips
+    # deadlines on a loaded host (28 once under two CPU hogs): wait for both, in whatever time it takes
+    page.wait_for_function(f"{last_t} > {a['t']} + 0.5 && {n_t} > 50")
     b = page.evaluate(read)
     assert b["n"] > 50 and b["t"] > a["t"] + 0.5
     # the θ the page plots is the daemon's θ of that cycle, as a plain Zenoh subscriber receives it
@@ -228,7 +235,7 @@ def test_several_tabs_all_get_data(rig: dict[str, Any]) -> None:
     ctx = browser.new_context(viewport={"width": 900, "height": 700})
     try:
         # 4 more renderers: 20 real tabs on a shared 2-core CI host took minutes (load average ~40)
-        ctx.set_default_timeout(180_000)  # generous, never wall-timed
+        ctx.set_default_timeout(WAIT_MS)  # generous, never wall-timed
         tabs = [ctx.new_page() for _ in range(4)]
         for t in tabs:
             t.goto(rig["url"], wait_until="commit")
@@ -289,7 +296,7 @@ def test_reset_faults_asks_for_confirmation_and_shows_the_reply(rig: dict[str, A
         assert time.monotonic() < deadline, "FW_ESTOP never appeared in the stream"
         time.sleep(0.05)
     t_clear = sub.estop_t + 1.0  # the E-stop lasts 0.5 s
-    page.wait_for_function(f"dash.cols.t_s[dash.cols.t_s.length - 1] > {t_clear}", timeout=60_000)
+    page.wait_for_function(f"dash.cols.t_s[dash.cols.t_s.length - 1] > {t_clear}")
     page.click("#btn-reset")
     assert page.locator("#confirm").is_visible()  # nothing sent before the operator confirms
     assert page.evaluate("dash.lastReply") is None
@@ -298,15 +305,13 @@ def test_reset_faults_asks_for_confirmation_and_shows_the_reply(rig: dict[str, A
     assert page.evaluate("dash.lastReply") is None
     page.click("#btn-reset")
     page.click("#confirm-ok")
-    page.wait_for_function("dash.lastReply !== null", timeout=30_000)
+    page.wait_for_function("dash.lastReply !== null")
     reply = page.evaluate("dash.lastReply")
     assert reply["verb"] == "reset_faults" and "round_trip_s" in reply  # went to the daemon and back
     text = page.inner_text("#reply")
     if reply["ok"]:
         assert text.startswith("reset_faults: ok") and "reset" in reply["result"]["message"]
-        page.wait_for_function(
-            "document.getElementById('flag-FW_ESTOP').dataset.state !== 'latched'", timeout=10_000
-        )
+        page.wait_for_function("document.getElementById('flag-FW_ESTOP').dataset.state !== 'latched'")
     else:  # e.g. a cause persisting on an overloaded host: the daemon says why
         assert text.startswith("reset_faults: error") and reply["error"] in text
 
@@ -316,14 +321,14 @@ def test_killing_the_daemon_shows_offline_and_disables_controls_then_recovers(ri
     assert page.locator("#banner-offline").is_hidden()
     assert not page.locator("#btn-disable").is_disabled()
     rig["demo"].kill()
-    page.wait_for_selector("#banner-offline", state="visible", timeout=30_000)
+    page.wait_for_selector("#banner-offline", state="visible")
     for sel in ("#btn-start", "#btn-stop", "#btn-mode", "#btn-enable", "#btn-reset", "#btn-disable"):
         assert page.locator(sel).is_disabled(), sel
     assert page.inner_text("#pill-daemon") == "daemon: offline"
     # a daemon on the same endpoint again: the dashboard's peer session reconnects, the page follows
     demo2 = start_demo(rig["cfg"], rig["tmp"] / "out2", 60.0, [])
     rig["procs"].append(demo2)
-    page.wait_for_selector("#banner-offline", state="hidden", timeout=120_000)
+    page.wait_for_selector("#banner-offline", state="hidden")
     assert not page.locator("#btn-reset").is_disabled()
     c = page.evaluate("dash.cycle[dash.cycle.length - 1]")
-    page.wait_for_function(f"dash.cycle[dash.cycle.length - 1] != {c}", timeout=30_000)
+    page.wait_for_function(f"dash.cycle[dash.cycle.length - 1] != {c}")
