@@ -16,9 +16,11 @@ summary's daemon compute p50, and the after side's wall in loop units. Two loop 
 just before and just after that run: a 10^6-iteration ``s += i`` loop in a function
 (:func:`loopunit.loop_unit`, the other benchmarks' unit) and the same loop at module level
 (:func:`loopunit.module_loop_unit`, about 2.3x slower: name look-ups in a dict), each the best of 3.
-The issue does not say which one it meant; both are printed. Also the largest relative difference
-of the summary's NRMSE between the two sides (the demo's streaming summary sums in another order
-than the earlier code, ~1e-15; the records are bit-identical: docs/hot-path.md, "Correctness").
+The issue does not say which one it meant; both are printed, and so is filterpy's predict+update
+timed beside them, whose ratio to the loop the issue also gives: the ratio names the issue's loop
+(:func:`loopunit.issue_ratio_match`). Also the largest relative difference of the summary's NRMSE
+between the two sides (the demo's streaming summary sums in another order than the earlier code,
+~1e-15; the records are bit-identical: docs/hot-path.md, "Correctness").
 Not a test.
 """
 
@@ -35,7 +37,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from loopunit import loop_unit, module_loop_unit
+from loopunit import filterpy_step_us, issue_ratio_match, loop_unit, module_loop_unit
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = (
@@ -63,9 +65,9 @@ def run_demo(python: str, cwd: Path, pythonpath: Path | None, args: list[str]) -
     return {"wall": wall, "cpu": cpu, "summary": summary}
 
 
-def lu_pair() -> tuple[float, float]:
-    """Both loop units, each the best of 3 (a preempted loop reads slow)."""
-    return min(loop_unit() for _ in range(3)), min(module_loop_unit() for _ in range(3))
+def lu_pair() -> tuple[float, float, float]:
+    """Both loop units, each the best of 3 (a preempted loop reads slow), and filterpy's step in µs."""
+    return min(loop_unit() for _ in range(3)), min(module_loop_unit() for _ in range(3)), filterpy_step_us()
 
 
 def nrmse_rel_diff(a: dict, b: dict) -> float | None:
@@ -106,11 +108,12 @@ def pairs(a: argparse.Namespace, tree: Path, tmp: Path, extra: list[str]) -> lis
     after_cwd, after_path = (tmp, None) if a.after_python else (REPO, REPO)
     for k in range(a.pairs):
         before = run_demo(sys.executable, tree, tree, ["-o", str(tmp / f"b{k}"), *extra])
-        fn0, mod0 = lu_pair()
+        fn0, mod0, fp0 = lu_pair()
         after_args = ["-o", str(tmp / f"a{k}"), *extra]
         after = run_demo(a.after_python or sys.executable, after_cwd, after_path, after_args)
-        fn1, mod1 = lu_pair()
-        rows.append({"before": before, "after": after, "lu": ((fn0 + fn1) / 2, (mod0 + mod1) / 2)})
+        fn1, mod1, fp1 = lu_pair()
+        lu = ((fn0 + fn1) / 2, (mod0 + mod1) / 2, (fp0 + fp1) / 2)
+        rows.append({"before": before, "after": after, "lu": lu})
         b, f = before["wall"], after["wall"]
         print(f"pair {k + 1}: before {b:6.2f} s, after {f:6.2f} s, ratio {f / b:.3f}", flush=True)
     return rows
@@ -130,7 +133,7 @@ def report(rows: list[dict], a: argparse.Namespace) -> None:
           f"{'after lu fn':>11} {'lu mod':>6}")  # fmt: skip
     for k, r in enumerate(rows, 1):
         b, f = r["before"], r["after"]
-        lf, lm = r["lu"]
+        lf, lm, _ = r["lu"]
         print(
             f"{k:>4} {b['wall']:>9.2f} {f['wall']:>8.2f} {f['wall'] / b['wall']:>6.3f} "
             f"{f['cpu'] / b['cpu']:>9.3f} "
@@ -146,6 +149,7 @@ def report(rows: list[dict], a: argparse.Namespace) -> None:
     lu_fn = [r["after"]["wall"] / r["lu"][0] for r in rows]
     lu_mod = [r["after"]["wall"] / r["lu"][1] for r in rows]
     print(f"after side in loop units, median: {med(lu_fn):.0f} (function loop), {med(lu_mod):.0f} (module)")
+    print(issue_ratio_match(*(med(r["lu"][i] for r in rows) for i in range(3))))
     found = (nrmse_rel_diff(r["before"]["summary"], r["after"]["summary"]) for r in rows)
     diffs = [d for d in found if d is not None]
     shown = f"{max(diffs):.1e}" if diffs else "n/a (no estimator table)"

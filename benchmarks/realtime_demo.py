@@ -10,6 +10,9 @@ Runs, one after the other in one process (the same host state, as far as a share
                 the shared-memory buses (device/shm_bus.py), truth/display on the sim bus (the default);
   demo+log    - with ``--log``: ``demo --realtime`` as the command runs it by default, the same
                 arrangement writing its MCAP log through the I/O process, the summary streamed;
+  control     - with ``--control``: no daemon, the empty loop doing fixed interpreter work worth the
+                fw-process run's compute p50 per cycle, beside the same emulator process (its frames
+                drained): what the host does to a loop with the daemon's CPU share; not an acceptance run;
   empty again - the host may drift during the run: a second empty loop at the end shows by how much.
 Each at Experiment 1, default safety config, no log unless said. Prints lateness p50/p99, compute p50,
 overruns, stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the ratios of
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -39,7 +43,11 @@ from anklebot_hil.device.profile import load_profile  # noqa: E402
 from anklebot_hil.loop.clock import RealtimeClock  # noqa: E402
 
 
-def empty_loop(seconds: float, rate: float, rt_priority: int | None = None) -> dict:
+def empty_loop(
+    seconds: float, rate: float, rt_priority: int | None = None, work: Callable[[], None] | None = None
+) -> dict:
+    """The daemon's clock with nothing to do; with ``work``, that runs each cycle and is timed as the
+    cycle's compute (the control run)."""
     import os
 
     from anklebot_hil.loop.rt import set_fifo
@@ -51,19 +59,98 @@ def empty_loop(seconds: float, rate: float, rt_priority: int | None = None) -> d
     if rt_priority is not None:
         set_fifo(rt_priority)
     clock.start()
-    c0, w0 = time.thread_time(), time.perf_counter()
+    now = time.perf_counter
+    c0, w0 = time.thread_time(), now()
     try:
         for _ in range(int(seconds * rate)):
             _, late = clock.wait_next()
-            timing.add(ts, late, 0.0)
+            if work is None:
+                timing.add(ts, late, 0.0)
+            else:
+                t0 = now()
+                work()
+                timing.add(ts, late, now() - t0)
     finally:
         os.sched_setscheduler(0, *old)
-    c1, w1 = time.thread_time(), time.perf_counter()
+    c1, w1 = time.thread_time(), now()
     timing.skipped_deadlines = clock.skipped
     out = timing.summary()
     out["latched"] = []
     out["loop_cpu_per_cycle_us"] = (c1 - c0) / ((w1 - w0) * rate) * 1e6  # the clock's spin, mostly
     out["loop_cpu_share"] = (c1 - c0) / (w1 - w0)
+    return out
+
+
+def busy_work(n: int) -> None:
+    """A fixed amount of interpreter work (not a fixed time: time stolen from it makes it longer, as it
+    makes the daemon's cycle longer)."""
+    s = 0
+    for i in range(n):
+        s += i
+
+
+def calibrate_work(target_us: float) -> int:
+    """Iterations of :func:`busy_work` that take ``target_us`` now (best of 20 runs of a probe)."""
+    probe = 2000
+    best = min(_timed(busy_work, probe) for _ in range(20))
+    return max(1, round(probe * target_us * 1e-6 / best))
+
+
+def _timed(f: Callable[[int], None], n: int) -> float:
+    t0 = time.perf_counter()
+    f(n)
+    return time.perf_counter() - t0
+
+
+def control_loop(seconds: float, rate: float, rt_priority: int | None, work_us: float) -> dict:
+    """Control, not an acceptance run: the empty loop doing :func:`busy_work` worth the daemon's compute
+    p50 each cycle (calibrated just before, then every 1000 cycles on its own median), beside the
+    emulator process of the fw-process arrangement (the same CPU split and priorities), whose frames it
+    drains each cycle. No daemon code runs: what is left of the daemon's overruns beyond this loop's is
+    its cycle's own. (Without a daemon the emulator's command watchdog trips after its timeout; it goes
+    on ticking and sending.)"""
+    import os
+
+    from anklebot_hil.app.emulator_process import EmulatorProcess
+    from anklebot_hil.loop.rt import pin_python_threads, restore_affinity, split_cpus
+
+    cpus = split_cpus(os.sched_getaffinity(0)) if rt_priority is not None else None
+    n = calibrate_work(work_us)
+    emu = EmulatorProcess(
+        load_profile(),
+        rt_priority=rt_priority - 1 if rt_priority is not None else None,
+        cpus=cpus[1] if cpus is not None else None,
+    )
+    with emu:
+        emu.start()
+        emu.wait_ready()
+        recv_a, recv_b = emu.bus.recv, emu.sim_bus.recv
+        now = time.perf_counter
+        took = [0.0] * 1000  # the work's own times: every 1000 cycles n is scaled so their median is work_us
+        k = [0, n]
+
+        def work() -> None:
+            t0 = now()
+            while recv_a(0.0) is not None:
+                pass
+            while recv_b(0.0) is not None:
+                pass
+            busy_work(k[1])
+            took[k[0]] = now() - t0
+            k[0] += 1
+            if k[0] == len(took):
+                k[0] = 0
+                k[1] = max(1, round(k[1] * work_us * 1e-6 / sorted(took)[len(took) // 2]))
+
+        old_cpus = pin_python_threads(cpus[0]) if cpus is not None else {}
+        try:
+            emu.go()
+            out = empty_loop(seconds, rate, rt_priority, work)
+        finally:
+            restore_affinity(old_cpus)
+        fw = emu.stop()
+    out["fw_overruns"] = int(fw.get("counters", {}).get("rt_overruns", 0))
+    out["work_iterations"] = k[1]
     return out
 
 
@@ -148,6 +235,8 @@ def run_round(a: argparse.Namespace) -> dict[str, dict]:
     if not a.no_thread:
         runs["fw-thread"] = daemon_with("thread", a.seconds, a.rate, rt)
     runs["fw-process"] = daemon_with("process", a.seconds, a.rate, rt)
+    if a.control:
+        runs["control"] = control_loop(a.seconds, a.rate, rt, runs["fw-process"]["compute"]["p50_us"])
     if a.log:
         runs["demo+log"] = demo_logged(a.seconds, a.rate, rt)
     runs["empty again"] = empty_loop(a.seconds, a.rate, rt)
@@ -197,11 +286,13 @@ def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, boo
             r_over = s["overruns"] / max(b_over, 1)
             r_p99 = s["lateness"]["p99_us"] / (b_p99 or 1.0)
             ok = r_over <= 1.5 and r_p99 <= 1.5 and not s["latched"]
+            said = f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x {what}"
+            if name == "control":  # a yardstick for the daemon's runs, not one of them
+                print(f"{said} (not an acceptance run)")
+                continue
             verdicts[name if what.startswith("the mean") else f"{name} vs first"] = ok
-            print(
-                f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x {what}; "
-                f"latched {len(s['latched'])} -> {'within' if ok else 'outside'} the 1.5x acceptance"
-            )
+            verdict = "within" if ok else "outside"
+            print(f"{said}; latched {len(s['latched'])} -> {verdict} the 1.5x acceptance")
         why = missing_explained(s, missing_after, rate)
         if why is not None:
             print(f"{name}: latched because {why}")
@@ -216,6 +307,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1, help="run the whole sequence N times, then a tally")
     ap.add_argument("--no-thread", action="store_true", help="leave out the fw-thread arrangement")
     ap.add_argument("--log", action="store_true", help="also demo+log: demo --realtime with its MCAP log")
+    ap.add_argument("--control", action="store_true", help="also control: emulator + fixed work")
     a = ap.parse_args()
     if a.repeat < 1:
         ap.error("--repeat must be >= 1")

@@ -1,8 +1,9 @@
 """benchmarks/realtime_demo.py's verdicts (issue #11's realtime acceptance), on synthetic runs.
 
 The benchmark itself runs on the wall clock and is not a test; what it concludes from its figures is
-checked here: the 1.5x ratios against the empty loops, a latch always counting against the run, and a
-``*_MISSING`` latch attributed to the emulator only when its own tick lateness exceeds the limit.
+checked here: the 1.5x ratios against the empty loops, a latch always counting against the run, the
+control run never given a verdict, and a ``*_MISSING`` latch attributed to the emulator only when its
+own tick lateness exceeds the limit.
 """
 
 from __future__ import annotations
@@ -71,3 +72,19 @@ def test_missing_explained_only_by_a_long_enough_emulator_stall(rd: ModuleType) 
     assert rd.missing_explained(run(0, 60.0, ("OVERRUN_STREAK",), 9.0), 10, 2000.0) is None
     assert rd.missing_explained(run(0, 60.0, missing), 10, 2000.0) is None  # thread: no emulator timing
     assert rd.missing_explained(run(0, 60.0, (), 9.0), 10, 2000.0) is None  # nothing latched
+
+
+def test_the_control_run_is_a_yardstick_never_a_verdict(rd: ModuleType, capsys) -> None:
+    runs = {
+        "empty": run(2, 60.0),
+        "fw-process": run(3, 60.0),
+        "control": run(30, 90.0),
+        "empty again": run(2, 60.0),
+    }
+    verdicts = rd.report_round(runs, lu=0.04, rate=2000.0)
+    assert set(verdicts) == {"fw-process vs first", "fw-process", "empty again vs first"}
+    assert verdicts["fw-process"] is True  # 1.5x the mean of both empty loops: within
+    out = capsys.readouterr().out
+    assert (
+        "control: overruns 15.00x, lateness p99 1.50x the first empty loop's (not an acceptance run)" in out
+    )
