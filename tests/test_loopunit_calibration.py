@@ -7,24 +7,15 @@ Checked on figures, not clocks: the readings of round 13 and their mirror image.
 
 from __future__ import annotations
 
-import importlib
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+from benchmark_import import import_benchmark
 
 
 @pytest.fixture(scope="module")
 def lu() -> ModuleType:
-    saved = list(sys.path)
-    sys.path.insert(0, str(BENCH))
-    try:
-        return importlib.import_module("loopunit")
-    finally:
-        sys.path[:] = saved
+    return import_benchmark("loopunit")
 
 
 def test_the_module_level_loop_is_named_when_its_ratio_matches_the_issues(lu: ModuleType) -> None:

@@ -8,24 +8,15 @@ own tick lateness exceeds the limit.
 
 from __future__ import annotations
 
-import importlib
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+from benchmark_import import import_benchmark
 
 
 @pytest.fixture(scope="module")
 def rd() -> ModuleType:
-    saved = list(sys.path)  # the script puts the checkout first on sys.path: undone after the import
-    sys.path.insert(0, str(BENCH))  # it imports its sibling loopunit.py
-    try:
-        return importlib.import_module("realtime_demo")
-    finally:
-        sys.path[:] = saved
+    return import_benchmark("realtime_demo")
 
 
 def run(overruns: int, p99_us: float, latched: tuple[str, ...] = (), fw_late_ms: float | None = None) -> dict:

@@ -6,14 +6,11 @@ classes are checked here on synthetic traces of the loop thread (tid 4242, spin 
 
 from __future__ import annotations
 
-import importlib
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import pytest
+from benchmark_import import import_benchmark
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 TID = 4242
 SPIN = 150e-6
 D = 100.0  # the late cycle's deadline (CLOCK_MONOTONIC s)
@@ -22,12 +19,7 @@ DUE = D - SPIN  # when its sleep timer should fire
 
 @pytest.fixture(scope="module")
 def rt() -> ModuleType:
-    saved = list(sys.path)
-    sys.path.insert(0, str(BENCH))
-    try:
-        return importlib.import_module("realtime_trace")
-    finally:
-        sys.path[:] = saved
+    return import_benchmark("realtime_trace")
 
 
 def _switch(t: float, prev: tuple[str, int], nxt: tuple[str, int]) -> str:
