@@ -104,11 +104,11 @@ def _timed(f: Callable[[int], None], n: int) -> float:
 
 def control_loop(seconds: float, rate: float, rt_priority: int | None, work_us: float) -> dict:
     """Control, not an acceptance run: the empty loop doing :func:`busy_work` worth the daemon's compute
-    p50 each cycle (calibrated just before, then every 1000 cycles on its own median), beside the
-    emulator process of the fw-process arrangement (the same CPU split and priorities), whose frames it
-    drains each cycle. No daemon code runs: what is left of the daemon's overruns beyond this loop's is
-    its cycle's own. (Without a daemon the emulator's command watchdog trips after its timeout; it goes
-    on ticking and sending.)"""
+    p50 each cycle (calibrated just before, then on its own median every 1000 cycles for the first
+    5 000), beside the emulator process of the fw-process arrangement (the same CPU split and
+    priorities), whose frames it drains each cycle. No daemon code runs: what is left of the daemon's
+    overruns beyond this loop's is its cycle's own. (Without a daemon the emulator's command watchdog
+    trips after its timeout; it goes on ticking and sending.)"""
     import os
 
     from anklebot_hil.app.emulator_process import EmulatorProcess
@@ -126,8 +126,8 @@ def control_loop(seconds: float, rate: float, rt_priority: int | None, work_us: 
         emu.wait_ready()
         recv_a, recv_b = emu.bus.recv, emu.sim_bus.recv
         now = time.perf_counter
-        took = [0.0] * 1000  # the work's own times: every 1000 cycles n is scaled so their median is work_us
-        k = [0, n]
+        took = [0.0] * 1000  # the work's own times: every 1000 cycles n is scaled so their median is
+        k = [0, n, 5]  # work_us, in the first 5 000 cycles only (the sort then stays out of the timed run)
 
         def work() -> None:
             t0 = now()
@@ -140,7 +140,9 @@ def control_loop(seconds: float, rate: float, rt_priority: int | None, work_us: 
             k[0] += 1
             if k[0] == len(took):
                 k[0] = 0
-                k[1] = max(1, round(k[1] * work_us * 1e-6 / sorted(took)[len(took) // 2]))
+                if k[2] > 0:
+                    k[2] -= 1
+                    k[1] = max(1, round(k[1] * work_us * 1e-6 / sorted(took)[len(took) // 2]))
 
         old_cpus = pin_python_threads(cpus[0]) if cpus is not None else {}
         try:
