@@ -4,11 +4,13 @@ cycle's extra time goes).
     .venv/bin/python benchmarks/cycle_phases.py [--seconds 8] [--pairs 2] [--rt-priority 10]
 
 Wraps the cycle's phase methods (``_receive``, ``_sense``, ``_schedule``, ``_supervise``,
-``_transmit``) in timers, so it needs the pure-Python tree (a compiled ``Daemon`` cannot be wrapped:
-it says so and stops). Then runs Experiment 1 in lockstep (in-process emulator, zero-copy bus) and
-realtime (the emulator process on shared-memory buses, the ``demo --realtime`` arrangement), taking
-turns, and prints each phase's mean µs per cycle beside the records' compute p50. The timers add a
-little to every phase, the same in both. Not a test.
+``_transmit``; ``sim rx`` / ``sim tx``: the sim bus's share of the first and the last, where the
+sim channel is a bus, as the realtime arrangement's was before its sim link) in timers, so it needs
+the pure-Python tree (a compiled ``Daemon`` cannot be wrapped: it says so and stops). Then runs
+Experiment 1 in lockstep (in-process emulator, zero-copy bus) and realtime (the emulator process on a
+shared-memory bus and sim link, the ``demo --realtime`` arrangement), taking turns, and prints each
+phase's mean µs per cycle beside the records' compute p50. The timers add a little to every phase,
+the same in both. Not a test.
 """
 
 from __future__ import annotations
@@ -51,6 +53,22 @@ def wrap_phases(acc: dict[str, float]) -> None:
 
         setattr(cls, name, timed)
 
+    # the sim channel's share of the two transport phases when it is a bus (lockstep calls the
+    # firmware object, the emulator process its sim link, inside _receive / _transmit instead)
+    def on_sim_bus(f: Callable[..., Any], key: str) -> Callable[..., Any]:
+        def timed(self: Any, bus: Any, *a: Any) -> Any:
+            if bus is not self.sim_bus:
+                return f(self, bus, *a)
+            t0 = pc()
+            r = f(self, bus, *a)
+            acc[key] += pc() - t0
+            return r
+
+        return timed
+
+    cls._drain = on_sim_bus(cls._drain, "sim rx")
+    cls._send = on_sim_bus(cls._send, "sim tx")
+
 
 def one_run(acc: dict[str, float], realtime: bool, seconds: float, rt: int | None) -> dict[str, float]:
     """One session; each phase's mean µs per cycle and the records' compute p50."""
@@ -72,9 +90,9 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=2)
     ap.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority of the realtime loop")
     a = ap.parse_args()
-    acc = dict.fromkeys(PHASES, 0.0)
+    acc = dict.fromkeys((*PHASES, "sim rx", "sim tx"), 0.0)
     wrap_phases(acc)
-    cols = ("compute p50", *PHASES)
+    cols = ("compute p50", *PHASES, "sim rx", "sim tx")
     print(f"{'run':<9}" + "".join(f"{c:>13}" for c in cols) + "   (µs per cycle)")
     for _ in range(a.pairs):
         for realtime in (False, True):

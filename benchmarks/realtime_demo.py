@@ -7,12 +7,14 @@ Runs, one after the other in one process (the same host state, as far as a share
   fw-thread   - ``run_emulated(realtime=True, emulator="thread")``: the emulator in a thread beside the
                 loop, sharing its GIL, on python-can ``virtual`` (the arrangement before issue #11);
   fw-process  - ``run_emulated(realtime=True, emulator="process")``: the emulator in a spawned child on
-                the shared-memory buses (device/shm_bus.py), truth/display on the sim bus (the default);
+                a shared-memory bus (device/shm_bus.py), truth/display over the shared-memory sim link
+                (device/shm_sim_link.py; the default);
   demo+log    - with ``--log``: ``demo --realtime`` as the command runs it by default, the same
                 arrangement writing its MCAP log through the I/O process, the summary streamed;
   control     - with ``--control``: no daemon, the empty loop doing fixed interpreter work worth the
                 fw-process run's compute p50 per cycle, beside the same emulator process (its frames
-                drained): what the host does to a loop with the daemon's CPU share; not an acceptance run;
+                drained, its truth read): what the host does to a loop with the daemon's CPU share;
+                not an acceptance run;
   empty again - the host may drift during the run: a second empty loop at the end shows by how much.
 Each at Experiment 1, default safety config, no log unless said. Prints lateness p50/p99, compute p50,
 overruns, stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the ratios of
@@ -106,9 +108,9 @@ def control_loop(seconds: float, rate: float, rt_priority: int | None, work_us: 
     """Control, not an acceptance run: the empty loop doing :func:`busy_work` worth the daemon's compute
     p50 each cycle (calibrated just before, then on its own median every 1000 cycles for the first
     5 000), beside the emulator process of the fw-process arrangement (the same CPU split and
-    priorities), whose frames it drains each cycle. No daemon code runs: what is left of the daemon's
-    overruns beyond this loop's is its cycle's own. (Without a daemon the emulator's command watchdog
-    trips after its timeout; it goes on ticking and sending.)"""
+    priorities), whose frames it drains and whose truth it reads each cycle. No daemon code runs: what
+    is left of the daemon's overruns beyond this loop's is its cycle's own. (Without a daemon the
+    emulator's command watchdog trips after its timeout; it goes on ticking and sending.)"""
     import os
 
     from anklebot_hil.app.emulator_process import EmulatorProcess
@@ -124,17 +126,16 @@ def control_loop(seconds: float, rate: float, rt_priority: int | None, work_us: 
     with emu:
         emu.start()
         emu.wait_ready()
-        recv_a, recv_b = emu.bus.recv, emu.sim_bus.recv
+        recv, truth = emu.bus.recv, emu.sim_link.truth_sample
         now = time.perf_counter
         took = [0.0] * 1000  # the work's own times: every 1000 cycles n is scaled so their median is
         k = [0, n, 5]  # work_us, in the first 5 000 cycles only (the sort then stays out of the timed run)
 
         def work() -> None:
             t0 = now()
-            while recv_a(0.0) is not None:
+            while recv(0.0) is not None:
                 pass
-            while recv_b(0.0) is not None:
-                pass
+            truth()
             busy_work(k[1])
             took[k[0]] = now() - t0
             k[0] += 1

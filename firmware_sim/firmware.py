@@ -3,7 +3,8 @@
 Uses the shared protocol (``anklebot_hil.device.protocol`` over ``device_profiles/anklebot.dbc``). One
 :meth:`Firmware.tick` = one firmware period ``Ts = 1 / rate_hz`` of emulator time:
 
-1. drain the rx queues non-blocking (MOTOR_CMD, DAEMON_HEARTBEAT on ``bus``; SIM_DISPLAY on ``sim_bus``);
+1. drain the rx queues non-blocking (MOTOR_CMD, DAEMON_HEARTBEAT on ``bus``; SIM_DISPLAY on ``sim_bus``,
+   or the newest display from ``sim_link``);
    malformed frames are counted per kind (``counters``) and dropped, never raised; a MOTOR_CMD that fails
    to decode (DLC, torque outside the DBC range) latches ``CMD_INVALID``;
 2. apply the newest valid MOTOR_CMD: ``reset_faults`` rising edge clears the latched faults whose cause is
@@ -20,7 +21,9 @@ Uses the shared protocol (``anklebot_hil.device.protocol`` over ``device_profile
    then the plant (:mod:`firmware_sim.plant`) over ``Ts`` with the applied torque (torque-gain error);
 5. sample the sensors (:mod:`firmware_sim.sensors`) and send ENCODER, MOTOR_CURRENT, LOAD_CELL with
    ``seq = k mod 256``; FW_STATUS every 10 ms and at once when ``fault_word`` or ``state`` changes;
-   FW_HEARTBEAT every 100 ms; SIM_TRUTH_A/B on ``sim_bus`` (same seq).
+   FW_HEARTBEAT every 100 ms; SIM_TRUTH_A/B on ``sim_bus`` (same seq), or the plant state into
+   ``sim_link`` (the emulator process's shared-memory sim channel:
+   :mod:`anklebot_hil.device.shm_sim_link`; fault specs that name SIM frames do not apply to it).
 
 Firmware-side limits (latched): ``ROM_LIMIT`` when the angle passes a hard stop of
 ``range_of_motion``; ``OVERVELOCITY`` above 2x ``range_of_motion.velocity_limit_rad_s`` (the daemon's
@@ -72,6 +75,15 @@ class _Stoppable(TypingProtocol):
     """What :meth:`Firmware.run_realtime` polls: a ``threading.Event`` or the CLI's signal flag."""
 
     def is_set(self) -> bool: ...
+
+
+class SimLinkEnd(TypingProtocol):
+    """The firmware's end of a sim channel that is not a bus
+    (:class:`~anklebot_hil.device.shm_sim_link.ShmSimLink`)."""
+
+    def write_truth(self, theta: float, dtheta: float, tau_int: float, tau_a: float) -> None: ...
+
+    def read_display(self) -> tuple[float, int, int] | None: ...
 
 
 class Truth(NamedTuple):
@@ -127,6 +139,7 @@ class Firmware:
         end_stops: bool = True,
         foot_attached: bool = True,
         plant_seed: int | None = None,
+        sim_link: SimLinkEnd | None = None,
     ) -> None:
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError("rate_hz must be a positive finite number")
@@ -135,6 +148,9 @@ class Firmware:
         self.user_id = str(user_id)
         self.bus = bus
         self.sim_bus = sim_bus
+        if sim_bus is not None and sim_link is not None:
+            raise ValueError("Firmware: a sim channel is sim_bus or sim_link, not both")
+        self.sim_link = sim_link
         self.rate_hz = float(rate_hz)
         self.dt = 1.0 / self.rate_hz
         self.proto = protocol if protocol is not None else Protocol()
@@ -358,6 +374,12 @@ class Firmware:
         self._drain(self.bus, af)
         if self.sim_bus is not None:
             self._drain(self.sim_bus, af)
+        elif self.sim_link is not None:
+            shown = self.sim_link.read_display()
+            if shown is not None:  # as the frames' drain: the newest display wins, every one counted
+                self._count("rx_sim_display", shown[2])
+                self.theta_ref = shown[0]
+                self.instructed_mode = shown[1]
         k = self.tick_count
         # --- watchdog (emulator time) and latched limits
         if self.cmd_tick >= 0 and k - self.cmd_tick >= self.watchdog_ticks:
@@ -542,6 +564,8 @@ class Firmware:
                 af,
                 True,
             )
+        elif self.sim_link is not None:  # the values truth_sample gives in one process, not the frames'
+            self.sim_link.write_truth(st.theta, st.dtheta, st.tau_int, st.tau_a)
         if af.unknown and not af.silence:
             for fid, dlc in af.unknown:
                 self._tx(self.bus, to_message(fid, bytes(dlc)))

@@ -27,6 +27,8 @@ from anklebot_hil.app.session import run_emulated
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Profile, load_profile
 from anklebot_hil.device.shm_bus import NAME_PREFIX, ShmBus, ShmLinkSpec, create_link
+from anklebot_hil.device.shm_sim_link import NAME_PREFIX as SIM_PREFIX
+from anklebot_hil.device.shm_sim_link import ShmSimLink, ShmSimLinkSpec, create_sim_link
 
 PROFILE = load_profile()
 RELAXED = {
@@ -38,13 +40,14 @@ RELAXED = {
 
 
 def _our_shm() -> set[str]:
-    return {n for n in os.listdir("/dev/shm") if n.startswith(NAME_PREFIX)}
+    return {n for n in os.listdir("/dev/shm") if n.startswith((NAME_PREFIX, SIM_PREFIX))}
 
 
 @pytest.fixture
 def made_links(monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """Names of the shared-memory links this test's EmulatorProcess creates (other tests, e.g. on
-    another pytest-xdist worker, may have links of their own in /dev/shm at the same time)."""
+    """Names of the shared-memory blocks this test's EmulatorProcess creates, the CAN link and the sim
+    link (other tests, e.g. on another pytest-xdist worker, may have links of their own in /dev/shm at
+    the same time)."""
     names: list[str] = []
 
     def recording(
@@ -54,7 +57,13 @@ def made_links(monkeypatch: pytest.MonkeyPatch) -> list[str]:
         names.append(spec.name)
         return bus, spec
 
+    def recording_sim() -> tuple[ShmSimLink, ShmSimLinkSpec]:
+        link, spec = create_sim_link()
+        names.append(spec.name)
+        return link, spec
+
     monkeypatch.setattr(emulator_process, "create_link", recording)
+    monkeypatch.setattr(emulator_process, "create_sim_link", recording_sim)
     return names
 
 
@@ -95,7 +104,7 @@ def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stat
     assert not any(k.startswith("watchdog_trips") for k in counters), counters
     assert fw["tx_ring_full"] == 0
     assert s["frames"]["malformed"] == 0 and s["frames"]["send_failures"] == 0
-    # ground truth crossed as SIM_TRUTH frames: it agrees with the encoder (quantisation + lag)
+    # ground truth crossed over the sim link: it agrees with the encoder (quantisation + lag)
     half = slice(n // 2, n)
     theta, truth, ref = (rec[half, COL[c]] for c in ("theta_rad", "true_theta_rad", "theta_ref_rad"))
     assert np.all(np.isfinite(truth))
@@ -109,7 +118,7 @@ def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stat
     # (test_core_closed_loop.py).
     assert corr > 0.25, corr
     assert s["safety"]["latched_now"] == [], s["safety"]
-    assert len(made_links) == 2 and not set(made_links) & _our_shm()  # both links unlinked
+    assert len(made_links) == 2 and not set(made_links) & _our_shm()  # CAN and sim links unlinked
     # the loop ran on this thread, its schedule anchored on CLOCK_MONOTONIC (for kernel traces)
     assert s["timing"]["loop_tid"] == threading.get_native_id()
     assert t_before <= s["timing"]["clock_t0_monotonic_s"] <= time.perf_counter()

@@ -1,8 +1,10 @@
 """The emulator in its own process for ``demo --realtime``: the daemon's loop keeps its GIL to itself.
 
-The parent creates two shared-memory CAN links (:mod:`anklebot_hil.device.shm_bus`): the control bus
-(the real protocol) and the sim bus (SIM_TRUTH_A/B from the firmware, SIM_DISPLAY to it; across
-processes the daemon cannot read the firmware object, so ground truth travels as frames). A ``spawn``
+The parent creates a shared-memory CAN link (:mod:`anklebot_hil.device.shm_bus`) for the control bus
+(the real protocol) and a shared-memory sim link (:mod:`anklebot_hil.device.shm_sim_link`): across
+processes the daemon cannot read the firmware object, so the ground truth and the patient's display
+cross as values in a small block of their own (until round 13 of issue #11 they crossed as
+SIM_TRUTH_A/B and SIM_DISPLAY frames on a second link, a quarter of the realtime cycle). A ``spawn``
 child (never ``fork`` a process that runs threads) attaches to both, builds
 :class:`~firmware_sim.firmware.Firmware` on them and ticks it on its own absolute deadlines
 (:meth:`~firmware_sim.firmware.Firmware.run_realtime`) from :meth:`EmulatorProcess.go` until
@@ -34,6 +36,7 @@ from anklebot_hil.device.shm_bus import (
     attach_link,
     create_link,
 )
+from anklebot_hil.device.shm_sim_link import ShmSimLinkSpec, attach_sim_link, create_sim_link
 from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
 
 _CTX = mp.get_context("spawn")
@@ -70,7 +73,7 @@ def _child(
     rate_hz: float,
     faults: list[str],
     ctl: ShmLinkSpec,
-    sim: ShmLinkSpec,
+    sim: ShmSimLinkSpec,
     go: Any,
     stop: Any,
     out: Any,
@@ -84,14 +87,18 @@ def _child(
 
     stopped = _StopOrOrphaned(stop)
     bus = attach_link(ctl, rx_pool=RX_POOL)  # the firmware decodes each frame before the next
-    sim_bus = attach_link(sim, rx_pool=RX_POOL)
+    try:
+        sim_link = attach_sim_link(sim)
+    except BaseException:
+        bus.shutdown()
+        raise
     try:
         try:
             fw = Firmware(
                 profile,
                 user,
                 bus,
-                sim_bus=sim_bus,
+                sim_link=sim_link,
                 seed=seed,
                 rate_hz=rate_hz,
                 faults=FaultPlan.parse(faults),
@@ -115,13 +122,13 @@ def _child(
         stats["timing"] = timing
         stats["process"] = "spawn"
         stats["cpus"] = sorted(os.sched_getaffinity(0))  # where it ticked (EmulatorProcess ``cpus``)
-        stats["tx_ring_full"] = bus.tx_full + sim_bus.tx_full
+        stats["tx_ring_full"] = bus.tx_full
         if stopped.orphaned:
             return  # nobody to report to
         out.put(("stats", stats))
     finally:
         bus.shutdown()
-        sim_bus.shutdown()
+        sim_link.close()
 
 
 def _try_fifo(priority: int) -> None:
@@ -147,7 +154,7 @@ def _try_pin(cpus: frozenset[int]) -> None:
 
 
 class EmulatorProcess:
-    """Parent side: the daemon's ends of the two links and the child running the firmware.
+    """Parent side: the daemon's ends of the CAN link and the sim link, and the child running the firmware.
 
     ``start()`` -> ``wait_ready()`` -> ``go()`` (the firmware starts ticking) -> ``stop()`` (returns
     its stats) -> ``close()`` (unlinks the shared memory). Also a context manager (``close`` on exit).
@@ -171,7 +178,7 @@ class EmulatorProcess:
         FaultPlan.parse(faults or [])  # a bad spec fails here, in the parent, before a child exists
         self.bus, ctl = create_link(capacity, rx_pool=RX_POOL)  # the daemon keeps no received message
         try:
-            self.sim_bus, sim = create_link(capacity, rx_pool=RX_POOL)
+            self.sim_link, sim = create_sim_link()  # the daemon's SimLink (truth in, display out)
         except BaseException:
             self.bus.shutdown()
             raise
@@ -251,8 +258,8 @@ class EmulatorProcess:
             self.stop()
         self._out.close()
         self._out.join_thread()
-        for b in (self.bus, self.sim_bus):
-            b.shutdown()
+        self.bus.shutdown()
+        self.sim_link.close()
 
     def __enter__(self) -> EmulatorProcess:
         return self

@@ -23,7 +23,7 @@ from anklebot_hil.evaluation.streaming_summary import StreamingSummary, SummaryF
 from anklebot_hil.evaluation.summary import bus_load_dict, figures_from_records, session_summary
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
-from anklebot_hil.loop.daemon import Daemon
+from anklebot_hil.loop.daemon import Daemon, SimLink
 from anklebot_hil.loop.driver import drive
 
 if TYPE_CHECKING:
@@ -194,8 +194,9 @@ def run_emulated(
     ``stop()`` (e.g. a :class:`~anklebot_hil.loop.signals.StopFlag` set by SIGTERM) ends the run
     early: the torque is ramped to zero and the motor disabled first.
 
-    ``emulator`` (realtime only): ``"process"`` runs the firmware in a spawned child on shared-memory
-    buses, truth and display on the sim bus (:mod:`anklebot_hil.app.emulator_process`); ``"thread"``
+    ``emulator`` (realtime only): ``"process"`` runs the firmware in a spawned child on a shared-memory
+    bus, truth and display over a shared-memory sim link (:mod:`anklebot_hil.app.emulator_process`;
+    ``sim_channel`` is not for it); ``"thread"``
     runs it in a thread beside the loop on ``virtual`` (shares the GIL; kept for comparison).
     Lockstep is always in-process. With ``rt_priority`` (SCHED_FIFO), ``split_cpus`` (the default) and
     two or more CPUs, the emulator process ticks on CPUs of its own and the loop, with every Python
@@ -212,7 +213,8 @@ def run_emulated(
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     fw: Firmware | EmulatorProcess
     d_bus: can.BusABC
-    d_sim: can.BusABC
+    d_sim: can.BusABC | None = None
+    link: SimLink | None = None
     if realtime and emulator == "process":
         from anklebot_hil.app.emulator_process import EmulatorProcess
         from anklebot_hil.loop.rt import split_cpus as cpu_split
@@ -228,9 +230,8 @@ def run_emulated(
             rt_priority=rt_priority - 1 if rt_priority is not None else None,
             cpus=cpus[1] if cpus is not None else None,
         )
-        d_bus, d_sim, channel = fw.bus, fw.sim_bus, fw.channel
+        d_bus, link, channel = fw.bus, fw.sim_link, fw.channel
         buses: tuple[can.BusABC, ...] = ()  # the EmulatorProcess closes (and unlinks) its links
-        sim_channel = True  # across processes, truth and display travel as frames
     else:
         d_bus, f_bus, d_sim, f_sim, channel = make_bus_pair("virtual" if realtime else "inproc")
         buses = (d_bus, f_bus, d_sim, f_sim)
@@ -245,12 +246,14 @@ def run_emulated(
             faults=plan,
             plant_seed=plant_seed,
         )
+        if not sim_channel:  # the daemon calls the firmware object: the same data, three frames fewer
+            d_sim, link = None, fw
     daemon = Daemon(
         profile,
         d_bus,
         rate_hz=rate_hz,
-        sim_bus=d_sim if sim_channel else None,
-        sim_link=None if sim_channel or not isinstance(fw, Firmware) else fw,
+        sim_bus=d_sim,
+        sim_link=link,
         realtime=realtime,
         experiment=experiment,
         user=user,
