@@ -14,12 +14,18 @@ from __future__ import annotations
 import time
 
 
-def loop_unit() -> float:
-    """Seconds for ``for i in range(10**6): s += i`` (measure in the same run as the figures)."""
-    t0 = time.perf_counter()
+def plain_loop(n: int) -> None:
+    """``for i in range(n): s += i`` in a function (``s`` and ``i`` locals): a fixed amount of
+    interpreter work, the loop unit's and the realtime control run's."""
     s = 0
-    for i in range(1_000_000):
+    for i in range(n):
         s += i
+
+
+def loop_unit() -> float:
+    """Seconds for :func:`plain_loop` of 10^6 (measure in the same run as the figures)."""
+    t0 = time.perf_counter()
+    plain_loop(1_000_000)
     return time.perf_counter() - t0
 
 

@@ -37,7 +37,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from loopunit import loop_unit  # noqa: E402
+from loopunit import loop_unit, plain_loop  # noqa: E402
 
 from anklebot_hil.app.session import run_emulated  # noqa: E402
 from anklebot_hil.core.timing import LoopTiming  # noqa: E402
@@ -83,18 +83,12 @@ def empty_loop(
     return out
 
 
-def busy_work(n: int) -> None:
-    """A fixed amount of interpreter work (not a fixed time: time stolen from it makes it longer, as it
-    makes the daemon's cycle longer)."""
-    s = 0
-    for i in range(n):
-        s += i
-
-
 def calibrate_work(target_us: float) -> int:
-    """Iterations of :func:`busy_work` that take ``target_us`` now (best of 20 runs of a probe)."""
+    """Iterations of :func:`loopunit.plain_loop` that take ``target_us`` now (best of 20 runs of a
+    probe). A fixed amount of work, not a fixed time: time stolen from it makes it longer, as it makes
+    the daemon's cycle longer."""
     probe = 2000
-    best = min(_timed(busy_work, probe) for _ in range(20))
+    best = min(_timed(plain_loop, probe) for _ in range(20))
     return max(1, round(probe * target_us * 1e-6 / best))
 
 
@@ -105,47 +99,43 @@ def _timed(f: Callable[[int], None], n: int) -> float:
 
 
 def control_loop(seconds: float, rate: float, rt_priority: int | None, work_us: float) -> dict:
-    """Control, not an acceptance run: the empty loop doing :func:`busy_work` worth the daemon's compute
-    p50 each cycle (calibrated just before, then on its own median every 1000 cycles for the first
-    5 000), beside the emulator process of the fw-process arrangement (the same CPU split and
-    priorities), whose frames it drains and whose truth it reads each cycle. No daemon code runs: what
-    is left of the daemon's overruns beyond this loop's is its cycle's own. (Without a daemon the
-    emulator's command watchdog trips after its timeout; it goes on ticking and sending.)"""
-    import os
-
+    """Control, not an acceptance run: the empty loop doing :func:`loopunit.plain_loop` worth the
+    daemon's compute p50 each cycle (calibrated just before, then on its own median every 1000 cycles
+    for the first 5 000), beside the emulator process of the fw-process arrangement
+    (:meth:`EmulatorProcess.beside_the_loop`: the same CPU split and priorities), whose frames it
+    drains and whose truth it reads each cycle. No daemon code runs: what is left of the daemon's
+    overruns beyond this loop's is its cycle's own. (Without a daemon the emulator's command watchdog
+    trips after its timeout; it goes on ticking and sending.)"""
     from anklebot_hil.app.emulator_process import EmulatorProcess
-    from anklebot_hil.loop.rt import pin_python_threads, restore_affinity, split_cpus
+    from anklebot_hil.loop.rt import pin_python_threads, restore_affinity
 
-    cpus = split_cpus(os.sched_getaffinity(0)) if rt_priority is not None else None
     n = calibrate_work(work_us)
-    emu = EmulatorProcess(
-        load_profile(),
-        rt_priority=rt_priority - 1 if rt_priority is not None else None,
-        cpus=cpus[1] if cpus is not None else None,
-    )
+    emu = EmulatorProcess.beside_the_loop(load_profile(), rt_priority=rt_priority)
     with emu:
         emu.start()
         emu.wait_ready()
         recv, truth = emu.bus.recv, emu.sim_link.truth_sample
         now = time.perf_counter
         took = [0.0] * 1000  # the work's own times: every 1000 cycles n is scaled so their median is
-        k = [0, n, 5]  # work_us, in the first 5 000 cycles only (the sort then stays out of the timed run)
+        i, rescales = 0, 5  # work_us, in the first 5 000 cycles only (the sort then stays out of the run)
 
         def work() -> None:
+            nonlocal i, n, rescales
             t0 = now()
             while recv(0.0) is not None:
                 pass
             truth()
-            busy_work(k[1])
-            took[k[0]] = now() - t0
-            k[0] += 1
-            if k[0] == len(took):
-                k[0] = 0
-                if k[2] > 0:
-                    k[2] -= 1
-                    k[1] = max(1, round(k[1] * work_us * 1e-6 / sorted(took)[len(took) // 2]))
+            plain_loop(n)
+            took[i] = now() - t0
+            i += 1
+            if i == len(took):
+                i = 0
+                if rescales > 0:
+                    rescales -= 1
+                    n = max(1, round(n * work_us * 1e-6 / sorted(took)[len(took) // 2]))
 
-        old_cpus = pin_python_threads(cpus[0]) if cpus is not None else {}
+        loop_cpus = emu.loop_cpus()
+        old_cpus = pin_python_threads(loop_cpus) if loop_cpus else {}
         try:
             emu.go()
             out = empty_loop(seconds, rate, rt_priority, work)
@@ -153,7 +143,7 @@ def control_loop(seconds: float, rate: float, rt_priority: int | None, work_us: 
             restore_affinity(old_cpus)
         fw = emu.stop()
     out["fw_overruns"] = int(fw.get("counters", {}).get("rt_overruns", 0))
-    out["work_iterations"] = k[1]
+    out["work_iterations"] = n
     return out
 
 

@@ -196,6 +196,27 @@ class EmulatorProcess:
             daemon=False,
         )  # fmt: skip
 
+    @classmethod
+    def beside_the_loop(
+        cls, profile: Profile, *, rt_priority: int | None, split_cpus: bool = True, **kwargs: Any
+    ) -> EmulatorProcess:
+        """The ``demo --realtime`` arrangement for a loop on SCHED_FIFO ``rt_priority`` (None: SCHED_OTHER):
+        the child ticks one priority below it and, with ``split_cpus`` and two or more CPUs, on CPUs of
+        its own (:func:`~anklebot_hil.loop.rt.split_cpus`; the loop then takes :meth:`loop_cpus`)."""
+        from anklebot_hil.loop.rt import split_cpus as cpu_split
+
+        split = cpu_split(os.sched_getaffinity(0)) if split_cpus and rt_priority is not None else None
+        return cls(
+            profile,
+            rt_priority=rt_priority - 1 if rt_priority is not None else None,
+            cpus=split[1] if split is not None else None,
+            **kwargs,
+        )
+
+    def loop_cpus(self) -> set[int] | None:
+        """The CPUs left to the loop's process when the child has its own (None: nothing pinned)."""
+        return os.sched_getaffinity(0) - self.cpus if self.cpus else None
+
     def start(self) -> None:
         with stop_signals_blocked():  # the child inherits the mask until it ignores them itself
             self.proc.start()

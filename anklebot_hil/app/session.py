@@ -217,18 +217,15 @@ def run_emulated(
     link: SimLink | None = None
     if realtime and emulator == "process":
         from anklebot_hil.app.emulator_process import EmulatorProcess
-        from anklebot_hil.loop.rt import split_cpus as cpu_split
 
-        split = split_cpus and rt_priority is not None  # SCHED_FIFO: partition the CPUs, as a lab PC would
-        cpus = cpu_split(os.sched_getaffinity(0)) if split else None  # (loop's, emulator's) or None
-        fw = EmulatorProcess(
+        fw = EmulatorProcess.beside_the_loop(  # on SCHED_FIFO: the CPUs partitioned, as a lab PC would
             emulator_profile or profile,
+            rt_priority=rt_priority,
+            split_cpus=split_cpus,
             user=user,
             seed=seed,
             rate_hz=rate_hz,
             faults=faults,
-            rt_priority=rt_priority - 1 if rt_priority is not None else None,
-            cpus=cpus[1] if cpus is not None else None,
         )
         d_bus, link, channel = fw.bus, fw.sim_link, fw.channel
         buses: tuple[can.BusABC, ...] = ()  # the EmulatorProcess closes (and unlinks) its links
@@ -396,7 +393,7 @@ def _run_realtime(
     # with the emulator process on its own CPU(s), the loop and every Python thread here (they take the
     # GIL; the drainer too) share the others: a GIL holder preempted by the emulator's ticks would stall
     # the loop (loop.rt.split_cpus). Restored in the ``finally`` below.
-    loop_cpus = os.sched_getaffinity(0) - process.cpus if process is not None and process.cpus else None
+    loop_cpus = process.loop_cpus() if process is not None else None
     old_cpus = pin_python_threads(loop_cpus) if loop_cpus else {}
     clock = RealtimeClock(daemon.ts)
     clock.start()

@@ -35,6 +35,7 @@ import secrets
 import struct
 from dataclasses import dataclass
 from multiprocessing import shared_memory
+from typing import Any
 
 NAME_PREFIX = "anklebot-sim-"
 BLOCK_BYTES = 128
@@ -76,7 +77,8 @@ class ShmSimLink:
         self._buf = buf
         self._mv = buf[:BLOCK_BYTES]
         self._idx = self._mv.cast("q")
-        self._truth = (NAN, NAN, NAN, NAN)  # the last good copy (NaN until the first tick)
+        self._truth: Any = (NAN, NAN, NAN, NAN)  # the daemon end: the last good copy (NaN until a tick)
+        self._truth_seen = 0  # ... and its sequence (0: never written)
         self._display_seen = 0  # the firmware end: the display sequence read last
         self.torn_reads = 0  # reads given up on (a writer stopped mid-write)
         self._open = True
@@ -84,56 +86,58 @@ class ShmSimLink:
     # --------------------------------------------------------------------- the firmware's end
     def write_truth(self, theta: float, dtheta: float, tau_int: float, tau_a: float) -> None:
         """The plant state after this tick."""
-        idx = self._idx
-        s = idx[_TRUTH_SEQ]
-        idx[_TRUTH_SEQ] = s + 1  # odd: writing
-        _TRUTH.pack_into(self._buf, _TRUTH_OFF, theta, dtheta, tau_int, tau_a)
-        idx[_TRUTH_SEQ] = s + 2
+        self._write(_TRUTH_SEQ, _TRUTH, _TRUTH_OFF, theta, dtheta, tau_int, tau_a)
 
     def read_display(self) -> tuple[float, int, int] | None:
         """``(theta_ref, mode, written)`` when the daemon has written since the last call, else None;
         ``written`` counts its writes since then (the latest value is what the patient sees: a display
         written twice between two ticks was superseded, as a frame queue would have applied both in one
         tick)."""
-        idx = self._idx
-        for _ in range(READ_TRIES):
-            s = idx[_DISPLAY_SEQ]
-            if s == self._display_seen:
-                return None
-            if s & 1:
-                continue
-            theta_ref, mode = _DISPLAY.unpack_from(self._buf, _DISPLAY_OFF)
-            if idx[_DISPLAY_SEQ] == s:
-                written = (s - self._display_seen) // 2
-                self._display_seen = s
-                return theta_ref, mode, written
-        self.torn_reads += 1
-        return None
+        got = self._read(_DISPLAY_SEQ, _DISPLAY, _DISPLAY_OFF, self._display_seen)
+        if got is None:
+            return None
+        s, (theta_ref, mode) = got
+        written = (s - self._display_seen) // 2
+        self._display_seen = s
+        return theta_ref, mode, written
 
     # ----------------------------------------------------------------------- the daemon's end
     def truth_sample(self) -> tuple[float, float, float, float]:
-        """``(theta, dtheta, tau_int, tau_a)`` of the plant after the emulator's last tick."""
-        idx = self._idx
-        for _ in range(READ_TRIES):
-            s = idx[_TRUTH_SEQ]
-            if s & 1:
-                continue
-            if s == 0:
-                return self._truth  # no tick yet: NaN
-            v = _TRUTH.unpack_from(self._buf, _TRUTH_OFF)
-            if idx[_TRUTH_SEQ] == s:
-                self._truth = v
-                return v
-        self.torn_reads += 1
+        """``(theta, dtheta, tau_int, tau_a)`` of the plant after the emulator's last tick (NaN before
+        the first; the last good copy while the firmware is stuck mid-write)."""
+        got = self._read(_TRUTH_SEQ, _TRUTH, _TRUTH_OFF, self._truth_seen)
+        if got is not None:
+            self._truth_seen, self._truth = got
         return self._truth
 
     def display(self, theta_ref: float, mode: int) -> None:
         """What the simulated patient sees from the next emulator tick on."""
+        self._write(_DISPLAY_SEQ, _DISPLAY, _DISPLAY_OFF, theta_ref, mode)
+
+    # ------------------------------------------------------------------------- sequence lock
+    def _write(self, at: int, fmt: struct.Struct, off: int, *values: float) -> None:
+        """This end's half: sequence odd, the values, sequence even again."""
         idx = self._idx
-        s = idx[_DISPLAY_SEQ]
-        idx[_DISPLAY_SEQ] = s + 1
-        _DISPLAY.pack_into(self._buf, _DISPLAY_OFF, theta_ref, mode)
-        idx[_DISPLAY_SEQ] = s + 2
+        s = idx[at]
+        idx[at] = s + 1
+        fmt.pack_into(self._buf, off, *values)
+        idx[at] = s + 2
+
+    def _read(self, at: int, fmt: struct.Struct, off: int, seen: int) -> tuple[int, Any] | None:
+        """``(sequence, values)`` of the other end's half when its sequence is no longer ``seen``; None
+        when it is, or when every try met a write in progress (counted in ``torn_reads``)."""
+        idx = self._idx
+        for _ in range(READ_TRIES):
+            s = idx[at]
+            if s == seen:
+                return None
+            if s & 1:
+                continue
+            v = fmt.unpack_from(self._buf, off)
+            if idx[at] == s:
+                return s, v
+        self.torn_reads += 1
+        return None
 
     # ------------------------------------------------------------------------------ lifetime
     def close(self) -> None:
