@@ -71,6 +71,7 @@ def test_paced_emulator_follows_a_stalling_daemon_without_tripping_its_watchdog(
         tick_sync.flush()
         clock = FirmwareClock(daemon.ts, tick_sync.wait, timeout_s=5.0)
         ticks0 = fw.tick_count
+        skipped0 = cmd_sync.skipped
 
         def after_cycle(k: int) -> bool:
             theta[k - 1], ref[k - 1] = fw.truth.theta, fw.theta_ref
@@ -92,9 +93,14 @@ def test_paced_emulator_follows_a_stalling_daemon_without_tripping_its_watchdog(
     assert not any(k.startswith("watchdog_trips") for k in stats), stats
     assert fw.fault_word == 0
     assert clock.timeouts == 0
-    # device time is shared: one emulator tick per daemon cycle (+ the free-run ticks before the
-    # first command, + a command that was still in flight when the daemon stopped)
-    assert n - 2 <= fw.tick_count - ticks0 <= n + 2, (fw.tick_count - ticks0, timing)
+    # device time is shared: one emulator tick per daemon cycle, + the free-run ticks before the
+    # first command took effect (2 here: the one whose LOAD_CELL started cycle 1 and the one that read
+    # its command; a loaded host may add one or two), - a command still in flight when the daemon
+    # stopped. A command that arrived while the emulator was still ticking on the one before (its
+    # thread descheduled) is taken by the same wait and counted as skipped: each is a tick or a skip
+    ticks, skipped = fw.tick_count - ticks0, cmd_sync.skipped - skipped0
+    assert n - 2 <= ticks + skipped <= n + 4, (ticks, skipped, timing)
+    assert skipped <= n // 40, (ticks, skipped, timing)  # a few on a loaded host, not a free run
     assert timing["paced_ticks"] >= n // 40 - 1  # each stall re-anchored the emulator's schedule
     assert daemon.supervisor.latched == 0, daemon.supervisor.flag_names(daemon.supervisor.latched)
     half = slice(n // 2, n)  # passive mode: the ankle follows theta_ref (Eq. 1)
