@@ -18,7 +18,9 @@ Runs, one after the other in one process (the same host state, as far as a share
   empty again - the host may drift during the run: a second empty loop at the end shows by how much.
 Each at Experiment 1, default safety config, no log unless said. Prints lateness p50/p99, compute p50,
 overruns, stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the ratios of
-overruns and lateness p99 to the first empty loop's (issue #11 acceptance: <= 1.5x, and nothing latched). With
+overruns and lateness p99 to the first empty loop's (issue #11 acceptance: <= 1.5x, and nothing latched),
+each with the overrun rate ratio's exact 95 % interval and whether it lies above or below 1.5x or the
+counts cannot tell (``overrun_rate_ratio``; the verdict itself stays the issue's plain ratio). With
 ``--rt-priority P`` every loop (the empty ones too) runs SCHED_FIFO P and the emulator P-1, as
 deploy/anklebot-hil.service (FIFO 10) and a firmware would on the lab PC (needs root). Timings
 also in loop units (1 lu = a 10^6-iteration ``s += i`` loop timed in this run). A ``*_MISSING`` latch that
@@ -236,6 +238,37 @@ def run_round(a: argparse.Namespace) -> dict[str, dict]:
     return runs
 
 
+def overrun_rate_ratio(k: int, k_base: int, base_runs: int = 1) -> tuple[float, float, float] | None:
+    """The ratio of a run's overrun rate to the empty loops' (``k_base`` overruns in ``base_runs`` runs
+    of the same length) with its exact 95 % confidence interval (Poisson counts: conditional on the
+    total, ``k`` is binomial; Clopper-Pearson via scipy). None when neither had an overrun. Counts of a
+    few overruns cannot tell 1.5x from 1x or 5x; this says how far they can. It takes overruns as
+    independent; they come in bursts (one host stall, several late cycles), so the true interval is
+    wider still: a narrow one here is not proof, a wide one is a reason to repeat the run."""
+    from scipy.stats import binomtest
+
+    n = k + k_base
+    if n == 0:
+        return None
+    ci = binomtest(k, n).proportion_ci(0.95, method="exact")
+
+    def ratio(p: float) -> float:
+        return float("inf") if p >= 1.0 else p / (1.0 - p) * base_runs
+
+    return ratio(k / n), ratio(ci.low), ratio(ci.high)
+
+
+def rate_ratio_words(rr: tuple[float, float, float] | None) -> str:
+    """``rate ratio 2.0 (95 % CI 0.6-8.6): ...`` with what the interval says of the 1.5x bound."""
+    if rr is None:
+        return "no overruns in either"
+    r, lo, hi = rr
+    where = "above" if lo > 1.5 else ("below" if hi < 1.5 else "the counts cannot tell")
+    if where != "the counts cannot tell":
+        where = f"{where} 1.5x"
+    return f"rate ratio {r:.2f} (95 % CI {lo:.2f}-{hi:.2f}): {where}"
+
+
 def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, bool]:
     """Print one sequence's table and verdicts; returns, per daemon arrangement, whether it is within the
     acceptance against the mean of both empty loops (and against the first one, ``<name> vs first``)."""
@@ -264,22 +297,25 @@ def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, boo
             )
     first, again = runs["empty"], runs["empty again"]
     bases = {  # the host drifts: compare with the first empty loop, and with the mean of both
-        "the first empty loop's": (first["overruns"], first["lateness"]["p99_us"]),
+        "the first empty loop's": (first["overruns"], first["lateness"]["p99_us"], first["overruns"], 1),
         "the mean of both empty loops'": (
             (first["overruns"] + again["overruns"]) / 2,
             (first["lateness"]["p99_us"] + again["lateness"]["p99_us"]) / 2,
+            first["overruns"] + again["overruns"],
+            2,
         ),
     }
     verdicts: dict[str, bool] = {}
     for name in (n for n in runs if n != "empty"):
         s = runs[name]
-        for what, (b_over, b_p99) in bases.items():
+        for what, (b_over, b_p99, k_base, n_base) in bases.items():
             if name == "empty again" and what != "the first empty loop's":
                 continue
             r_over = s["overruns"] / max(b_over, 1)
             r_p99 = s["lateness"]["p99_us"] / (b_p99 or 1.0)
             ok = r_over <= 1.5 and r_p99 <= 1.5 and not s["latched"]
             said = f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x {what}"
+            said += f" [overrun {rate_ratio_words(overrun_rate_ratio(s['overruns'], k_base, n_base))}]"
             if name == "control":  # a yardstick for the daemon's runs, not one of them
                 print(f"{said} (not an acceptance run)")
                 continue

@@ -76,6 +76,28 @@ def test_the_control_run_is_a_yardstick_never_a_verdict(rd: ModuleType, capsys) 
     assert set(verdicts) == {"fw-process vs first", "fw-process", "empty again vs first"}
     assert verdicts["fw-process"] is True  # 1.5x the mean of both empty loops: within
     out = capsys.readouterr().out
-    assert (
-        "control: overruns 15.00x, lateness p99 1.50x the first empty loop's (not an acceptance run)" in out
-    )
+    assert "control: overruns 15.00x, lateness p99 1.50x the first empty loop's [overrun rate ratio" in out
+    assert "(not an acceptance run)" in out
+
+
+def test_the_overrun_rate_ratio_says_what_few_counts_can_tell(rd: ModuleType, capsys) -> None:
+    """Exact (Clopper-Pearson) 95 % interval of the rate ratio; pooled empty loops halve the base rate."""
+    r, lo, hi = rd.overrun_rate_ratio(30, 2)
+    assert r == 15.0 and 3.7 < lo < 3.9 and 100 < hi < 300  # 30 against 2: above 1.5x
+    assert rd.rate_ratio_words((r, lo, hi)).endswith(": above 1.5x")
+    r, lo, hi = rd.overrun_rate_ratio(6, 6, base_runs=2)  # 6 in one run, 6 in two: twice the rate
+    assert r == 2.0 and lo < 1.0 < 1.5 < hi  # yet 12 overruns cannot tell
+    assert rd.rate_ratio_words((r, lo, hi)).endswith("the counts cannot tell")
+    r, lo, hi = rd.overrun_rate_ratio(100, 200, base_runs=2)  # the same rate, many overruns
+    assert r == pytest.approx(1.0) and 0.75 < lo < 1.0 < hi < 1.3
+    assert rd.rate_ratio_words((r, lo, hi)).endswith(": below 1.5x")
+    assert rd.overrun_rate_ratio(0, 0) is None
+    assert rd.rate_ratio_words(None) == "no overruns in either"
+    r, lo, hi = rd.overrun_rate_ratio(6, 0)  # none in the empty loop: no finite ratio, nor bound
+    assert r == hi == float("inf") and 1.1 < lo < 1.5
+    runs = {"empty": run(0, 60.0), "fw-process": run(6, 60.0), "empty again": run(6, 60.0)}
+    rd.report_round(runs, lu=0.04, rate=2000.0)  # 16:18's run: 6 against 0 and 6
+    out = capsys.readouterr().out
+    first = "fw-process: overruns 6.00x, lateness p99 1.00x the first empty loop's [overrun rate ratio inf"
+    assert first in out
+    assert "[overrun rate ratio 2.00 (95 % CI" in out  # against the mean: 6 in one run, 6 in two
