@@ -26,7 +26,9 @@ deploy/anklebot-hil.service (FIFO 10) and a firmware would on the lab PC (needs 
 also in loop units (1 lu = a 10^6-iteration ``s += i`` loop timed in this run). A ``*_MISSING`` latch that
 the emulator process's own longest tick lateness explains (its frames stopped for longer than the
 missing-frame limit) is said so, and still counts as latched. ``--repeat N`` runs the sequence N times
-and prints how many were within the acceptance (``--no-thread`` leaves the fw-thread run out). Not a test.
+and prints how many were within the acceptance, and each run's overruns pooled over the sequences
+against the empty loops' with the rate ratio's interval (``--no-thread`` leaves the fw-thread run out).
+Not a test.
 """
 
 from __future__ import annotations
@@ -263,10 +265,21 @@ def rate_ratio_words(rr: tuple[float, float, float] | None) -> str:
     if rr is None:
         return "no overruns in either"
     r, lo, hi = rr
-    where = "above" if lo > 1.5 else ("below" if hi < 1.5 else "the counts cannot tell")
-    if where != "the counts cannot tell":
-        where = f"{where} 1.5x"
+    where = "above 1.5x" if lo > 1.5 else ("below 1.5x" if hi < 1.5 else "the counts cannot tell")
     return f"rate ratio {r:.2f} (95 % CI {lo:.2f}-{hi:.2f}): {where}"
+
+
+def pooled_rate_lines(rounds: list[dict[str, dict]]) -> list[str]:
+    """Each non-empty run's overruns summed over all sequences against both empty loops' sums (twice
+    as many runs of the same length): the rate ratio of ``--repeat N`` as a whole, with its interval."""
+    k_base = sum(r["empty"]["overruns"] + r["empty again"]["overruns"] for r in rounds)
+    names = [n for n in rounds[0] if n not in ("empty", "empty again")]
+    lines = []
+    for name in names:
+        k = sum(r[name]["overruns"] for r in rounds)
+        words = rate_ratio_words(overrun_rate_ratio(k, k_base, 2))
+        lines.append(f"  {name:<24} {k} overruns against {k_base} in {2 * len(rounds)} empty loops: {words}")
+    return lines
 
 
 def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, bool]:
@@ -342,11 +355,13 @@ def main() -> None:
         ap.error("--repeat must be >= 1")
     policy = f"SCHED_FIFO {a.rt_priority}" if a.rt_priority is not None else "SCHED_OTHER"
     tally: dict[str, list[bool]] = {}
+    rounds: list[dict[str, dict]] = []
     for k in range(a.repeat):
         lu0 = loop_unit()
         print(f"\n{a.seconds:g} s per loop at {a.rate:g} Hz, {policy}, {time.strftime('%Y-%m-%d %H:%M:%S')}"
               + (f", sequence {k + 1} of {a.repeat}" if a.repeat > 1 else ""))  # fmt: skip
         runs = run_round(a)
+        rounds.append(runs)
         lu = (lu0 + loop_unit()) / 2
         print(f"loop unit: {lu:.3f} s (start {lu0:.3f} s); latency figures in us and in micro-lu (1e-6 lu)")
         for name, ok in report_round(runs, lu, a.rate).items():
@@ -355,6 +370,8 @@ def main() -> None:
         print(f"\ntally of {a.repeat} sequences (within the 1.5x acceptance, nothing latched):")
         for name, oks in tally.items():
             print(f"  {name:<24} {sum(oks)} of {len(oks)}")
+        print("pooled over the sequences (overrun rate ratio to the empty loops'):")
+        print("\n".join(pooled_rate_lines(rounds)))
 
 
 if __name__ == "__main__":

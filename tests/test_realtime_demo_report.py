@@ -101,3 +101,19 @@ def test_the_overrun_rate_ratio_says_what_few_counts_can_tell(rd: ModuleType, ca
     first = "fw-process: overruns 6.00x, lateness p99 1.00x the first empty loop's [overrun rate ratio inf"
     assert first in out
     assert "[overrun rate ratio 2.00 (95 % CI" in out  # against the mean: 6 in one run, 6 in two
+
+
+def test_repeated_sequences_pool_their_overruns(rd: ModuleType) -> None:
+    """--repeat N: each run's overruns summed against both empty loops of every sequence (2N runs)."""
+
+    def seq(empty: int, fw: int, control: int, again: int) -> dict:
+        return {"empty": run(empty, 60.0), "fw-process": run(fw, 80.0), "control": run(control, 60.0),
+                "empty again": run(again, 60.0)}  # fmt: skip
+
+    lines = rd.pooled_rate_lines([seq(13, 195, 9, 22), seq(162, 380, 176, 50)])  # 16:43-16:48
+    assert len(lines) == 2  # fw-process and control, not the empty loops
+    # 575 overruns in 2 runs against 247 in 4: 4.66x the rate, an interval well above 1.5x
+    assert lines[0].split()[:7] == ["fw-process", "575", "overruns", "against", "247", "in", "4"]
+    assert "rate ratio 4.66 (95 % CI" in lines[0] and lines[0].endswith(": above 1.5x")
+    r, lo, hi = rd.overrun_rate_ratio(185, 247, 2)  # the control: 1.50x, the counts cannot tell
+    assert f"rate ratio {r:.2f} (95 % CI {lo:.2f}-{hi:.2f}): the counts cannot tell" in lines[1]
