@@ -310,21 +310,21 @@ def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, boo
             )
     first, again = runs["empty"], runs["empty again"]
     bases = {  # the host drifts: compare with the first empty loop, and with the mean of both
-        "the first empty loop's": (first["overruns"], first["lateness"]["p99_us"], first["overruns"], 1),
+        # (overruns summed over the base's runs, how many runs, their lateness p99)
+        "the first empty loop's": (first["overruns"], 1, first["lateness"]["p99_us"]),
         "the mean of both empty loops'": (
-            (first["overruns"] + again["overruns"]) / 2,
-            (first["lateness"]["p99_us"] + again["lateness"]["p99_us"]) / 2,
             first["overruns"] + again["overruns"],
             2,
+            (first["lateness"]["p99_us"] + again["lateness"]["p99_us"]) / 2,
         ),
     }
     verdicts: dict[str, bool] = {}
     for name in (n for n in runs if n != "empty"):
         s = runs[name]
-        for what, (b_over, b_p99, k_base, n_base) in bases.items():
+        for what, (k_base, n_base, b_p99) in bases.items():
             if name == "empty again" and what != "the first empty loop's":
                 continue
-            r_over = s["overruns"] / max(b_over, 1)
+            r_over = s["overruns"] / max(k_base / n_base, 1)
             r_p99 = s["lateness"]["p99_us"] / (b_p99 or 1.0)
             ok = r_over <= 1.5 and r_p99 <= 1.5 and not s["latched"]
             said = f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x {what}"
