@@ -1,6 +1,7 @@
 """``demo --realtime`` timing: empty loop vs daemon + emulator thread vs daemon + emulator process.
 
     python benchmarks/realtime_demo.py [--seconds 30] [--rate 2000] [--rt-priority 10] [--log]
+        [--repeat N] [--no-thread] [--control] [--control-us 0,50,100]
 
 Runs, one after the other in one process (the same host state, as far as a shared host allows):
   empty       - an empty loop on the daemon's RealtimeClock: what the host does to any Python loop;
@@ -15,6 +16,9 @@ Runs, one after the other in one process (the same host state, as far as a share
                 fw-process run's compute p50 per cycle, beside the same emulator process (its frames
                 drained, its truth read): what the host does to a loop with the daemon's CPU share;
                 not an acceptance run;
+  control Nus - with ``--control-us N,...``: the same control at fixed budgets of N us of work per
+                cycle (0 = only the frames drained): how a run's overruns grow with its cycle's length
+                on this host, the yardstick for how short a cycle the acceptance needs here;
   empty again - the host may drift during the run: a second empty loop at the end shows by how much.
 Each at Experiment 1, default safety config, no log unless said. Prints lateness p50/p99, compute p50,
 overruns, stalls (> 10 periods), skipped deadlines, what the supervisor latched, and the ratios of
@@ -234,6 +238,8 @@ def run_round(a: argparse.Namespace) -> dict[str, dict]:
     runs["fw-process"] = daemon_with("process", a.seconds, a.rate, rt)
     if a.control:
         runs["control"] = control_loop(a.seconds, a.rate, rt, runs["fw-process"]["compute"]["p50_us"])
+    for us in a.control_us:  # the sweep: how long a cycle this host lets through (docs/hot-path.md)
+        runs[f"control {us:g}us"] = control_loop(a.seconds, a.rate, rt, us)
     if a.log:
         runs["demo+log"] = demo_logged(a.seconds, a.rate, rt)
     runs["empty again"] = empty_loop(a.seconds, a.rate, rt)
@@ -289,13 +295,13 @@ def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, boo
 
     missing_after = SafetyConfig().missing_after_cycles
     print(
-        f"{'loop':<12} {'late p50':>9} {'p99':>9} {'p99 ulu':>8} {'max':>8} {'cpu p50':>8} {'cpu ulu':>8} "
+        f"{'loop':<14} {'late p50':>9} {'p99':>9} {'p99 ulu':>8} {'max':>8} {'cpu p50':>8} {'cpu ulu':>8} "
         f"{'overruns':>9} {'stalls':>7} {'skipped':>8} {'fw overr.':>9}  latched"
     )
     for name, s in runs.items():
         lt, cp = s["lateness"], s["compute"]
         print(
-            f"{name:<12} {lt['p50_us']:>9.0f} {lt['p99_us']:>9.0f} {lt['p99_us'] / lu:>8.0f} "
+            f"{name:<14} {lt['p50_us']:>9.0f} {lt['p99_us']:>9.0f} {lt['p99_us'] / lu:>8.0f} "
             f"{lt['max_us']:>8.0f} "
             f"{cp['p50_us']:>8.0f} {cp['p50_us'] / lu:>8.0f} {s['overruns']:>9d} "
             f"{s['stalls_over_10_periods']:>7d} {s['skipped_deadlines']:>8d} "
@@ -329,7 +335,7 @@ def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, boo
             ok = r_over <= 1.5 and r_p99 <= 1.5 and not s["latched"]
             said = f"{name}: overruns {r_over:.2f}x, lateness p99 {r_p99:.2f}x {what}"
             said += f" [overrun {rate_ratio_words(overrun_rate_ratio(s['overruns'], k_base, n_base))}]"
-            if name == "control":  # a yardstick for the daemon's runs, not one of them
+            if name.startswith("control"):  # a yardstick for the daemon's runs, not one of them
                 print(f"{said} (not an acceptance run)")
                 continue
             verdicts[name if what.startswith("the mean") else f"{name} vs first"] = ok
@@ -341,6 +347,17 @@ def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, boo
     return verdicts
 
 
+def _us_list(text: str) -> list[float]:
+    """``--control-us 0,25,50``: work budgets in us, each >= 0."""
+    try:
+        out = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+    if any(x < 0 for x in out):
+        raise argparse.ArgumentTypeError(f"work budgets must be >= 0 us: {text!r}")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=30.0)
@@ -350,6 +367,10 @@ def main() -> None:
     ap.add_argument("--no-thread", action="store_true", help="leave out the fw-thread arrangement")
     ap.add_argument("--log", action="store_true", help="also demo+log: demo --realtime with its MCAP log")
     ap.add_argument("--control", action="store_true", help="also control: emulator + fixed work")
+    ap.add_argument(
+        "--control-us", type=_us_list, default=[], metavar="US,US,...",
+        help="also a control run per fixed work budget (us per cycle): overruns against cycle length",
+    )  # fmt: skip
     a = ap.parse_args()
     if a.repeat < 1:
         ap.error("--repeat must be >= 1")

@@ -80,6 +80,36 @@ def test_the_control_run_is_a_yardstick_never_a_verdict(rd: ModuleType, capsys) 
     assert "(not an acceptance run)" in out
 
 
+def test_the_control_sweep_runs_are_yardsticks_too(rd: ModuleType, capsys) -> None:
+    """``--control-us 0,50``: one control per work budget, each printed and pooled, none given a verdict."""
+    runs = {
+        "empty": run(1, 60.0),
+        "fw-process": run(9, 60.0),
+        "control 0us": run(1, 60.0),
+        "control 50us": run(4, 60.0),
+        "empty again": run(1, 60.0),
+    }
+    verdicts = rd.report_round(runs, lu=0.04, rate=2000.0)
+    assert set(verdicts) == {"fw-process vs first", "fw-process", "empty again vs first"}
+    out = capsys.readouterr().out
+    assert "control 50us: overruns 4.00x, lateness p99 1.00x the first empty loop's" in out
+    assert out.count("(not an acceptance run)") == 4  # two budgets, two bases each
+    lines = rd.pooled_rate_lines([runs, runs])
+    heads = [ln.split()[0:2] for ln in lines]
+    assert heads == [["fw-process", "18"], ["control", "0us"], ["control", "50us"]]
+    assert "control 50us             8 overruns against 4 in 4 empty loops: rate ratio 4.00" in lines[2]
+
+
+def test_control_budgets_parse_or_say_why(rd: ModuleType) -> None:
+    import argparse
+
+    assert rd._us_list("0, 25,50.5") == [0.0, 25.0, 50.5]
+    with pytest.raises(argparse.ArgumentTypeError, match="comma-separated list of numbers"):
+        rd._us_list("25,fast")
+    with pytest.raises(argparse.ArgumentTypeError, match=">= 0 us"):
+        rd._us_list("50,-1")
+
+
 def test_the_overrun_rate_ratio_says_what_few_counts_can_tell(rd: ModuleType, capsys) -> None:
     """Exact (Clopper-Pearson) 95 % interval of the rate ratio; pooled empty loops halve the base rate."""
     r, lo, hi = rd.overrun_rate_ratio(30, 2)

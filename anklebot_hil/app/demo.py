@@ -168,7 +168,8 @@ def print_summary(s: dict, console: Console) -> None:
     lt, cp = tm["lateness"], tm["compute"]
     console.print(
         f"lateness p50 {lt['p50_us']:.0f} µs, p99 {lt['p99_us']:.0f} µs, p99.9 {lt['p99_9_us']:.0f} µs, "
-        f"max {lt['max_us']:.0f} µs; compute p50 {cp['p50_us']:.0f} µs, p99 {cp['p99_us']:.0f} µs; "
+        f"max {lt['max_us']:.0f} µs; compute p50 {cp['p50_us']:.0f} µs, p99 {cp['p99_us']:.0f} µs, "
+        f"max {cp['max_us']:.0f} µs (cycle {cp['max_at']}); "
         f"overruns {tm['overruns']} (longest streak {tm['max_overrun_streak']}), "
         f"stalls >10 periods {tm['stalls_over_10_periods']}, skipped deadlines {tm['skipped_deadlines']}"
     )

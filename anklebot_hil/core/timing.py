@@ -16,6 +16,7 @@ class Histogram:
         self.counts: list[int] = [0] * (self.nbins + 1)
         self.n = 0
         self.max = 0.0
+        self.max_at = -1  # which sample (0-based: the loop's cycle) was the longest
         self.sum = 0.0
 
     def add(self, x: float) -> None:
@@ -23,10 +24,11 @@ class Histogram:
         if i > self.nbins:
             i = self.nbins
         self.counts[i] += 1
-        self.n += 1
-        self.sum += x
         if x > self.max:
             self.max = x
+            self.max_at = self.n
+        self.n += 1
+        self.sum += x
 
     def percentile(self, q: float) -> float:
         """Upper edge of the bin holding the q-th percentile (the max for the overflow bin)."""
@@ -40,6 +42,9 @@ class Histogram:
         return min((i + 1) * self.bin_s, self.max)
 
     def summary_us(self) -> dict[str, float]:
+        """n, mean, p50/p99/p99.9 (bin upper edges) and max in us; ``max_at``: the longest sample's
+        index (the cycle); ``beyond_range``: samples past the last bin, whose percentiles read as the max
+        (e.g. a 100 Hz loop under emulation whose every cycle exceeds the range: p50 = max > mean)."""
         us = 1e6
         return {
             "n": self.n,
@@ -48,6 +53,8 @@ class Histogram:
             "p99_us": self.percentile(99) * us,
             "p99_9_us": self.percentile(99.9) * us,
             "max_us": self.max * us,
+            "max_at": self.max_at,
+            "beyond_range": self.counts[self.nbins],
         }
 
 
