@@ -6,7 +6,7 @@
 #   - candump -L vcan0 records the control bus,
 #   - python -m firmware_sim (the emulator) on vcan0 (+ sim channel on vcan1),
 #   - anklebot-hil run --config <generated: socketcan vcan0, 100 Hz, clock "firmware", zenoh off> --duration 8 --json.
-# Paced: the emulator runs with --paced (once commanded, each tick waits for the daemon's MOTOR_CMD)
+# Paced: the emulator runs with --paced (once commanded, each tick waits for the daemon's MOTOR_CMD; until then it ticks at 20 Hz)
 # and the daemon with [loop] clock = "firmware" (each cycle starts on the firmware's LOAD_CELL frame):
 # under TCG a Python cycle costs 20-40x the host's and varies with the host's load, and a wall-clock
 # rate made the result depend on that (watchdog trips, overruns). Paced, both processes share device

@@ -61,6 +61,14 @@ def main(
     pace_timeout_ms: Annotated[
         float, typer.Option(min=1.0, help="--paced: longest wait for a MOTOR_CMD before ticking anyway")
     ] = 1000.0,
+    pace_idle_hz: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            help="--paced: tick rate until the first MOTOR_CMD (0 = the full rate): a daemon slower than "
+            "the full-rate stream still empties its queue before its first cycle",
+        ),
+    ] = 20.0,
 ) -> None:
     """Emulated Anklebot firmware: answers MOTOR_CMD, streams sensors, simulates plant and patient."""
     try:
@@ -107,6 +115,7 @@ def main(
             spin_s=spin_us * 1e-6,
             wait_command=sync.wait if sync is not None else None,
             pace_timeout_s=pace_timeout_ms * 1e-3,
+            pace_idle_s=1.0 / pace_idle_hz if pace_idle_hz > 0 else 0.0,
         )
         out = fw.stats()
         out["timing"] = timing

@@ -618,6 +618,7 @@ class Firmware:
         max_catchup_ticks: int = 20,
         wait_command: Callable[[float], bool] | None = None,
         pace_timeout_s: float = 1.0,
+        pace_idle_s: float = 0.0,
     ) -> dict[str, float]:
         """Tick at ``rate_hz`` on absolute deadlines (sleep, then spin the last ``spin_s``) until
         ``stop_event`` is set. Late ticks are caught up back-to-back (emulator time stays ``k Ts``);
@@ -629,7 +630,11 @@ class Firmware:
         also waits (up to ``pace_timeout_s``) for the next one, and the schedule is re-anchored instead
         of caught up: emulator time never runs ahead of the wall clock and stretches when the daemon
         is slow, so a slow host changes how long a run takes, not its physics. Real firmware does not
-        wait for its host; the watchdog still trips (in ticks) when the commands stop."""
+        wait for its host; the watchdog still trips (in ticks) when the commands stop. Until the first
+        command, a paced node ticks at most once per ``pace_idle_s`` of wall time (0: at its rate): the
+        daemon's handshake needs one frame of each kind, and a daemon that decodes more slowly than the
+        full-rate stream arrives (CI's emulated guest on a loaded host) never empties its queue, so its
+        first cycle never ends (seen: 50 s, then the command watchdog; docs/emulator.md)."""
         dt = self.dt
         perf = time.perf_counter
         t0 = perf()
@@ -640,6 +645,7 @@ class Firmware:
         rebased = 0
         paced = 0
         pace_timeouts = 0
+        idle = 0  # paced ticks before the first command, slowed to pace_idle_s
         while not stop_event.is_set():
             if wait_command is not None and self.cmd_tick >= 0:
                 if not wait_command(pace_timeout_s):
@@ -648,6 +654,10 @@ class Firmware:
                 if now > t0 + n * dt:  # the command came after this tick's deadline: re-anchor
                     t0 = now - n * dt
                     paced += 1
+            elif wait_command is not None and pace_idle_s > 0.0 and n > 0:  # paced, not commanded yet
+                time.sleep(pace_idle_s)
+                t0 = perf() - n * dt  # re-anchored: no catch-up burst
+                idle += 1
             deadline = t0 + n * dt
             now = perf()
             rem = deadline - now
@@ -679,6 +689,7 @@ class Firmware:
         if wait_command is not None:
             out["paced_ticks"] = float(paced)
             out["pace_timeouts"] = float(pace_timeouts)
+            out["idle_ticks"] = float(idle)
         return out
 
 

@@ -162,3 +162,51 @@ def test_frames_lost_before_the_loop_are_counted_apart_from_the_loops_own():
         daemon.close()
         d_bus.shutdown()
         f_bus.shutdown()
+
+
+def test_a_paced_emulator_ticks_slowly_until_its_first_command():
+    """``--paced`` with ``--pace-idle-hz``: until the first MOTOR_CMD the stream is slowed, so a daemon
+    that decodes more slowly than the full-rate stream still empties its queue before its first cycle
+    (the vcan check once saw a 50 s first cycle, then the watchdog); once commanded, a tick per
+    command. Counted in ticks against an upper bound from the elapsed time: a loaded host makes fewer."""
+    d_bus, f_bus, _, _, channel = virtual_buses()
+    fw = Firmware(PROFILE, 1, f_bus, seed=0, rate_hz=RATE)
+    daemon = Daemon(PROFILE, d_bus, rate_hz=RATE, experiment=1, user=1, duration_s=60.0, sim_link=fw)
+    cmd_sync = FrameSync("virtual", channel, daemon.proto.ids["MOTOR_CMD"])
+    tick_sync = FrameSync("virtual", channel, daemon.proto.ids["LOAD_CELL"])
+    stop = threading.Event()
+    timing: dict[str, float] = {}
+    idle_s = 0.05
+
+    def run_fw() -> None:
+        timing.update(
+            fw.run_realtime(stop, wait_command=cmd_sync.wait, pace_timeout_s=5.0, pace_idle_s=idle_s)
+        )
+
+    fw_thread = threading.Thread(target=run_fw, daemon=True)
+    n = 100
+    try:
+        t0 = time.perf_counter()
+        fw_thread.start()
+        assert daemon.wait_for_firmware(timeout_s=10.0)  # one frame of each kind is enough
+        time.sleep(0.4)
+        before, wall = fw.tick_count, time.perf_counter() - t0
+        assert 1 <= before <= wall / idle_s + 2, (before, wall)  # at its rate: RATE * wall (> 80)
+        tick_sync.flush()
+        clock = FirmwareClock(daemon.ts, tick_sync.wait, timeout_s=5.0)
+        assert drive(daemon, clock, n_cycles=n) == n
+        stop.set()
+        fw_thread.join(10)
+    finally:
+        stop.set()
+        cmd_sync.close()
+        tick_sync.close()
+        daemon.close()
+        d_bus.shutdown()
+        f_bus.shutdown()
+    stats = fw.stats()["counters"]
+    assert not any(k.startswith("watchdog_trips") for k in stats), stats
+    ticks = fw.tick_count - before
+    assert n - 2 <= ticks + cmd_sync.skipped <= n + 4, (ticks, cmd_sync.skipped, timing)  # one per cycle
+    assert 1 <= timing["idle_ticks"] <= before + 1, timing
+    assert daemon.supervisor.latched == 0, daemon.supervisor.flag_names(daemon.supervisor.latched)
