@@ -633,8 +633,8 @@ class Firmware:
         wait for its host; the watchdog still trips (in ticks) when the commands stop. Until the first
         command, a paced node ticks at most once per ``pace_idle_s`` of wall time (0: at its rate): the
         daemon's handshake needs one frame of each kind, and a daemon that decodes more slowly than the
-        full-rate stream arrives (CI's emulated guest on a loaded host) never empties its queue, so its
-        first cycle never ends (seen: 50 s, then the command watchdog; docs/emulator.md)."""
+        full-rate stream arrives (CI's emulated guest on a loaded host) drains in its first cycle until
+        it catches up, if ever (seen: 50 s, then the command watchdog; docs/emulator.md)."""
         dt = self.dt
         perf = time.perf_counter
         t0 = perf()
