@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import can
 import numpy as np
@@ -26,6 +29,49 @@ from anklebot_hil.loop.driver import drive
 from firmware_sim.firmware import Firmware
 
 RATE = 200.0
+
+
+@dataclass
+class PacedPair:
+    """A daemon and a paced emulator thread on ``virtual`` buses, each pacing off the other's frames."""
+
+    fw: Firmware
+    daemon: Daemon
+    cmd_sync: FrameSync  # the emulator's: MOTOR_CMD
+    tick_sync: FrameSync  # the daemon's firmware clock: LOAD_CELL
+    stop: threading.Event = field(default_factory=threading.Event)
+    timing: dict[str, float] = field(default_factory=dict)  # run_realtime's, once the thread has ended
+    started: float = 0.0  # perf_counter() just before the emulator thread started
+
+
+@contextmanager
+def paced_pair(**run_kwargs: float) -> Iterator[PacedPair]:
+    """Starts the emulator thread (``run_realtime(wait_command=..., **run_kwargs)``); on exit stops it
+    (joined) and closes both sockets and buses."""
+    d_bus, f_bus, _, _, channel = virtual_buses()
+    fw = Firmware(PROFILE, 1, f_bus, seed=0, rate_hz=RATE)
+    daemon = Daemon(PROFILE, d_bus, rate_hz=RATE, experiment=1, user=1, duration_s=60.0, sim_link=fw)
+    ids = daemon.proto.ids
+    pair = PacedPair(fw, daemon, FrameSync("virtual", channel, ids["MOTOR_CMD"]),
+                     FrameSync("virtual", channel, ids["LOAD_CELL"]))  # fmt: skip
+
+    def run_fw() -> None:
+        pair.timing.update(fw.run_realtime(pair.stop, wait_command=pair.cmd_sync.wait, **run_kwargs))
+
+    fw_thread = threading.Thread(target=run_fw, daemon=True)
+    try:
+        pair.started = time.perf_counter()
+        fw_thread.start()
+        yield pair
+        pair.stop.set()
+        fw_thread.join(10)
+    finally:
+        pair.stop.set()
+        pair.cmd_sync.close()
+        pair.tick_sync.close()
+        daemon.close()
+        d_bus.shutdown()
+        f_bus.shutdown()
 
 
 def test_frame_sync_sees_only_its_id_and_leaves_the_main_socket_its_frames():
@@ -50,26 +96,14 @@ def test_frame_sync_sees_only_its_id_and_leaves_the_main_socket_its_frames():
 
 
 def test_paced_emulator_follows_a_stalling_daemon_without_tripping_its_watchdog():
-    d_bus, f_bus, _, _, channel = virtual_buses()
-    fw = Firmware(PROFILE, 1, f_bus, seed=0, rate_hz=RATE)
-    assert fw.watchdog_ticks == 4  # 20 ms at 200 Hz: a 30 ms stall would trip a free-running node
-    daemon = Daemon(PROFILE, d_bus, rate_hz=RATE, experiment=1, user=1, duration_s=60.0, sim_link=fw)
-    cmd_sync = FrameSync("virtual", channel, daemon.proto.ids["MOTOR_CMD"])
-    tick_sync = FrameSync("virtual", channel, daemon.proto.ids["LOAD_CELL"])
-    stop = threading.Event()
-    timing: dict[str, float] = {}
-
-    def run_fw() -> None:
-        timing.update(fw.run_realtime(stop, wait_command=cmd_sync.wait, pace_timeout_s=5.0))
-
-    fw_thread = threading.Thread(target=run_fw, daemon=True)
     n = 1200
     theta, ref = np.zeros(n), np.zeros(n)
-    try:
-        fw_thread.start()
+    with paced_pair(pace_timeout_s=5.0) as p:
+        fw, daemon, cmd_sync = p.fw, p.daemon, p.cmd_sync
+        assert fw.watchdog_ticks == 4  # 20 ms at 200 Hz: a 30 ms stall would trip a free-running node
         assert daemon.wait_for_firmware(timeout_s=10.0)
-        tick_sync.flush()
-        clock = FirmwareClock(daemon.ts, tick_sync.wait, timeout_s=5.0)
+        p.tick_sync.flush()
+        clock = FirmwareClock(daemon.ts, p.tick_sync.wait, timeout_s=5.0)
         ticks0 = fw.tick_count
         skipped0 = cmd_sync.skipped
 
@@ -80,15 +114,7 @@ def test_paced_emulator_follows_a_stalling_daemon_without_tripping_its_watchdog(
             return False
 
         assert drive(daemon, clock, n_cycles=n, after_cycle=after_cycle) == n
-        stop.set()
-        fw_thread.join(10)
-    finally:
-        stop.set()
-        cmd_sync.close()
-        tick_sync.close()
-        daemon.close()
-        d_bus.shutdown()
-        f_bus.shutdown()
+    timing = p.timing
     stats = fw.stats()["counters"]
     assert not any(k.startswith("watchdog_trips") for k in stats), stats
     assert fw.fault_word == 0
@@ -169,41 +195,18 @@ def test_a_paced_emulator_ticks_slowly_until_its_first_command():
     that decodes more slowly than the full-rate stream still empties its queue before its first cycle
     (the vcan check once saw a 50 s first cycle, then the watchdog); once commanded, a tick per
     command. Counted in ticks against an upper bound from the elapsed time: a loaded host makes fewer."""
-    d_bus, f_bus, _, _, channel = virtual_buses()
-    fw = Firmware(PROFILE, 1, f_bus, seed=0, rate_hz=RATE)
-    daemon = Daemon(PROFILE, d_bus, rate_hz=RATE, experiment=1, user=1, duration_s=60.0, sim_link=fw)
-    cmd_sync = FrameSync("virtual", channel, daemon.proto.ids["MOTOR_CMD"])
-    tick_sync = FrameSync("virtual", channel, daemon.proto.ids["LOAD_CELL"])
-    stop = threading.Event()
-    timing: dict[str, float] = {}
     idle_s = 0.05
-
-    def run_fw() -> None:
-        timing.update(
-            fw.run_realtime(stop, wait_command=cmd_sync.wait, pace_timeout_s=5.0, pace_idle_s=idle_s)
-        )
-
-    fw_thread = threading.Thread(target=run_fw, daemon=True)
     n = 100
-    try:
-        t0 = time.perf_counter()
-        fw_thread.start()
+    with paced_pair(pace_timeout_s=5.0, pace_idle_s=idle_s) as p:
+        fw, daemon, cmd_sync = p.fw, p.daemon, p.cmd_sync
         assert daemon.wait_for_firmware(timeout_s=10.0)  # one frame of each kind is enough
         time.sleep(0.4)
-        before, wall = fw.tick_count, time.perf_counter() - t0
+        before, wall = fw.tick_count, time.perf_counter() - p.started
         assert 1 <= before <= wall / idle_s + 2, (before, wall)  # at its rate: RATE * wall (> 80)
-        tick_sync.flush()
-        clock = FirmwareClock(daemon.ts, tick_sync.wait, timeout_s=5.0)
+        p.tick_sync.flush()
+        clock = FirmwareClock(daemon.ts, p.tick_sync.wait, timeout_s=5.0)
         assert drive(daemon, clock, n_cycles=n) == n
-        stop.set()
-        fw_thread.join(10)
-    finally:
-        stop.set()
-        cmd_sync.close()
-        tick_sync.close()
-        daemon.close()
-        d_bus.shutdown()
-        f_bus.shutdown()
+    timing = p.timing
     stats = fw.stats()["counters"]
     assert not any(k.startswith("watchdog_trips") for k in stats), stats
     ticks = fw.tick_count - before
