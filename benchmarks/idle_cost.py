@@ -24,6 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from loopunit import loop_unit  # noqa: E402
+from realtime_demo import us_list  # noqa: E402
 
 from anklebot_hil.app.session import make_bus_pair  # noqa: E402
 from anklebot_hil.device.profile import load_profile  # noqa: E402
@@ -72,14 +73,15 @@ def session(idle_s: float, spin: bool, seconds: float) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--idle-us", default="100,200,350", help="idle before each cycle (us), comma-separated")
+    ap.add_argument(
+        "--idle-us", type=us_list, default="100,200,350", help="idle before each cycle (us), comma-separated"
+    )
     ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per session")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
     a = ap.parse_args()
     if a.cpu is not None:
         os.sched_setaffinity(0, {a.cpu})
-    idles = [float(x) for x in a.idle_us.split(",")]
     lu = loop_unit()
     print(f"{a.seconds:g} s lockstep sessions, Experiment 1, no log; loop unit {lu:.3f} s")
     print("compute p50 (p99) in us; each idle slept, then spun, back to back; lu = loop units")
@@ -87,7 +89,7 @@ def main() -> None:
     print(" ".join(f"{name:>{w}}" for name, w in cols) + f" {'spun ulu':>9}")
     session(0.0, False, 0.5)  # warm-up: imports, the observers' first builds
     for r in range(1, a.rounds + 1):
-        for us in [0.0, *idles]:
+        for us in [0.0, *a.idle_us]:
             slept = session(us * 1e-6, False, a.seconds)
             spun = session(us * 1e-6, True, a.seconds) if us else slept
             cells = [f"{c['p50_us']:.0f} ({c['p99_us']:.0f})" for c in (slept, spun)]

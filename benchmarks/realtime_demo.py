@@ -347,14 +347,15 @@ def report_round(runs: dict[str, dict], lu: float, rate: float) -> dict[str, boo
     return verdicts
 
 
-def _us_list(text: str) -> list[float]:
-    """``--control-us 0,25,50``: work budgets in us, each >= 0."""
+def us_list(text: str) -> list[float]:
+    """An argparse type for a comma-separated list of durations in us, each >= 0 (``--control-us 0,25,50``
+    here, ``--idle-us`` of idle_cost.py)."""
     try:
         out = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
     if any(x < 0 for x in out):
-        raise argparse.ArgumentTypeError(f"work budgets must be >= 0 us: {text!r}")
+        raise argparse.ArgumentTypeError(f"durations must be >= 0 us: {text!r}")
     return out
 
 
@@ -368,7 +369,7 @@ def main() -> None:
     ap.add_argument("--log", action="store_true", help="also demo+log: demo --realtime with its MCAP log")
     ap.add_argument("--control", action="store_true", help="also control: emulator + fixed work")
     ap.add_argument(
-        "--control-us", type=_us_list, default=[], metavar="US,US,...",
+        "--control-us", type=us_list, default=[], metavar="US,US,...",
         help="also a control run per fixed work budget (us per cycle): overruns against cycle length",
     )  # fmt: skip
     a = ap.parse_args()

@@ -103,11 +103,11 @@ def test_the_control_sweep_runs_are_yardsticks_too(rd: ModuleType, capsys) -> No
 def test_control_budgets_parse_or_say_why(rd: ModuleType) -> None:
     import argparse
 
-    assert rd._us_list("0, 25,50.5") == [0.0, 25.0, 50.5]
+    assert rd.us_list("0, 25,50.5") == [0.0, 25.0, 50.5]
     with pytest.raises(argparse.ArgumentTypeError, match="comma-separated list of numbers"):
-        rd._us_list("25,fast")
+        rd.us_list("25,fast")
     with pytest.raises(argparse.ArgumentTypeError, match=">= 0 us"):
-        rd._us_list("50,-1")
+        rd.us_list("50,-1")
 
 
 def test_the_overrun_rate_ratio_says_what_few_counts_can_tell(rd: ModuleType, capsys) -> None:
