@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated
 
 import orjson
 import typer
 
+from anklebot_hil.app import cli_values as cv
+from anklebot_hil.app.cli_values import fail as _fail
 from anklebot_hil.device.profile import DEFAULT_PROFILE, Profile, ProfileError, load_profile
 
 app = typer.Typer(
@@ -29,11 +31,6 @@ from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (
 app.add_typer(identify_app, name="identify")
 
 
-def _fail(msg: str, code: int = 2) -> NoReturn:
-    typer.secho(msg, err=True, fg=typer.colors.RED)
-    raise typer.Exit(code)
-
-
 def _load_profile(path: Path) -> Profile:
     try:
         return load_profile(path)
@@ -43,24 +40,36 @@ def _load_profile(path: Path) -> Profile:
 
 @app.command()
 def demo(
-    experiment: Annotated[int, typer.Option("--experiment", "-e", min=1, max=3, help="1 sine, 2/3 gait")] = 1,
-    user: Annotated[int, typer.Option("--user", "-u", min=1, help="synthetic user 1-6")] = 1,
-    duration: Annotated[float | None, typer.Option(help="seconds (default: the protocol's)")] = None,
+    experiment: Annotated[
+        int,
+        typer.Option("--experiment", "-e", parser=cv.integer("--experiment", 1, 3), help="1 sine, 2/3 gait"),
+    ] = 1,
+    user: Annotated[
+        int, typer.Option("--user", "-u", parser=cv.integer("--user", 1), help="synthetic user 1-6")
+    ] = 1,
+    duration: Annotated[
+        float | None, typer.Option(parser=cv.seconds("--duration"), help="seconds (default: the protocol's)")
+    ] = None,
     realtime: Annotated[
         bool, typer.Option("--realtime", help="wall-clock 2 kHz instead of lockstep")
     ] = False,
-    seed: Annotated[int, typer.Option(help="emulator seed")] = 0,
+    seed: Annotated[int, typer.Option(parser=cv.seed(), help="emulator seed")] = 0,
     output: Annotated[Path, typer.Option("--output", "-o", help="output directory")] = Path("runs"),
-    rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
+    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
-    fault: Annotated[list[str] | None, typer.Option(help="emulator fault, e.g. drop:encoder@2.0+0.5")] = None,
+    fault: Annotated[
+        list[str] | None, typer.Option(parser=cv.fault_spec, help="emulator fault, e.g. drop:encoder@2.0+0.5")
+    ] = None,
     log: Annotated[bool, typer.Option("--log/--no-log", help="write an MCAP session log")] = True,
     zenoh: Annotated[bool, typer.Option("--zenoh/--no-zenoh", help="publish on Zenoh (loopback)")] = False,
     zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
     rt_priority: Annotated[
         int | None,
-        typer.Option(help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)"),
+        typer.Option(
+            parser=cv.fifo_priority("--rt-priority"),
+            help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)",
+        ),
     ] = None,
     emulator: Annotated[
         str | None,
@@ -77,18 +86,15 @@ def demo(
     """
     from anklebot_hil.app.demo import run_demo
     from anklebot_hil.app.preflight import preflight_demo
-    from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 
     if emulator is not None and emulator not in ("process", "thread"):
         _fail(f"--emulator {emulator!r}: expected 'process' or 'thread'")
     if emulator is not None and not realtime:
         _fail("--emulator applies to --realtime only (lockstep runs the emulator in-process)")
     prof = _load_profile(profile)
+    cv.check_rate(prof, rate)  # before the I/O process and the emulator start
     try:
-        check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
-    except BusLoadError as exc:
-        _fail(f"refusing to start: {exc}")
     except ProfileError as exc:
         _fail(str(exc))
     summary = run_demo(
@@ -123,7 +129,9 @@ def demo(
 @app.command()
 def run(
     config: Annotated[Path, typer.Option("--config", "-c", help="daemon config (TOML)")],
-    duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
+    duration: Annotated[
+        float | None, typer.Option(parser=cv.seconds("--duration"), help="stop after this many seconds")
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
 ) -> None:
     """The service entry point: bus, profile, Zenoh and logs from the config file."""
@@ -145,7 +153,9 @@ def run(
 def monitor(
     connect: Annotated[str, typer.Option(help="Zenoh endpoint of the daemon")] = "tcp/127.0.0.1:7447",
     device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
-    duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
+    duration: Annotated[
+        float | None, typer.Option(parser=cv.seconds("--duration"), help="stop after this many seconds")
+    ] = None,
     plain: Annotated[bool, typer.Option("--plain", help="one text line per second (no full screen)")] = False,
 ) -> None:
     """Live terminal dashboard: a Zenoh subscriber in its own process."""
@@ -231,13 +241,19 @@ def study(
     output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path("reports/study"),
     users: Annotated[str, typer.Option(help="users, e.g. 1-6 or 1,3")] = "1-6",
     experiments: Annotated[str, typer.Option(help="experiments, e.g. 1,2,3")] = "1,2,3",
-    seed: Annotated[int, typer.Option(help="study seed (per-session seeds derive from it)")] = 0,
+    seed: Annotated[
+        int, typer.Option(parser=cv.seed(), help="study seed (per-session seeds derive from it)")
+    ] = 0,
     duration: Annotated[
-        float | None, typer.Option(min=0.5, help="seconds per session (default: the protocol's)")
+        float | None,
+        typer.Option(
+            parser=cv.seconds("--duration", 0.5, lo_open=False),
+            help="seconds per session (default: the protocol's)",
+        ),
     ] = None,
     workers: Annotated[int | None, typer.Option(min=1, help="worker processes (default: CPUs)")] = None,
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
-    rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
+    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
     emulator_profile: Annotated[
         Path | None,
@@ -246,8 +262,9 @@ def study(
     plant_seed: Annotated[
         int | None,
         typer.Option(
+            parser=cv.seed("--plant-seed"),
             help="emulated robot and users drawn from this seed in every session: the ones "
-            "'identify --seed S' measured (default: drawn per session)"
+            "'identify --seed S' measured (default: drawn per session)",
         ),
     ] = None,
 ) -> None:
@@ -259,7 +276,7 @@ def study(
 
     from anklebot_hil.app.study import run_study
 
-    _load_profile(profile)
+    cv.check_rate(_load_profile(profile), rate)
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
     console = Console(stderr=True)
     t0 = time.perf_counter()
@@ -307,7 +324,11 @@ def analyze(
         "reports/analyze"
     ),
     drop: Annotated[
-        float, typer.Option(min=0.0, help="seconds dropped at the start of each mode segment")
+        float,
+        typer.Option(
+            parser=cv.seconds("--drop", lo_open=False),
+            help="seconds dropped at the start of each mode segment",
+        ),
     ] = 2.0,
 ) -> None:
     """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
@@ -328,7 +349,11 @@ def replay(
     file: Annotated[Path, typer.Argument(help="a session MCAP file", exists=True, dir_okay=False)],
     set_: Annotated[
         list[str] | None,
-        typer.Option("--set", help="observer.param=value, e.g. kf_int.q=0.5 or gmo_act.K_I=8 (repeatable)"),
+        typer.Option(
+            "--set",
+            parser=cv.observer_set,
+            help="observer.param=value, e.g. kf_int.q=0.5 or gmo_act.K_I=8 (repeatable)",
+        ),
     ] = None,
     output: Annotated[
         Path | None, typer.Option("--output", "-o", help="write the replayed session here (MCAP)")

@@ -12,6 +12,7 @@ from rich.table import Table
 
 from anklebot_hil.app.session import run_emulated
 from anklebot_hil.device.profile import Profile
+from anklebot_hil.io.atomic import os_error_text, write_atomic
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 
@@ -118,7 +119,7 @@ def run_demo(
         for k in ("mcap_stats", "zenoh", "error"):
             if k in closed:
                 summary[k] = closed[k]
-        (output / "summary.json").write_bytes(orjson.dumps(summary, option=orjson.OPT_INDENT_2))
+        write_summary(output, summary, console)
         console.print(f"stopped by {interrupted}; outputs closed: {summary['outputs']}")
         return summary
     summary = result.summary
@@ -127,13 +128,33 @@ def run_demo(
         summary["error"] = closed["error"]
     if "zenoh" in closed:
         summary["zenoh"] = closed["zenoh"]
-    (output / "summary.json").write_bytes(
-        orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)
-    )
-    summary["outputs"]["summary"] = str(output / "summary.json")
+    written = write_summary(output, summary, console)
+    if written is not None:
+        summary["outputs"]["summary"] = written
     if not quiet:
         print_summary(summary, console)
     return summary
+
+
+def write_summary(output: Path, summary: dict, console: Console) -> str | None:
+    """``output/summary.json``, written atomically (:func:`~anklebot_hil.io.atomic.write_atomic`).
+
+    A write that fails (disk full, I/O error) is ``LOG_WRITE_FAILED``, as for the MCAP log: one line on
+    the console and in the summary's ``error`` (the demo exits 5, docs/shutdown-and-errors.md), the
+    previous file left as it was, and the summary still returned (``--json`` prints it). Returns the
+    path written, or None.
+    """
+    path = output / "summary.json"
+    try:
+        write_atomic(path, orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY))
+    except OSError as exc:
+        why = os_error_text(exc)
+        msg = f"LOG_WRITE_FAILED: summary {path} not written ({why}); any previous one is unchanged"
+        console.print(f"[red]{msg}")
+        summary["error"] = f"{summary['error']}; {msg}" if "error" in summary else msg
+        summary["summary_write_failed"] = why
+        return None
+    return str(path)
 
 
 def print_summary(s: dict, console: Console) -> None:

@@ -41,6 +41,9 @@ FRICTION_EXP, IMPEDANCE_EXP = 90, 91  # experiment numbers in the record/log
 Progress = Callable[[float, float], None]
 
 
+MIN_FRF_DURATION_S = 8.0  # the shortest perturbation record the FRF fit accepts
+
+
 class IdentifyError(ValueError):
     """A request refused before anything moved; the message says why."""
 
@@ -397,8 +400,10 @@ def identify_impedance(
     part (left uncompensated), subtracted from the fitted damping; default: the profile's.
     """
     m = check_impedance(profile, user, mode, amplitude)
-    if duration_s < 8.0:
-        raise IdentifyError(f"duration {duration_s} s too short for the FRF (need >= 8 s)")
+    if duration_s < MIN_FRF_DURATION_S:
+        raise IdentifyError(
+            f"duration {duration_s} s too short for the FRF (need >= {MIN_FRF_DURATION_S:g} s)"
+        )
     fc = profile.friction.coulomb_nm if coulomb_nm is None else coulomb_nm
     fv = profile.friction.viscous_nms_per_rad if viscous_nms is None else viscous_nms
     fs = 2000.0

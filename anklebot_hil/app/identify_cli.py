@@ -7,11 +7,21 @@ from typing import Annotated
 
 import typer
 
+from anklebot_hil.app import cli_values as cv
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
 
 identify_app = typer.Typer(help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True)
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
 OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory")]
+SeedOpt = Annotated[int, typer.Option(parser=cv.seed(), help="emulator seed")]
+
+
+def _frf_duration(value: object) -> float:
+    """``--duration``: finite, at least what the FRF fit needs (``identify.MIN_FRF_DURATION_S``)."""
+    from anklebot_hil.app.identify import MIN_FRF_DURATION_S
+
+    parse = cv.seconds("--duration", MIN_FRF_DURATION_S, lo_open=False, why="the FRF fit's shortest record")
+    return parse(value)  # type: ignore[return-value]
 
 
 def _profile(path: Path):  # noqa: ANN202
@@ -41,9 +51,19 @@ def _refused(exc: Exception) -> None:
 @identify_app.command()
 def friction(
     profile: ProfileOpt = DEFAULT_PROFILE,
-    slope: Annotated[list[float] | None, typer.Option(help="ramp slope h, N m/s (repeat)")] = None,
-    theta_max: Annotated[float | None, typer.Option(help="ramp end angle, rad")] = None,
-    seed: int = 0,
+    slope: Annotated[
+        list[float] | None,
+        typer.Option(
+            parser=cv.number("--slope", 0.0, lo_open=True, unit="N m/s"), help="ramp slope h, N m/s (repeat)"
+        ),
+    ] = None,
+    theta_max: Annotated[
+        float | None,
+        typer.Option(
+            parser=cv.number("--theta-max", 0.0, lo_open=True, unit="rad"), help="ramp end angle, rad"
+        ),
+    ] = None,
+    seed: SeedOpt = 0,
     output: OutOpt = Path("identification"),
 ) -> None:
     """Eq. 5 torque ramps in open-loop torque mode, both directions, each slope."""
@@ -76,9 +96,14 @@ def impedance(
     user: Annotated[str, typer.Option("--user")],
     mode: Annotated[str, typer.Option("--mode", help="passive | resistive")],
     profile: ProfileOpt = DEFAULT_PROFILE,
-    duration: Annotated[float, typer.Option(help="perturbation length, s")] = 60.0,
-    amplitude: Annotated[float, typer.Option(help="perturbation peak, N m")] = 7.7,
-    seed: int = 0,
+    duration: Annotated[float, typer.Option(parser=_frf_duration, help="perturbation length, s")] = 60.0,
+    amplitude: Annotated[
+        float,
+        typer.Option(
+            parser=cv.number("--amplitude", 0.0, lo_open=True, unit="N m"), help="perturbation peak, N m"
+        ),
+    ] = 7.7,
+    seed: SeedOpt = 0,
     output: OutOpt = Path("identification"),
 ) -> None:
     """Random-torque perturbation at theta_ref = 0 and the Eq. 6 fit (uses the profile's friction)."""
@@ -112,9 +137,11 @@ def impedance(
 def all_(
     profile: ProfileOpt = DEFAULT_PROFILE,
     output: OutOpt = Path("identification"),
-    duration: Annotated[float, typer.Option(help="perturbation length per run, s (paper: 60)")] = 60.0,
+    duration: Annotated[
+        float, typer.Option(parser=_frf_duration, help="perturbation length per run, s (paper: 60)")
+    ] = 60.0,
     user: Annotated[list[str] | None, typer.Option(help="users (default: all in the profile)")] = None,
-    seed: int = 0,
+    seed: SeedOpt = 0,
     compare_study: Annotated[
         bool,
         typer.Option(
@@ -124,7 +151,11 @@ def all_(
         ),
     ] = False,
     study_duration: Annotated[
-        float | None, typer.Option(min=0.5, help="seconds per study session (default: the protocol's)")
+        float | None,
+        typer.Option(
+            parser=cv.seconds("--study-duration", 0.5, lo_open=False),
+            help="seconds per study session (default: the protocol's)",
+        ),
     ] = None,
 ) -> None:
     """Friction once, then every user x passive, resistive; writes identified.toml + report.md."""

@@ -12,6 +12,12 @@ from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
 from anklebot_hil.observers.base import ObserverParams
 from anklebot_hil.safety.config import SafetyConfig
 
+#: [loop].rate_hz and every --rate: at 50 Hz the loop sends one MOTOR_CMD per 20 ms firmware command
+#: watchdog (``emulator.watchdog_ms``); the upper end is further capped by the CAN bus load
+#: (``device/busload.py``; 2 127 Hz on the packaged 1 Mbit/s profile)
+RATE_MIN_HZ, RATE_MAX_HZ = 50.0, 5000.0
+MAX_DURATION_S = 24 * 3600.0  #: [experiment].duration_s and every --duration
+
 
 class _Strict(BaseModel):
     """No unknown keys, no silent coercion ("12" is not 12), finite numbers only (issue #16)."""
@@ -38,7 +44,7 @@ class SimBusConfig(BusConfig):
 
 
 class LoopConfig(_Strict):
-    rate_hz: float = Field(default=2000.0, ge=50.0, le=5000.0)
+    rate_hz: float = Field(default=2000.0, ge=RATE_MIN_HZ, le=RATE_MAX_HZ)
     # realtime: wall-clock deadlines (the lab default); lockstep: simulated, as fast as possible;
     # firmware: one cycle per firmware tick, started by its `sync_frame` (loop.clock.FirmwareClock)
     clock: Literal["realtime", "lockstep", "firmware"] = "realtime"
@@ -53,7 +59,7 @@ class LoopConfig(_Strict):
 class ExperimentConfig(_Strict):
     number: int = Field(default=1, ge=1, le=3)
     user: int = Field(default=1, ge=1)
-    duration_s: float | None = Field(default=None, gt=0, le=24 * 3600)
+    duration_s: float | None = Field(default=None, gt=0, le=MAX_DURATION_S)
     autostart: bool = True
     ramp_s: float = Field(default=2.0, ge=0, le=30)
 

@@ -25,7 +25,6 @@ writes the summary and indexes. A killed file is read with :mod:`anklebot_hil.io
 from __future__ import annotations
 
 import contextlib
-import errno
 import logging
 import os
 import platform
@@ -43,6 +42,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from anklebot_hil.core.record import COL, RecordRing, record_fields
+from anklebot_hil.io.atomic import os_error_text
 from anklebot_hil.io.mcap_fast_add import AddMessage, fast_add_message
 from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
 from anklebot_hil.io.ports import AuditSource, FrameSource
@@ -380,8 +380,8 @@ class McapLogger:
     def _write_failed(self, exc: OSError) -> None:
         """Disk full, file too large, I/O error: stop logging (once, one warning), keep what is on disk."""
         self.errors += 1
-        name = errno.errorcode.get(exc.errno or 0, type(exc).__name__)
-        self.write_failed = f"{name}: {exc.strerror or exc}"
+        self.write_failed = os_error_text(exc)
+        name = self.write_failed.partition(":")[0]
         self.last_error = self.write_failed
         log.warning("mcap logger: cannot write %s (%s): logging stopped, the loop goes on", self.path, name)
         if self.on_write_failed is not None:

@@ -23,6 +23,8 @@ from pathlib import Path
 import orjson
 import zenoh
 
+from anklebot_hil.io.atomic import write_atomic
+
 OPERATOR_USER = "operator"
 OBSERVER_USER = "observer"
 USERS_FILE = "zenoh-users.txt"
@@ -42,16 +44,8 @@ def credentials_dir(path: str | Path | None = None) -> Path:
 
 
 def _write_private(path: Path, data: bytes, mode: int) -> None:
-    """Create ``path`` with ``mode`` from the start (no window where it is world-readable)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.unlink(missing_ok=True)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-    try:
-        os.write(fd, data)
-        os.fchmod(fd, mode)  # umask may have narrowed it; never widens beyond ``mode``
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
+    """Create ``path`` with ``mode`` from the start (no window where it is world-readable), atomically."""
+    write_atomic(path, data, mode)  # a temporary file created 0600, then ``mode``, renamed over ``path``
 
 
 def init_credentials(directory: str | Path | None = None, *, force: bool = False) -> Path:
