@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import json
 import resource
@@ -60,6 +61,7 @@ def fake_host(files: dict[str, str] | None = None, ip: object = CAN0_IP_JSON, **
         read=lambda p: fs.get(p),
         run=run,
         exists=lambda p: p in fs,
+        is_dir=lambda p: fs.get(p) == "",  # "" marks a directory in the fake file system
         glob=lambda pat: [k.lstrip("/") for k in fs if k.endswith("scaling_governor")],
         af_can=lambda: None,
         getrlimit=lambda r: (
@@ -192,6 +194,27 @@ def test_log_dir_checks():
     denied = fake_host(writable=lambda p: "Permission denied")
     assert by_name(run_checks(LAB, denied))["log directory"].status == "fail"
     assert by_name(run_checks(LAB, fake_host(disk_free=lambda p: 2**20)))["log directory"].status == "fail"
+
+
+def test_log_dir_that_is_a_file_is_said_so():
+    """A file where [log].dir should be: doctor says so and does not advise chown."""
+    afile = fake_host({"/var/lib/anklebot-hil": "not a directory\n"}, writable=lambda p: "Not a directory")
+    c = by_name(run_checks(LAB, afile))["log directory"]
+    assert (c.status, c.detail) == ("fail", "/var/lib/anklebot-hil is a file, not a directory")
+    assert "chown" not in c.fix and "[log].dir" in c.fix
+    under = dataclasses.replace(LAB, log_dir=Path("/var/lib/anklebot-hil/logs"))
+    c = by_name(run_checks(under, afile))["log directory"]
+    assert c.status == "fail" and "a parent (/var/lib/anklebot-hil) is a file, not a directory" in c.detail
+
+
+def test_doctor_on_a_real_log_dir_file(tmp_path):
+    afile = tmp_path / "logs"
+    afile.write_text("x")
+    cfg = tmp_path / "daemon.toml"
+    cfg.write_text(f'[bus]\ninterface = "virtual"\n[zenoh]\nenabled = false\n[log]\ndir = "{afile}"\n')
+    code, lines = run_doctor(cfg)
+    i = lines.index(f"[FAIL] log directory: {afile} is a file, not a directory")
+    assert code != 0 and "chown" not in lines[i + 1], lines
 
 
 ZENOH_JSON5 = """

@@ -3,12 +3,16 @@ the logger stops cleanly with what it has, the file is recoverable, the summary 
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import resource
+import subprocess
+import sys
 from pathlib import Path
 
 from anklebot_hil.io.mcap_recover import read_session_info, recover
 
+CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 LIMIT_BYTES = 300_000  # ~0.3 s of a 2 kHz session
 
 
@@ -105,3 +109,68 @@ def test_log_write_failure_raises_a_warn_flag_in_records_status_and_close(tmp_pa
     assert r["status_log"] == {"write_failed": True}
     assert r["error"] and "stopped early (EFBIG" in r["error"] and "anklebot-hil recover" in r["error"], r
     print(f"LOG_WRITE_FAILED from cycle {r['first']} of {r['cycles']}")
+
+
+# --- the end-of-session summary on a full disk (issue #36, point 7) ---------------------------------
+SUMMARY_LIMIT = 2_000  # bytes: a demo's summary.json is ~6 kB
+
+
+def _demo_under_limit(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    """The real console script, its files limited to SUMMARY_LIMIT bytes (writes fail with EFBIG, as
+    on a full disk; pipes are not limited, so --json still reaches stdout)."""
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (SUMMARY_LIMIT, resource.RLIM_INFINITY))
+
+    cmd = [CLI, "demo", "--no-log", "--duration", "0.2", "-o", str(out), *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, preexec_fn=limit)
+
+
+def test_summary_on_a_full_disk_is_log_write_failed_exit_5_and_the_old_file_intact(tmp_path: Path) -> None:
+    old = b'{"previous": "session", "cycles": 400}\n'
+    (tmp_path / "summary.json").write_bytes(old)
+    res = _demo_under_limit(tmp_path, "--json")
+    assert res.returncode == 5, res.stderr  # the documented "could not be written" code
+    assert "Traceback" not in res.stderr
+    summary = json.loads(res.stdout)  # --json prints the summary although the file could not be written
+    assert summary["cycles"] == 400
+    assert summary["error"].startswith(f"LOG_WRITE_FAILED: summary {tmp_path / 'summary.json'} not written")
+    assert summary["summary_write_failed"] == "EFBIG: File too large"
+    assert "summary" not in summary["outputs"]
+    assert (tmp_path / "summary.json").read_bytes() == old  # never truncated, never half-written
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]  # no temporary file left
+
+    res = _demo_under_limit(tmp_path)  # the human-readable run says it on stderr
+    assert res.returncode == 5 and "Traceback" not in res.stderr
+    assert "LOG_WRITE_FAILED: summary" in res.stderr and "EFBIG" in res.stderr, res.stderr
+    assert (tmp_path / "summary.json").read_bytes() == old
+
+
+def test_write_atomic_leaves_the_old_file_on_enospc(tmp_path: Path, monkeypatch) -> None:
+    """ENOSPC in the middle of the data: the error is raised, the old file and directory unchanged."""
+    import errno
+    import os
+
+    from anklebot_hil.io import atomic
+
+    path = tmp_path / "summary.json"
+    path.write_bytes(b"old")
+    real_write = os.write
+
+    def full(fd: int, data) -> int:
+        if len(data) > 4:
+            real_write(fd, bytes(data[:4]))  # a partial write, then the disk is full
+            return 4
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(atomic.os, "write", full)
+    try:
+        atomic.write_atomic(path, b"new content, longer than the old")
+    except OSError as exc:
+        assert atomic.os_error_text(exc) == "ENOSPC: No space left on device"
+    else:
+        raise AssertionError("ENOSPC not raised")
+    monkeypatch.undo()
+    assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["summary.json"]
+    atomic.write_atomic(path, b"new")
+    assert path.read_bytes() == b"new" and path.stat().st_mode & 0o777 == 0o644

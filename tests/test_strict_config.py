@@ -9,6 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import can
 import pytest
 from typer.testing import CliRunner
 
@@ -199,6 +200,9 @@ def start_refusals(tmp: Path) -> list[tuple[str, list[str], str, str]]:
             "cannot create",
         ),
     ]
+    missing_dbc = write_config(tmp / "c6")
+    missing_dbc.write_text(missing_dbc.read_text().replace("[bus]\n", f'[bus]\ndbc = "{tmp / "nope.dbc"}"\n'))
+    run_cases.append(("run missing bus.dbc", missing_dbc, "bus.dbc", f"{tmp / 'nope.dbc'}: file not found"))
     for name, cfg, field, reason in run_cases:
         cases.append((name, ["run", "--config", str(cfg)], f"{cfg}: {field}", reason))
     missing_profile = write_config(tmp / "c5")
@@ -217,7 +221,7 @@ def start_refusals(tmp: Path) -> list[tuple[str, list[str], str, str]]:
 
 
 def test_unusable_files_and_dirs_refused_before_anything_starts(tmp_path: Path) -> None:
-    for d in ("c1", "c2", "c3", "c4", "c5"):
+    for d in ("c1", "c2", "c3", "c4", "c5", "c6"):
         (tmp_path / d).mkdir()
     for name, args, start, reason in start_refusals(tmp_path):
         res = CliRunner().invoke(app, args)
@@ -237,6 +241,18 @@ def test_missing_dbc_is_one_line(tmp_path: Path) -> None:
         check_dbc(broken)
     assert str(exc.value).startswith(f"installation: protocol DBC: {broken}: cannot load DBC")
     assert "\n" not in str(exc.value)
+
+
+def test_missing_bus_dbc_names_the_config_file_and_field(tmp_path: Path) -> None:
+    """``[bus].dbc`` that does not exist: ``run`` and ``doctor`` say FILE: bus.dbc: PATH: file not found."""
+    cfg = write_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace("[bus]\n", '[bus]\ndbc = "nope.dbc"\n'))  # relative to cfg
+    want = f"{cfg}: bus.dbc: {tmp_path / 'nope.dbc'}: file not found"
+    res = CliRunner().invoke(app, ["run", "--config", str(cfg)])
+    assert res.exit_code == 2 and res.output.strip() == want, res.output
+    code, lines = run_doctor(cfg)
+    assert code != 0 and f"[FAIL] config: {want}" in lines, lines
+    assert f"[ OK ] python-can: version {can.__version__}, interface 'virtual'" in lines  # the file's bus
 
 
 def test_real_process_exit_code_and_no_traceback(tmp_path: Path) -> None:

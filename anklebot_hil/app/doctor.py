@@ -121,6 +121,7 @@ class Host:
     read: Callable[[str], str | None] = _read
     run: Callable[[Sequence[str]], tuple[int, str]] = _run
     exists: Callable[[str], bool] = os.path.exists
+    is_dir: Callable[[str], bool] = os.path.isdir
     glob: Callable[[str], list[str]] = field(
         default=lambda pattern: sorted(map(str, Path("/").glob(pattern)))
     )
@@ -173,14 +174,13 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
         from anklebot_hil.device.config import load_config
     except ImportError:  # pragma: no cover - the lead's module is part of the package
         load_config = None  # type: ignore[assignment]
-    try:
+    s = Settings(source=str(path))  # the file's settings once loaded: later checks use them even if
+    try:  # the preflight below refuses (e.g. a missing [bus].dbc)
         if load_config is not None:
             from anklebot_hil.app.preflight import preflight_config
             from anklebot_hil.device.profile import load_profile
 
             cfg = load_config(path)
-            if Path(cfg.profile).exists():  # the same refusal as `run` (dirs: doctor's own checks)
-                preflight_config(cfg, load_profile(cfg.profile), path, check_dirs=False)
             s = Settings(
                 interface=cfg.bus.interface,
                 channel=cfg.bus.channel,
@@ -199,15 +199,15 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
             )
             if s.bitrate is None:
                 s.bitrate = _profile_bitrate(cfg.profile)
+            if Path(cfg.profile).exists():  # the same refusal as `run` (dirs: doctor's own checks)
+                preflight_config(cfg, load_profile(cfg.profile), path, check_dirs=False)
         else:
             s = _settings_from_toml(path)
     except Exception as exc:  # ProfileError, OSError, TOMLDecodeError: all mean "fix the file"
         from anklebot_hil.device.profile import ProfileError
 
         msg = str(exc) if isinstance(exc, ProfileError) else f"{path}: {exc}"  # as `run` prints it
-        return Settings(source=str(path)), Check(
-            "config", "fail", msg, "fix the config file (schema: anklebot_hil/device/config.py)"
-        )
+        return s, Check("config", "fail", msg, "fix the config file (schema: anklebot_hil/device/config.py)")
     return s, Check("config", "ok", f"{path} loaded ({s.interface} {s.channel}, {s.rate_hz:g} Hz)")
 
 
@@ -674,8 +674,13 @@ def check_log_dir(host: Host, s: Settings) -> Check:
             name, "ok", "MCAP logging disabled" if s.source.endswith(".toml") else "no [log].dir to check"
         )
     d = str(s.log_dir)
+    not_dir = "point [log].dir at a directory (or move the file away)"
+    if host.exists(d) and not host.is_dir(d):
+        return Check(name, "fail", f"{d} is a file, not a directory", not_dir)
     if not host.exists(d):
         parent = str(Path(d).parent)
+        if host.exists(parent) and not host.is_dir(parent):
+            return Check(name, "fail", f"{d}: a parent ({parent}) is a file, not a directory", not_dir)
         if host.exists(parent) and host.writable(parent) is None:
             return Check(name, "ok", f"{d} will be created (parent writable)")
         return Check(

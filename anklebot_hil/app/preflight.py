@@ -36,13 +36,16 @@ def check_file(path: Path | str, source: Path | str, field: str) -> None:
         raise ProfileError(f"{source}: {field}: {p}: not readable")
 
 
-def check_dbc(path: Path = DEFAULT_DBC) -> None:
-    """The protocol DBC ships with the package: missing or broken means a damaged install."""
-    check_file(path, "installation", "protocol DBC")
+def check_dbc(
+    path: Path = DEFAULT_DBC, source: Path | str = "installation", field: str = "protocol DBC"
+) -> None:
+    """A DBC that must exist and load: the packaged one (missing or broken means a damaged install) or
+    the config's ``[bus].dbc``."""
+    check_file(path, source, field)
     try:
         load_dbc(path)
     except ProtocolError as exc:
-        raise ProfileError(f"installation: protocol DBC: {exc}") from None
+        raise ProfileError(f"{source}: {field}: {exc}") from None
 
 
 def check_output_dir(path: Path | str, source: Path | str, field: str) -> None:
@@ -76,6 +79,8 @@ def preflight_config(
     """Everything ``run --config`` needs that validation of the file alone cannot see (``doctor``
     passes ``check_dirs=False``: it must not create the log directory)."""
     check_dbc()
+    if cfg.bus.dbc is not None:
+        check_dbc(cfg.bus.dbc, source, "bus.dbc")
     check_user(profile, cfg.experiment.user, source, "experiment.user")
     if cfg.zenoh.enabled:
         check_file(cfg.zenoh.config, source, "zenoh.config")
