@@ -1,5 +1,5 @@
 """PEP 517 build backend: setuptools' own, plus mypy (mypyc) when ``ANKLEBOT_HIL_MYPYC=1`` asks for the
-compiled hot path (``setup.py``, docs/hot-path.md "Compiled hot path"). Without the variable the build
+compiled hot path (``setup.py``, docs/hot-path.md "The compiled build"). Without the variable the build
 and the wheel are exactly setuptools' pure-Python ones. Either way, extensions left in ``build/`` by an
 earlier build are removed first (:func:`drop_stale_extensions`)."""
 

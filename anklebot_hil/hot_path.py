@@ -1,7 +1,7 @@
 """Which build of the loop's hot path is running: pure Python, or compiled by mypyc.
 
 ``ANKLEBOT_HIL_MYPYC=1 pip install .`` compiles :data:`COMPILED_MODULES` with mypyc (``setup.py``; the
-same source, no second implementation; docs/hot-path.md "Compiled hot path"). Records are bit-identical
+same source, no second implementation; docs/hot-path.md "The compiled build"). Records are bit-identical
 either way (tests/test_install_wheel.py). ``anklebot-hil doctor`` and the demo's summary say which
 build is in use; a dev checkout with a compiled module older than its source is flagged (the import
 system would load the stale extension, not the edited ``.py``).

@@ -9,8 +9,8 @@ take turns (A B, B A, ...) running the same lockstep session (Experiment 1, user
 both see the same host drift. Prints each side's minimum and median wall, the compiled/pure ratio
 per pair (median, min, max), the build each worker reports (``anklebot_hil.hot_path``), and whether
 their records are bit-identical (sha256, the wall-clock ``compute_s`` column zeroed). Also in loop units
-(1 lu = a 10^6-iteration ``s += i`` loop timed in this run). Not a test: docs/hot-path.md, "Compiled hot
-path".
+(1 lu = a 10^6-iteration ``s += i`` loop timed in this run). Not a test: docs/hot-path.md, "The compiled
+build".
 """
 
 from __future__ import annotations

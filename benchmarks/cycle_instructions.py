@@ -19,7 +19,7 @@ An instruction count is not a time (numpy's and BLAS's instructions retire faste
 interpreter's), but it does not drift 4x with the hour as wall-clock figures do here: use it to decide
 whether a change to the cycle helped, and the A/B wall-clock benchmarks for what a user sees. Needs
 ``valgrind``; about 50x slower than a normal run, so simulated seconds, not minutes. Not a test:
-docs/hot-path.md, "Round 7".
+docs/hot-path.md, "How to measure".
 """
 
 from __future__ import annotations

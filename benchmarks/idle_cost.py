@@ -10,7 +10,7 @@ Each ``S`` is idled by sleeping (``time.sleep``: the CPU halts, on a VM the vCPU
 and then, back to back, by spinning on the clock (the CPU stays busy), with their ratio: if a sleep
 makes the next cycle slower and a spin of the same length does not, the cost is the idle CPU's (lost
 caches, branch predictors, the host's core), not the passing time. Also in loop units
-(1 lu = a 10^6-iteration ``s += i`` loop timed in this run). Not a test: docs/hot-path.md, "Round 14".
+(1 lu = a 10^6-iteration ``s += i`` loop timed in this run). Not a test: docs/hot-path.md, "Measured".
 """
 
 from __future__ import annotations

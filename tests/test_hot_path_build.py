@@ -1,4 +1,4 @@
-"""The optional mypyc build (setup.py, anklebot_hil/hot_path.py, docs/hot-path.md "Compiled hot path"):
+"""The optional mypyc build (setup.py, anklebot_hil/hot_path.py, docs/hot-path.md "The compiled build"):
 what the build compiles, how the running build is detected (and a stale extension flagged), what
 doctor says, the build backend's requirements, and the frozen dataclasses' pickling that the compiled
 classes need. The compiled wheel itself is built and compared bit for bit in tests/test_install_wheel.py

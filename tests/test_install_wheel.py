@@ -192,7 +192,7 @@ print(json.dumps({"wrong": wrong, "prebuilt": sorted(n for n, c in p.codecs.item
 
 
 def test_compiled_wheel_records_are_bit_identical_to_pure_python(tmp_path: Path) -> None:
-    """``ANKLEBOT_HIL_MYPYC=1 pip install .`` (docs/hot-path.md, "Compiled hot path") into a fresh venv:
+    """``ANKLEBOT_HIL_MYPYC=1 pip install .`` (docs/hot-path.md, "The compiled build") into a fresh venv:
     every module of ``COMPILED_MODULES`` imports as an extension, doctor and the demo say so, a
     faulted 3 s session's records hash the same as this (pure-Python) checkout's, and the protocol
     keeps its error contract there."""

@@ -3,7 +3,7 @@ writes into them (and reads from the link) never page-fault.
 
 np.zeros leaves a large array's pages unmapped until first written; the loop's first write into each
 2 MiB (a transparent huge page) then stalled it ~3 ms, a few late cycles each (docs/hot-path.md,
-"Round 12"). Counted with the thread's minor page faults (getrusage), not with a clock.
+"Rules"). Counted with the thread's minor page faults (getrusage), not with a clock.
 
 The interpreter's own memory can fault too (a new obmalloc arena's first pages, a kernel busy with
 memory work: a full suite on a loaded VM counted 3-5 once). So each check builds a fresh object up to

@@ -73,7 +73,7 @@ def demo(
     """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default.
 
     With --realtime the loop runs on the wall clock and the emulator in its own process
-    (docs/hot-path.md, "Emulator process"); lockstep keeps both in one process.
+    (docs/hot-path.md, "The pieces"); lockstep keeps both in one process.
     """
     from anklebot_hil.app.demo import run_demo
     from anklebot_hil.app.preflight import preflight_demo
@@ -354,7 +354,7 @@ def replay(
     same = res.identical
     n = len(res.records)
     if all(same.values()):
-        console.print(f"{n} cycles replayed: all six estimates identical to the recorded ones (bit for bit)")
+        console.print(f"{n} cycles replayed: all {len(same)} estimates identical to the recorded ones (bit for bit)")
     else:
         diff = res.max_abs_diff()
         changed = ", ".join(f"{c} (max |Δ| {diff[c]:.3g} N m)" for c, ok in same.items() if not ok)

@@ -772,7 +772,7 @@ def check_hot_path() -> Check:
 
     b = hot_path_build()
     n = len(COMPILED_MODULES)
-    how = "ANKLEBOT_HIL_MYPYC=1 pip install . (docs/hot-path.md, 'Compiled hot path')"
+    how = "ANKLEBOT_HIL_MYPYC=1 pip install . (docs/hot-path.md, 'The compiled build')"
     if b.stale:
         stale = ", ".join(b.stale)
         return Check("hot path", "warn", f"compiled module(s) older than their source: {stale}",

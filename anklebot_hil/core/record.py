@@ -132,7 +132,7 @@ class RecordRing:
         self.capacity = capacity
         # every page written here, before any loop runs: np.zeros leaves them unmapped, and the loop's
         # first write into each 2 MiB (a transparent huge page: 7 282 rows) faulted it in, a ~3 ms stall
-        # and up to 7 late cycles in realtime (docs/hot-path.md, "Round 12")
+        # and up to 7 late cycles in realtime (docs/hot-path.md, "The pieces")
         self.buf = np.empty((capacity, n_fields()), dtype=np.float64)
         self.buf.fill(0.0)
         self.head = 0  # rows written so far (monotonic)

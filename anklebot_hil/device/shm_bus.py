@@ -116,7 +116,7 @@ class ShmBus(can.BusABC):
         buf = self.shm.buf
         assert buf is not None
         # every page of both rings mapped here, not by the loop's first frames through them (80 minor
-        # faults in its first 0.2 s; docs/hot-path.md, "Round 12"): the creator writes the zeros the
+        # faults in its first 0.2 s; docs/hot-path.md, "The pieces"): the creator writes the zeros the
         # kernel gave it, the peer (frames may already be in flight) reads one byte of each page
         if create:
             buf[: 2 * rb] = bytes(2 * rb)

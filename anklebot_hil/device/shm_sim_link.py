@@ -5,7 +5,7 @@ what no real robot sends: the plant's ground truth for the records (never read f
 reference the simulated patient sees. In one process the daemon calls the firmware object (the
 :class:`~anklebot_hil.loop.daemon.SimLink` protocol). Across processes they crossed as SIM_TRUTH_A/B
 and SIM_DISPLAY frames on a second shared-memory CAN link; those frames were about a quarter of the
-realtime cycle (``benchmarks/cycle_phases.py``, docs/hot-path.md "Round 13"). Here they are values in
+realtime cycle (``benchmarks/cycle_phases.py``, docs/hot-path.md "The pieces"). Here they are values in
 one small named block instead. A lab's emulator on SocketCAN (``python -m firmware_sim`` and the
 service's ``[sim_bus]``) keeps the frames: this is a transport between two processes of one host.
 
@@ -73,7 +73,7 @@ class ShmSimLink:
         buf = self.shm.buf
         assert buf is not None
         if create:
-            buf[:BLOCK_BYTES] = bytes(BLOCK_BYTES)  # every page mapped now (docs/hot-path.md "Round 12")
+            buf[:BLOCK_BYTES] = bytes(BLOCK_BYTES)  # every page mapped now (docs/hot-path.md "Rules")
         self._buf = buf
         self._mv = buf[:BLOCK_BYTES]
         self._idx = self._mv.cast("q")

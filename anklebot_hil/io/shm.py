@@ -53,7 +53,7 @@ class SharedRecordRing(RecordRing):
         if self._owner:
             self._words[0] = 0
             self._words[1] = 0
-            self.buf[:] = 0.0  # also maps every page before the loop writes (docs/hot-path.md, "Round 12")
+            self.buf[:] = 0.0  # also maps every page before the loop writes (docs/hot-path.md, "Rules")
 
     @property
     def head(self) -> int:  # type: ignore[override]
@@ -127,7 +127,7 @@ class SharedCanLog:
         if self._owner:
             self._words[0] = 0
             # every page mapped here, not by the loop's first frame into it (as SharedRecordRing's
-            # zero fill; docs/hot-path.md, "Round 12")
+            # zero fill; docs/hot-path.md, "Rules")
             np.ndarray((capacity * _SLOT.size,), dtype=np.uint8, buffer=self._slots).fill(0)
         self._h = self._tail = int(self._words[0])
         self._pack = _SLOT.pack_into

@@ -97,7 +97,7 @@ def split_cpus(allowed: set[int] | frozenset[int]) -> tuple[frozenset[int], froz
     (the record drainer): a helper holding the GIL on the emulator's CPU is preempted there by the
     emulator's SCHED_FIFO ticks, and the loop then waits for the GIL until the tick ends (a priority
     inversion through the GIL, seen in ftrace as 150-300 µs GIL waits at the deadline:
-    docs/hot-path.md "Round 10"). On the loop's own CPU the loop preempts such a helper, which then
+    docs/hot-path.md "The pieces"). On the loop's own CPU the loop preempts such a helper, which then
     runs on as soon as the loop blocks on the GIL, and hands it over at its next bytecode boundary.
     """
     if len(allowed) < 2:
