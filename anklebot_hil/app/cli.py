@@ -354,7 +354,8 @@ def replay(
     same = res.identical
     n = len(res.records)
     if all(same.values()):
-        console.print(f"{n} cycles replayed: all {len(same)} estimates identical to the recorded ones (bit for bit)")
+        k = len(same)
+        console.print(f"{n} cycles replayed: all {k} estimates identical to the recorded ones (bit for bit)")
     else:
         diff = res.max_abs_diff()
         changed = ", ".join(f"{c} (max |Δ| {diff[c]:.3g} N m)" for c, ok in same.items() if not ok)
