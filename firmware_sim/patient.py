@@ -136,6 +136,11 @@ class Patient:
     def delay_samples(self) -> int:
         return self._n
 
+    @property
+    def resist_stiffness_nm_rad(self) -> float:
+        """k_r of the delayed resistance (N m/rad): ``resist_stiffness_fraction`` x the resistive K."""
+        return self._kr
+
     def _intent(self, mode: int, theta: float, dtheta: float, ref: float, dref: float) -> float:
         pp = self.pp
         if mode == Mode.RESISTIVE:

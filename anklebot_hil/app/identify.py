@@ -476,7 +476,7 @@ def _effective_fit(run: Run, mode: Mode, x: np.ndarray, theta: np.ndarray, fs: f
     b_h, k_h = p.impedance[mode]
     a, v = foot_iv.derivatives(theta, fs)
     n = pat.delay_samples
-    kr, br = pat._kr, pat.pp.resist_damping_nms
+    kr, br = pat.resist_stiffness_nm_rad, pat.pp.resist_damping_nms
     delayed = np.zeros_like(theta)
     delayed[n:] = kr * theta[:-n] + br * v[:-n] if n else kr * theta + br * v
     y_eff = p.foot_inertia * a + b_h * v + k_h * theta + delayed

@@ -24,7 +24,7 @@ from anklebot_hil.app.session import Collector
 from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 from anklebot_hil.device.config import BusConfig, DaemonConfig
 from anklebot_hil.device.frame_sync import FrameSync
-from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.device.profile import Profile
 from anklebot_hil.device.protocol import Protocol, ProtocolError
 from anklebot_hil.evaluation.streaming_summary import StreamingSummary
 from anklebot_hil.evaluation.summary import bus_load_dict, session_summary
@@ -249,7 +249,7 @@ def _status_line(d: Daemon) -> str:
     sf = d.supervisor
     latched = ",".join(sf.flag_names(sf.latched)) or "none"
     return (
-        f"exp {exp.number if exp else '-'} user {d.user} mode {Mode(d._mode).name.lower()} "
+        f"exp {exp.number if exp else '-'} user {d.user} mode {d.mode.name.lower()} "
         f"{'running' if d.running else 'idle'}; loop p99 late {tm['lateness']['p99_us']:.0f}us "
         f"overruns {tm['overruns']}; latched {latched}; dropped {sum(d.counters.lost.values())}"
         + ("; LOG WRITE FAILED (LOG_WRITE_FAILED)" if d.log_write_failed else "")

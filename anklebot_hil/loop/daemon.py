@@ -292,7 +292,7 @@ class Daemon:
         try:
             params = obs.params.model_copy(update={field_name: value})
             params = type(obs.params).model_validate(params.model_dump())
-            obs._check_params(params)
+            obs.check_params(params)
         except (ValueError, TypeError) as exc:
             return False, f"{observer}.{param} = {value}: {exc}"
 
@@ -359,6 +359,11 @@ class Daemon:
     def begin_shutdown(self) -> None:
         """SIGTERM: ramp the torque to zero, then disable the motor (see :class:`ShutdownRamp`)."""
         self.ramp.start()
+
+    @property
+    def mode(self) -> Mode:
+        """The patient mode in force (the schedule's, or the operator's override)."""
+        return Mode(self._mode)
 
     @property
     def shutdown_done(self) -> bool:

@@ -261,6 +261,10 @@ class Observer(ABC):
         self._plan = plan
         self._on_model(old, plan)
 
+    def check_params(self, params: ObserverParams) -> None:
+        """Raise ``ValueError`` for parameters unusable at this ``ts`` (beyond the pydantic bounds)."""
+        self._check_params(params)
+
     def prepare_params(self, params: ObserverParams) -> dict[NominalModel, Any]:
         """Build the caches for ``params`` for every known model (pure; may run off the loop thread)."""
         self._check_params(params)
