@@ -31,6 +31,9 @@ from anklebot_hil.device.shm_sim_link import NAME_PREFIX as SIM_PREFIX
 from anklebot_hil.device.shm_sim_link import ShmSimLink, ShmSimLinkSpec, create_sim_link
 
 PROFILE = load_profile()
+#: wall-clock sessions on a shared host: the frame/timing stops are relaxed past their physical bounds
+#: (a stall of a second is not what these tests are about), which only a test profile allows
+TEST_RIG = PROFILE.model_copy(update={"unsafe_for_testing": True})
 RELAXED = {
     "missing_after_cycles": 200,
     "fw_status_timeout_cycles": 1000,
@@ -83,7 +86,7 @@ def test_realtime_session_with_emulator_process_tracks_and_reports_firmware_stat
     rate, duration = 500.0, 4.0
     cpus_before, t_before = os.sched_getaffinity(0), time.perf_counter()
     res = run_emulated(
-        PROFILE,
+        TEST_RIG,
         experiment=2,  # gait, passive throughout
         duration_s=duration,
         rate_hz=rate,
@@ -143,7 +146,7 @@ def test_fifo_session_puts_the_emulator_on_its_own_cpus_and_restores_the_loops(m
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # SCHED_FIFO not permitted: the split happens all the same
         res = run_emulated(
-            PROFILE, experiment=2, duration_s=2.0, rate_hz=500.0, realtime=True, emulator="process",
+            TEST_RIG, experiment=2, duration_s=2.0, rate_hz=500.0, realtime=True, emulator="process",
             safety=RELAXED, emulator_profile=_patient_firmware_profile(), rt_priority=1, progress=progress,
         )  # fmt: skip
     fw = res.summary["firmware"]

@@ -61,8 +61,9 @@ def _sigkill_attempt() -> None:
     # loaded host stall for several ms now and then, and this test is about the firmware's watchdog.
     relaxed = {"missing_after_cycles": 200, "clock_jump_periods": 1e6, "overrun_stop_cycles": 10_000}
     relaxed["fw_status_timeout_cycles"] = 10_000  # a paced emulator slower than the loop sends fewer
+    test_rig = PROFILE.model_copy(update={"unsafe_for_testing": True})  # lifts [safety]'s bounds
     daemon = Daemon(
-        PROFILE, d_bus, experiment=1, user=1, duration_s=30.0, sim_link=fw, realtime=True, safety=relaxed
+        test_rig, d_bus, experiment=1, user=1, duration_s=30.0, sim_link=fw, realtime=True, safety=relaxed
     )
     last_cmd = {"wall": 0.0, "tick": -1}
     trips: list[dict] = []

@@ -67,8 +67,9 @@ configs = st.builds(
     SafetyConfig,
     torque_limit_fraction=st.floats(0.05, 1.0),
     rate_limit_exempt_toward_zero=st.booleans(),
-    fw_fault_states=st.lists(st.integers(0, 8), max_size=3).map(tuple),
-    fault_stop_mask=st.integers(0, (1 << 64) - 1),
+    # any allowed config: the FAULT state and the 32 latched-fault bits always stop (safety/config.py)
+    fw_fault_states=st.lists(st.integers(0, 8), max_size=3).map(lambda s: (3, *s)),
+    fault_stop_mask=st.integers(0, (1 << 32) - 1).map(lambda hi: hi << 32 | 0xFFFF_FFFF),
 )
 
 

@@ -6,6 +6,7 @@ import pytest
 
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor, ramp_factor
+from anklebot_hil.safety.config import MAX_STOP_CYCLES
 
 TS = 0.0005
 
@@ -61,7 +62,8 @@ def test_rejects_bad_parameters() -> None:
 
 def test_ramp_through_supervisor_and_stop_still_overrides() -> None:
     # constant synthetic sensor values would be frozen sensors (safety/plausibility.py): that check off
-    cfg = SafetyConfig(shutdown_ramp_s=0.01, frozen_identical_frames=20_000, frozen_encoder_frames=20_000)
+    n = MAX_STOP_CYCLES  # the largest allowed: more frames than this test runs
+    cfg = SafetyConfig(shutdown_ramp_s=0.01, frozen_identical_frames=n, frozen_encoder_frames=n)
     sup = Supervisor(load_profile(), TS, cfg)
     ramp = ShutdownRamp(TS, cfg.shutdown_ramp_s)
     inp = sup.new_input()

@@ -26,6 +26,7 @@ from anklebot_hil.safety import (
     Supervisor,
     severity_of,
 )
+from anklebot_hil.safety.config import MAX_STOP_CYCLES
 from anklebot_hil.safety.flags import BY_NAME
 
 TS = 0.0005
@@ -36,10 +37,11 @@ BASE_TAU = 2.0  # healthy steady request (constant, so no rate limiting)
 
 
 #: the frozen-sensor checks are stateful over many new frames of a noisy signal: the constant synthetic
-#: input below would *be* a frozen sensor, so they are off here (their max thresholds) and tested with
+#: input below would *be* a frozen sensor, so they are off here (their largest allowed thresholds, one
+#: second of frames at the fastest loop rate: more than any test here runs) and tested with
 #: their own inputs and with the emulator (test_safety_plausibility.py, test_faults_lockstep.py)
 FROZEN = ("ENC_FROZEN", "CUR_FROZEN", "LC_FROZEN")
-NO_FROZEN = {"frozen_identical_frames": 20_000, "frozen_encoder_frames": 20_000}
+NO_FROZEN = {"frozen_identical_frames": MAX_STOP_CYCLES, "frozen_encoder_frames": MAX_STOP_CYCLES}
 GENERIC = [n for n in NAMES if n not in FROZEN]
 
 
@@ -399,11 +401,12 @@ def test_observer_bad_mask_names_the_estimate() -> None:
 
 
 def test_fault_word_split_by_stop_mask() -> None:
-    sup, inp = make(fault_stop_mask=0x0F)
-    inp.fw_fault_word = 0x10
+    """Bits 0-31 (latched faults) always stop; of the informational bits 32-63 the mask picks."""
+    sup, inp = make(fault_stop_mask=0xFFFF_FFFF | 1 << 40)
+    inp.fw_fault_word = 1 << 33
     d = sup.evaluate(inp)
     assert d.flags == MASK["FW_FAULT_MINOR"] and d.motor_enable
-    inp.fw_fault_word = 0x11
+    inp.fw_fault_word = 1 << 33 | 1 << 40
     d = sup.evaluate(inp)
     assert d.flags & MASK["FW_FAULT"] and not d.motor_enable
 

@@ -108,7 +108,7 @@ def write_config(
 
 BAD_CONFIGS = [  # (extra TOML, field, reason)
     ("[safety]\noverspeed_factr = 2.0\n", "safety.overspeed_factr", "Extra inputs are not permitted"),
-    ("[safety]\noverspeed_factor = 9.0\n", "safety.overspeed_factor", "less than or equal to 5"),
+    ("[safety]\noverspeed_factor = 9.0\n", "safety.overspeed_factor", "9 is outside the allowed range [1, 2]"),
     ("[safety]\nshutdown_ramp_s = inf\n", "safety.shutdown_ramp_s", "finite"),
     ('[safety]\nstale_after_cycles = "3"\n', "safety.stale_after_cycles", "valid integer"),
     ("[observers]\ngmo_ki = 5.0\n", "observers.gmo_ki", "Extra inputs are not permitted"),

@@ -70,11 +70,21 @@ def _reason(exc: OSError) -> str:
     return exc.strerror or errno.errorcode.get(exc.errno or 0, str(exc))
 
 
+def check_not_unsafe(profile: Profile, profile_path: Path | str) -> None:
+    """The service never runs a profile whose safety bounds are lifted (device/bounds.py)."""
+    if profile.unsafe_for_testing:
+        raise ProfileError(
+            f"{profile_path}: unsafe_for_testing: true is outside the allowed range [false] (lifts the "
+            "safety bounds: tests and demo only, the service refuses to start with it)"
+        )
+
+
 def preflight_config(
     cfg: DaemonConfig, profile: Profile, source: Path | str, check_dirs: bool = True
 ) -> None:
     """Everything ``run --config`` needs that validation of the file alone cannot see (``doctor``
     passes ``check_dirs=False``: it must not create the log directory)."""
+    check_not_unsafe(profile, cfg.profile)
     check_dbc()
     check_user(profile, cfg.experiment.user, source, "experiment.user")
     if cfg.zenoh.enabled:

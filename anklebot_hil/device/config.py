@@ -5,12 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from anklebot_hil.device.bounds import bounds_lifted, fmt, out_of_range
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, format_validation_error, load_toml
 from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
 from anklebot_hil.observers.base import ObserverParams
-from anklebot_hil.safety.config import SafetyConfig
+from anklebot_hil.safety.config import MAX_LOOP_HZ, STOP_WITHIN_S, SafetyConfig
 
 
 class _Strict(BaseModel):
@@ -38,7 +39,7 @@ class SimBusConfig(BusConfig):
 
 
 class LoopConfig(_Strict):
-    rate_hz: float = Field(default=2000.0, ge=50.0, le=5000.0)
+    rate_hz: float = Field(default=2000.0, ge=50.0, le=MAX_LOOP_HZ)
     # realtime: wall-clock deadlines (the lab default); lockstep: simulated, as fast as possible;
     # firmware: one cycle per firmware tick, started by its `sync_frame` (loop.clock.FirmwareClock)
     clock: Literal["realtime", "lockstep", "firmware"] = "realtime"
@@ -80,6 +81,16 @@ class DaemonConfig(_Strict):
     log: LogConfig = LogConfig()
     safety: SafetyConfig = SafetyConfig()  # typed tables: a typo is a "file: field: reason" error
     observers: ObserverParams = ObserverParams()
+
+    @model_validator(mode="after")
+    def _stops_within_a_second(self) -> DaemonConfig:
+        """Each count-based stop of ``[safety]`` fires within STOP_WITHIN_S at ``[loop].rate_hz``."""
+        most = STOP_WITHIN_S * self.loop.rate_hz
+        for name, value in self.safety.stop_cycle_fields().items():
+            if value > most and not bounds_lifted():
+                why = f"a stop within {STOP_WITHIN_S:g} s at loop.rate_hz = {fmt(self.loop.rate_hz)}"
+                raise out_of_range(value, f"(0, {fmt(most)}] cycles", why, field=f"safety.{name}")
+        return self
 
     def resolve_paths(self, base: Path) -> DaemonConfig:
         """Relative paths in a config file are relative to that file's folder."""

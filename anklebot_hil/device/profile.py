@@ -9,10 +9,27 @@ from __future__ import annotations
 import tomllib
 from enum import IntEnum
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ModelWrapValidatorHandler,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
+from anklebot_hil.device.bounds import (
+    ERROR_TYPE,
+    Within,
+    bounds_lifted,
+    fmt,
+    out_of_range,
+    unsafe_for_testing,
+)
 from anklebot_hil.device.resources import DEFAULT_PROFILE
 
 
@@ -31,14 +48,39 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
+#: the fastest a rate limit may let the torque go from 0 to the limit (below: no longer a rate limit)
+FULL_SCALE_MIN_S = 1e-3
+
+
 class Actuator(_Strict):
     """Motor + transmission: joint torque = torque_constant * transmission_ratio * current."""
 
     torque_constant_nm_per_a: float = Field(gt=0)
     transmission_ratio: float = Field(gt=0)
     current_limit_a: float = Field(gt=0)
-    torque_limit_nm: float = Field(gt=0)
-    torque_rate_limit_nm_per_s: float = Field(gt=0)
+    torque_limit_nm: Annotated[
+        float,
+        Within(0.0, 30.0, "N m", "2.5x the profile's 12 N m; the paper's protocol stays within 7.7 N m"),
+    ] = Field(
+        gt=0,
+        description="TORQUE_SAT clip. At most the actuator's peak (current_limit_a x torque constant x "
+        "ratio, checked below) and at most 30 N m: the paper's experiments stay within +-7.7 N m (its "
+        "identification perturbation), the Anklebot profile clips at 12 N m; 30 N m leaves room for another "
+        "ankle robot and stays well below a healthy ankle's maximal voluntary torque (~100 N m)",
+    )
+    torque_rate_limit_nm_per_s: float = Field(
+        gt=0,
+        description="TORQUE_RATE clip: at most torque_limit_nm / 1 ms (0 to full torque in no less than "
+        "1 ms, two cycles at 2 kHz); a faster 'limit' never limits anything",
+    )
+
+    @field_validator("torque_rate_limit_nm_per_s")
+    @classmethod
+    def _rate_is_a_limit(cls, v: float, info: ValidationInfo) -> float:
+        lim = info.data.get("torque_limit_nm")
+        if lim is not None and not bounds_lifted() and v > lim / FULL_SCALE_MIN_S:
+            raise out_of_range(v, f"(0, {fmt(lim / FULL_SCALE_MIN_S)}] N m/s", "torque_limit_nm per 1 ms")
+        return v
 
     @property
     def joint_nm_per_a(self) -> float:
@@ -54,26 +96,81 @@ class Actuator(_Strict):
 
 
 class Encoder(_Strict):
-    counts_per_rev: int = Field(gt=0, le=1 << 24)
-    zero_offset_counts: int = 0
-    velocity_cutoff_hz: float = Field(default=50.0, gt=0)
+    counts_per_rev: Annotated[
+        int, Within(4096, 1 << 24, "counts", "coarser than 1.5 mrad per count blunts the angle checks")
+    ] = Field(
+        gt=0,
+        description="at least 4096 (1.5 mrad per count, a third of the 5 mrad soft-range hysteresis): a "
+        "coarser encoder hides the motion the angle and frozen-encoder checks look for",
+    )
+    zero_offset_counts: int = Field(
+        default=0,
+        description="|offset| < counts_per_rev: an absolute encoder's zero lies within one revolution; "
+        "more shifts every angle check by whole turns",
+    )
+    velocity_cutoff_hz: Annotated[
+        float, Within(5.0, 1000.0, "Hz", "below 5 Hz the filtered velocity lags ankle motion (gait <= 6 Hz)")
+    ] = Field(
+        default=50.0,
+        description="VELOCITY / OVERSPEED see the filtered velocity: below 5 Hz it lags and damps the "
+        "ankle's motion (gait content up to ~6 Hz), so they fire late or never; 1000 Hz is Nyquist at 2 kHz",
+    )
+
+    @field_validator("zero_offset_counts")
+    @classmethod
+    def _within_one_rev(cls, v: int, info: ValidationInfo) -> int:
+        cpr = info.data.get("counts_per_rev")
+        if cpr is not None and not bounds_lifted() and abs(v) >= cpr:
+            raise out_of_range(v, f"({-cpr}, {cpr}) counts", "within one encoder revolution")
+        return v
 
 
 class LoadCell(_Strict):
     """AFO load cell: force (N) on a lever arm (m) gives the interaction torque."""
 
-    range_n: float = Field(gt=0)
-    lever_arm_m: float = Field(gt=0)
-    scale: float = Field(default=1.0, gt=0, description="true N per reported N")
-    offset_n: float = Field(default=0.0, description="tare offset subtracted by the daemon")
+    range_n: Annotated[float, Within(10.0, 2000.0, "N", "AFO cells are rated 10 N to ~2.5 body weights")] = (
+        Field(
+            gt=0,
+            description="LC_OVERLOAD stops above overload_fraction x range, LC_SATURATED caps the torque at range "
+            "x lever arm: a range beyond any AFO force (~2.5 body weights of 80 kg) disables both",
+        )
+    )
+    lever_arm_m: Annotated[
+        float, Within(0.02, 0.3, "m", "the cell sits on the AFO: its lever arm is shorter than a foot")
+    ] = Field(gt=0)
+    scale: Annotated[
+        float, Within(0.5, 2.0, "", "a calibration factor; a cell off by 2x is the wrong cell")
+    ] = Field(default=1.0, gt=0, description="true N per reported N")
+    offset_n: float = Field(
+        default=0.0,
+        description="tare offset subtracted by the daemon; |offset| <= range_n: a tare is what the "
+        "unloaded cell reads, which a working cell reports within its range",
+    )
+
+    @field_validator("offset_n")
+    @classmethod
+    def _within_range(cls, v: float, info: ValidationInfo) -> float:
+        rng = info.data.get("range_n")
+        if rng is not None and not bounds_lifted() and abs(v) > rng:
+            raise out_of_range(v, f"[{fmt(-rng)}, {fmt(rng)}] N", "within the cell's range_n")
+        return v
 
 
 class RangeOfMotion(_Strict):
-    hard_min_rad: float
+    """Joint range (ANGLE_SOFT / ANGLE_HARD) and speed (VELOCITY / OVERSPEED). The hard limits lie
+    within the ankle's anatomical range (about 50 deg plantarflexion, 20-30 deg dorsiflexion)."""
+
+    hard_min_rad: Annotated[
+        float, Within(-0.87, 0.0, "rad", "50 deg plantarflexion, the ankle's anatomical limit")
+    ]
     soft_min_rad: float
     soft_max_rad: float
-    hard_max_rad: float
-    velocity_limit_rad_s: float = Field(gt=0)
+    hard_max_rad: Annotated[
+        float, Within(0.0, 0.61, "rad", "35 deg dorsiflexion, beyond the ankle's anatomical 20-30 deg")
+    ]
+    velocity_limit_rad_s: Annotated[
+        float, Within(0.0, 6.0, "rad/s", "~ the fastest ankle motion in gait (push-off, ~350 deg/s)")
+    ] = Field(gt=0)
 
     @model_validator(mode="after")
     def _ordered(self) -> RangeOfMotion:
@@ -178,9 +275,24 @@ class Can(_Strict):
     max_bus_load: float = Field(default=0.80, gt=0, le=1.0)
 
 
-class Profile(_Strict):
-    """A whole device profile (see ``device_profiles/anklebot.toml``)."""
+#: static friction at most this fraction of the torque limit (the frozen-encoder threshold, a
+#: multiple of it, must stay reachable by the actuator)
+STATIC_FRICTION_MAX_FRACTION = 0.5
 
+
+class Profile(_Strict):
+    """A whole device profile (see ``device_profiles/anklebot.toml``).
+
+    ``unsafe_for_testing = true`` lifts the physical bounds (:mod:`anklebot_hil.device.bounds`) of this
+    profile and of the ``[safety]`` table the daemon builds for it: ``run`` refuses such a profile,
+    ``doctor`` fails it, ``demo`` and tests may use it.
+    """
+
+    unsafe_for_testing: bool = Field(
+        default=False,
+        description="lift the physical bounds of the safety-relevant fields (tests only: the service "
+        "refuses to start with it)",
+    )
     name: str
     description: str = ""
     can: Can = Can()
@@ -195,6 +307,25 @@ class Profile(_Strict):
     emulator: Emulator = Emulator()
     users: dict[str, User] = Field(min_length=1)
     source: Literal["file", "inline"] = "inline"
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _bounds_scope(cls, data: Any, handler: ModelWrapValidatorHandler[Profile]) -> Profile:
+        """Validate the sub-models with the bounds lifted iff the data says ``unsafe_for_testing = true``."""
+        with unsafe_for_testing(isinstance(data, dict) and data.get("unsafe_for_testing") is True):
+            return handler(data)
+
+    @model_validator(mode="after")
+    def _friction_below_torque_limit(self) -> Profile:
+        cap = STATIC_FRICTION_MAX_FRACTION * self.actuator.torque_limit_nm
+        if self.friction.static_nm > cap and not bounds_lifted():
+            raise out_of_range(
+                self.friction.static_nm,
+                f"[0, {fmt(cap)}] N m",
+                "half of actuator.torque_limit_nm: the frozen-encoder threshold must stay reachable",
+                field="friction.static_nm",
+            )
+        return self
 
     def user(self, user_id: int | str) -> User:
         key = str(user_id)
@@ -211,9 +342,20 @@ def format_validation_error(path: Path | str, err: ValidationError) -> str:
     """One line per problem: ``FILE: field.path: reason``."""
     lines = []
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
-        lines.append(f"{path}: {loc}: {e['msg']}")
+        parts = [str(p) for p in e["loc"]]
+        if e["type"] == ERROR_TYPE and e.get("ctx", {}).get("field"):
+            parts.append(e["ctx"]["field"])  # a model validator's bound on one of its fields
+        loc = ".".join(parts) or "<root>"
+        lines.append(f"{path}: {loc}: {e['msg']}{_got(e)}")
     return "\n".join(lines)
+
+
+def _got(e: Any) -> str:
+    """``, got VALUE`` after pydantic's own reasons (a bound refusal names its value already)."""
+    value = e.get("input")
+    if e["type"] == ERROR_TYPE or isinstance(value, dict | list | tuple) or value is None:
+        return ""
+    return f", got {fmt(value) if isinstance(value, float | int) else repr(value)}"
 
 
 def load_toml(path: Path | str) -> dict:

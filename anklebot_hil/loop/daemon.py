@@ -25,6 +25,7 @@ from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.core.timing import LoopTiming
+from anklebot_hil.device.bounds import unsafe_for_testing
 from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.device.protocol import (
     EncodeFailed,
@@ -128,7 +129,9 @@ class Daemon:
         self.ctrl = ImpedanceController(profile)
         self.vel = VelocityFilter(self.ts, profile.encoder.velocity_cutoff_hz)
         self.obs_params = ObserverParams.model_validate(observer_params or {})
-        self.supervisor = Supervisor(profile, self.ts, SafetyConfig.model_validate(safety or {}))
+        with unsafe_for_testing(profile.unsafe_for_testing):  # a test profile lifts [safety]'s bounds too
+            safety_cfg = SafetyConfig.model_validate(safety or {})
+        self.supervisor = Supervisor(profile, self.ts, safety_cfg)
         self.sinp = self.supervisor.input
         self.ramp = ShutdownRamp(self.ts, self.supervisor.config.shutdown_ramp_s)
         self.units = Units.of(profile)  # counts -> rad, A -> N m, N -> N m (the emulator writes the inverse)
