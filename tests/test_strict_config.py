@@ -10,6 +10,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 from typer.testing import CliRunner
 
 from anklebot_hil.app.cli import app
@@ -17,6 +18,7 @@ from anklebot_hil.app.doctor import run_doctor
 from anklebot_hil.app.preflight import check_dbc
 from anklebot_hil.device.config import load_config
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
+from anklebot_hil.safety import SafetyConfig
 
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 BASE = DEFAULT_PROFILE.read_text()
@@ -49,6 +51,37 @@ BAD_PROFILES = [  # (section, key, TOML value, field path in the message, words 
     ("actuator", "torque_limit_nm", '"12"', "actuator.torque_limit_nm", "valid number"),
     ("controller", "friction_feedforward", '"off"', "controller.friction_feedforward", "valid boolean"),
     ("range_of_motion", "soft_max_rad", "0.6", "range_of_motion", "hard_min_rad < soft_min_rad"),
+    # issue #36: values that switched a check off, now outside their physical range (device/bounds.py)
+    (
+        "range_of_motion",
+        "velocity_limit_rad_s",
+        "1e300",
+        "range_of_motion.velocity_limit_rad_s",
+        "1e+300 is outside the allowed range [0, 6] rad/s",
+    ),
+    (
+        "range_of_motion",
+        "hard_max_rad",
+        "1e9",
+        "range_of_motion.hard_max_rad",
+        "1e+09 is outside the allowed range [0, 0.61] rad",
+    ),
+    ("load_cell", "offset_n", "1e12", "load_cell.offset_n", "1e+12 is outside the allowed range [-50, 50] N"),
+    (
+        "encoder",
+        "zero_offset_counts",
+        "99999999999",
+        "encoder.zero_offset_counts",
+        "99999999999 is outside the allowed range (-65536, 65536) counts",
+    ),
+    (
+        "actuator",
+        "torque_rate_limit_nm_per_s",
+        "1e300",
+        "actuator.torque_rate_limit_nm_per_s",
+        "1e+300 is outside the allowed range (0, 12000] N m/s",
+    ),
+    ("friction", "static_nm", "7.0", "friction.static_nm", "7 is outside the allowed range [0, 6] N m"),
 ]
 
 
@@ -108,13 +141,53 @@ def write_config(
 
 BAD_CONFIGS = [  # (extra TOML, field, reason)
     ("[safety]\noverspeed_factr = 2.0\n", "safety.overspeed_factr", "Extra inputs are not permitted"),
-    ("[safety]\noverspeed_factor = 9.0\n", "safety.overspeed_factor", "9 is outside the allowed range [1, 2]"),
+    (
+        "[safety]\noverspeed_factor = 9.0\n",
+        "safety.overspeed_factor",
+        "9 is outside the allowed range [1, 2]",
+    ),
     ("[safety]\nshutdown_ramp_s = inf\n", "safety.shutdown_ramp_s", "finite"),
     ('[safety]\nstale_after_cycles = "3"\n', "safety.stale_after_cycles", "valid integer"),
     ("[observers]\ngmo_ki = 5.0\n", "observers.gmo_ki", "Extra inputs are not permitted"),
     ("[observers]\nkf_q = -1.0\n", "observers.kf_q", "greater than or equal to"),
     ("[observers]\nkf_r = nan\n", "observers.kf_r", "finite"),
     ('[loop]\nrate_hz = "2000"\n', "loop.rate_hz", "valid number"),
+    # issue #36: [safety] values that switched the supervisor off, now outside their physical range
+    (
+        "[safety]\nfault_stop_mask = 0\n",
+        "safety.fault_stop_mask",
+        "0x0 is outside the allowed range masks containing 0xFFFFFFFF",
+    ),
+    (
+        "[safety]\nfw_fault_states = []\n",
+        "safety.fw_fault_states",
+        "[] is outside the allowed range lists containing 3",
+    ),
+    (
+        "[safety]\nfrozen_encoder_margin_nm = 50.0\n",
+        "safety.frozen_encoder_margin_nm",
+        "50 is outside the allowed range [0, 1] N m",
+    ),
+    (
+        "[safety]\nclock_jump_periods = 1e6\n",
+        "safety.clock_jump_periods",
+        "1e+06 is outside the allowed range [1.5, 5000] periods",
+    ),
+    (
+        "[safety]\nclock_jump_periods = 1e300\n",
+        "safety.clock_jump_periods",
+        "1e+300 is outside the allowed range [1.5, 5000] periods",
+    ),
+    (
+        "[safety]\noverrun_stop_cycles = 10000\n",
+        "safety.overrun_stop_cycles",
+        "10000 is outside the allowed range [1, 5000] cycles",
+    ),
+    (  # within the absolute maximum (1 s at 5 kHz) but 4 s at this loop rate
+        "[loop]\nrate_hz = 500.0\n[safety]\nfw_status_timeout_cycles = 2000\n",
+        "safety.fw_status_timeout_cycles",
+        "2000 is outside the allowed range (0, 500] cycles (a stop within 1 s at loop.rate_hz = 500)",
+    ),
 ]
 
 
@@ -246,3 +319,89 @@ def test_real_process_exit_code_and_no_traceback(tmp_path: Path) -> None:
         res = subprocess.run([CLI, *args], capture_output=True, text=True, timeout=120)
         assert res.returncode == 2, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr, res.stderr
+
+
+UNSAFE_REASON = "true is outside the allowed range [false]"
+UNSAFE_LINE = f"unsafe_for_testing: {UNSAFE_REASON}"
+
+
+def rig_profile(tmp: Path, *, unsafe: bool) -> Path:
+    """The default profile with a velocity limit beyond the ankle's (8 rad/s > 6), optionally marked
+    ``unsafe_for_testing = true`` (a top-level key, so before the first table)."""
+    tmp.mkdir()
+    p = profile_with(tmp, "range_of_motion", "velocity_limit_rad_s", "8.0")
+    if unsafe:
+        p.write_text("unsafe_for_testing = true\n" + p.read_text())
+    return p
+
+
+def test_unsafe_for_testing_lifts_the_bounds_for_demo(tmp_path: Path) -> None:
+    bounded, lifted = rig_profile(tmp_path / "a", unsafe=False), rig_profile(tmp_path / "b", unsafe=True)
+    res = CliRunner().invoke(
+        app, ["demo", "--profile", str(bounded), "-o", str(tmp_path / "o1"), "--duration", "1"]
+    )
+    assert res.exit_code == 2
+    one_error_line(
+        res.output,
+        bounded,
+        "range_of_motion.velocity_limit_rad_s",
+        "8 is outside the allowed range [0, 6] rad/s",
+    )
+    prof = load_profile(lifted)
+    assert prof.unsafe_for_testing and prof.range_of_motion.velocity_limit_rad_s == 8.0
+    out = tmp_path / "o2"
+    res = CliRunner().invoke(
+        app, ["demo", "--profile", str(lifted), "-o", str(out), "--duration", "1", "--no-log"]
+    )
+    assert res.exit_code == 0, res.output
+    assert (out / "summary.json").is_file()
+
+
+def test_run_refuses_an_unsafe_profile_and_doctor_fails_it(tmp_path: Path) -> None:
+    prof = rig_profile(tmp_path / "p", unsafe=True)
+    cfg = write_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace(str(DEFAULT_PROFILE), str(prof)))
+    res = CliRunner().invoke(app, ["run", "--config", str(cfg)])
+    assert res.exit_code == 2
+    one_error_line(res.output, prof, "unsafe_for_testing", UNSAFE_REASON)
+    assert not (tmp_path / "logs").exists()  # nothing started
+    code, lines = run_doctor(cfg)
+    assert code == 1
+    assert f"[FAIL] config: {res.output.strip()}" in lines, lines
+    # the real service process: one stderr line, exit 2
+    proc = subprocess.run([CLI, "run", "--config", str(cfg)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.startswith(f"{prof}: {UNSAFE_LINE}"), proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+def test_a_test_profile_lifts_the_safety_bounds_of_its_daemon_only() -> None:
+    from anklebot_hil.app.session import virtual_buses
+    from anklebot_hil.loop.daemon import Daemon
+
+    relaxed = {"clock_jump_periods": 1e6, "overrun_stop_cycles": 10_000, "fault_stop_mask": 0}
+    prof = load_profile()
+    *buses, _ = virtual_buses()
+    d_bus = buses[0]
+    try:
+        with pytest.raises(ValidationError) as exc:
+            Daemon(prof, d_bus, safety=relaxed)
+        assert {e["loc"][0] for e in exc.value.errors()} == set(relaxed)
+        daemon = Daemon(prof.model_copy(update={"unsafe_for_testing": True}), d_bus, safety=relaxed)
+        cfg = daemon.supervisor.config
+        assert (cfg.clock_jump_periods, cfg.overrun_stop_cycles, cfg.fault_stop_mask) == (1e6, 10_000, 0)
+        with pytest.raises(ValidationError):  # the switch does not leak out of the daemon's construction
+            SafetyConfig(clock_jump_periods=1e6)
+    finally:
+        for bus in buses:
+            bus.shutdown()
+
+
+def test_bounds_table_in_docs_is_in_sync() -> None:
+    from anklebot_hil.device.bounds import bounds_table
+    from anklebot_hil.device.profile import Profile
+
+    table = bounds_table(("profile ", Profile), ("[safety] ", SafetyConfig))
+    assert "`range_of_motion.velocity_limit_rad_s` | [0, 6] rad/s" in table
+    assert "`clock_jump_periods` | [1.5, 5000] periods" in table
+    doc = Path(__file__).resolve().parents[1] / "docs" / "safety.md"
+    assert table in doc.read_text(), "docs/safety.md 'Bounded settings' is out of date: paste bounds_table()"

@@ -131,8 +131,8 @@ class LoadCell(_Strict):
     range_n: Annotated[float, Within(10.0, 2000.0, "N", "AFO cells are rated 10 N to ~2.5 body weights")] = (
         Field(
             gt=0,
-            description="LC_OVERLOAD stops above overload_fraction x range, LC_SATURATED caps the torque at range "
-            "x lever arm: a range beyond any AFO force (~2.5 body weights of 80 kg) disables both",
+            description="LC_OVERLOAD stops above overload_fraction x range, LC_SATURATED caps the torque at "
+            "range x lever arm: a range beyond any AFO force (~2.5 body weights of 80 kg) disables both",
         )
     )
     lever_arm_m: Annotated[
