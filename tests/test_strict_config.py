@@ -57,14 +57,14 @@ BAD_PROFILES = [  # (section, key, TOML value, field path in the message, words 
         "velocity_limit_rad_s",
         "1e300",
         "range_of_motion.velocity_limit_rad_s",
-        "1e+300 is outside the allowed range [0, 6] rad/s",
+        "1e+300 is outside the allowed range (0, 6] rad/s",
     ),
     (
         "range_of_motion",
         "hard_max_rad",
         "1e9",
         "range_of_motion.hard_max_rad",
-        "1e+09 is outside the allowed range [0, 0.61] rad",
+        "1e+09 is outside the allowed range (0, 0.61] rad",
     ),
     ("load_cell", "offset_n", "1e12", "load_cell.offset_n", "1e+12 is outside the allowed range [-50, 50] N"),
     (
@@ -345,7 +345,7 @@ def test_unsafe_for_testing_lifts_the_bounds_for_demo(tmp_path: Path) -> None:
         res.output,
         bounded,
         "range_of_motion.velocity_limit_rad_s",
-        "8 is outside the allowed range [0, 6] rad/s",
+        "8 is outside the allowed range (0, 6] rad/s",
     )
     prof = load_profile(lifted)
     assert prof.unsafe_for_testing and prof.range_of_motion.velocity_limit_rad_s == 8.0
@@ -401,7 +401,24 @@ def test_bounds_table_in_docs_is_in_sync() -> None:
     from anklebot_hil.device.profile import Profile
 
     table = bounds_table(("profile ", Profile), ("[safety] ", SafetyConfig))
-    assert "`range_of_motion.velocity_limit_rad_s` | [0, 6] rad/s" in table
+    assert "`range_of_motion.velocity_limit_rad_s` | (0, 6] rad/s" in table
     assert "`clock_jump_periods` | [1.5, 5000] periods" in table
     doc = Path(__file__).resolve().parents[1] / "docs" / "safety.md"
     assert table in doc.read_text(), "docs/safety.md 'Bounded settings' is out of date: paste bounds_table()"
+
+
+def test_the_issue_36_safety_table_is_refused_one_line_per_field(tmp_path: Path) -> None:
+    """The whole ``[safety]`` table that switched the supervisor off: every field refused, one line each."""
+    extra = (
+        "[safety]\nfault_stop_mask = 0\nfw_fault_states = []\nfrozen_encoder_margin_nm = 50.0\n"
+        "clock_jump_periods = 1e6\noverrun_stop_cycles = 10000\n"
+    )
+    cfg = write_config(tmp_path, extra)
+    res = CliRunner().invoke(app, ["run", "--config", str(cfg)])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
+    fields = ["fault_stop_mask", "fw_fault_states", "frozen_encoder_margin_nm", "clock_jump_periods"]
+    fields.append("overrun_stop_cycles")
+    assert sorted(ln.split(": ")[1] for ln in lines) == sorted(f"safety.{f}" for f in fields), lines
+    assert all(ln.startswith(f"{cfg}: ") and "is outside the allowed range" in ln for ln in lines), lines
+    assert not (tmp_path / "logs").exists()

@@ -63,19 +63,25 @@ def out_of_range(value: Any, allowed: str, why: str, field: str = "") -> Pydanti
 
 @dataclass(frozen=True)
 class Within:
-    """Annotated metadata: ``lo <= value <= hi`` (closed), unless :func:`bounds_lifted`."""
+    """Annotated metadata: ``lo <= value <= hi`` (strict at an ``open_*`` end), unless
+    :func:`bounds_lifted`."""
 
     lo: float
     hi: float
     unit: str
     why: str
+    open_lo: bool = False
+    open_hi: bool = False
 
     @property
     def allowed(self) -> str:
-        return f"[{fmt(self.lo)}, {fmt(self.hi)}] {self.unit}".rstrip()
+        lo, hi = "(" if self.open_lo else "[", ")" if self.open_hi else "]"
+        return f"{lo}{fmt(self.lo)}, {fmt(self.hi)}{hi} {self.unit}".rstrip()
 
     def check(self, value: Any) -> Any:
-        if not _LIFTED.get() and not self.lo <= value <= self.hi:
+        above = value > self.lo if self.open_lo else value >= self.lo
+        below = value < self.hi if self.open_hi else value <= self.hi
+        if not _LIFTED.get() and not (above and below):
             raise out_of_range(value, self.allowed, self.why)
         return value
 

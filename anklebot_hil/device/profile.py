@@ -60,7 +60,13 @@ class Actuator(_Strict):
     current_limit_a: float = Field(gt=0)
     torque_limit_nm: Annotated[
         float,
-        Within(0.0, 30.0, "N m", "2.5x the profile's 12 N m; the paper's protocol stays within 7.7 N m"),
+        Within(
+            0.0,
+            30.0,
+            "N m",
+            open_lo=True,
+            why="2.5x the profile's 12 N m; the paper's protocol stays within 7.7 N m",
+        ),
     ] = Field(
         gt=0,
         description="TORQUE_SAT clip. At most the actuator's peak (current_limit_a x torque constant x "
@@ -161,15 +167,22 @@ class RangeOfMotion(_Strict):
     within the ankle's anatomical range (about 50 deg plantarflexion, 20-30 deg dorsiflexion)."""
 
     hard_min_rad: Annotated[
-        float, Within(-0.87, 0.0, "rad", "50 deg plantarflexion, the ankle's anatomical limit")
+        float,
+        Within(-0.87, 0.0, "rad", open_hi=True, why="50 deg plantarflexion, the ankle's anatomical limit"),
     ]
     soft_min_rad: float
     soft_max_rad: float
     hard_max_rad: Annotated[
-        float, Within(0.0, 0.61, "rad", "35 deg dorsiflexion, beyond the ankle's anatomical 20-30 deg")
+        float,
+        Within(
+            0.0, 0.61, "rad", open_lo=True, why="35 deg dorsiflexion, beyond the ankle's anatomical 20-30 deg"
+        ),
     ]
     velocity_limit_rad_s: Annotated[
-        float, Within(0.0, 6.0, "rad/s", "~ the fastest ankle motion in gait (push-off, ~350 deg/s)")
+        float,
+        Within(
+            0.0, 6.0, "rad/s", open_lo=True, why="~ the fastest ankle motion in gait (push-off, ~350 deg/s)"
+        ),
     ] = Field(gt=0)
 
     @model_validator(mode="after")

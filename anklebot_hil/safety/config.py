@@ -53,7 +53,14 @@ class SafetyConfig(BaseModel):
     )
     # load cell
     overload_fraction: Annotated[
-        float, Within(1.0, 1.5, "", "a healthy cell reads at most its range; 1.5x is noise many times over")
+        float,
+        Within(
+            1.0,
+            1.5,
+            "",
+            open_lo=True,
+            why="a healthy cell reads at most its range; 1.5x is noise many times over",
+        ),
     ] = Field(
         default=1.1,
         gt=1.0,
@@ -142,7 +149,7 @@ class SafetyConfig(BaseModel):
     # observers
     observer_bound_nm: Annotated[
         float,
-        Within(0.0, 100.0, "N m", "beyond ~a healthy ankle's voluntary torque: divergence"),
+        Within(0.0, 100.0, "N m", open_lo=True, why="beyond ~a healthy ankle's voluntary torque: divergence"),
     ] = Field(default=50.0, gt=0)
     # loop timing: a loop behind schedule (or a time jump) for longer than the firmware watchdog
     # (20 ms = 40 periods at 2 kHz) stops; shorter gaps are bridged by the firmware holding the last
