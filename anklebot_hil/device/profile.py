@@ -115,7 +115,7 @@ class Encoder(_Strict):
         "more shifts every angle check by whole turns",
     )
     velocity_cutoff_hz: Annotated[
-        float, Within(5.0, 1000.0, "Hz", "below 5 Hz the filtered velocity lags ankle motion (gait <= 6 Hz)")
+        float, Within(5.0, 1000.0, "Hz", "below 5 Hz the filtered velocity lags ankle motion: gait <= 6 Hz")
     ] = Field(
         default=50.0,
         description="VELOCITY / OVERSPEED see the filtered velocity: below 5 Hz it lags and damps the "
@@ -181,7 +181,11 @@ class RangeOfMotion(_Strict):
     velocity_limit_rad_s: Annotated[
         float,
         Within(
-            0.0, 6.0, "rad/s", open_lo=True, why="~ the fastest ankle motion in gait (push-off, ~350 deg/s)"
+            0.0,
+            6.0,
+            "rad/s",
+            open_lo=True,
+            why="about the fastest ankle motion in gait: push-off, ~350 deg/s",
         ),
     ] = Field(gt=0)
 
