@@ -5,17 +5,18 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from anklebot_hil.device.bounds import bounds_lifted, fmt, out_of_range
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, format_validation_error, load_toml
 from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
 from anklebot_hil.observers.base import ObserverParams
-from anklebot_hil.safety.config import SafetyConfig
+from anklebot_hil.safety.config import MAX_LOOP_HZ, STOP_WITHIN_S, SafetyConfig
 
 #: [loop].rate_hz and every --rate: at 50 Hz the loop sends one MOTOR_CMD per 20 ms firmware command
 #: watchdog (``emulator.watchdog_ms``); the upper end is further capped by the CAN bus load
 #: (``device/busload.py``; 2 127 Hz on the packaged 1 Mbit/s profile)
-RATE_MIN_HZ, RATE_MAX_HZ = 50.0, 5000.0
+RATE_MIN_HZ, RATE_MAX_HZ = 50.0, MAX_LOOP_HZ
 MAX_DURATION_S = 24 * 3600.0  #: [experiment].duration_s and every --duration
 
 
@@ -86,6 +87,16 @@ class DaemonConfig(_Strict):
     log: LogConfig = LogConfig()
     safety: SafetyConfig = SafetyConfig()  # typed tables: a typo is a "file: field: reason" error
     observers: ObserverParams = ObserverParams()
+
+    @model_validator(mode="after")
+    def _stops_within_a_second(self) -> DaemonConfig:
+        """Each count-based stop of ``[safety]`` fires within STOP_WITHIN_S at ``[loop].rate_hz``."""
+        most = STOP_WITHIN_S * self.loop.rate_hz
+        for name, value in self.safety.stop_cycle_fields().items():
+            if value > most and not bounds_lifted():
+                why = f"a stop within {STOP_WITHIN_S:g} s at loop.rate_hz = {fmt(self.loop.rate_hz)}"
+                raise out_of_range(value, f"(0, {fmt(most)}] cycles", why, field=f"safety.{name}")
+        return self
 
     def resolve_paths(self, base: Path) -> DaemonConfig:
         """Relative paths in a config file are relative to that file's folder."""
