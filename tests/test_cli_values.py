@@ -12,7 +12,9 @@ from typer.testing import CliRunner
 from anklebot_hil.app.cli import app
 from anklebot_hil.device.profile import DEFAULT_PROFILE
 
-RATE = "must be a finite number in [50, 5000] Hz (the range of [loop].rate_hz)"
+RATE = (
+    "must be a finite number in [100, 5000] Hz ([loop].rate_hz with [safety].fw_status_timeout_cycles = 100"
+)
 DURATION = "must be a finite number in (0, 86400] s"
 FRF = "must be a finite number in [8, 86400] s (the FRF fit's shortest record)"
 
@@ -22,7 +24,7 @@ BAD = {
         (["--rate", "0"], "--rate", "0", RATE),
         (["--rate", "-5"], "--rate", "-5", RATE),
         (["--rate", "nan"], "--rate", "nan", RATE),
-        (["--rate", "10"], "--rate", "10", RATE),  # below one command per 20 ms firmware watchdog
+        (["--rate", "10"], "--rate", "10", RATE),  # the emulated plant diverges (math domain error)
         (["--rate", "inf"], "--rate", "inf", RATE),
         (["--rate", "fast"], "--rate", "'fast'", "not a number"),
         (["--rate", "3000"], "--rate", "3000 Hz", "max control rate for this schedule is 2127 Hz"),
@@ -121,12 +123,17 @@ def test_run_refuses_a_negative_duration_before_starting(tmp_path: Path) -> None
     assert not (tmp_path / "logs").exists()
 
 
-def test_good_values_still_run(tmp_path: Path) -> None:
-    """The lowest rate the config allows, a fault and a short duration: a normal session."""
-    res = CliRunner().invoke(
-        app,
-        ["demo", "--no-log", "--rate", "50", "--duration", "0.5", "--fault", "drop:encoder@0.1+0.1", "--json"]
-        + ["-o", str(tmp_path)],
-    )
+def test_rate_bounds_are_the_config_validators(tmp_path: Path) -> None:
+    """--rate refuses what ``[loop].rate_hz`` refuses with the default [safety] and runs what it accepts:
+    at 99 Hz the 100-cycle FW_STATUS timeout would stop after more than 1 s."""
+    from anklebot_hil.device.config import DaemonConfig
+
+    with pytest.raises(ValueError, match=r"100 is outside the allowed range \(0, 99\] cycles"):
+        DaemonConfig.model_validate({"loop": {"rate_hz": 99.0}})
+    assert DaemonConfig.model_validate({"loop": {"rate_hz": 100.0}}).loop.rate_hz == 100.0
+    args = ["demo", "--no-log", "--duration", "0.5", "--fault", "drop:encoder@0.1+0.1", "--json"]
+    res = CliRunner().invoke(app, [*args, "--rate", "99", "-o", str(tmp_path)])
+    assert_one_line(res, "--rate", "99", RATE)
+    res = CliRunner().invoke(app, [*args, "--rate", "100", "-o", str(tmp_path)])
     assert res.exit_code == 0, res.output
-    assert '"cycles": 25' in res.output and '"rate_hz": 50.0' in res.output
+    assert '"cycles": 50' in res.output and '"rate_hz": 100.0' in res.output

@@ -1,8 +1,8 @@
 """Command-line values, checked while typer parses them (``typer.Option(parser=...)``).
 
 A bad value ends the command before anything starts with one line naming the option, the value and the
-allowed range, exit 2 (docs/shutdown-and-errors.md): ``command line: --rate: 0: must be a finite
-number in [50, 5000] Hz (the range of [loop].rate_hz)``. The ranges are the project's own: the config
+allowed range, exit 2 (docs/shutdown-and-errors.md): ``command line: --duration: -1: must be a
+finite number in (0, 86400] s``. The ranges are the project's own: the config
 validator's (``device/config.py``), the SCHED_FIFO priorities of this host, the emulator's fault-spec
 parser, ``replay``'s ``--set`` parser; the bus-load limit of the profile's CAN bus is checked once the
 profile is loaded (:func:`check_rate`). Each factory returns a parser for one option; typer calls it on
@@ -91,12 +91,15 @@ def seconds(option: str, lo: float = 0.0, *, lo_open: bool = True, why: str = ""
 
 
 def rate_hz(option: str = "--rate") -> Parser:
-    """A loop rate in the range of ``[loop].rate_hz``; :func:`check_rate` then checks the bus load."""
+    """A loop rate the daemon config allows with the default ``[safety]`` (``device.config.min_rate_hz``:
+    100-5000 Hz); :func:`check_rate` then checks the bus load."""
 
     def parse(value: object) -> float:
-        from anklebot_hil.device.config import RATE_MAX_HZ, RATE_MIN_HZ
+        from anklebot_hil.device.config import RATE_MAX_HZ, min_rate_hz
+        from anklebot_hil.safety.config import SafetyConfig
 
-        return number(option, RATE_MIN_HZ, RATE_MAX_HZ, unit="Hz", why="the range of [loop].rate_hz")(value)  # type: ignore[return-value]
+        lo, why = min_rate_hz(SafetyConfig())  # demo and study run the default [safety]
+        return number(option, lo, RATE_MAX_HZ, unit="Hz", why=why)(value)  # type: ignore[return-value]
 
     return parse
 

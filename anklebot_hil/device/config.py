@@ -14,10 +14,22 @@ from anklebot_hil.observers.base import ObserverParams
 from anklebot_hil.safety.config import MAX_LOOP_HZ, STOP_WITHIN_S, SafetyConfig
 
 #: [loop].rate_hz and every --rate: at 50 Hz the loop sends one MOTOR_CMD per 20 ms firmware command
-#: watchdog (``emulator.watchdog_ms``); the upper end is further capped by the CAN bus load
-#: (``device/busload.py``; 2 127 Hz on the packaged 1 Mbit/s profile)
+#: watchdog (``emulator.watchdog_ms``); the [safety] stop counts raise the lower end (:func:`min_rate_hz`),
+#: the CAN bus load caps the upper one (``device/busload.py``; 2 127 Hz on the packaged 1 Mbit/s profile)
 RATE_MIN_HZ, RATE_MAX_HZ = 50.0, MAX_LOOP_HZ
 MAX_DURATION_S = 24 * 3600.0  #: [experiment].duration_s and every --duration
+
+
+def min_rate_hz(safety: SafetyConfig) -> tuple[float, str]:
+    """The lowest ``[loop].rate_hz`` a config with ``safety`` passes (:class:`DaemonConfig`'s rule: every
+    count-based stop fires within STOP_WITHIN_S), and why."""
+    name, n = max(safety.stop_cycle_fields().items(), key=lambda kv: kv[1])
+    if n / STOP_WITHIN_S <= RATE_MIN_HZ:
+        return RATE_MIN_HZ, "the range of [loop].rate_hz"
+    return (
+        n / STOP_WITHIN_S,
+        f"[loop].rate_hz with [safety].{name} = {n:g}: a stop within {STOP_WITHIN_S:g} s",
+    )
 
 
 class _Strict(BaseModel):
