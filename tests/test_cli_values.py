@@ -50,6 +50,7 @@ BAD = {
         (["--duration", "inf"], "--duration", "inf", "must be a finite number in [0.5, 86400] s"),
         (["--seed", "-3"], "--seed", "-3", "a numpy seed"),
         (["--plant-seed", "-3"], "--plant-seed", "-3", "a numpy seed"),
+        (["--workers", "0"], "--workers", "0", "must be an integer >= 1"),
     ],
     "monitor": [(["--duration", "-1"], "--duration", "-1", DURATION)],
     "analyze": [(["x.mcap", "--drop", "inf"], "--drop", "inf", "must be a finite number in [0, 86400] s")],

@@ -112,7 +112,7 @@ def test_log_write_failure_raises_a_warn_flag_in_records_status_and_close(tmp_pa
 
 
 # --- the end-of-session summary on a full disk (issue #36, point 7) ---------------------------------
-SUMMARY_LIMIT = 2_000  # bytes: a demo's summary.json is ~6 kB
+SUMMARY_LIMIT = 2_000  # bytes: a 0.2 s demo's summary.json is 3.6 kB
 
 
 def _demo_under_limit(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:

@@ -251,7 +251,9 @@ def study(
             help="seconds per session (default: the protocol's)",
         ),
     ] = None,
-    workers: Annotated[int | None, typer.Option(min=1, help="worker processes (default: CPUs)")] = None,
+    workers: Annotated[
+        int | None, typer.Option(parser=cv.integer("--workers", 1), help="worker processes (default: CPUs)")
+    ] = None,
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
     rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
