@@ -3,6 +3,8 @@ a bad one is one ``command line: OPTION: VALUE: reason`` line, exit 2, no traceb
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import textwrap
 from pathlib import Path
 
@@ -99,6 +101,17 @@ def test_bad_cli_value_is_one_line_exit_2(
     res = CliRunner().invoke(app, [*cmd.split(), *args, *out])
     assert_one_line(res, option, value, reason)
     assert not (tmp_path / "out").exists()  # nothing started, no output directory made
+
+
+def test_real_console_script(tmp_path: Path) -> None:
+    """The installed ``anklebot-hil``: exit 2 and the one stderr line, stdout empty."""
+    cli = str(Path(sys.executable).with_name("anklebot-hil"))
+    for args in (["--rate", "nan"], ["--fault", "bogus:spec"], ["--duration", "-1"]):
+        res = subprocess.run([cli, "demo", *args, "-o", str(tmp_path / "o")], capture_output=True, text=True)
+        assert res.returncode == 2 and res.stdout == "", (args, res.stdout, res.stderr)
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr, res.stderr
+        assert res.stderr.startswith(f"command line: {args[0]}: "), res.stderr
+    assert not (tmp_path / "o").exists()
 
 
 def test_run_refuses_a_negative_duration_before_starting(tmp_path: Path) -> None:
