@@ -62,7 +62,7 @@ from anklebot_hil.device.protocol import (
 from firmware_sim.faults import ActiveFaults, Fault, FaultPlan
 from firmware_sim.noise import child_rngs
 from firmware_sim.patient import Patient, PatientParams
-from firmware_sim.plant import Plant, PlantParams, true_parameters
+from firmware_sim.plant import Plant, PlantParams, PlantState, true_parameters
 from firmware_sim.sensors import Sensors
 
 STATUS_PERIOD_S = 0.010
@@ -107,6 +107,71 @@ def plant_rng(seed: int | None) -> np.random.Generator:
     streams: plant, patient, sensors). ``Firmware(plant_seed=S)`` and reports that rebuild the plant of
     ``identify --seed S`` use this one rule."""
     return child_rngs(seed, 3)[0]
+
+
+class Robot(NamedTuple):
+    """The emulated robot and user without a bus: true parameters, plant, patient and sensor models."""
+
+    params: PlantParams
+    plant: Plant
+    patient: Patient
+    sensors: Sensors
+
+
+def build_robot(
+    prof: Profile,
+    user_id: int | str,
+    seed: int | None,
+    dt: float,
+    *,
+    mode: Mode = Mode.PASSIVE,
+    identification_error: float | None = None,
+    theta0: float = 0.0,
+    patient_params: PatientParams | None = None,
+    friction: bool = True,
+    gravity: bool = True,
+    end_stops: bool = True,
+    foot_attached: bool = True,
+    plant_seed: int | None = None,
+) -> Robot:
+    """The robot every emulated device front end (:class:`Firmware`, the CANopen nodes of
+    :mod:`firmware_sim.canopen_devices`) drives: ``seed`` splits into the plant, patient and sensor
+    streams (:func:`plant_rng`); the arguments are :class:`Firmware`'s of the same names."""
+    r_plant, r_patient, r_sensors = child_rngs(seed, 3)
+    if plant_seed is not None:  # the same robot and users in every session (identify --seed S)
+        r_plant = plant_rng(plant_seed)
+    params: PlantParams = true_parameters(prof, user_id, r_plant, identification_error)
+    if not foot_attached:  # unloaded robot (friction identification): no foot, no gravity, no patient
+        params = dc_replace(
+            params, foot_inertia=0.0, impedance={m: (0.0, 0.0) for m in Mode}, gravity_mgx=0.0
+        )
+    plant = Plant(
+        params,
+        prof.emulator.substeps,
+        theta0=theta0,
+        mode=mode,
+        friction=friction,
+        gravity=gravity,
+        end_stops=end_stops,
+    )
+    pp = patient_params if patient_params is not None else PatientParams.from_profile(prof)
+    if not foot_attached:
+        pp = dc_replace(pp, effort_noise_nm=0.0)
+    patient = Patient(pp, params, dt, r_patient, mode=mode)
+    sensors = Sensors(prof, r_sensors)
+    return Robot(params, plant, patient, sensors)
+
+
+def physics_step(
+    plant: Plant, patient: Patient, sensors: Sensors, tau_cmd: float, theta_ref: float, mode: int
+) -> PlantState:
+    """One period: the patient's torque from what it sees, then the plant with the torque the drive applies
+    for the command ``tau_cmd`` (torque-gain error)."""
+    s = plant.state
+    tau_a = patient.update(s.theta, s.dtheta, theta_ref, mode)
+    plant.foot_damping = patient.damping
+    plant.foot_stiffness = patient.stiffness
+    return plant.step(sensors.applied_torque(tau_cmd), tau_a, patient.dt)
 
 
 class Firmware:
@@ -159,28 +224,11 @@ class Firmware:
         elif not isinstance(faults, FaultPlan):
             faults = FaultPlan(faults, seed=seed)
         self.faults = faults
-        r_plant, r_patient, r_sensors = child_rngs(seed, 3)
-        if plant_seed is not None:  # the same robot and users in every session (identify --seed S)
-            r_plant = plant_rng(plant_seed)
-        self.params: PlantParams = true_parameters(prof, user_id, r_plant, identification_error)
-        if not foot_attached:  # unloaded robot (friction identification): no foot, no gravity, no patient
-            self.params = dc_replace(
-                self.params, foot_inertia=0.0, impedance={m: (0.0, 0.0) for m in Mode}, gravity_mgx=0.0
-            )
-        self.plant = Plant(
-            self.params,
-            prof.emulator.substeps,
-            theta0=theta0,
-            mode=mode,
-            friction=friction,
-            gravity=gravity,
-            end_stops=end_stops,
-        )
-        pp = patient_params if patient_params is not None else PatientParams.from_profile(prof)
-        if not foot_attached:
-            pp = dc_replace(pp, effort_noise_nm=0.0)
-        self.patient = Patient(pp, self.params, self.dt, r_patient, mode=mode)
-        self.sensors = Sensors(prof, r_sensors)
+        self.params, self.plant, self.patient, self.sensors = build_robot(
+            prof, user_id, seed, self.dt, mode=mode, identification_error=identification_error, theta0=theta0,
+            patient_params=patient_params, friction=friction, gravity=gravity, end_stops=end_stops,
+            foot_attached=foot_attached, plant_seed=plant_seed,
+        )  # fmt: skip
         act = prof.actuator
         self.torque_limit = act.torque_limit_nm
         self.slew_per_tick = act.torque_rate_limit_nm_per_s * self.dt
@@ -425,13 +473,9 @@ class Firmware:
         self.total_ticks = k_total + 1
 
     def _physics(self, tau_cmd: float):  # noqa: ANN202 - PlantState
-        s = self.plant.state
-        pat = self.patient
-        tau_a = pat.update(s.theta, s.dtheta, self.theta_ref, self.instructed_mode)
-        plant = self.plant
-        plant.foot_damping = pat.damping
-        plant.foot_stiffness = pat.stiffness
-        return plant.step(self.sensors.applied_torque(tau_cmd), tau_a, self.dt)
+        return physics_step(
+            self.plant, self.patient, self.sensors, tau_cmd, self.theta_ref, self.instructed_mode
+        )
 
     def _trip_watchdog(self, why: str) -> None:
         if not self.watchdog_tripped:
