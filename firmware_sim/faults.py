@@ -30,6 +30,19 @@ Spec syntax (CLI ``--fault``, :meth:`Fault.parse`, several joined by ``;`` in :m
 
 Tx targets: ``encoder current load_cell status heartbeat truth sensors all``; sensor targets (freeze,
 stuck, noise, range): ``encoder current load_cell``.
+
+The CANopen devices (:mod:`firmware_sim.canopen_devices`) take ``drop``/``duplicate``/``dlc`` of the tx
+targets ``drive_tpdo force_tpdo tpdo``, ``drop:cmd`` (RPDO1 lost), ``silence`` and these kinds (node
+targets ``drive``, ``force``)::
+
+    drivefault:overcurrent@3+0.5    drive FAULT with EMCY 0x2310 (targets: drive 0x1000, overcurrent,
+                                    undervoltage 0x3220, following_error 0x8611); fault reset is refused
+                                    while the cause lasts
+    emcy:force@4,code=0x5000        one EMCY of that code from the node, no state change
+    hbstop:drive@5+1                the node's heartbeat stops (the node otherwise works)
+    nmtreset:force@6                the node resets itself (NMT reset node): boot-up, PRE-OPERATIONAL
+
+:func:`check_protocol` refuses a kind or target the chosen emulator does not implement.
 """
 
 from __future__ import annotations
@@ -51,6 +64,9 @@ TX_TARGETS: Mapping[str, tuple[str, ...]] = MappingProxyType(
         "heartbeat": ("FW_HEARTBEAT",),
         "truth": ("SIM_TRUTH_A", "SIM_TRUTH_B"),
         "sensors": ("ENCODER", "MOTOR_CURRENT", "LOAD_CELL"),
+        "drive_tpdo": ("DRIVE_TPDO",),
+        "force_tpdo": ("FORCE_TPDO",),
+        "tpdo": ("DRIVE_TPDO", "FORCE_TPDO"),
         "all": (
             "ENCODER",
             "MOTOR_CURRENT",
@@ -98,8 +114,15 @@ KINDS: Mapping[str, tuple[tuple[str, ...] | None, dict[str, float]]] = MappingPr
             ),
             {},
         ),
+        "drivefault": (("drive", "overcurrent", "undervoltage", "following_error"), {}),
+        "emcy": (("drive", "force"), {"code": 0x1000}),
+        "hbstop": (("drive", "force"), {}),
+        "nmtreset": (("drive", "force"), {}),
     }
 )
+CANOPEN_KINDS = ("drivefault", "emcy", "hbstop", "nmtreset")
+CANOPEN_TX_TARGETS = ("drive_tpdo", "force_tpdo", "tpdo")
+PROTOCOLS = ("dbc", "canopen")
 
 REBOOT_DEFAULT_S = 0.2
 
@@ -200,6 +223,21 @@ class Fault:
             return cls(kind.strip().lower(), start, dur, target.strip().lower(), **params)
         except FaultSpecError as exc:
             raise FaultSpecError(f"{spec!r}: {exc}") from None
+
+
+def check_protocol(faults: Iterable[Fault], protocol: str) -> None:
+    """Raise :class:`FaultSpecError` for a fault the ``protocol``'s emulator does not implement."""
+    for f in faults:
+        if protocol == "canopen":
+            ok = f.kind in (*CANOPEN_KINDS, "silence") or (
+                f.kind in ("drop", "duplicate", "dlc") and f.target in (*CANOPEN_TX_TARGETS, "cmd")
+            )
+            if f.kind == "duplicate" or f.kind == "dlc":
+                ok = ok and f.target != "cmd"
+        else:
+            ok = f.kind not in CANOPEN_KINDS and f.target not in CANOPEN_TX_TARGETS
+        if not ok:
+            raise FaultSpecError(f"{f.spec()!r}: not implemented by the {protocol} emulator")
 
 
 class ActiveFaults:
