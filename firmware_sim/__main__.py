@@ -6,6 +6,13 @@ Example::
         --sim-channel vcan1 --user 1 --rate 2000 --seed 7 --fault drop:encoder@2.0+0.5 --fault estop@10+0.2
 
 Runs until SIGINT/SIGTERM (or ``--duration`` seconds), then prints the counters as JSON on stderr.
+
+``--protocol canopen`` runs the CANopen devices instead (:mod:`firmware_sim.canopen_devices`: a CiA 402
+drive and a CiA 404 force sensor, node ids and EDS from a CANopen profile, by default
+``anklebot_canopen.toml``); they tick once per SYNC the master sends and free-run after ``--sync-wait-ms``
+without one::
+
+    python -m firmware_sim --protocol canopen --interface socketcan --channel vcan0 --fault hbstop:force@5+1
 """
 
 from __future__ import annotations
@@ -18,10 +25,12 @@ from typing import Annotated
 import can
 import typer
 
+from anklebot_hil.device.canopen_profile import DEFAULT_CANOPEN_PROFILE, load_canopen_profile
 from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
 from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
-from firmware_sim.faults import FaultPlan, FaultSpecError
+from firmware_sim.canopen_devices import CanopenEmulator
+from firmware_sim.faults import PROTOCOLS, FaultPlan, FaultSpecError, check_protocol
 from firmware_sim.firmware import Firmware
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
@@ -40,9 +49,17 @@ def main(
     sim_channel: Annotated[
         str | None, typer.Option(help="sim-channel channel (SIM_TRUTH/SIM_DISPLAY)")
     ] = None,
-    profile: Annotated[Path, typer.Option(help="device profile (TOML)")] = DEFAULT_PROFILE,
+    protocol: Annotated[
+        str, typer.Option(help="device protocol: dbc (our firmware frames) or canopen (CiA 402 + 404 nodes)")
+    ] = "dbc",
+    profile: Annotated[
+        Path | None,
+        typer.Option(help="device profile (TOML; default anklebot.toml, canopen: anklebot_canopen.toml)"),
+    ] = None,
     user: Annotated[int, typer.Option(min=1, help="user id in the profile")] = 1,
-    rate: Annotated[float, typer.Option(min=1.0, help="firmware tick rate (Hz)")] = 2000.0,
+    rate: Annotated[
+        float | None, typer.Option(min=1.0, help="tick rate (Hz; default 2000, canopen: the profile's)")
+    ] = None,
     seed: Annotated[int, typer.Option(help="seed of parameters, patient, sensors and faults")] = 0,
     fault: Annotated[list[str] | None, typer.Option(help="fault spec, repeatable (see faults.py)")] = None,
     mode: Annotated[int, typer.Option(min=0, max=2, help="initial patient mode 0/1/2")] = 0,
@@ -69,16 +86,31 @@ def main(
             "the full-rate stream still empties its queue before its first cycle",
         ),
     ] = 20.0,
+    sync_wait_ms: Annotated[
+        float, typer.Option(min=1.0, help="canopen: free-run after this long without a SYNC")
+    ] = 100.0,
+    idle_hz: Annotated[
+        float, typer.Option(min=0.0, help="canopen: free-running tick rate without SYNC (0 = --rate)")
+    ] = 0.0,
 ) -> None:
     """Emulated Anklebot firmware: answers MOTOR_CMD, streams sensors, simulates plant and patient."""
+    if protocol not in PROTOCOLS:
+        _fail(f"bad --protocol {protocol!r}: one of {', '.join(PROTOCOLS)}")
     try:
-        prof = load_profile(profile)
+        if protocol == "canopen":
+            profile = profile or DEFAULT_CANOPEN_PROFILE
+            prof, co_settings = load_canopen_profile(profile)
+        else:
+            prof = load_profile(profile or DEFAULT_PROFILE)
     except ProfileError as exc:
         _fail(f"bad profile:\n{exc}")
     try:
         plan = FaultPlan.parse(fault or [], seed=seed)
+        check_protocol(plan.faults, protocol)
     except FaultSpecError as exc:
         _fail(f"bad --fault: {exc}")
+    if protocol == "canopen" and paced:
+        _fail("--paced is for --protocol dbc: the canopen devices tick once per SYNC already")
     if (sim_interface is None) != (sim_channel is None):
         _fail("--sim-interface and --sim-channel go together")
     try:
@@ -93,6 +125,28 @@ def main(
     timer = threading.Timer(duration, stop.set) if duration is not None else None
     sync: FrameSync | None = None
     try:
+        if protocol == "canopen":
+            try:
+                emu = CanopenEmulator(
+                    prof, co_settings, user, bus, sim_bus, seed=seed, rate_hz=rate, faults=plan,
+                    profile_path=profile, mode=Mode(mode), identification_error=identification_error,
+                )  # fmt: skip
+            except (KeyError, ValueError) as exc:
+                _fail(f"cannot start: {exc}")
+            typer.echo(
+                f"firmware_sim: {prof.name} user {user} as CANopen drive node {co_settings.drive.node_id} + "
+                f"force sensor node {co_settings.force_sensor.node_id} at {emu.rate_hz:g} Hz per SYNC on "
+                f"{interface}:{channel}" + (f", faults: {'; '.join(plan.specs())}" if plan else ""),
+                err=True,
+            )
+            if timer is not None:
+                timer.start()
+            ticks = emu.run(stop, sync_wait_s=sync_wait_ms * 1e-3, idle_hz=idle_hz or None)
+            out = emu.stats()
+            out["timing"] = ticks
+            typer.echo(json.dumps(out, default=str), err=True)
+            return
+        rate = 2000.0 if rate is None else rate
         try:
             fw = Firmware(
                 prof, user, bus, sim_bus, seed=seed, rate_hz=rate, faults=plan, mode=Mode(mode),
