@@ -191,6 +191,21 @@ def test_lockstep_rpdo_deadline_faults_with_emcy_and_bit7_edge_resets() -> None:
     assert _state_of(m.tpdo("Statusword")) == "SWITCH ON DISABLED"
 
 
+def test_lockstep_sync_timeout_faults_with_emcy_8100() -> None:
+    m = Lockstep()
+    m.to_operation_enabled()
+    assert m.sdo_write(1, 0x1006, 0, 2000, 4)[0] == 0x60  # SYNC every 2 ms expected: timeout 6 ms
+    m.sync(10, 0x0F, 400)
+    for _ in range(5):
+        m.send(0x201, struct.pack("<Hh", 0x0F, 400))  # RPDOs go on, SYNC stops
+        m.emu.poll()
+        m.emu.tick()
+    assert not [d for c, d in m.collect() if c == 0x81] and m.emu.drive.tau_cmd > 0
+    m.emu.tick()
+    emcy = [struct.unpack_from("<HB", d) for c, d in m.collect() if c == 0x81]
+    assert emcy == [(0x8100, 0x11)] and m.emu.drive.state == DS402.FAULT and m.emu.drive.tau_cmd == 0.0
+
+
 def test_lockstep_injected_drive_fault_refuses_reset_while_its_cause_lasts() -> None:
     m = Lockstep(["drivefault:overcurrent@0.1+0.1"])
     m.to_operation_enabled()
@@ -279,9 +294,15 @@ def test_canopen_master_drives_the_emulated_devices() -> None:
         wait_until(lambda: force.nmt.state == "PRE-OPERATIONAL", what="boot-up of the sensor")
         assert drive.sdo[0x1008].raw == "anklebot-hil emulated CiA 402 drive"  # segmented upload
         assert drive.sdo[0x1000].raw == 0x00020192 and drive.sdo[0x6502].raw & 0x200
-        drive.setup_402_state_machine(read_pdos=True)  # the mapping read from the drive by SDO
+        drive.tpdo.read()
+        drive.tpdo[2].enabled = True  # remap by SDO: TPDO2 (velocity actual + mode display) on
+        drive.tpdo[2].save()
+        with pytest.raises(canopen.SdoAbortedError, match="0x06040041"):  # 0x6072 is not mappable
+            drive.sdo[0x1A01][1].raw = 0x60720010
+        drive.setup_402_state_machine(read_pdos=True)  # the mapping read back from the drive by SDO
         force.tpdo.read()
         assert [v.index for v in drive.tpdo[1]] == [0x6041, 0x6064, 0x6077]
+        assert [v.index for v in drive.tpdo[2]] == [0x606C, 0x6061] and drive.tpdo[2].enabled
         assert [v.index for v in drive.rpdo[1]] == [0x6040, 0x6071]
         net.nmt.state = "OPERATIONAL"
         drive.rpdo[1]["Controlword"].raw = 0
@@ -305,6 +326,7 @@ def test_canopen_master_drives_the_emulated_devices() -> None:
         # the drive: mode, state machine, SDO reads, torque refused until operation enabled
         drive.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
         assert drive.sdo[0x6060].raw == 10 and drive.sdo[0x6061].raw == 10
+        assert drive.op_mode == "CYCLIC SYNCHRONOUS TORQUE"  # 0x6061 from TPDO2 now
         drive.state = "SWITCHED ON"
         assert drive.state == "SWITCHED ON"
         drive.rpdo[1]["Target torque"].raw = 1600
@@ -320,6 +342,8 @@ def test_canopen_master_drives_the_emulated_devices() -> None:
         drive.rpdo[1]["Target torque"].raw = -1600
         wait_until(lambda: drive.tpdo_values[0x6064] < -0.1 * k, what="the joint moving -")
         assert emu.plant.state.theta < -0.1
+        drive.rpdo[1]["Target torque"].raw = 1600
+        wait_until(lambda: drive.tpdo_values[0x606C] > 0, what="TPDO2 velocity > 0 on the way back")
         # fault: RPDO1 stops while SYNC goes on -> EMCY 0x8250 to canopen's EMCY consumer; fault reset
         drive.rpdo[1].stop()
         wait_until(lambda: any(e.code == 0x8250 for e in drive.emcy.log), what="EMCY 0x8250")
