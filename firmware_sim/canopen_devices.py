@@ -424,9 +424,13 @@ class Cia402Drive(Node):
         us = self.value(0x1006)
         self.sync_timeout_ticks = max(1, round(3 * us * 1e-6 * self.emu.rate_hz)) if us else 0
 
+    def boot(self) -> None:
+        super().boot()
+        self._read_scaling()  # after a reset communication: 0x1400 and 0x1006 are back to their defaults
+
     def write_object(self, index: int, subindex: int, value: int) -> None:
-        if index == 0x6060 and value not in (0, MODE_CST):
-            raise SdoAbortedError(_ABORT_VALUE_RANGE)
+        if (index == 0x6060 and value not in (0, MODE_CST)) or (index == 0x605A and value != 6):
+            raise SdoAbortedError(_ABORT_VALUE_RANGE)  # modes 0 and 10; quick stop option code 6 only
         if index in (0x608F, 0x6091, 0x6076) and value <= 0:
             raise SdoAbortedError(_ABORT_VALUE_RANGE)
         if index in (0x608F, 0x6091, 0x6076, 0x6072, 0x6087, 0x1400, 0x1006):
