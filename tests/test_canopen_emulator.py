@@ -259,6 +259,38 @@ def test_lockstep_force_sensor_scaling_and_tare_by_sdo() -> None:
     assert abs(pv.phys - (m.emu.force.force_n - m.emu.force.values[0x6124, 1] * 1e-3)) <= 0.0005 + 1e-12
 
 
+def test_lockstep_is_deterministic_and_carries_the_sim_channel() -> None:
+    runs = []
+    for _ in range(2):
+        bus, peer = inproc_pair("det")
+        sim, sim_peer = inproc_pair("det-sim")
+        emu = make_emulator(DEFAULT_CANOPEN_PROFILE, 3, bus, sim_bus=sim, rate_hz=1000, seed=7)
+        proto = emu.proto
+        assert proto is not None
+        sent, truth = [], []
+        peer.send(can.Message(arbitration_id=0, data=bytes([1, 0]), is_extended_id=False))
+        sim_peer.send(proto.encode("SIM_DISPLAY", theta_ref_rad=0.2, mode=2, seq=0))
+        for i in range(400):
+            cw = (0x00, 0x06, 0x07)[i] if i < 3 else 0x0F
+            peer.send(
+                can.Message(arbitration_id=0x201, data=struct.pack("<Hh", cw, 300), is_extended_id=False)
+            )
+            peer.send(can.Message(arbitration_id=0x80, is_extended_id=False))
+            emu.poll()
+            while (msg := peer.recv(0.0)) is not None:
+                sent.append((msg.arbitration_id, bytes(msg.data)))
+            while (msg := sim_peer.recv(0.0)) is not None:
+                name, sig = proto.decode(msg)
+                if name == "SIM_TRUTH_A":
+                    truth.append(sig["theta_rad"])
+        assert emu.theta_ref == pytest.approx(0.2) and emu.instructed_mode == 2  # SIM_DISPLAY reached it
+        assert len(truth) == 400 and truth[-1] == pytest.approx(emu.plant.state.theta, abs=1e-6)
+        runs.append((sent, truth))
+        for b in (bus, peer, sim, sim_peer):
+            b.shutdown()
+    assert runs[0] == runs[1]  # same seed, same frames in: the same frames out, bit for bit
+
+
 def wait_until(cond: Callable[[], object], timeout: float = 20.0, what: str = "") -> None:
     end = time.monotonic() + timeout
     while not cond():
