@@ -25,6 +25,7 @@ from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.core.timing import LoopTiming
+from anklebot_hil.device.bounds import unsafe_for_testing
 from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.device.protocol import (
     EncodeFailed,
@@ -128,7 +129,9 @@ class Daemon:
         self.ctrl = ImpedanceController(profile)
         self.vel = VelocityFilter(self.ts, profile.encoder.velocity_cutoff_hz)
         self.obs_params = ObserverParams.model_validate(observer_params or {})
-        self.supervisor = Supervisor(profile, self.ts, SafetyConfig.model_validate(safety or {}))
+        with unsafe_for_testing(profile.unsafe_for_testing):  # a test profile lifts [safety]'s bounds too
+            safety_cfg = SafetyConfig.model_validate(safety or {})
+        self.supervisor = Supervisor(profile, self.ts, safety_cfg)
         self.sinp = self.supervisor.input
         self.ramp = ShutdownRamp(self.ts, self.supervisor.config.shutdown_ramp_s)
         self.units = Units.of(profile)  # counts -> rad, A -> N m, N -> N m (the emulator writes the inverse)
@@ -292,7 +295,7 @@ class Daemon:
         try:
             params = obs.params.model_copy(update={field_name: value})
             params = type(obs.params).model_validate(params.model_dump())
-            obs._check_params(params)
+            obs.check_params(params)
         except (ValueError, TypeError) as exc:
             return False, f"{observer}.{param} = {value}: {exc}"
 
@@ -359,6 +362,11 @@ class Daemon:
     def begin_shutdown(self) -> None:
         """SIGTERM: ramp the torque to zero, then disable the motor (see :class:`ShutdownRamp`)."""
         self.ramp.start()
+
+    @property
+    def mode(self) -> Mode:
+        """The patient mode in force (the schedule's, or the operator's override)."""
+        return Mode(self._mode)
 
     @property
     def shutdown_done(self) -> bool:
