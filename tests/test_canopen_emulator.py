@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 import threading
 import time
@@ -435,6 +436,19 @@ def test_canopen_profile_errors_are_one_line(tmp_path) -> None:
     with pytest.raises(ProfileError) as e:
         load_canopen_profile(bad)
     assert str(e.value).count("\n") == 0 and "can.force_sensor.node_id" in str(e.value)
+    for old, new, field in (
+        (
+            "max_torque_per_mille = 2400",
+            "max_torque_per_mille = 3000",
+            "can.drive.max_torque_per_mille: 3000 = 15",
+        ),
+        ("gear_ratio = 20.0", "gear_ratio = 25.0", "can.drive.gear_ratio: 25 differs"),
+        ("rpdo_timeout_ms = 20.0", "rpdo_timeout_ms = 0.0", "can.drive.rpdo_timeout_ms"),
+    ):
+        bad.write_text(DEFAULT_CANOPEN_PROFILE.read_text().replace(old, new))
+        with pytest.raises(ProfileError, match=re.escape(field)) as e:
+            load_canopen_profile(bad)
+        assert str(e.value).count("\n") == 0
     with pytest.raises(ProfileError, match=r"can\.protocol: expected \"canopen\""):
         load_canopen_profile(resources.DEFAULT_PROFILE)
 

@@ -42,7 +42,7 @@ class CanopenDrive(CanopenNode):
     gear_ratio: float = Field(gt=0)  # 0x6091, motor revolutions per joint revolution
     rated_torque_mnm: int = Field(gt=0)  # 0x6076, motor
     max_torque_per_mille: int = Field(gt=0, le=32767)  # 0x6072
-    rpdo_timeout_ms: float = Field(default=20.0, ge=0)  # 0x1400 sub 5 (0 = off)
+    rpdo_timeout_ms: float = Field(default=20.0, gt=0, le=100.0)  # 0x1400 sub 5: the drive's watchdog
 
     @property
     def increments_per_rad(self) -> float:
@@ -108,6 +108,18 @@ def load_canopen_profile(path: Path | str = DEFAULT_CANOPEN_PROFILE) -> tuple[Pr
             raise ProfileError(
                 f"{path}: can.*.eds: {node.eds!r} not found beside the profile or in the package"
             )
+    d = settings.drive
+    if d.gear_ratio != profile.actuator.transmission_ratio:
+        raise ProfileError(
+            f"{path}: can.drive.gear_ratio: {d.gear_ratio:g} differs from actuator.transmission_ratio "
+            f"{profile.actuator.transmission_ratio:g} (one joint, one ratio)"
+        )
+    top = d.max_torque_per_mille * d.joint_nm_per_mille
+    if top > profile.actuator.torque_limit_nm * (1 + 1e-9):
+        raise ProfileError(
+            f"{path}: can.drive.max_torque_per_mille: {d.max_torque_per_mille} = {top:g} N m at the joint, "
+            f"above actuator.torque_limit_nm {profile.actuator.torque_limit_nm:g}"
+        )
     if settings.drive.node_id == settings.force_sensor.node_id:
         raise ProfileError(
             f"{path}: can.force_sensor.node_id: {settings.force_sensor.node_id} is the drive's too"
