@@ -1,0 +1,184 @@
+"""Frozen encoder (issue #36, point 2): when would a check have to flag, and what do the sensors show?
+
+    .venv/bin/python benchmarks/frozen_encoder_matrix.py matrix          # ~1.5 min of CPU
+    .venv/bin/python benchmarks/frozen_encoder_matrix.py study --seeds 0 1 2   # ~5 min per seed
+
+``matrix``: lockstep sessions (simulated time) with ``freeze:encoder@T+10`` at three moments in every
+experiment and mode; per cell the cycles until the emulator's true angle departs 0.05 rad from the
+frozen reading (the harm bound), the first ``ENC_FROZEN`` (cycles after the onset, true departure then),
+and the evidence the daemon had at the 0.05 rad moment: the robot-side torque balance
+``R = tau_r + tau_lc`` (range over the interval) and the load-cell change since the freeze.
+
+``study``: the study's sessions (6 users x 3 experiments, study seeds, ``app.study.study_specs``) without
+a fault; counts false ``ENC_FROZEN`` and, over every healthy stick phase (encoder count unchanged for
+>= 10 frames after the first 2 s), the largest ``|R|`` and the largest load-cell change 10 ms after the
+last count change (EMA, 5 ms), per mode. Where these healthy figures overlap the matrix's evidence, no
+threshold on that signal separates a stuck joint from a frozen encoder (docs/safety-plausibility.md).
+Not a test: the figures are quoted in docs/safety-plausibility.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from anklebot_hil.app.session import run_emulated
+from anklebot_hil.app.study import study_specs
+from anklebot_hil.core.record import COL
+from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.safety import MASK
+
+RATE = 2000.0
+HARM_RAD = 0.05
+ENC = MASK["ENC_FROZEN"]
+#: (experiment, user, seed, freeze start s): Exp 1 passive 0-20 s, resistive 20-40 s, cooperative 40-60 s
+#: (sine 0.25 Hz: reversals at odd t, fastest at even t); the gait's moments span its velocity range.
+CELLS: tuple[tuple[int, int, int, float], ...] = (
+    (1, 1, 0, 3.0),
+    (1, 1, 0, 7.3),
+    (1, 1, 0, 9.0),
+    (1, 1, 0, 25.0),
+    (1, 1, 0, 26.0),
+    (1, 1, 0, 27.3),
+    (1, 1, 0, 45.0),
+    (1, 1, 0, 46.0),
+    (1, 1, 0, 47.3),
+    (2, 2, 0, 2.0),
+    (2, 2, 0, 5.0),
+    (2, 2, 0, 8.0),
+    (3, 3, 0, 2.0),
+    (3, 3, 0, 5.0),
+    (3, 3, 0, 8.0),
+)
+
+
+def _stop_after(n: int):  # noqa: ANN202
+    left = [n]
+
+    def stop() -> bool:
+        left[0] -= 1
+        return left[0] < 0
+
+    return stop
+
+
+def cell(profile, experiment: int, user: int, seed: int, t0: float, after_s: float = 4.0) -> dict:  # noqa: ANN001
+    """One matrix cell (full-length protocol, so the segment boundaries are the study's)."""
+    k0 = int(round(t0 * RATE))
+    res = run_emulated(
+        profile,
+        experiment=experiment,
+        user=user,
+        seed=seed,
+        faults=[f"freeze:encoder@{t0}+10"],
+        stop=_stop_after(k0 + int(after_s * RATE)),
+    )
+    r = res.records
+    ks = np.searchsorted(r[:, COL["cycle"]], k0)
+    th_f = r[ks, COL["theta_rad"]]
+    dep = np.abs(r[:, COL["true_theta_rad"]] - th_f)
+    late = np.flatnonzero(dep[ks:] > HARM_RAD)
+    k50 = ks + int(late[0]) if len(late) else None
+    fl = r[:, COL["flags"]].astype(np.int64)
+    hit = np.flatnonzero((fl[ks:] & ENC) != 0)
+    kf = ks + int(hit[0]) if len(hit) else None
+    end = k50 if k50 is not None else len(r) - 1
+    rr = r[ks : end + 1, COL["tau_r_nm"]] + r[ks : end + 1, COL["tau_lc_nm"]]
+    lc = r[ks : end + 1, COL["tau_lc_nm"]] - r[ks, COL["tau_lc_nm"]]
+    return {
+        "experiment": experiment,
+        "mode": Mode(int(r[ks, COL["mode"]])).name.lower(),
+        "t0": t0,
+        "dref": float(r[ks, COL["dtheta_ref_rad_s"]]),
+        "cycles_to_harm": None if k50 is None else k50 - ks,
+        "flag_cycles": None if kf is None else kf - ks,
+        "dep_at_flag": None if kf is None else float(dep[kf]),
+        "R_range": (float(np.abs(rr).min()), float(np.abs(rr).max())),
+        "dlc_max": float(np.abs(lc).max()),
+    }
+
+
+def matrix() -> None:
+    profile = load_profile()
+    print(
+        "| exp | mode | freeze at (s) | ref velocity (rad/s) | cycles to 0.05 rad | ENC_FROZEN after (cycles)"
+        " | true departure at flag (rad) | \\|R\\| until 0.05 rad (N m) | max \\|d tau_lc\\| (N m) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for e, u, s, t0 in CELLS:
+        c = cell(profile, e, u, s, t0)
+        flag = "none" if c["flag_cycles"] is None else str(c["flag_cycles"])
+        dep = "-" if c["dep_at_flag"] is None else f"{c['dep_at_flag']:.3f}"
+        lo, hi = c["R_range"]
+        print(
+            f"| {e} | {c['mode']} | {t0:g} | {c['dref']:+.3f} | {c['cycles_to_harm']} | {flag} | {dep} "
+            f"| {lo:.2f}-{hi:.2f} | {c['dlc_max']:.2f} |",
+            flush=True,
+        )
+
+
+def stick_evidence(r: np.ndarray, settle: int = 20, alpha: float = 0.1, skip: int = 4000) -> dict:
+    """Per mode: max |R| and max settled load-cell change over healthy stick phases (>= 10 frames)."""
+    th = r[:, COL["theta_rad"]]
+    lc = r[:, COL["tau_lc_nm"]]
+    big_r = np.abs(r[:, COL["tau_r_nm"]] + lc)
+    mode = r[:, COL["mode"]].astype(int)
+    out: dict[int, list[float]] = defaultdict(lambda: [0.0, 0.0])
+    n, ema, l0 = 0, float(lc[0]), None
+    for k in range(1, len(r)):
+        ema += alpha * (float(lc[k]) - ema)
+        if th[k] == th[k - 1]:
+            n += 1
+        else:
+            n, l0 = 0, None
+        if n == settle:
+            l0 = ema
+        if k < skip:
+            continue
+        w = out[int(mode[k])]
+        if n >= 10 and big_r[k] > w[0]:
+            w[0] = float(big_r[k])
+        if l0 is not None and abs(ema - l0) > w[1]:
+            w[1] = abs(ema - l0)
+    return dict(out)
+
+
+def study(seeds: list[int]) -> None:
+    profile = load_profile()
+    worst: dict[int, list[float]] = defaultdict(lambda: [0.0, 0.0])
+    false_flags = sessions = 0
+    cpu0 = time.process_time()
+    for seed in seeds:
+        for spec in study_specs(range(1, 7), (1, 2, 3), seed, None):
+            r = run_emulated(profile, experiment=spec.experiment, user=spec.user, seed=spec.seed).records
+            sessions += 1
+            fl = r[:, COL["flags"]].astype(np.int64)
+            false_flags += int(((fl & ENC) != 0).any())
+            for m, (big, dlc) in stick_evidence(r).items():
+                worst[m][0] = max(worst[m][0], big)
+                worst[m][1] = max(worst[m][1], dlc)
+            print(f"seed {seed} user {spec.user} exp {spec.experiment}: done", flush=True)
+    print(f"{sessions} sessions, {time.process_time() - cpu0:.0f} s CPU; sessions with ENC_FROZEN: {false_flags}")
+    for m in sorted(worst):
+        big, dlc = worst[m]
+        print(f"{Mode(m).name.lower()}: healthy stick phases max |R| {big:.2f} N m, max settled |d tau_lc| {dlc:.2f} N m")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("matrix")
+    st = sub.add_parser("study")
+    st.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    a = ap.parse_args()
+    if a.cmd == "matrix":
+        matrix()
+    else:
+        study(a.seeds)
+
+
+if __name__ == "__main__":
+    main()
