@@ -161,10 +161,12 @@ def study(seeds: list[int]) -> None:
                 worst[m][0] = max(worst[m][0], big)
                 worst[m][1] = max(worst[m][1], dlc)
             print(f"seed {seed} user {spec.user} exp {spec.experiment}: done", flush=True)
-    print(f"{sessions} sessions, {time.process_time() - cpu0:.0f} s CPU; sessions with ENC_FROZEN: {false_flags}")
+    cpu = time.process_time() - cpu0
+    print(f"{sessions} sessions, {cpu:.0f} s CPU; sessions with ENC_FROZEN: {false_flags}")
     for m in sorted(worst):
         big, dlc = worst[m]
-        print(f"{Mode(m).name.lower()}: healthy stick phases max |R| {big:.2f} N m, max settled |d tau_lc| {dlc:.2f} N m")
+        name = Mode(m).name.lower()
+        print(f"{name}: healthy stick phases max |R| {big:.2f} N m, max settled |d tau_lc| {dlc:.2f} N m")
 
 
 def main() -> None:

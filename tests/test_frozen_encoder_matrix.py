@@ -57,7 +57,7 @@ def test_frozen_encoder_flagged_before_harm(experiment: int, user: int, t0: floa
     assert (dep > HARM_RAD).any()  # the joint does leave the frozen reading within 4 s
     k_harm = int(np.flatnonzero(dep > HARM_RAD)[0])
     hit = np.flatnonzero((r[ks:, COL["flags"]].astype(np.int64) & MASK["ENC_FROZEN"]) != 0)
-    assert len(hit), f"no ENC_FROZEN; the true angle left the frozen reading by 0.05 rad after {k_harm} cycles"
+    assert len(hit), f"no ENC_FROZEN; the true angle was 0.05 rad off after {k_harm} cycles"
     k_flag = int(hit[0])
     assert k_flag < k_harm, (k_flag, k_harm, float(dep[k_flag]))
     assert (r[ks + k_flag :, COL["tau_cmd_nm"]] == 0.0).all()

@@ -16,7 +16,10 @@ justification: ``docs/safety-plausibility.md``.
   with ``|tau_f| <= tau_s`` (static friction, Eq. 4) inside the hard range. So ``n`` consecutive new
   ENCODER frames with the same count while ``|tau_r + tau_lc| > friction_factor * tau_s + margin``
   in every one of them -> ``ENC_FROZEN``. Departure from a pure "no change" test: the torque evidence
-  is required because the encoder has no noise to lose.
+  is required because the encoder has no noise to lose. Limit: a joint creeping under kinetic friction
+  has ``|R| ~ tau_c + (tau_v + B_r)|v|``, inside the band a joint at rest may hold, and the load cell's
+  change is the patient's to make; so a frozen encoder on a slowly moving joint is not detected before it
+  is 0.05 rad off (issue #36; measured matrix and argument: docs/safety-plausibility.md).
 """
 
 from __future__ import annotations
