@@ -55,6 +55,72 @@ CELLS: tuple[tuple[int, int, int, float], ...] = (
 )
 
 
+def settled_lc_change(r: np.ndarray, settle: int = 20, alpha: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Per cycle: frames the count has been unchanged, and |EMA(tau_lc) - its value ``settle`` frames after
+    the last count change| (0 before that): the load cell's change while the joint looks stuck."""
+    th = r[:, COL["theta_rad"]]
+    lc = r[:, COL["tau_lc_nm"]]
+    run = np.zeros(len(r), np.int64)
+    change = np.zeros(len(r))
+    n, ema, l0 = 0, float(lc[0]), None
+    for k in range(1, len(r)):
+        ema += alpha * (float(lc[k]) - ema)
+        if th[k] == th[k - 1]:
+            n += 1
+        else:
+            n, l0 = 0, None
+        if n == settle:
+            l0 = ema
+        run[k] = n
+        change[k] = 0.0 if l0 is None else abs(ema - l0)
+    return run, change
+
+
+def load_cell_rule(r: np.ndarray, threshold_nm: float = 3.0) -> np.ndarray:
+    """Offline replay of the rejected rule "count unchanged, settled |d tau_lc| > threshold"."""
+    return settled_lc_change(r)[1] > threshold_nm
+
+
+def stopping_rule(profile, r: np.ndarray, window: int = 4, counts: float = 3.0) -> np.ndarray:  # noqa: ANN001
+    """Offline replay of the rejected stopping-distance rule (docs/safety-plausibility.md, item 3): from the
+    speed the counts prove over the last ``window`` frames, the least distance the robot side lets the
+    joint travel with the smallest inertia and the largest friction (+15 %) and torque error allowed."""
+    ts = 1.0 / RATE
+    q = 2.0 * np.pi / profile.encoder.counts_per_rev
+    f = profile.friction
+    i_min = profile.robot.inertia_kgm2 / 1.15
+    i_max = profile.robot.inertia_kgm2 * 1.15
+    tc, ts_max = 1.15 * f.coulomb_nm, 1.15 * f.static_nm
+    b = 1.15 * (f.viscous_nms_per_rad + profile.robot.damping_nms_per_rad)
+    c = np.rint(r[:, COL["theta_rad"]] / q).astype(np.int64)
+    big_r = r[:, COL["tau_r_nm"]] + r[:, COL["tau_lc_nm"]]
+    eps = 0.031 * np.abs(r[:, COL["tau_r_nm"]]) + 0.25
+    out = np.zeros(len(r), bool)
+    u = d = 0.0
+    s = 1
+    for j in range(window + 1, len(r)):
+        if c[j] != c[j - 1]:
+            dc = int(c[j] - c[j - window])
+            s = 1 if dc > 0 else -1
+            vbar = (abs(dc) - 1) * q / (window * ts) if abs(dc) >= 2 else 0.0
+            vup = (np.abs(np.diff(c[j - window : j + 1])).max() + 1) * q / ts
+            dmax = max(-s * big_r[k] + eps[k] + ts_max + b * vup for k in range(j - window + 1, j + 1))
+            u = max(0.0, vbar - dmax / i_min * window * ts / 2.0)
+            d = 0.0
+        elif u > 0.0:
+            dec = -s * big_r[j] + eps[j] + (tc if u > f.stiction_velocity_rad_s else ts_max) + b * u
+            un = max(0.0, u - dec * ts / (i_min if dec > 0 else i_max))
+            d += 0.5 * (u + un) * ts
+            u = un
+        out[j] = d > counts * q
+    return out
+
+
+def _first(mask: np.ndarray, ks: int) -> int | None:
+    hit = np.flatnonzero(mask[ks:])
+    return int(hit[0]) if len(hit) else None
+
+
 def _stop_after(n: int):  # noqa: ANN202
     left = [n]
 
@@ -88,7 +154,9 @@ def cell(profile, experiment: int, user: int, seed: int, t0: float, after_s: flo
     end = k50 if k50 is not None else len(r) - 1
     rr = r[ks : end + 1, COL["tau_r_nm"]] + r[ks : end + 1, COL["tau_lc_nm"]]
     lc = r[ks : end + 1, COL["tau_lc_nm"]] - r[ks, COL["tau_lc_nm"]]
+    rules = {"lc": _first(load_cell_rule(r), ks), "stop": _first(stopping_rule(profile, r), ks)}
     return {
+        "rules": {k: (v, None if v is None else float(dep[ks + v])) for k, v in rules.items()},
         "experiment": experiment,
         "mode": Mode(int(r[ks, COL["mode"]])).name.lower(),
         "t0": t0,
@@ -101,13 +169,18 @@ def cell(profile, experiment: int, user: int, seed: int, t0: float, after_s: flo
     }
 
 
+def _rule(x: tuple[int | None, float | None]) -> str:
+    return "none" if x[0] is None else f"{x[0]}, {x[1]:.3f}"
+
+
 def matrix() -> None:
     profile = load_profile()
     print(
         "| exp | mode | freeze at (s) | ref velocity (rad/s) | cycles to 0.05 rad | ENC_FROZEN after (cycles)"
-        " | true departure at flag (rad) | \\|R\\| until 0.05 rad (N m) | max \\|d tau_lc\\| (N m) |"
+        " | true departure at flag (rad) | \\|R\\| until 0.05 rad (N m) | max \\|d tau_lc\\| (N m)"
+        " | load-cell rule (cycles, departure) | stopping rule (cycles, departure) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for e, u, s, t0 in CELLS:
         c = cell(profile, e, u, s, t0)
         flag = "none" if c["flag_cycles"] is None else str(c["flag_cycles"])
@@ -115,35 +188,24 @@ def matrix() -> None:
         lo, hi = c["R_range"]
         print(
             f"| {e} | {c['mode']} | {t0:g} | {c['dref']:+.3f} | {c['cycles_to_harm']} | {flag} | {dep} "
-            f"| {lo:.2f}-{hi:.2f} | {c['dlc_max']:.2f} |",
+            f"| {lo:.2f}-{hi:.2f} | {c['dlc_max']:.2f} | {_rule(c['rules']['lc'])} "
+            f"| {_rule(c['rules']['stop'])} |",
             flush=True,
         )
 
 
-def stick_evidence(r: np.ndarray, settle: int = 20, alpha: float = 0.1, skip: int = 4000) -> dict:
+def stick_evidence(r: np.ndarray, skip: int = 4000) -> dict[int, tuple[float, float]]:
     """Per mode: max |R| and max settled load-cell change over healthy stick phases (>= 10 frames)."""
-    th = r[:, COL["theta_rad"]]
-    lc = r[:, COL["tau_lc_nm"]]
-    big_r = np.abs(r[:, COL["tau_r_nm"]] + lc)
+    run, change = settled_lc_change(r)
+    big_r = np.abs(r[:, COL["tau_r_nm"]] + r[:, COL["tau_lc_nm"]])
     mode = r[:, COL["mode"]].astype(int)
-    out: dict[int, list[float]] = defaultdict(lambda: [0.0, 0.0])
-    n, ema, l0 = 0, float(lc[0]), None
-    for k in range(1, len(r)):
-        ema += alpha * (float(lc[k]) - ema)
-        if th[k] == th[k - 1]:
-            n += 1
-        else:
-            n, l0 = 0, None
-        if n == settle:
-            l0 = ema
-        if k < skip:
-            continue
-        w = out[int(mode[k])]
-        if n >= 10 and big_r[k] > w[0]:
-            w[0] = float(big_r[k])
-        if l0 is not None and abs(ema - l0) > w[1]:
-            w[1] = abs(ema - l0)
-    return dict(out)
+    out = {}
+    for m in np.unique(mode[skip:]):
+        sel = np.zeros(len(r), bool)
+        sel[skip:] = mode[skip:] == m
+        stuck = sel & (run >= 10)
+        out[int(m)] = (float(big_r[stuck].max()) if stuck.any() else 0.0, float(change[sel].max()))
+    return out
 
 
 def study(seeds: list[int]) -> None:
