@@ -25,6 +25,7 @@ from typing import Annotated
 import can
 import typer
 
+from anklebot_hil.app import cli_values as cv
 from anklebot_hil.device.canopen_profile import DEFAULT_CANOPEN_PROFILE, load_canopen_profile
 from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
@@ -60,7 +61,9 @@ def main(
     rate: Annotated[
         float | None, typer.Option(min=1.0, help="tick rate (Hz; default 2000, canopen: the profile's)")
     ] = None,
-    seed: Annotated[int, typer.Option(help="seed of parameters, patient, sensors and faults")] = 0,
+    seed: Annotated[
+        int, typer.Option(parser=cv.seed(), help="seed of parameters, patient, sensors and faults")
+    ] = 0,
     fault: Annotated[list[str] | None, typer.Option(help="fault spec, repeatable (see faults.py)")] = None,
     mode: Annotated[int, typer.Option(min=0, max=2, help="initial patient mode 0/1/2")] = 0,
     identification_error: Annotated[

@@ -27,3 +27,9 @@ def test_cli_rejects_bad_fault_spec() -> None:
     res = CliRunner().invoke(app, ["--interface", "virtual", "--channel", "x", "--fault", "drop:nope@1"])
     assert res.exit_code == 2
     assert "bad --fault" in res.output
+
+
+def test_cli_rejects_a_negative_seed_in_one_line() -> None:
+    res = CliRunner().invoke(app, ["--interface", "virtual", "--channel", "x", "--seed", "-1"])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert res.output.strip() == "command line: --seed: -1: must be an integer >= 0 (a numpy seed)"
