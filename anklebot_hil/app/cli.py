@@ -143,15 +143,28 @@ def run(
 
 @app.command()
 def monitor(
-    connect: Annotated[str, typer.Option(help="Zenoh endpoint of the daemon")] = "tcp/127.0.0.1:7447",
+    connect: Annotated[
+        str | None, typer.Option(help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)")
+    ] = None,
     device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
     duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
     plain: Annotated[bool, typer.Option("--plain", help="one text line per second (no full screen)")] = False,
+    zenoh_config: Annotated[
+        Path | None, typer.Option(help="Zenoh JSON5 config for the monitor's session (e.g. credentials)")
+    ] = None,
+    operator: Annotated[
+        bool,
+        typer.Option("--operator", help="log in with the operator credential (default: the observer's)"),
+    ] = False,
 ) -> None:
     """Live terminal dashboard: a Zenoh subscriber in its own process."""
-    from anklebot_hil.app.monitor import run_monitor
+    from anklebot_hil.app.monitor import MonitorError, monitor_login, run_monitor
 
-    run_monitor(connect, device_id, duration_s=duration, plain=plain)
+    try:
+        login = monitor_login(connect, zenoh_config, operator)
+        run_monitor(device_id=device_id, duration_s=duration, plain=plain, login=login)
+    except MonitorError as exc:
+        _fail(f"monitor: {exc}", 1)
 
 
 @app.command()

@@ -4,6 +4,11 @@ Subscribes to ``state``, ``estimates``, ``safety`` and the ``alive`` liveliness 
 ``anklebot/<device_id>/`` and shows θ vs θ_ref, τ_r, every estimate against its reference (load cell
 for ``*_int``, true τ_a for ``*_act`` when the emulator provides it), safety flags, message rates
 and sequence drops. ``plain=True`` prints one line per second (headless / tests).
+
+Login (:func:`monitor_login`, the dashboard's options): ``--zenoh-config FILE`` as is, ``--operator``
+with the operator credential, else the observer credential (docs/security.md) and, if the daemon
+refuses it, no credential (a daemon whose config has no authentication). A refused login ends the
+monitor at once ("cannot log in"); no listener at the endpoint is waited for ("no daemon").
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
@@ -20,11 +27,75 @@ import orjson
 import zenoh
 
 from anklebot_hil.core.record import estimate_fields
+from anklebot_hil.io.security.credentials import OBSERVER_USER, credentials_dir, role_zenoh_config
 from anklebot_hil.io.streaming.keys import Keys
-from anklebot_hil.io.streaming.session import client_config
+from anklebot_hil.io.streaming.session import client_config, endpoint_listening, load_config
 from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 
 WINDOW_S = 1.0
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+class MonitorError(RuntimeError):
+    """The monitor could not open its session (one line: a refused login, or no daemon)."""
+
+
+class _NoDaemon(MonitorError):
+    pass
+
+
+@dataclass(frozen=True)
+class Login:
+    """How to open the session: ``(how, config)`` tried in order, and the endpoints they connect to."""
+
+    endpoints: tuple[str, ...]
+    attempts: tuple[tuple[str, zenoh.Config], ...]
+
+
+def monitor_login(
+    connect: str | None = None,
+    zenoh_config: Path | None = None,
+    operator: bool = False,
+    directory: str | Path | None = None,
+) -> Login:
+    """The dashboard's login options for a client session: ``zenoh_config`` (``connect``, if given,
+    overrides its endpoints), ``operator`` (the operator credential), else the observer credential
+    then none. Raises :class:`MonitorError` for a missing/unreadable config or operator credential."""
+    try:
+        if zenoh_config is not None:
+            cfg = load_config(zenoh_config, connect=[connect] if connect else None)
+            eps = tuple(orjson.loads(cfg.get_json("connect/endpoints")) or ())
+            return Login(eps, ((f"with {zenoh_config}", cfg),))
+        ep = connect or DEFAULT_CONNECT
+        role = "operator" if operator else OBSERVER_USER
+        cred = credentials_dir(directory) / f"{role}.json"
+        if operator or cred.exists():
+            attempts = [(f"as {role} ({cred})", role_zenoh_config(role, ep, directory))]
+        else:
+            attempts = [(f"without credentials (no {cred}: run `credentials init`)", client_config(ep))]
+        if not operator and cred.exists():  # a daemon whose config has no authentication
+            attempts.append(("without credentials", client_config(ep)))
+        return Login((ep,), tuple(attempts))
+    except (OSError, ValueError, zenoh.ZError) as exc:
+        raise MonitorError(f"cannot log in: {exc}") from None
+
+
+def open_session(login: Login) -> zenoh.Session:
+    """The first attempt the daemon accepts. :class:`MonitorError` "cannot log in" when a listener at
+    the endpoint refused every attempt (authentication), ``_NoDaemon`` when nothing listens there."""
+    for _, cfg in login.attempts:
+        try:
+            return zenoh.open(cfg)
+        except zenoh.ZError:
+            continue
+    eps = ", ".join(login.endpoints) or "(no connect endpoint)"
+    tried = " and ".join(how for how, _ in login.attempts)
+    listening = [endpoint_listening(ep) for ep in login.endpoints]
+    if any(listening):
+        raise MonitorError(f"cannot log in at {eps} (refused {tried}: wrong or missing credential)")
+    if None in listening:  # a protocol the probe cannot tell (QUIC, UDP)
+        raise _NoDaemon(f"no daemon at {eps}, or it refused the login {tried}")
+    raise _NoDaemon(f"no daemon at {eps} (nothing listens there)")
 
 
 def _ref_of(est: str) -> str:
@@ -214,19 +285,26 @@ class MonitorState:
 
 
 def run_monitor(
-    connect: str = "tcp/127.0.0.1:7447",
-    device_id: str = "anklebot",
+    connect: str = DEFAULT_CONNECT,
+    device_id: str = "anklebot01",
     duration_s: float | None = None,
     *,
     plain: bool = False,
     out: TextIO | None = None,
     config: zenoh.Config | None = None,
+    login: Login | None = None,
 ) -> dict:
     """Run the dashboard until ``duration_s`` (None: until Ctrl-C / SIGTERM). Returns the final summary.
+
+    ``login`` (:func:`monitor_login`; default: observer credential, then none, at ``connect``) or
+    ``config`` (one session config as is). Raises :class:`MonitorError` if the daemon refuses the
+    login, or if no daemon appeared before ``duration_s``.
 
     SIGINT and SIGTERM set a flag the loops poll (installed explicitly: a monitor started in the
     background by a non-interactive shell inherits SIGINT ignored, and Python then never raises
     KeyboardInterrupt, so Ctrl-C-by-signal from a script did nothing)."""
+    if login is None:
+        login = Login((connect,), (("with the given config", config),)) if config else monitor_login(connect)
     keys = Keys(device_id)
     state = MonitorState(device_id)
     out = out or sys.stdout
@@ -234,7 +312,7 @@ def run_monitor(
     stop = StopFlag()
     restore_handlers = install_stop_handlers(stop)
     try:
-        return _monitor(keys, state, out, t_end, stop, connect, device_id, plain, config)
+        return _monitor(keys, state, out, t_end, stop, login, device_id, plain)
     finally:
         restore_handlers()
 
@@ -245,24 +323,25 @@ def _monitor(
     out: TextIO,
     t_end: float | None,
     stop: StopFlag,
-    connect: str,
+    login: Login,
     device_id: str,
     plain: bool,
-    config: zenoh.Config | None,
 ) -> dict:
     def running() -> bool:
         return not stop.is_set() and (t_end is None or time.monotonic() < t_end)
 
-    while True:  # a client needs the daemon up: wait for it
+    while True:  # a client needs the daemon up: wait for it (a refused login is final)
         try:
-            session = zenoh.open(config or client_config(connect))
+            session = open_session(login)
             break
-        except zenoh.ZError as exc:
+        except _NoDaemon as exc:
             if not running():
-                print(f"[{device_id}] no daemon at {connect}: {exc}", file=out, flush=True)
-                return state.summary()
-            print(f"[{device_id}] waiting for a daemon at {connect} ...", file=out, flush=True)
+                raise MonitorError(f"[{device_id}] {exc}") from None
+            eps = ", ".join(login.endpoints)
+            print(f"[{device_id}] waiting for a daemon at {eps} ...", file=out, flush=True)
             time.sleep(1.0)
+        except MonitorError as exc:
+            raise MonitorError(f"[{device_id}] {exc}") from None
     inbox: deque[tuple[str, bytes]] = deque(maxlen=100_000)
 
     def cb(kind: str) -> Callable[[zenoh.Sample], None]:

@@ -62,6 +62,28 @@ def as_config(config: str | Path | zenoh.Config | None) -> zenoh.Config:
     return config if isinstance(config, zenoh.Config) else load_config(config)
 
 
+def endpoint_listening(endpoint: str, timeout_s: float = 1.0) -> bool | None:
+    """Whether something accepts connections at a Zenoh endpoint (``tcp/``, ``tls/``, ``ws/``: a TCP
+    connect; ``unixsock-stream/``: a Unix socket connect); None for protocols it cannot probe (QUIC, UDP).
+
+    Tells a refused Zenoh login (a listener that closed the handshake) from no listener at all."""
+    proto, _, addr = endpoint.partition("/")
+    addr = addr.split("#", 1)[0].split("?", 1)[0]
+    try:
+        if proto in ("tcp", "tls", "ws"):
+            host, _, port = addr.rpartition(":")
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+                return True
+        if proto == "unixsock-stream":
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+                s.settimeout(timeout_s)
+                s.connect(addr)
+                return True
+    except (OSError, ValueError):
+        return False
+    return None
+
+
 def free_loopback_port() -> int:
     """A TCP port free on 127.0.0.1 right now (tests, benchmarks, demos on one machine)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
