@@ -393,6 +393,47 @@ def replay(
 
 
 @app.command()
+def export(
+    file: Annotated[Path, typer.Argument(help="a session MCAP file")],
+    format_: Annotated[str, typer.Option("--format", "-f", help="parquet, csv or mat")] = "parquet",
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="output directory (default: beside FILE)")
+    ] = None,
+) -> None:
+    """Per-cycle table, events and command audit of a session log as Parquet, CSV or MATLAB .mat."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from anklebot_hil.evaluation.export import ExportError, check_input, export_session
+
+    try:
+        check_input(file, format_)  # before the progress bar
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>3.0f}%"),
+            TimeElapsedColumn(),
+            console=Console(stderr=True),
+        ) as bar:
+            tasks = {"read": bar.add_task(f"reading {file.name}", total=1.0)}
+            tasks["write"] = bar.add_task(f"writing {format_}", total=1.0, start=False)
+
+            def progress(stage: str, fraction: float) -> None:
+                if stage == "write":
+                    bar.update(tasks["read"], completed=1.0)
+                    bar.start_task(tasks["write"])
+                bar.update(tasks[stage], completed=fraction)
+
+            res = export_session(file, format_, out, progress=progress)
+    except ExportError as exc:
+        _fail(f"export: {exc}")
+    if res.note is not None:
+        typer.secho(f"export: {res.note}", err=True, fg=typer.colors.YELLOW)
+    rows = ", ".join(f"{name} {n}" for name, n in res.rows.items())
+    typer.echo(f"{file}: {rows} rows -> " + ", ".join(map(str, res.paths)))
+
+
+@app.command()
 def recover(
     file: Annotated[Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)")],
     output: Annotated[

@@ -8,6 +8,10 @@ says how much; :class:`LogError` means nothing usable remains (exit 2).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from anklebot_hil.io.mcap_recover import SessionInfo
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -40,8 +44,13 @@ def usable_note(path: str | Path, n_cycles: int) -> str | None:
     """
     from anklebot_hil.io.mcap_recover import read_session_info
 
+    info = read_session_info(path, topics={"/state"})  # the cycles' channel: its damage is what counts
+    return note_from_info(path, info, n_cycles)
+
+
+def note_from_info(path: str | Path, info: SessionInfo, n_cycles: int) -> str | None:
+    """:func:`usable_note` from an already read file (``info`` must hold ``/state``)."""
     p = Path(path)
-    info = read_session_info(p, topics={"/state"})  # the cycles' channel: its damage is what counts
     parts = []
     if info.error is not None:
         parts.append(info.error)

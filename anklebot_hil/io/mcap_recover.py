@@ -9,7 +9,7 @@ file into a finished, indexed one; :func:`load_records` rebuilds the ``RECORD_FI
 from __future__ import annotations
 
 import io
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,10 +39,17 @@ class SessionInfo:
     first_undecodable: str | None = None  # "message M on topic T: reason"
 
 
-def iter_raw(path: str | Path) -> Iterator[Schema | Channel | Message | Metadata | Footer]:
+#: Records between two calls of a reader's ``progress(bytes_read, file_size)``.
+PROGRESS_EVERY = 1 << 14
+
+
+def iter_raw(
+    path: str | Path, progress: Callable[[int, int], None] | None = None
+) -> Iterator[Schema | Channel | Message | Metadata | Footer]:
     """Schema/Channel/Message/Metadata/Footer records in file order; stops at a truncated record.
 
     Raises :class:`~anklebot_hil.io.mcap_damage.LogError` at once for an empty or non-MCAP file.
+    ``progress(bytes_read, size)`` is called every :data:`PROGRESS_EVERY` records and at the end.
     """
     from anklebot_hil.io.mcap_damage import check_magic
 
@@ -52,16 +59,22 @@ def iter_raw(path: str | Path) -> Iterator[Schema | Channel | Message | Metadata
         reader = StreamReader(stream, record_size_limit=1 << 30)
         it = reader.records
         good = 0  # end of the last record read whole
+        n = 0
         while True:
             try:
                 rec = next(it)
             except StopIteration:
+                if progress is not None:
+                    progress(size, size)
                 return
             except Exception as exc:  # EndOfFile, struct.error, bad chunk: the writer was killed
                 raise _Truncated(
                     f"truncated or damaged after byte {good} of {size} ({type(exc).__name__}: {exc})"
                 ) from None
             good = stream.tell()
+            n += 1
+            if progress is not None and n % PROGRESS_EVERY == 0:
+                progress(good, size)
             if isinstance(rec, Schema | Channel | Message | Metadata | Footer):
                 yield rec
 
@@ -70,12 +83,17 @@ class _Truncated(Exception):
     pass
 
 
-def read_session_info(path: str | Path, topics: set[str] | None = None) -> SessionInfo:
+def read_session_info(
+    path: str | Path,
+    topics: set[str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SessionInfo:
+    """Every readable record of ``path`` (messages of ``topics`` only, if given); see :func:`iter_raw`."""
     info = SessionInfo()
     channels: dict[int, Channel] = {}
     schemas: dict[int, Schema] = {}
     try:
-        for rec in iter_raw(path):
+        for rec in iter_raw(path, progress):
             if isinstance(rec, Schema):
                 schemas[rec.id] = rec
             elif isinstance(rec, Channel):
@@ -186,8 +204,12 @@ def load_records(path: str | Path) -> np.ndarray:
     Rows are the cycles present on ``/state`` (sorted by cycle); columns of other channels that are
     missing for a cycle (e.g. ``/truth`` on a real robot, or the torn tail of a killed file) are NaN.
     """
+    return records_from_info(read_session_info(path, topics=set(mcap_row_topics())))
+
+
+def records_from_info(info: SessionInfo) -> np.ndarray:
+    """:func:`load_records` of an already read file (``info`` must hold the per-cycle row topics)."""
     topics = mcap_row_topics()
-    info = read_session_info(path, topics=set(topics))
     state = info.topics.get("/state", [])
     if not state:
         return np.empty((0, n_fields()))
