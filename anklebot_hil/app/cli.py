@@ -143,15 +143,28 @@ def run(
 
 @app.command()
 def monitor(
-    connect: Annotated[str, typer.Option(help="Zenoh endpoint of the daemon")] = "tcp/127.0.0.1:7447",
+    connect: Annotated[
+        str | None, typer.Option(help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)")
+    ] = None,
     device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
     duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
     plain: Annotated[bool, typer.Option("--plain", help="one text line per second (no full screen)")] = False,
+    zenoh_config: Annotated[
+        Path | None, typer.Option(help="Zenoh JSON5 config for the monitor's session (e.g. credentials)")
+    ] = None,
+    operator: Annotated[
+        bool,
+        typer.Option("--operator", help="log in with the operator credential (default: the observer's)"),
+    ] = False,
 ) -> None:
     """Live terminal dashboard: a Zenoh subscriber in its own process."""
-    from anklebot_hil.app.monitor import run_monitor
+    from anklebot_hil.app.monitor import MonitorError, monitor_login, run_monitor
 
-    run_monitor(connect, device_id, duration_s=duration, plain=plain)
+    try:
+        login = monitor_login(connect, zenoh_config, operator)
+        run_monitor(device_id=device_id, duration_s=duration, plain=plain, login=login)
+    except MonitorError as exc:
+        _fail(f"monitor: {exc}", 1)
 
 
 @app.command()
@@ -378,6 +391,47 @@ def replay(
     console.print(t)
     if output is not None:
         console.print(f"replayed session: {write_replay(res, output)}")
+
+
+@app.command()
+def export(
+    file: Annotated[Path, typer.Argument(help="a session MCAP file")],
+    format_: Annotated[str, typer.Option("--format", "-f", help="parquet, csv or mat")] = "parquet",
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="output directory (default: beside FILE)")
+    ] = None,
+) -> None:
+    """Per-cycle table, events and command audit of a session log as Parquet, CSV or MATLAB .mat."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from anklebot_hil.evaluation.export import ExportError, check_input, export_session
+
+    try:
+        check_input(file, format_)  # before the progress bar
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>3.0f}%"),
+            TimeElapsedColumn(),
+            console=Console(stderr=True),
+        ) as bar:
+            tasks = {"read": bar.add_task(f"reading {file.name}", total=1.0)}
+            tasks["write"] = bar.add_task(f"writing {format_}", total=1.0, start=False)
+
+            def progress(stage: str, fraction: float) -> None:
+                if stage == "write":
+                    bar.update(tasks["read"], completed=1.0)
+                    bar.start_task(tasks["write"])
+                bar.update(tasks[stage], completed=fraction)
+
+            res = export_session(file, format_, out, progress=progress)
+    except ExportError as exc:
+        _fail(f"export: {exc}")
+    if res.note is not None:
+        typer.secho(f"export: {res.note}", err=True, fg=typer.colors.YELLOW)
+    rows = ", ".join(f"{name} {n}" for name, n in res.rows.items())
+    typer.echo(f"{file}: {rows} rows -> " + ", ".join(map(str, res.paths)))
 
 
 @app.command()
