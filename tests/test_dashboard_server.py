@@ -10,7 +10,6 @@ import json
 import os
 import socket
 import struct
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,104 +18,22 @@ from typing import Any
 import aiohttp
 import numpy as np
 import pytest
-from aiohttp.test_utils import TestServer
+from dashlib import DEVICE, DT, next_msg, open_stack, serve, until
 
-from anklebot_hil.app.dashboard.feed import ZenohFeed, dashboard_config
+from anklebot_hil.app.dashboard.access import Access
 from anklebot_hil.app.dashboard.run import DashboardError, run_dashboard
 from anklebot_hil.app.dashboard.server import Dashboard, Page
 from anklebot_hil.app.dashboard.window import Window, estimators_of
-from anklebot_hil.core.record import COL, N_FIELDS, RecordRing
+from anklebot_hil.core.record import N_FIELDS
 from anklebot_hil.evaluation.metrics import nrmse
-from anklebot_hil.io.streaming import Publisher, load_config
-from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
-from anklebot_hil.loop.commands import CommandInbox
+from anklebot_hil.io.streaming.session import free_loopback_port
 from anklebot_hil.safety.flags import MASK
-
-DT = 5e-4
-DEVICE = "bench1"
-
-
-def fill(ring: RecordRing, k: int, flags: int = 0) -> None:
-    row = ring.slot()
-    row[:] = 0.0
-    row[COL["cycle"]] = k
-    row[COL["t_s"]] = k * DT
-    row[COL["theta_rad"]] = np.sin(k * DT)
-    row[COL["tau_lc_nm"]] = 2 * np.sin(3 * k * DT)
-    for j, f in enumerate(c for c in COL if c.startswith("est_")):
-        row[COL[f]] = 2 * np.sin(3 * k * DT) + 0.1 * (j + 1) * np.cos(k * DT)
-    row[COL["true_tau_a_nm"]] = np.cos(k * DT)
-    row[COL["flags"]] = flags
-    row[COL["severity"]] = 3 if flags else 0
-    ring.commit()
-
-
-class Producer(threading.Thread):
-    """Writes cycles at ``speed`` x 2 kHz until stopped (the loop's side of the ring)."""
-
-    def __init__(self, ring: RecordRing, speed: float = 1.0, flags_at: Any = lambda k: 0) -> None:
-        super().__init__(daemon=True)
-        self.ring, self.speed, self.flags_at = ring, speed, flags_at
-        self.k = 0
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        t0 = time.monotonic()
-        while not self.stop.is_set():
-            for _ in range(20):
-                fill(self.ring, self.k, self.flags_at(self.k))
-                self.k += 1
-            delay = t0 + self.k * DT / self.speed - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
 
 
 @pytest.fixture
 def stack(tmp_path: Path) -> Iterator[dict[str, Any]]:
-    port = free_loopback_port()
-    ring = RecordRing(1 << 15)
-    inbox = CommandInbox(timeout_s=0.3)  # nobody applies commands here: the daemon side times out
-    pub = Publisher(
-        ring,
-        DEVICE,
-        # plain loopback, no access control: the default config's ACL admits authenticated operators only
-        config=load_config(write_loopback_config(tmp_path / "zenoh.json5", port)),
-        status=lambda: {"mode": "passive", "t_s": 0.0, "safety": {"latched": []}, "latched": False},
-        inbox=inbox,
-    ).start()
-    feed = ZenohFeed(dashboard_config(f"tcp/127.0.0.1:{port}"), DEVICE).start()
-    prod = Producer(ring)
-    prod.start()
-    try:
-        yield {"pub": pub, "feed": feed, "prod": prod, "ring": ring}
-    finally:
-        prod.stop.set()
-        prod.join(2)
-        feed.close()
-        pub.close()
-
-
-async def _serve(dash: Dashboard) -> TestServer:
-    server = TestServer(dash.app(), host="127.0.0.1", port=free_loopback_port())
-    await server.start_server()
-    return server
-
-
-async def _until(pred: Any, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        assert time.monotonic() < deadline, "condition never met"
-        await asyncio.sleep(0.02)
-
-
-async def _next(ws: aiohttp.ClientWebSocketResponse, kind: str, timeout_s: float = 30.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        msg = await ws.receive(timeout=max(0.1, deadline - time.monotonic()))
-        assert msg.type == aiohttp.WSMsgType.TEXT, msg
-        m = json.loads(msg.data)
-        if m["type"] == kind:
-            return m
+    with open_stack(tmp_path) as st:
+        yield st
 
 
 # -- the window (pure) --------------------------------------------------------------------------------
@@ -188,30 +105,30 @@ def test_latching_flag_latches_from_the_rows_and_clears_on_the_status_after_rese
 # -- the server on real Zenoh -------------------------------------------------------------------------
 def test_malformed_messages_and_unknown_commands_get_error_replies(stack: dict[str, Any]) -> None:
     async def main() -> None:
-        dash = Dashboard(stack["feed"])
-        server = await _serve(dash)
+        dash = Dashboard(stack["feed"], access=Access(token="t0ken", operator=True))
+        server = await serve(dash)
         try:
-            async with aiohttp.ClientSession() as s, s.ws_connect(server.make_url("/ws")) as ws:
-                hello = await _next(ws, "hello")
+            async with aiohttp.ClientSession() as s, s.ws_connect(server.make_url("/ws?token=t0ken")) as ws:
+                hello = await next_msg(ws, "hello")
                 assert hello["device_id"] == DEVICE
                 await ws.send_str("{not json")
-                assert "malformed message" in (await _next(ws, "error"))["error"]
+                assert "malformed message" in (await next_msg(ws, "error"))["error"]
                 await ws.send_bytes(b"\x00\x01")
-                assert "binary" in (await _next(ws, "error"))["error"]
+                assert "binary" in (await next_msg(ws, "error"))["error"]
                 await ws.send_str(json.dumps({"type": "cmd", "verb": 5}))
-                assert "verb must be a string" in (await _next(ws, "error"))["error"]
+                assert "verb must be a string" in (await next_msg(ws, "error"))["error"]
                 await ws.send_str(json.dumps({"type": "cmd", "id": 7, "verb": "self_destruct"}))
-                r = await _next(ws, "reply")
+                r = await next_msg(ws, "reply")
                 assert r["id"] == 7 and not r["ok"] and "unknown command 'self_destruct'" in r["error"]
-                await _until(lambda: stack["feed"].alive)
+                await until(lambda: stack["feed"].alive)
                 await ws.send_str(
                     json.dumps({"type": "cmd", "id": 8, "verb": "set_mode", "args": {"mode": "x"}})
                 )
-                r = await _next(ws, "reply")  # went to the daemon's queryable: it validated and refused
+                r = await next_msg(ws, "reply")  # went to the daemon's queryable: it validated and refused
                 assert r["id"] == 8 and not r["ok"] and "mode" in r["error"] and "round_trip_s" in r
                 # the connection survived all of it and still streams data
-                d1 = await _next(ws, "data")
-                d2 = await _next(ws, "data")
+                d1 = await next_msg(ws, "data")
+                d2 = await next_msg(ws, "data")
                 assert d2["cycle"][0] > d1["cycle"][-1] or d2["reset"]
                 assert sum(p["bad_messages"] for p in dash.stats()["pages"]) == 3
         finally:
@@ -245,11 +162,11 @@ def test_a_page_that_stops_reading_has_frames_dropped_and_counted_memory_bounded
 
     async def main() -> None:
         dash = Dashboard(stack["feed"])
-        server = await _serve(dash)
+        server = await serve(dash)
         stuck = await asyncio.to_thread(_raw_ws_that_never_reads, server.port)  # not on this loop
         try:
             async with aiohttp.ClientSession() as s, s.ws_connect(server.make_url("/ws")) as ws:
-                await _until(lambda: len(dash.pages) == 2)
+                await until(lambda: len(dash.pages) == 2)
                 got = 0
                 deadline = time.monotonic() + 60
                 stuck_page = None
@@ -303,7 +220,7 @@ def test_twenty_pages_each_get_every_frame_contiguous_none_dropped(
                 per_push.append(len(set(offered[start:])))
 
         dash._broadcast = broadcast  # type: ignore[method-assign]
-        server = await _serve(dash)
+        server = await serve(dash)
         finished = asyncio.Event()
         done = [False] * n_pages
 
@@ -328,7 +245,7 @@ def test_twenty_pages_each_get_every_frame_contiguous_none_dropped(
         try:
             async with aiohttp.ClientSession() as s:
                 tasks = [asyncio.create_task(page(s, i)) for i in range(n_pages)]
-                await _until(lambda: all(done) or any(t.done() for t in tasks), timeout_s=120)
+                await until(lambda: all(done) or any(t.done() for t in tasks), timeout_s=120)
                 stats = dash.stats()
                 finished.set()
                 got = await asyncio.gather(*tasks)
@@ -347,8 +264,8 @@ def test_twenty_pages_each_get_every_frame_contiguous_none_dropped(
 
 def test_an_access_token_is_required_when_one_is_set(stack: dict[str, Any]) -> None:
     async def main() -> None:
-        dash = Dashboard(stack["feed"], token="s3cret-token")
-        server = await _serve(dash)
+        dash = Dashboard(stack["feed"], access=Access(token="s3cret-token", private=True))
+        server = await serve(dash)
         try:  # unsafe=True: keep cookies of an IP-address host, as browsers do
             async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as s:
                 for path in ("/", "/ws", "/stats", "/static/app.js"):
@@ -356,12 +273,13 @@ def test_an_access_token_is_required_when_one_is_set(stack: dict[str, Any]) -> N
                         assert r.status == 401, path
                 async with s.get(server.make_url("/?token=wrong")) as r:
                     assert r.status == 401
-                async with s.get(server.make_url("/?token=s3cret-token")) as r:
+                async with s.get(server.make_url("/?token=s3cret-token")) as r:  # -> 303 "/" + cookie
                     assert r.status == 200 and "anklebot-hil dashboard" in await r.text()
+                    assert [h.status for h in r.history] == [303] and r.url.path == "/" and not r.url.query
                 async with s.get(server.make_url("/static/vendor/uPlot.iife.min.js")) as r:
                     assert r.status == 200  # the cookie set above carries the token
                 async with s.ws_connect(server.make_url("/ws")) as ws:
-                    assert (await _next(ws, "hello"))["device_id"] == DEVICE
+                    assert (await next_msg(ws, "hello"))["device_id"] == DEVICE
         finally:
             await server.close()
 
@@ -404,7 +322,7 @@ def test_foxglove_channels_and_schemas_match_the_mcap_and_messages_arrive(
 
     async def main() -> None:
         dash = Dashboard(stack["feed"], bridges=[bridge])
-        server = await _serve(dash)
+        server = await serve(dash)
         try:
             async with (
                 aiohttp.ClientSession() as s,

@@ -162,22 +162,40 @@ def dashboard(
         str, typer.Option(help="HOST:PORT of the page (loopback by default)")
     ] = "127.0.0.1:8080",
     allow_remote: Annotated[
-        bool, typer.Option("--allow-remote", help="allow a non-loopback --listen (prints an access token)")
+        bool,
+        typer.Option(
+            "--allow-remote",
+            help="allow a non-loopback --listen: every request then needs the printed token "
+            "(refused with --foxglove)",
+        ),
     ] = False,
     zenoh_config: Annotated[
-        Path | None, typer.Option(help="Zenoh JSON5 config for the dashboard's session (e.g. credentials)")
+        Path | None,
+        typer.Option(help="Zenoh JSON5 config for the dashboard's session, used as is (its own credentials)"),
     ] = None,
     operator: Annotated[
         bool,
-        typer.Option("--operator", help="log in with the operator credential (default daemon config)"),
+        typer.Option(
+            "--operator",
+            help="operator controls (start/stop, mode, motor, reset faults) on the page opened with the "
+            "printed URL (a per-start token); Zenoh login as operator. Default: read-only, observer login",
+        ),
     ] = False,
     foxglove: Annotated[
-        bool, typer.Option("--foxglove", help="also serve Foxglove's WebSocket protocol")
+        bool,
+        typer.Option(
+            "--foxglove",
+            help="also serve Foxglove's WebSocket protocol, on the --listen host (loopback only: it has no "
+            "authentication)",
+        ),
     ] = False,
     foxglove_port: Annotated[int, typer.Option(help="Foxglove WebSocket port")] = 8765,
     foxglove_every: Annotated[int, typer.Option(min=1, help="Foxglove: send every N-th cycle")] = 10,
 ) -> None:
-    """Browser dashboard (and optionally Foxglove live) in its own process, fed from Zenoh."""
+    """Browser dashboard (and optionally Foxglove live) in its own process, fed from Zenoh.
+
+    Read-only by default; with --operator the page opened with the printed URL (it carries a token
+    made for this start) gets the controls. Host and Origin are checked on every request."""
     from anklebot_hil.app.dashboard.run import DashboardError, run_dashboard
 
     try:
@@ -192,7 +210,7 @@ def dashboard(
             foxglove_port=foxglove_port,
             foxglove_every=foxglove_every,
         )
-    except (DashboardError, ValueError, FileNotFoundError) as exc:
+    except (DashboardError, ValueError, OSError) as exc:  # bad option, credential, port in use
         _fail(f"dashboard: {exc}")
 
 

@@ -20,7 +20,7 @@ from typing import Any
 import orjson
 import zenoh
 
-from anklebot_hil.io.security.credentials import OPERATOR_USER, load_credential
+from anklebot_hil.io.security.credentials import OBSERVER_USER, load_credential
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.session import load_config
 
@@ -29,10 +29,10 @@ VERBS = ("start_experiment", "stop_experiment", "set_mode", "reset_faults", "ena
 
 
 def dashboard_config(
-    connect: str | None, config_file: Path | None = None, credentials: bool = False
+    connect: str | None, config_file: Path | None = None, role: str | None = OBSERVER_USER
 ) -> zenoh.Config:
-    """Peer, listens nowhere, scouting off, connects to ``connect`` (or the file's own settings);
-    ``credentials``: log in with the operator credential (``anklebot-hil credentials init``)."""
+    """Peer, listens nowhere, scouting off, connects to ``connect`` (or the file's own settings, used
+    as is); ``role``: log in with that role's credential (``anklebot-hil credentials init``), None: none."""
     if config_file is not None:
         return load_config(config_file, connect=[connect] if connect else None)
     cfg: dict[str, Any] = {
@@ -41,8 +41,8 @@ def dashboard_config(
         "connect": {"endpoints": [connect or "tcp/127.0.0.1:7447"]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     }
-    if credentials:  # the default daemon config admits authenticated sessions only (docs/security.md)
-        cfg["transport"] = {"auth": {"usrpwd": load_credential(OPERATOR_USER)}}
+    if role is not None:  # the default daemon config admits authenticated sessions only (docs/security.md)
+        cfg["transport"] = {"auth": {"usrpwd": load_credential(role)}}
     return zenoh.Config.from_json5(orjson.dumps(cfg).decode())
 
 

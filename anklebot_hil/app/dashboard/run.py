@@ -10,23 +10,30 @@ from pathlib import Path
 
 from aiohttp import web
 
+from anklebot_hil.app.dashboard.access import Access, host_literal, new_token
 from anklebot_hil.app.dashboard.feed import ZenohFeed, dashboard_config
-from anklebot_hil.app.dashboard.server import Dashboard, is_loopback, new_token, parse_listen
+from anklebot_hil.app.dashboard.server import Dashboard, is_loopback, parse_listen
+from anklebot_hil.io.security.credentials import OBSERVER_USER, OPERATOR_USER
+
+#: why ``--allow-remote --foxglove`` is refused (foxglove-sdk 0.30: its WebSocket server takes a TLS
+#: server certificate but has no client authentication: no token, no client certificate, no hook to
+#: turn a client away)
+FOXGLOVE_REMOTE = (
+    "--foxglove with --allow-remote: refused: the Foxglove WebSocket has no authentication, so anyone "
+    "on the network could read the live patient stream; keep --listen on loopback (ssh -L to reach it)"
+)
 
 
 class DashboardError(ValueError):
     """Bad dashboard options (reported as one clear line)."""
 
 
-async def _serve(dash: Dashboard, host: str, port: int, url: str) -> None:
+async def _serve(dash: Dashboard, host: str, port: int, show: str, token: str | None) -> None:
     runner = web.AppRunner(dash.app(), access_log=None, handle_signals=False)
     await runner.setup()
-    site = web.TCPSite(runner, host, port)
-    await site.start()
-    server = site._server
-    socks = getattr(server, "sockets", None) or []
-    bound = socks[0].getsockname()[1] if socks else port
-    print(url.replace(f":{port}/", f":{bound}/"), flush=True)
+    await web.TCPSite(runner, host, port).start()
+    bound = runner.addresses[0][1] if runner.addresses else port  # port 0: the one the OS chose
+    print(f"dashboard: http://{show}:{bound}/" + (f"?token={token}" if token else ""), flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -52,15 +59,19 @@ def run_dashboard(
     decimate: int = 10,
     push_hz: float = 40.0,
 ) -> None:
+    """Serve until SIGINT/SIGTERM. Read-only (observer login) unless ``operator``; the token, when
+    there is one (``operator`` or a non-loopback ``listen``), is printed once, in the URL."""
     host, port = parse_listen(listen)
-    token = None
-    if not is_loopback(host):
-        if not allow_remote:
-            raise DashboardError(
-                f"--listen {listen}: not a loopback address; pass --allow-remote to serve it "
-                "(a random access token is then required and printed)"
-            )
-        token = new_token()
+    remote = not is_loopback(host)
+    if remote and not allow_remote:
+        raise DashboardError(
+            f"--listen {listen}: not a loopback address; pass --allow-remote to serve it "
+            "(a random access token is then required and printed)"
+        )
+    if remote and foxglove:
+        raise DashboardError(FOXGLOVE_REMOTE)
+    token = new_token() if operator or remote else None
+    access = Access(token=token, operator=operator, private=remote, names=(host,))
     bridges = []
     if foxglove:
         try:
@@ -69,18 +80,19 @@ def run_dashboard(
             raise DashboardError(
                 f"--foxglove needs foxglove-sdk: pip install 'anklebot-hil[foxglove]' ({exc})"
             ) from exc
-        fox = FoxgloveBridge("127.0.0.1" if token is None else host, foxglove_port, foxglove_every)
+        fox = FoxgloveBridge(host, foxglove_port, foxglove_every)  # where the page is: loopback
         bridges.append(fox)
-        print(f"foxglove: ws://127.0.0.1:{fox.port} (Foxglove app: open connection, Foxglove WebSocket)",
-              flush=True)  # fmt: skip
-    feed = ZenohFeed(dashboard_config(connect, zenoh_config, credentials=operator), device_id).start()
-    dash = Dashboard(feed, token=token, decimate=decimate, push_hz=push_hz, bridges=bridges)
-    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-    url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
-    if token:
-        print(f"access token: {token}", file=sys.stderr, flush=True)
+        print(f"foxglove: ws://{host_literal(host)}:{fox.port} (Foxglove app: open connection, "
+              "Foxglove WebSocket)", flush=True)  # fmt: skip
+    role = OPERATOR_USER if operator else OBSERVER_USER
+    feed = ZenohFeed(dashboard_config(connect, zenoh_config, role=role), device_id).start()
+    dash = Dashboard(feed, access=access, decimate=decimate, push_hz=push_hz, bridges=bridges)
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host_literal(host)
+    print("dashboard: " + ("operator controls on the page opened with this URL (token printed once)"
+          if operator else "read-only (observer); --operator adds the controls"),
+          file=sys.stderr, flush=True)  # fmt: skip
     try:
-        asyncio.run(_serve(dash, host, port, f"dashboard: {url}"))
+        asyncio.run(_serve(dash, host, port, shown, token))
     finally:
         feed.close()
         for b in bridges:

@@ -10,6 +10,11 @@ frozen tab) fills its queue: further frames are dropped and counted for it (memo
 and it gets the whole window again once it reads. Messages from the page are JSON
 ``{"type": "cmd", "id": n, "verb": "...", "args": {...}}``; anything else is answered with an error
 and counted, never fatal.
+
+Access (:mod:`.access`): every request's ``Host`` and, on WebSocket upgrades and non-GET requests,
+its ``Origin`` are checked first; a page is an operator page only with ``--operator`` and the
+per-start token (URL once, then the cookie). Every other page is read-only: its command messages
+are answered with the reason and never reach Zenoh.
 """
 
 from __future__ import annotations
@@ -17,20 +22,38 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ipaddress
-import secrets
+import re
 import time
 from dataclasses import dataclass, field
 from importlib.resources import files
 from typing import Any
 
 import orjson
-from aiohttp import WSMsgType, web
+from aiohttp import WSMsgType, hdrs, web
 
+from anklebot_hil.app.dashboard.access import (
+    SAFE_METHODS,
+    Access,
+    cookie_name,
+    host_allowed,
+    is_browser,
+    origin_allowed,
+    token_ok,
+)
 from anklebot_hil.app.dashboard.feed import VERBS, ZenohFeed
 from anklebot_hil.app.dashboard.window import Window
 
+#: set by the guard on every admitted request: it carried the valid token (query or cookie)
+AUTHENTICATED = web.RequestKey("authenticated", bool)
 STATIC = files("anklebot_hil.app.dashboard").joinpath("static")
-TOKEN_COOKIE = "anklebot_dashboard_token"
+#: the operator card of index.html, between these markers: left out of a read-only dashboard's page
+CONTROLS = re.compile(rb"<!--controls-->.*?<!--/controls-->", re.S)
+#: on every response: no framing by other sites (clickjacking), no token in a Referer
+SECURITY_HEADERS = {
+    "X-Frame-Options": "DENY",
+    "Content-Security-Policy": "frame-ancestors 'none'",
+    "Referrer-Policy": "no-referrer",
+}
 
 
 def is_loopback(host: str) -> bool:
@@ -60,6 +83,7 @@ class Page:
     dropped: int = 0
     bad_messages: int = 0
     resync: bool = False
+    read_only: str | None = None  # why this page may not command (None: an operator page)
 
     def offer(self, text: str) -> None:
         try:
@@ -74,7 +98,7 @@ class Dashboard:
         self,
         feed: ZenohFeed,
         *,
-        token: str | None = None,
+        access: Access | None = None,
         push_hz: float = 40.0,
         panel_hz: float = 5.0,
         decimate: int = 10,
@@ -83,13 +107,14 @@ class Dashboard:
     ) -> None:
         self.feed = feed
         self.window = Window(window_s=window_s, decimate=decimate)
-        self.token = token
+        self.access = access or Access()
         self.push_period = 1.0 / push_hz
         self.panel_period = 1.0 / panel_hz
         self.pages: set[Page] = set()
         self.bridges = bridges or []  # e.g. the Foxglove bridge: .feed(kind, msg)
         self.bad_payloads = 0
         self.commands = 0
+        self.refused_commands = 0  # from read-only pages: answered, never sent
         self.ticks = 0
         self._event = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -98,7 +123,7 @@ class Dashboard:
 
     # -- app ---------------------------------------------------------------------------------------
     def app(self) -> web.Application:
-        app = web.Application(middlewares=[self._auth])
+        app = web.Application(middlewares=[self._guard])
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
         app.router.add_get("/stats", self._stats)
@@ -108,19 +133,50 @@ class Dashboard:
         return app
 
     @web.middleware
-    async def _auth(self, request: web.Request, handler: Any) -> web.StreamResponse:
-        if self.token is None:
-            return await handler(request)
-        given = request.query.get("token") or request.cookies.get(TOKEN_COOKIE) or ""
-        if not secrets.compare_digest(given, self.token):
-            return web.Response(status=401, text="access token required: open the URL printed at start\n")
+    async def _guard(self, request: web.Request, handler: Any) -> web.StreamResponse:
+        """Host, Origin, token (module doc of :mod:`.access`), before any handler runs."""
+        refused = self._refusal(request)
+        if refused is not None:
+            return refused
         resp = await handler(request)
-        if request.query.get("token") and not resp.prepared:
-            resp.set_cookie(TOKEN_COOKIE, self.token, httponly=True, samesite="Strict")
+        if not resp.prepared:
+            resp.headers.update(SECURITY_HEADERS)
         return resp
 
+    def _refusal(self, request: web.Request) -> web.StreamResponse | None:
+        sock = request.transport.get_extra_info("sockname") if request.transport is not None else None
+        host = request.headers.get(hdrs.HOST)
+        if not sock or not host_allowed(host, sock[0], sock[1], self.access.names):
+            return web.Response(status=421, text=f"Host {host!r} is not this dashboard: refused\n")
+        upgrade = request.headers.get(hdrs.UPGRADE, "").lower() == "websocket"
+        if upgrade or request.method not in SAFE_METHODS:
+            origin = request.headers.get(hdrs.ORIGIN)
+            if origin is None and (not upgrade or is_browser(request.headers)):
+                return web.Response(status=403, text="no Origin header: refused\n")
+            if origin is not None and not origin_allowed(origin, host or ""):
+                return web.Response(status=403, text=f"Origin {origin!r} is not http://{host}: refused\n")
+        a, cookie = self.access, cookie_name(sock[1])
+        given = request.query.get("token")
+        if given is not None and not token_ok(given, a.token):
+            return web.Response(status=401, text="wrong access token: open the URL printed at start\n")
+        authed = token_ok(given, a.token) or token_ok(request.cookies.get(cookie), a.token)
+        if a.private and not authed:
+            return web.Response(status=401, text="access token required: open the URL printed at start\n")
+        request[AUTHENTICATED] = authed
+        if given is not None and not upgrade:  # keep it in the cookie, show the clean URL
+            resp = web.Response(
+                status=303, headers={hdrs.LOCATION: str(request.rel_url.without_query_params("token"))}
+            )
+            resp.set_cookie(cookie, given, httponly=True, samesite="Strict", path="/")
+            resp.headers.update(SECURITY_HEADERS)
+            return resp
+        return None
+
     async def _index(self, request: web.Request) -> web.Response:
-        return web.Response(body=STATIC.joinpath("index.html").read_bytes(), content_type="text/html")
+        html = STATIC.joinpath("index.html").read_bytes()
+        if not self.access.operator:
+            html = CONTROLS.sub(b"", html)
+        return web.Response(body=html, content_type="text/html", headers={"Cache-Control": "no-store"})
 
     async def _static(self, request: web.Request) -> web.Response:
         parts = request.match_info["path"].split("/")
@@ -144,6 +200,7 @@ class Dashboard:
             "ticks": self.ticks,
             "bad_payloads": self.bad_payloads,
             "commands": self.commands,
+            "refused_commands": self.refused_commands,
             "window_rows": len(self.window.cycles),
             "malformed_batches": self.window.malformed,
             "pages": [
@@ -225,7 +282,7 @@ class Dashboard:
     async def _ws(self, request: web.Request) -> web.WebSocketResponse:
         ws = web.WebSocketResponse(heartbeat=30.0, max_msg_size=1 << 16)
         await ws.prepare(request)
-        page = Page(ws)
+        page = Page(ws, read_only=self.access.read_only_reason(request[AUTHENTICATED]))
         self._greet(page)
         self.pages.add(page)
         pump = asyncio.create_task(self._pump(page))
@@ -245,7 +302,8 @@ class Dashboard:
 
     def _greet(self, page: Page) -> None:
         w = self.window
-        for m in (self._hello(), w.snapshot(), w.panel(self.feed.alive)):
+        access = {"type": "access", "controls": page.read_only is None, "read_only": page.read_only}
+        for m in (self._hello(), access, w.snapshot(), w.panel(self.feed.alive)):
             page.offer(orjson.dumps(m).decode())
 
     async def _pump(self, page: Page) -> None:
@@ -278,6 +336,12 @@ class Dashboard:
             page.bad_messages += 1
             self._reply(page, {"type": "error", "error": f"malformed message: {exc}"[:300]})
             return
+        if page.read_only is not None:
+            self.refused_commands += 1
+            self._reply(
+                page, {"type": "reply", "id": cid, "verb": verb, "ok": False, "error": page.read_only}
+            )
+            return
         if verb not in VERBS:
             self._reply(
                 page,
@@ -291,7 +355,3 @@ class Dashboard:
     async def _command(self, page: Page, cid: Any, verb: str, args: dict[str, Any]) -> None:
         out = await asyncio.to_thread(self.feed.command, verb, args)
         self._reply(page, {"type": "reply", "id": cid, "verb": verb, **out, "ok": bool(out.get("ok"))})
-
-
-def new_token() -> str:
-    return secrets.token_urlsafe(18)

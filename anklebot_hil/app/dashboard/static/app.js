@@ -7,7 +7,7 @@
   const PALETTE = ["#e06c00", "#1f9d55", "#7b3fbf", "#1f6feb", "#c2185b", "#00897b", "#795548", "#5c6bc0"];
   const st = {
     ws: null, windowS: 10, columns: [], estimators: [], cols: {}, cycle: [],
-    alive: false, flagShown: {}, updates: 0, messages: 0, lastPanel: null, lastReply: null, dirty: false, backoff: 500,
+    alive: false, controls: false, readOnly: null, flagShown: {}, updates: 0, messages: 0, lastPanel: null, lastReply: null, dirty: false, backoff: 500,
   };
   window.dash = st; // for tests and for curious operators (read-only use)
 
@@ -151,11 +151,11 @@
     if (!st.ws || st.ws.readyState !== 1) return;
     const id = nextId++;
     st.ws.send(JSON.stringify({ type: "cmd", id: id, verb: verb, args: args || {} }));
-    const r = $("reply"); r.dataset.ok = ""; r.textContent = `${verb}: sent, waiting for the daemon…`;
+    const r = $("reply"); if (!r) return; r.dataset.ok = ""; r.textContent = `${verb}: sent, waiting for the daemon…`;
   }
   function onReply(m) {
     st.lastReply = m;
-    const r = $("reply"); r.dataset.ok = m.ok ? "true" : "false";
+    const r = $("reply"); if (!r) return; r.dataset.ok = m.ok ? "true" : "false";
     const detail = m.ok ? (m.result !== undefined ? JSON.stringify(m.result) : "") : (m.error || JSON.stringify(m));
     r.textContent = `${m.verb}: ${m.ok ? "ok" : "error"}${detail ? " — " + detail : ""}`;
   }
@@ -165,12 +165,24 @@
     $("confirm-cancel").onclick = () => d.close();
     d.showModal();
   }
-  $("btn-start").onclick = () => send("start_experiment", { experiment: +$("sel-exp").value, user: +$("sel-user").value });
-  $("btn-stop").onclick = () => send("stop_experiment");
-  $("btn-mode").onclick = () => send("set_mode", { mode: $("sel-mode").value });
-  $("btn-disable").onclick = () => send("disable_motor");
-  $("btn-enable").onclick = () => confirmThen("Enable the motor? The robot will apply torque to the patient's ankle.", () => send("enable_motor"));
-  $("btn-reset").onclick = () => confirmThen("Reset latched faults? Only after the cause is cleared and the patient is safe.", () => send("reset_faults"));
+  // a read-only dashboard's page has no controls at all; an operator dashboard's page shows them
+  // once its socket says it may command (the per-start token, kept in the cookie)
+  if ($("controls")) {
+    $("btn-start").onclick = () => send("start_experiment", { experiment: +$("sel-exp").value, user: +$("sel-user").value });
+    $("btn-stop").onclick = () => send("stop_experiment");
+    $("btn-mode").onclick = () => send("set_mode", { mode: $("sel-mode").value });
+    $("btn-disable").onclick = () => send("disable_motor");
+    $("btn-enable").onclick = () => confirmThen("Enable the motor? The robot will apply torque to the patient's ankle.", () => send("enable_motor"));
+    $("btn-reset").onclick = () => confirmThen("Reset latched faults? Only after the cause is cleared and the patient is safe.", () => send("reset_faults"));
+  }
+  function onAccess(m) {
+    st.controls = !!m.controls; st.readOnly = m.read_only;
+    if ($("controls")) $("controls").hidden = !st.controls;
+    $("readonly").hidden = st.controls;
+    $("readonly-reason").textContent = m.read_only || "";
+    const p = $("pill-role"); p.dataset.state = st.controls ? "operator" : "read-only";
+    p.textContent = st.controls ? "view: operator" : "view: read-only";
+  }
 
   // ---------------------------------------------------------------- socket
   function connect() {
@@ -186,7 +198,8 @@
       else if (m.type === "panel") onPanel(m);
       else if (m.type === "hello") {
         st.windowS = m.window_s; $("device").textContent = m.device_id || ""; st.columns = m.columns; st.estimators = m.estimators; buildPlots();
-      } else if (m.type === "reply") onReply(m);
+      } else if (m.type === "access") onAccess(m);
+      else if (m.type === "reply") onReply(m);
       else if (m.type === "error") { st.lastError = m.error; }
     };
     ws.onclose = () => {
