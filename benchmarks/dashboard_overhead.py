@@ -43,7 +43,11 @@ from anklebot_hil.app.session import run_emulated  # noqa: E402
 from anklebot_hil.core.record import COL  # noqa: E402
 from anklebot_hil.device.profile import load_profile  # noqa: E402
 from anklebot_hil.io.outputs import Outputs  # noqa: E402
-from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config  # noqa: E402
+from anklebot_hil.io.streaming.session import (  # noqa: E402
+    free_loopback_port,
+    write_loopback_config,
+    write_peer_config,
+)
 
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 CHROMIUM = "/usr/bin/chromium"
@@ -126,7 +130,9 @@ def run_once(dash: bool, a: argparse.Namespace, tmp: Path, k: int) -> dict:
     extra: dict = {}
     if dash:
         proc = subprocess.Popen(
-            [CLI, "dashboard", "--connect", f"tcp/127.0.0.1:{port}", "--listen", "127.0.0.1:0"],
+            [CLI, "dashboard", "--listen", "127.0.0.1:0", "--zenoh-config"]
+            # read-only, on a daemon without access control: a peer without credentials
+            + [str(write_peer_config(tmp / f"dash{k}.json5", f"tcp/127.0.0.1:{port}"))],
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             text=True,

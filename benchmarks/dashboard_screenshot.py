@@ -30,7 +30,11 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config  # noqa: E402
+from anklebot_hil.io.streaming.session import (  # noqa: E402
+    free_loopback_port,
+    write_loopback_config,
+    write_peer_config,
+)
 
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 CHROMIUM = "/usr/bin/chromium"
@@ -72,14 +76,17 @@ def start(tmp: Path, a: argparse.Namespace, k: int) -> tuple[list[subprocess.Pop
         stderr=subprocess.DEVNULL,
     )
     dash = subprocess.Popen(
-        [CLI, "dashboard", "--connect", f"tcp/127.0.0.1:{port}", "--listen", "127.0.0.1:0"],
+        [CLI, "dashboard", "--operator", "--listen", "127.0.0.1:0", "--zenoh-config"]
+        # the operator's page (its URL carries the token), on a daemon without access control: a
+        # peer without credentials
+        + [str(write_peer_config(tmp / f"dash{k}.json5", f"tcp/127.0.0.1:{port}"))],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
     )
     procs: list[subprocess.Popen] = [demo, dash]
     assert dash.stdout is not None
-    m = re.search(r"(http://127\.0\.0\.1:\d+/)", dash.stdout.readline())
+    m = re.search(r"(http://127\.0\.0\.1:\d+/\S*)", dash.stdout.readline())  # ?token=...
     if not m:
         for p in procs:
             stop(p)

@@ -23,8 +23,13 @@ import pytest
 from dashlib import DEVICE, next_msg, open_stack, serve, until
 
 from anklebot_hil.app.dashboard.access import Access
+from anklebot_hil.app.dashboard.feed import ZenohFeed, dashboard_config
 from anklebot_hil.app.dashboard.server import Dashboard
-from anklebot_hil.io.streaming.session import free_loopback_port
+from anklebot_hil.core.record import RecordRing
+from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
+from anklebot_hil.io.security.credentials import init_credentials, secure_daemon_config
+from anklebot_hil.io.streaming import Publisher, load_config
+from anklebot_hil.io.streaming.session import free_loopback_port, write_peer_config
 from anklebot_hil.loop.commands import CommandInbox
 
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
@@ -267,6 +272,42 @@ def test_the_default_read_only_dashboard_shows_no_controls_and_refuses_commands(
     run(main)
 
 
+def test_the_default_zenoh_login_is_the_observer_which_the_acl_keeps_from_commands(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On the shipped config (usrpwd + access control), as the daemon's I/O process opens it: the
+    dashboard's default session (observer) sees the daemon but its commands never reach the inbox;
+    the ``--operator`` session's do (whatever the daemon then answers)."""
+    monkeypatch.setenv("ANKLEBOT_HIL_CREDENTIALS_DIR", str(init_credentials(tmp_path / "creds")))
+    port = free_loopback_port()
+    cfg = tmp_path / "zenoh.json5"
+    cfg.write_text(DEFAULT_ZENOH_CONFIG.read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}"))
+    inbox = CommandInbox(timeout_s=0.3)
+    pub = Publisher(
+        RecordRing(1 << 10), DEVICE, config=secure_daemon_config(load_config(cfg)), status=dict, inbox=inbox
+    ).start()
+    feeds = []
+    try:
+        ep = f"tcp/127.0.0.1:{port}"
+        # `dashboard` builds the first without --operator (the default role), the second with it
+        for role, zcfg in (
+            ("observer", dashboard_config(ep)),
+            ("operator", dashboard_config(ep, role="operator")),
+        ):
+            feed = ZenohFeed(zcfg, DEVICE).start()
+            feeds.append(feed)
+            run(lambda f=feed: until(lambda: f.alive))  # logged in: it sees the daemon's alive token
+            out = feed.command("enable_motor", {}, timeout_s=3.0)
+            if role == "observer":
+                assert out["ok"] is False and sum(inbox.counters.values()) == 0, out
+            else:
+                assert sum(inbox.counters.values()) == 1, (out, inbox.counters)
+    finally:
+        for f in feeds:
+            f.close()
+        pub.close()
+
+
 def _env(tmp_path: Path) -> dict[str, str]:
     return {**os.environ, "ANKLEBOT_HIL_CREDENTIALS_DIR": str(tmp_path / "creds")}
 
@@ -288,12 +329,8 @@ def test_allow_remote_with_foxglove_is_refused_in_one_line_exit_2(tmp_path: Path
 
 def test_foxglove_binds_on_the_dashboards_host_and_the_token_is_printed_once(tmp_path: Path) -> None:
     pytest.importorskip("foxglove", reason="foxglove-sdk not installed (pip install anklebot-hil[foxglove])")
-    cfg = tmp_path / "dash.json5"  # a peer that connects to nothing: no daemon needed here
-    cfg.write_text(
-        orjson.dumps({"mode": "peer", "listen": {"endpoints": []},
-                      "connect": {"endpoints": [f"tcp/127.0.0.1:{free_loopback_port()}"]},
-                      "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}).decode()
-    )  # fmt: skip
+    # a peer that connects to nothing: no daemon needed here
+    cfg = write_peer_config(tmp_path / "dash.json5", f"tcp/127.0.0.1:{free_loopback_port()}")
     fox_port = free_loopback_port()
     proc = subprocess.Popen(
         [CLI, "dashboard", "--listen", "127.0.0.2:0", "--operator", "--zenoh-config", str(cfg),

@@ -7,6 +7,12 @@ the plot advances, the page's estimates equal the subscriber's for the same cycl
 FW_ESTOP red and latched within 1 s of daemon time, several tabs all get data, "Reset faults" asks for
 confirmation and shows the daemon's reply, killing the daemon shows the offline banner and disables
 the controls, and a daemon started again on the same endpoint brings the page back by itself.
+
+The rig's dashboard runs with ``--operator`` and its page is opened with the tokened URL it prints (the
+controls); a second dashboard runs without it (read-only), and a page without the token on the
+operator dashboard is read-only too. The daemon's Zenoh config has no access control here (the roles'
+Zenoh logins are tested in tests/test_dashboard_auth.py and tests/test_security_zenoh.py): the
+dashboards get a peer config without credentials (``--zenoh-config``).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import pytest
 import zenoh
 
 from anklebot_hil.io.streaming import Keys, client_config
-from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
+from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config, write_peer_config
 from anklebot_hil.observers import bank
 from anklebot_hil.safety.flags import MASK
 
@@ -113,6 +119,31 @@ def start_demo(cfg: Path, out: Path, duration: float, faults: list[str]) -> subp
     return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
+def start_dashboard(peer_cfg: Path, *extra: str) -> tuple[subprocess.Popen, str]:
+    """``anklebot-hil dashboard`` on a free port; its process and the URL it prints (token and all)."""
+    dash = subprocess.Popen(
+        [
+            CLI,
+            "dashboard",
+            "--zenoh-config",
+            str(peer_cfg),
+            "--device-id",
+            DEVICE,
+            "--listen",
+            "127.0.0.1:0",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert dash.stdout is not None and dash.stderr is not None
+    line = dash.stdout.readline()  # "dashboard: http://127.0.0.1:PORT/[?token=...]"
+    m = re.search(r"(http://127\.0\.0\.1:\d+/(\?token=\S+)?)", line)
+    assert m, f"no URL from the dashboard: {line!r} {dash.stderr.read()[-2000:] if dash.poll() else ''}"
+    return dash, m.group(1)
+
+
 def stop(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         proc.kill()
@@ -128,19 +159,17 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     port = free_loopback_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     cfg = write_loopback_config(tmp / "zenoh.json5", port)
+    peer_cfg = write_peer_config(tmp / "dash.json5", endpoint)
     demo = start_demo(cfg, tmp / "out", 600.0, [f"estop@{FAULT_T}+0.5"])
-    dash = subprocess.Popen(
-        [CLI, "dashboard", "--connect", endpoint, "--device-id", DEVICE, "--listen", "127.0.0.1:0"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    rig: dict[str, Any] = {"tmp": tmp, "cfg": cfg, "demo": demo, "dash": dash, "procs": [demo, dash]}
+    rig: dict[str, Any] = {"tmp": tmp, "cfg": cfg, "demo": demo, "procs": [demo]}
     try:
-        line = dash.stdout.readline()  # "dashboard: http://127.0.0.1:PORT/"
-        m = re.search(r"(http://127\.0\.0\.1:\d+/)", line)
-        assert m, f"no URL from the dashboard: {line!r} {dash.stderr.read()[-2000:] if dash.poll() else ''}"
-        rig["url"] = m.group(1)
+        dash, op_url = start_dashboard(peer_cfg, "--operator")
+        rig["procs"].append(dash)
+        assert "?token=" in op_url, op_url
+        rig["url"], rig["op_url"] = op_url.split("?")[0], op_url  # without / with the token
+        ro, rig["ro_url"] = start_dashboard(peer_cfg)  # without --operator: read-only
+        rig["procs"].append(ro)
+        assert "?token=" not in rig["ro_url"]
         rig["sub"] = Sub(endpoint)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROME_ARGS)
@@ -148,8 +177,9 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             # every wait below is for something that comes; a loaded host only makes it come later (CI
             # under two CPU hogs once took over 30 s for a full-page screenshot). Never wall-timed.
             page.set_default_timeout(WAIT_MS)
-            page.goto(rig["url"])
+            page.goto(rig["op_url"])  # the operator's page: the token becomes a cookie, the URL clean
             page.wait_for_function("window.dash && window.dash.cycle.length > 20")
+            assert page.url == rig["url"] and page.evaluate("dash.controls") is True
             rig.update(browser=browser, page=page)
             yield rig
             browser.close()
@@ -246,6 +276,40 @@ def test_several_tabs_all_get_data(rig: dict[str, Any]) -> None:
             t.wait_for_function(f"dash.cycle[dash.cycle.length - 1] > {c}", polling=200)
         assert all(t.evaluate("dash.estimators.length") == len(bank.columns()) for t in tabs)
         assert rig["page"].evaluate("dash.alive")
+    finally:
+        ctx.close()
+
+
+def test_pages_without_the_token_are_read_only_and_the_operator_page_has_the_controls(
+    rig: dict[str, Any],
+) -> None:
+    page = rig["page"]  # opened with the tokened URL
+    assert page.inner_text("#pill-role") == "view: operator"
+    assert page.locator("#controls").is_visible() and page.locator("#readonly").is_hidden()
+    ctx = rig["browser"].new_context(viewport={"width": 1500, "height": 1180})  # no cookie here
+    try:
+        ctx.set_default_timeout(WAIT_MS)  # generous, never wall-timed
+        for url, why, n_controls in (
+            (rig["url"], "open the operator URL", 1),  # the operator dashboard, without the token
+            (rig["ro_url"], "without --operator", 0),  # a dashboard started without --operator
+        ):
+            p = ctx.new_page()
+            p.goto(url)
+            p.wait_for_function("window.dash && window.dash.cycle.length > 20 && dash.readOnly")  # live data
+            assert p.locator("#readonly").is_visible() and why in p.inner_text("#readonly"), url
+            assert p.inner_text("#pill-role") == "view: read-only"
+            assert (
+                p.locator("#btn-enable").count() == n_controls and not p.locator("#btn-enable").is_visible()
+            )
+            # a command sent by hand on the page's own socket (devtools) is answered with the reason
+            p.evaluate("dash.ws.send(JSON.stringify({type: 'cmd', id: 99, verb: 'enable_motor', args: {}}))")
+            p.wait_for_function("dash.lastReply && dash.lastReply.id === 99")
+            r = p.evaluate("dash.lastReply")
+            assert r["ok"] is False and why in r["error"], r
+        p.screenshot(path=str(rig["tmp"] / "readonly.png"), full_page=True)
+        shot = os.environ.get("ANKLEBOT_DASHBOARD_SCREENSHOT_RO")
+        if shot:
+            shutil.copy(rig["tmp"] / "readonly.png", shot)
     finally:
         ctx.close()
 

@@ -82,3 +82,19 @@ def write_loopback_config(path: Path, port: int) -> Path:
         ).decode()
     )
     return path
+
+
+def write_peer_config(path: Path, connect: str) -> Path:
+    """A peer that listens nowhere and connects to ``connect``, scouting off, no credentials: a
+    dashboard (``--zenoh-config``) on a daemon whose config has no access control (tests, benchmarks)."""
+    path.write_text(
+        orjson.dumps(
+            {
+                "mode": "peer",
+                "listen": {"endpoints": []},
+                "connect": {"endpoints": [connect]},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        ).decode()
+    )
+    return path
