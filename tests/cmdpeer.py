@@ -3,15 +3,19 @@ prints one JSON object with what it saw.
 
     python tests/cmdpeer.py '{"connect": "tcp/127.0.0.1:P", "device": "sec", "role": "observer",
                               "creds": DIR, "tls": {...}?, "send": [[verb, args], ...],
-                              "flood": {"verb", "args" | "args_i", "rate", "n", "timeout"}?}'
+                              "flood": {"verb", "args" | "args_i", "rate", "n", "timeout",
+                                        "zids": "own" | "random"}?, "user": NAME?}'
 
-``role``: "operator" / "observer" (usrpwd from ``creds``), "none" (no credentials), "wrong" (a
-wrong password), "tls" (the ``tls`` dict is the client's transport/link/tls section).
-``args_i``: per-command arguments, ``{i}`` -> the command's index, ``{v}`` -> ``1 + i/100``.
+``role``: "operator" / "observer" (usrpwd from ``creds``), "usrpwd" (the ``usrpwd`` dict
+``{"user", "password"}``), "none" (no credentials), "wrong" (a wrong password), "tls" (the ``tls``
+dict is the client's transport/link/tls section). ``user``: the sender named in the command keys
+(default "operator"). ``args_i``: per-command arguments, ``{i}`` -> the command's index, ``{v}`` ->
+``1 + i/100``. ``zids: "random"``: each flood command's attachment claims a fresh random Zenoh id.
 """
 
 from __future__ import annotations
 
+import secrets
 import sys
 import threading
 import time
@@ -34,6 +38,8 @@ def config(spec: dict) -> zenoh.Config:
     if role in ("operator", "observer"):
         return role_zenoh_config(role, ep, spec["creds"])
     cfg: dict = {"mode": "client", "connect": {"endpoints": [ep]}, "scouting": _OFF}
+    if role == "usrpwd":
+        cfg["transport"] = {"auth": {"usrpwd": spec["usrpwd"]}}
     if role == "wrong":
         cfg["transport"] = {"auth": {"usrpwd": {"user": "operator", "password": "not-the-password"}}}
     if role == "tls":
@@ -41,10 +47,10 @@ def config(spec: dict) -> zenoh.Config:
     return zenoh.Config.from_json5(orjson.dumps(cfg).decode())
 
 
-def flood(session: zenoh.Session, spec: dict, device: str) -> dict:
+def flood(session: zenoh.Session, spec: dict, device: str, user: str) -> dict:
     """``n`` commands at ``rate``/s, each with its own timeout; replies collected by callbacks."""
     f = spec
-    key = Keys(device).cmd(f["verb"])
+    key = Keys(device).cmd(f["verb"], user)
     lock = threading.Lock()
     sent: list[float] = []
     replies: dict[int, tuple[float, dict]] = {}
@@ -78,7 +84,8 @@ def flood(session: zenoh.Session, spec: dict, device: str) -> dict:
             time.sleep(t_next - now)
         t_next += period
         sent.append(time.monotonic())
-        att = {"zid": zid, "timeout_s": f["timeout"], "deadline_unix_s": time.time() + f["timeout"]}
+        claim = secrets.token_hex(16) if f.get("zids") == "random" else zid
+        att = {"zid": claim, "timeout_s": f["timeout"], "deadline_unix_s": time.time() + f["timeout"]}
         session.get(
             key,
             handler=zenoh.handlers.Callback(on_reply(i), on_done),
@@ -111,12 +118,14 @@ def main() -> None:
     try:
         st = list(session.get(Keys(spec["device"]).status, timeout=2.0))
         out["status_replies"] = len([r for r in st if r.ok is not None])
+        user = spec.get("user", "operator")
+        timeout = spec.get("timeout", 2.0)
         out["sent"] = [
-            [verb, send_command(session, spec["device"], verb, args, timeout_s=spec.get("timeout", 2.0))]
+            [verb, send_command(session, spec["device"], verb, args, timeout_s=timeout, user=user)]
             for verb, args in spec.get("send", [])
         ]
         if "flood" in spec:
-            out["flood"] = flood(session, spec["flood"], spec["device"])
+            out["flood"] = flood(session, spec["flood"], spec["device"], user)
     finally:
         session.close()
     print(orjson.dumps(out).decode(), flush=True)

@@ -43,7 +43,8 @@ class FakeClaims:
 class Rig:
     """A gate (budget 1 s, t0 = 0) with its forwards, replies and audit records."""
 
-    def __init__(self, claims: FakeClaims | SharedClaimTable | None = None) -> None:
+    def __init__(self, claims: FakeClaims | SharedClaimTable | None = None, window: int = 64) -> None:
+        """``window``: commands with the loop at once (the fair queue's own tests set it)."""
         self.t = 0.0
         self.forwarded: list[tuple[int, str, bytes, float, bool]] = []
         self.replies: list[dict] = []
@@ -54,6 +55,7 @@ class Rig:
             budget_s=1.0,
             clock=lambda: self.t,
             claims=claims,
+            window=window,
         )
 
     def send(self, verb: str) -> int:
@@ -268,3 +270,80 @@ def test_shared_claim_table_encoding() -> None:
         t.close()
     t.mark(3, CLAIMED)  # after close: a mark from a command still in the inbox goes nowhere
     assert t.state(3) == CLAIMED
+
+
+# -- identity, per-identity rate limit, fair queue (issue 36) ----------------------------------------
+A = Identity(user="operator", zid="za", verified=True)
+B = Identity(user="operator2", zid="zb", verified=True)
+
+
+def _send(r: Rig, who: Identity, verb: str = "set_mode") -> None:
+    r.gate.admit(verb, PAYLOAD[verb], who, r.replies.append, t0=r.t)
+
+
+def test_unverified_identity_is_refused_with_its_reason_and_audited() -> None:
+    r = Rig()
+    ghost = Identity(
+        user="operator", zid="feed", verified=False, claimed="operator", refusal="zid feed is not connected"
+    )
+    for verb in VERBS:  # a stop too: who sent it must be known before anything is applied
+        _send(r, ghost, verb)
+    assert r.forwarded == []
+    assert [rep["error"] for rep in r.replies] == [
+        "identity not verified: zid feed is not connected; not applied"
+    ] * len(VERBS)
+    assert [(a["outcome"], a["identity"]["zid"], a["identity"]["verified"]) for a in r.audit] == [
+        ("refused", "feed", False)
+    ] * len(VERBS)
+    c = r.counters_add_up()
+    assert (c["refused"], c["unverified"], c["applied"]) == (len(VERBS), len(VERBS), 0)
+
+
+def test_rate_limit_is_per_identity_whatever_the_zid() -> None:
+    """One identity under 50 different zids (sessions) gets the burst, then rate x elapsed; a second
+    identity has its own bucket."""
+    r = Rig(window=10_000)
+    rate, burst = r.gate.limiter.rate, r.gate.limiter.burst
+    for i in range(50):
+        _send(r, Identity(user="operator", zid=f"z{i}", verified=True))
+    assert len(r.forwarded) == burst
+    r.t = 0.5  # rate x 0.5 s more tokens
+    for i in range(50):
+        _send(r, Identity(user="operator", zid=f"y{i}", verified=True))
+    assert len(r.forwarded) == burst + rate * 0.5
+    _send(r, B)
+    assert len(r.forwarded) == burst + rate * 0.5 + 1 and r.forwarded[-1][1] == "set_mode"
+    c = r.gate.stats()
+    assert c["rate_limited"] == 100 - burst - rate * 0.5
+    assert all("from operator;" in rep["error"] for rep in r.replies)
+
+
+def test_fair_queue_serves_the_other_identity_next() -> None:
+    """A's backlog of 15 waits in its queue (window 2); B's one command is the next forwarded, before
+    the 13 of A's that arrived earlier; a stop from A goes out at once, outside the window."""
+    r = Rig(window=2)
+    for _ in range(15):
+        _send(r, A)
+    assert [f[0] for f in r.forwarded] == [0, 1]  # the window: two with the loop
+    _send(r, B)  # k = 15
+    _send(r, A, "disable_motor")  # k = 16: the stop lane
+    assert [f[0] for f in r.forwarded] == [0, 1, 16] and r.forwarded[-1][4] is True
+    r.gate.deliver(0, applied_reply("set_mode"))  # a place frees: A's turn was last, B is next
+    assert r.forwarded[-1][0] == 15
+    order = []
+    for k in [1, 15, *range(2, 13)]:
+        r.gate.deliver(k, applied_reply("set_mode"))
+        order.append(r.forwarded[-1][0])
+    assert order == list(range(2, 15))  # then A's backlog, in its order
+    assert r.gate.stats()["in_flight"] == 2
+
+
+def test_fair_queue_does_not_forward_a_command_past_its_apply_by() -> None:
+    r = Rig(window=1)
+    _send(r, A)
+    _send(r, A)  # queued behind the first, apply_by 0.5
+    r.t = 0.6
+    r.gate.deliver(0, applied_reply("set_mode"))
+    assert [f[0] for f in r.forwarded] == [0]  # never handed to the loop
+    r.at(0.91)
+    assert r.replies[-1]["error"].startswith("expired") and r.gate.stats()["in_flight"] == 0

@@ -171,7 +171,12 @@ def test_only_the_operator_commands(daemon: SecureDaemon) -> None:
         ("disable_motor", "applied"),
     ]
     for a in audit:
-        assert a["identity"] == {"user": "operator", "zid": op["zid"], "verified": True, "claimed": None}
+        assert a["identity"] == {
+            "user": "operator",
+            "zid": op["zid"],
+            "verified": True,
+            "claimed": "operator",
+        }
         assert a["reply"]["ok"] is True
     assert a["args"] == {} and audit[0]["args"] == {"mode": "resistive"}
 

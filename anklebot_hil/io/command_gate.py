@@ -30,10 +30,20 @@ second layer, in front of :class:`~anklebot_hil.loop.commands.CommandInbox`:
   said "applied" from a CLAIMED slot: only a loop stuck ~0.5 budget inside one apply call).
   A slot is reused ``slots`` commands later; the gate answers "busy" rather than reuse a slot whose
   command still waits.
+- **identity**: who sent a command is what Zenoh authenticated (``streaming.command_server.identify``:
+  the user / certificate CN the ACL bound to the command's key), never a value the sender writes. A
+  command whose identity cannot be verified is refused with the reason (outcome ``refused``, counted
+  ``unverified``). Without access control every sender is one anonymous identity.
 - **stop lane**: stop-class verbs (:data:`STOP_VERBS`) have their own queryable and thread here, their
   own queue to the loop process and a priority lane in the inbox; they are exempt from the rate
-  limit (a stop only removes energy).
-- **rate limit**: token bucket per source (Zenoh id; 20 commands/s, burst 20 by default).
+  limit and the fair queue (a stop only removes energy): forwarded at once.
+- **rate limit**: token bucket per identity (20 commands/s, burst 20 by default), however many
+  sessions or Zenoh ids it uses.
+- **fair queue**: other commands wait in one FIFO per identity; at most ``window`` of them are with
+  the loop at a time, and a freed place goes to the queued identity served least recently (round
+  robin). A command from B therefore waits behind at most ``window`` commands in flight plus one per
+  other identity with a backlog, never behind A's backlog. A command still queued at its ``apply_by`` is never
+  forwarded (answered "expired" at ``reply_by``: true, the loop never saw it).
 - **audit**: every command, whatever its outcome, to ``audit(record)`` (MCAP ``/command_audit`` and
   the journal, both off the loop) with the identity, verb, arguments, reply and outcome.
 
@@ -48,6 +58,7 @@ import contextlib
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -75,13 +86,14 @@ OUTCOMES = ("applied", "refused", "rejected", "expired")
 
 @dataclass(frozen=True, slots=True)
 class Identity:
-    """Who sent a command: ``user`` (certificate CN, or the usrpwd role the ACL admits), the sender's
-    Zenoh id, and whether that id is a peer currently connected to the daemon."""
+    """Who sent a command (``streaming.command_server.identify``): ``user`` as Zenoh authenticated it,
+    the sender's Zenoh id, ``verified`` (both checked), or the ``refusal`` reason."""
 
-    user: str | None
-    zid: str | None
+    user: str | None  # authenticated (the ACL admitted the command's key only from this identity)
+    zid: str | None  # the sender's session, from its attachment (checked: a connected peer)
     verified: bool
-    claimed: str | None = None  # the user name the sender's attachment gives (not authenticated)
+    claimed: str | None = None  # the user the command's key names (what the sender wrote)
+    refusal: str | None = None  # why the identity is not verified: the command is refused
 
     def as_dict(self) -> dict:
         return {"user": self.user, "zid": self.zid, "verified": self.verified, "claimed": self.claimed}
@@ -157,18 +169,30 @@ def outcome_of(rep: dict) -> str:
     return "refused"
 
 
+#: the rate bucket and queue of every sender when the session has no access control
+ANONYMOUS = "(unauthenticated)"
+
+
 class _Waiting:
-    __slots__ = ("respond", "verb", "args", "identity", "dl", "held")
+    __slots__ = ("respond", "verb", "args", "identity", "dl", "held", "payload", "in_flight")
 
     def __init__(
-        self, respond: Callable[[dict], None], verb: str, args: dict, identity: Identity, dl: Deadlines
+        self,
+        respond: Callable[[dict], None],
+        verb: str,
+        args: dict,
+        identity: Identity,
+        dl: Deadlines,
+        payload: bytes,
     ) -> None:
         self.respond = respond
         self.verb = verb
         self.args = args
         self.identity = identity
         self.dl = dl
+        self.payload = payload
         self.held = False  # claimed by the loop at reply_by: waiting for its reply until final_by
+        self.in_flight = False  # a normal-lane command forwarded to the loop (counts in the window)
 
 
 Forward = Callable[[int, str, bytes, float, bool], None]
@@ -193,8 +217,16 @@ class CommandGate:
         burst: float = 20.0,
         clock: Callable[[], float] = time.monotonic,
         claims: ClaimView | None = None,
+        window: int = 2,
     ) -> None:
+        if window < 1:
+            raise ValueError(f"window {window}: at least one command must be able to reach the loop")
         self._forward = forward
+        self.window = window
+        self._queues: dict[str, deque[int]] = {}  # identity -> its queued commands (k)
+        self._served: dict[str, int] = {}  # identity -> the turn it was last served (round robin)
+        self._turn = 0
+        self._in_flight = 0
         self._claims = claims
         self._audit = audit
         self.budget_s = budget_s
@@ -208,6 +240,7 @@ class CommandGate:
             (
                 "received",
                 *OUTCOMES,
+                "unverified",
                 "rate_limited",
                 "applied_reply_late",
                 "refused_reply_late",
@@ -233,6 +266,14 @@ class CommandGate:
         t0 = self._clock() if t0 is None else t0
         with self._lock:
             self.counters["received"] += 1
+        if identity.refusal is not None:
+            with self._lock:
+                self.counters["unverified"] += 1
+            err = f"identity not verified: {identity.refusal}; not applied"
+            self._finish(
+                respond, verb, _raw_args(payload), identity, reply(verb, False, error=err), t0, "refused"
+            )
+            return
         try:
             cmd = parse_command(verb, payload)
         except CommandError as exc:
@@ -248,10 +289,11 @@ class CommandGate:
             return
         args = cmd.model_dump()
         urgent = verb in STOP_VERBS
-        if not urgent and not self.limiter.allow(identity.zid or "?", t0):
+        who = identity.user if identity.verified and identity.user is not None else ANONYMOUS
+        if not urgent and not self.limiter.allow(who, t0):
             with self._lock:
                 self.counters["rate_limited"] += 1
-            err = f"rate limit: more than {self.limiter.rate:g} commands/s from this source; not applied"
+            err = f"rate limit: more than {self.limiter.rate:g} commands/s from {who}; not applied"
             self._finish(respond, verb, args, identity, reply(verb, False, error=err), t0, "rejected")
             return
         dl = deadlines(t0, self.budget_s, sender_timeout_s)
@@ -261,12 +303,47 @@ class CommandGate:
             busy = self._claims is not None and (k - self._claims.slots) in self._waiting
             if not busy:
                 self._next += 1
-                self._waiting[k] = _Waiting(respond, verb, args, identity, dl)
+                self._waiting[k] = _Waiting(respond, verb, args, identity, dl, bytes(payload))
+                if not urgent:
+                    self._queues.setdefault(who, deque()).append(k)
         if busy:
             err = f"busy: {self.pending()} commands waiting for the loop; not applied"
             self._finish(respond, verb, args, identity, reply(verb, False, error=err), t0, "rejected")
             return
-        self._forward(k, verb, bytes(payload), dl.apply_by, urgent)
+        if urgent:  # the stop lane: at once, never queued, never counted in the window
+            self._forward(k, verb, bytes(payload), dl.apply_by, True)
+        else:
+            self._dispatch()
+
+    def _dispatch(self) -> None:
+        """Forward queued commands while fewer than ``window`` are with the loop, one identity after
+        the other (round robin); a command past its ``apply_by`` is left for :meth:`expire`."""
+        out: list[tuple[int, _Waiting]] = []
+        with self._lock:
+            now = self._clock()
+            while self._in_flight < self.window and self._queues:
+                # the identity served least recently (never: first); few identities, so a scan
+                who = min(self._queues, key=lambda u: self._served.get(u, -1))
+                q = self._queues[who]
+                k = q.popleft()
+                if not q:
+                    del self._queues[who]
+                self._turn += 1
+                self._served[who] = self._turn
+                w = self._waiting.get(k)
+                if w is None or now >= w.dl.apply_by:
+                    continue  # answered while queued, or too late for the loop to apply
+                w.in_flight = True
+                self._in_flight += 1
+                out.append((k, w))
+        for k, w in out:
+            self._forward(k, w.verb, w.payload, w.dl.apply_by, False)
+
+    def _done(self, w: _Waiting) -> None:
+        """``w`` left the waiting table (under the lock): its place in the window is free."""
+        if w.in_flight:
+            w.in_flight = False
+            self._in_flight -= 1
 
     # -- completion ---------------------------------------------------------------------------------------
     def deliver(self, k: int, rep: dict) -> None:
@@ -274,6 +351,8 @@ class CommandGate:
         late = ""
         with self._lock:
             w = self._waiting.pop(k, None)
+            if w is not None:
+                self._done(w)
             if w is None:  # already answered: normally the loop's own "expired" drop
                 self.counters["late_replies"] += 1
                 told = self._told.pop(k, None)
@@ -288,6 +367,7 @@ class CommandGate:
             if late:
                 log.error("command %d (%s) %s", k, rep.get("verb"), late)
             return
+        self._dispatch()
         self._finish(w.respond, w.verb, w.args, w.identity, rep, w.dl.t0)
 
     def expire(self, now: float | None = None) -> int:
@@ -306,6 +386,7 @@ class CommandGate:
                     w.held = True  # the loop took it before apply_by: its reply is on its way
                     continue
                 del self._waiting[k]
+                self._done(w)
                 rep, outcome = self._answer(w, state)
                 if taken:
                     self.counters[f"{outcome}_reply_late"] += 1
@@ -313,6 +394,8 @@ class CommandGate:
                     if len(self._told) > _TOLD_MAX:
                         del self._told[next(iter(self._told))]
                 out.append((w, rep, outcome))
+        if out:
+            self._dispatch()
         for w, rep, outcome in out:
             self._finish(w.respond, w.verb, w.args, w.identity, rep, w.dl.t0, outcome)
         return len(out)
@@ -354,7 +437,7 @@ class CommandGate:
 
     def stats(self) -> dict:
         with self._lock:
-            return {**self.counters, "pending": len(self._waiting)}
+            return {**self.counters, "pending": len(self._waiting), "in_flight": self._in_flight}
 
     def _finish(
         self,
@@ -408,10 +491,16 @@ def audit_schema() -> dict:
                 "type": "object",
                 "required": ["user", "zid", "verified", "claimed"],
                 "properties": {
-                    "user": {"type": ["string", "null"], "description": "cert CN or usrpwd role"},
-                    "zid": {"type": ["string", "null"], "description": "sender's Zenoh id"},
-                    "verified": {"type": "boolean", "description": "zid has an open link to the daemon"},
-                    "claimed": {"type": ["string", "null"], "description": "user named by the sender"},
+                    "user": {
+                        "type": ["string", "null"],
+                        "description": "usrpwd user / cert CN the ACL admitted the command's key from",
+                    },
+                    "zid": {"type": ["string", "null"], "description": "sender's Zenoh id (attachment)"},
+                    "verified": {
+                        "type": "boolean",
+                        "description": "user authenticated and zid a peer connected to the daemon",
+                    },
+                    "claimed": {"type": ["string", "null"], "description": "user the command's key names"},
                 },
             },
             "verb": {"type": "string"},

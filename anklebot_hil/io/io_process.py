@@ -174,11 +174,8 @@ def _child(
         publisher.reader.tail = 0
         publisher.start()
         readers.append(publisher.reader)
-        users = command_users(zcfg)
         assert session is not None  # opened above with the publisher
-        cmd_server = CommandServer(
-            session, Keys(zen["device_id"]), gate, default_user=",".join(users) if users else None
-        )
+        cmd_server = CommandServer(session, Keys(zen["device_id"]), gate, users=command_users(zcfg))
         gate.run_expiry(gate_stop)
     # subscribers that were waiting for the listener need a moment to connect and declare their
     # interest before the first batch, or they miss it (Zenoh keeps no history for them)

@@ -2,8 +2,10 @@
 
 Roles (enforced by Zenoh's ``access_control`` on the daemon's session, see ``config/zenoh-default.json5``):
 
-- ``observer``: subscribe to state/estimates/safety/alive, query ``status``;
-- ``operator``: additionally the ``cmd/**`` queryables.
+- ``observer``: subscribe to state/estimates/safety, query ``status``, watch the ``alive`` token;
+- ``operator``: additionally query ``cmd/<verb>/<its user name>`` (:func:`bind_command_keys`).
+
+Only the daemon's own session puts, replies and declares the ``alive`` token and queryables.
 
 Files in the credentials directory (``$ANKLEBOT_HIL_CREDENTIALS_DIR``, else
 ``$XDG_CONFIG_HOME/anklebot-hil``, else ``~/.config/anklebot-hil``), created by
@@ -126,9 +128,10 @@ def observer_zenoh_config(
 
 
 def secure_daemon_config(cfg: zenoh.Config, directory: str | Path | None = None) -> zenoh.Config:
-    """The daemon's session: when the config enables ``access_control`` with usrpwd subjects and names
-    no dictionary, point ``transport/auth/usrpwd/dictionary_file`` at the credentials (created on first
-    start). mTLS configs (``cert_common_names`` subjects) and configs without ACL are left as they are."""
+    """The daemon's session. With ``access_control`` enabled: (1) when its subjects use usrpwd and
+    the config names no dictionary, point ``transport/auth/usrpwd/dictionary_file`` at the credentials
+    (created on first start); (2) bind each command identity to its own key (:func:`bind_command_keys`).
+    Configs without access control are left as they are."""
     acl = orjson.loads(cfg.get_json("access_control"))
     if not acl or not acl.get("enabled"):
         return cfg
@@ -139,20 +142,66 @@ def secure_daemon_config(cfg: zenoh.Config, directory: str | Path | None = None)
         users = d / USERS_FILE
         check_private(users)
         cfg.insert_json5("transport/auth/usrpwd/dictionary_file", orjson.dumps(str(users)).decode())
+    cfg.insert_json5("access_control", orjson.dumps(bind_command_keys(acl)).decode())
     return cfg
 
 
-def command_users(cfg: zenoh.Config) -> list[str]:
-    """User names / certificate CNs the ACL lets reach ``cmd/**`` (empty without access control)."""
-    acl = orjson.loads(cfg.get_json("access_control"))
-    if not acl or not acl.get("enabled"):
-        return []
+def _command_identities(acl: dict) -> list[tuple[str, dict]]:
+    """``(name, subject)`` for each identity a policy with a ``cmd`` rule admits: one per username of
+    a subject (usrpwd), else one per certificate CN (mTLS). Subjects naming neither are skipped."""
     rules = {r["id"] for r in acl.get("rules") or [] if any("/cmd" in k for k in r.get("key_exprs") or [])}
     subjects = {s["id"]: s for s in acl.get("subjects") or []}
-    out: list[str] = []
+    out: list[tuple[str, dict]] = []
     for pol in acl.get("policies") or []:
         if rules & set(pol.get("rules") or []):
             for sid in pol.get("subjects") or []:
                 s = subjects.get(sid, {})
-                out += [*(s.get("usernames") or []), *(s.get("cert_common_names") or [])]
-    return sorted(set(out))
+                kind = "usernames" if s.get("usernames") else "cert_common_names"
+                out += [(str(n), {**s, kind: [n]}) for n in s.get(kind) or []]
+    return out
+
+
+def bind_command_keys(acl: dict) -> dict:
+    """``acl`` plus, for every command identity ``<name>``, a subject matching exactly that identity
+    and a rule letting it (and nobody else) query ``anklebot/*/cmd/*/<name>`` and get the reply.
+
+    The daemon takes a command's sender from that last key chunk: Zenoh's ACL admitted the query
+    only from a peer authenticated as ``<name>`` (zenoh-python tells a queryable nothing else about
+    who sent a query: ``Query.source_info`` and the attachment are written by the sender)."""
+    from anklebot_hil.io.streaming.keys import check_device_id
+
+    ids = [(n, s) for n, s in _command_identities(acl) if not str(s["id"]).startswith("cmd-as-")]
+    rules = [r for r in acl.get("rules") or [] if not str(r["id"]).startswith("cmd-as-")]
+    subjects = [s for s in acl.get("subjects") or [] if not str(s["id"]).startswith("cmd-as-")]
+    policies = [p for p in acl.get("policies") or [] if not str(p.get("id", "")).startswith("cmd-as-")]
+    for name, subject in ids:
+        try:
+            check_device_id(name)
+        except ValueError:
+            raise ValueError(
+                f"access_control subject {subject['id']!r}: command identity {name!r} must be one "
+                "key chunk (no '/*$?#@ ')"
+            ) from None
+        sid = f"cmd-as-{name}"
+        if any(s["id"] == sid for s in subjects):
+            continue  # the same name as a username and as a CN: one key, both bound to it
+        rules.append(
+            {
+                "id": sid,
+                "permission": "allow",
+                "flows": ["ingress", "egress"],
+                "messages": ["query", "reply"],
+                "key_exprs": [f"anklebot/*/cmd/*/{name}"],
+            }
+        )
+        subjects.append({**subject, "id": sid})
+        policies.append({"id": sid, "rules": [sid], "subjects": [sid]})
+    return {**acl, "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def command_users(cfg: zenoh.Config) -> list[str] | None:
+    """User names / certificate CNs the ACL lets send commands (None: no access control)."""
+    acl = orjson.loads(cfg.get_json("access_control"))
+    if not acl or not acl.get("enabled"):
+        return None
+    return sorted({n for n, _ in _command_identities(acl)})

@@ -1,14 +1,20 @@
 """Zenoh side of the :class:`~anklebot_hil.io.command_gate.CommandGate`: queryables, identity, replies.
 
-``cmd/*`` has one queryable and thread; every stop-class verb has its own (the ``cmd/*`` thread lets
-those queries go without a reply), so a stop never waits behind other commands. Queries are answered
-from whichever thread completes them (the gate's reply pump or its expiry timer).
+``cmd/**`` has one queryable and thread; every stop-class verb has its own (``cmd/<verb>/**``; the
+``cmd/**`` thread lets those queries go without a reply), so a stop never waits behind other
+commands. Queries are answered from whichever thread completes them (the gate's reply pump or its
+expiry timer).
 
-Identity: the sender's Zenoh id comes from the query's source info or, failing that, from its
-attachment (``{"zid", "user", "timeout_s", "deadline_unix_s"}``, see :func:`send_command`); it is
-*verified* when it is a peer with an open link to the daemon. The user is the link's authenticated
-identifier (mTLS certificate CN) or, with usrpwd, the user name(s) the ACL lets reach ``cmd/**``
-(``default_user``).
+Identity (docs/security.md): an operator sends ``verb`` to ``cmd/<verb>/<user>`` (:func:`send_command`).
+Zenoh's access control admits that key only from a peer authenticated as ``<user>`` (usrpwd user name
+or certificate CN; ``io.security.credentials.bind_command_keys``), so the last key chunk *is* the
+authenticated identity. zenoh-python gives a queryable nothing else: ``Query.source_info`` is absent
+unless the querier writes it, ``Link.auth_identifier`` is None under usrpwd (the certificate CN under
+mTLS). The sender's Zenoh id comes from its attachment (``{"zid", "timeout_s", "deadline_unix_s"}``)
+and must be a peer connected to the daemon (under mTLS: over a link authenticated as the same CN).
+Anything else -- no user chunk, one the ACL does not bind, a zid that is not connected -- is refused
+with the reason (:attr:`Identity.refusal`). Without access control nobody is authenticated: every
+sender is the one anonymous identity (one rate bucket, one queue).
 """
 
 from __future__ import annotations
@@ -17,13 +23,14 @@ import contextlib
 import logging
 import threading
 import time
+from collections.abc import Iterable
 from typing import Any
 
 import orjson
 import zenoh
 
 from anklebot_hil.io.command_gate import CommandGate, Identity
-from anklebot_hil.io.streaming.keys import Keys
+from anklebot_hil.io.streaming.keys import DEFAULT_OPERATOR, Keys
 from anklebot_hil.io.streaming.queryables import dumps
 from anklebot_hil.loop.commands import STOP_VERBS
 
@@ -32,24 +39,54 @@ _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 class _Links:
-    """Remote Zenoh id -> authenticated identifier of its link (refreshed on a miss, at most 10/s)."""
+    """Remote Zenoh id -> authenticated identifier of its link (the list re-read on every miss)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self._session = session
         self._ids: dict[str, str | None] = {}
-        self._t = -1.0
         self._lock = threading.Lock()
 
-    def lookup(self, zid: str | None) -> tuple[bool, str | None]:
+    def lookup(self, zid: str) -> tuple[bool, str | None]:
         with self._lock:
-            now = time.monotonic()
-            if zid is not None and zid not in self._ids and now - self._t > 0.1:
+            if zid not in self._ids:
                 with contextlib.suppress(zenoh.ZError):
                     self._ids = {str(lk.zid): lk.auth_identifier for lk in self._session.info.links()}
-                self._t = now
-            if zid is None or zid not in self._ids:
-                return False, None
-            return True, self._ids[zid]
+            return zid in self._ids, self._ids.get(zid)
+
+
+def identify(
+    key_user: str | None,
+    zid: str | None,
+    users: Iterable[str] | None,
+    link: Any,
+) -> Identity:
+    """Who sent a command whose key names ``key_user`` and whose attachment names ``zid``.
+
+    ``users``: the command identities the daemon's ACL binds to their keys (None: no access control,
+    the anonymous identity); ``link(zid) -> (connected, auth_identifier)``."""
+    if users is None:
+        return Identity(user=None, zid=zid, verified=False, claimed=key_user)
+    known = key_user is not None and key_user in set(users)
+    refusal = None
+    if key_user is None:
+        refusal = "the key names no sender: send to cmd/<verb>/<your user name> (send_command does)"
+    elif not known:
+        refusal = f"{key_user!r} is not a command identity of the daemon's access control"
+    elif zid is None:
+        refusal = "the attachment carries no zid"
+    else:
+        connected, auth = link(zid)
+        if not connected:
+            refusal = f"zid {zid} is not a peer connected to the daemon"
+        elif auth is not None and auth != key_user:
+            refusal = f"zid {zid} is connected over a link authenticated as {auth!r}, not {key_user!r}"
+    return Identity(
+        user=key_user if known else None,
+        zid=zid,
+        verified=refusal is None,
+        claimed=key_user,
+        refusal=refusal,
+    )
 
 
 def _attachment(query: zenoh.Query) -> dict:
@@ -81,17 +118,18 @@ class CommandServer:
     """Serves ``cmd/<verb>`` for ``keys`` through ``gate``; :meth:`close` undeclares everything."""
 
     def __init__(
-        self, session: zenoh.Session, keys: Keys, gate: CommandGate, *, default_user: str | None = None
+        self, session: zenoh.Session, keys: Keys, gate: CommandGate, *, users: Iterable[str] | None
     ) -> None:
+        """``users``: the command identities of the session's access control (None: no ACL)."""
         self.keys = keys
         self.gate = gate
-        self.default_user = default_user
+        self.users = None if users is None else frozenset(users)
         self._links = _Links(session)
         self._queryables: list[zenoh.Queryable] = []
         self._threads: list[threading.Thread] = []
         self._serve(session, keys.cmd_any, skip=STOP_VERBS, name="zenoh-cmd")
         for verb in sorted(STOP_VERBS):
-            self._serve(session, keys.cmd(verb), skip=frozenset(), name=f"zenoh-cmd-{verb}")
+            self._serve(session, keys.cmd_lane(verb), skip=frozenset(), name=f"zenoh-cmd-{verb}")
 
     def _serve(self, session: zenoh.Session, key: str, skip: frozenset[str], name: str) -> None:
         q = session.declare_queryable(key)
@@ -120,16 +158,8 @@ class CommandServer:
 
     def _admit(self, query: zenoh.Query, verb: str, t0: float) -> None:
         att = _attachment(query)
-        si = query.source_info
-        zid = str(si.source_id.zid) if si is not None else (str(att["zid"]) if "zid" in att else None)
-        verified, auth = self._links.lookup(zid)
-        claimed = att.get("user")
-        identity = Identity(
-            user=auth or self.default_user,
-            zid=zid,
-            verified=verified,
-            claimed=str(claimed) if claimed is not None else None,
-        )
+        zid = str(att["zid"]) if "zid" in att else None
+        identity = identify(self.keys.sender_of(str(query.key_expr)), zid, self.users, self._links.lookup)
         sender_timeout = _sender_budget(att)
         p = query.payload
         payload = p.to_bytes() if p is not None else b""
@@ -157,18 +187,14 @@ def send_command(
     args: dict[str, Any] | None = None,
     *,
     timeout_s: float = 2.0,
-    user: str | None = None,
+    user: str = DEFAULT_OPERATOR,
 ) -> dict:
-    """Send one command and wait for its reply (operator tools). No reply (e.g. refused by access
-    control: the daemon's queryable is invisible to an observer) -> ``{"ok": False, "error": ...}``."""
-    att = {
-        "zid": str(session.zid()),
-        "timeout_s": timeout_s,
-        "deadline_unix_s": time.time() + timeout_s,
-        "user": user,
-    }
+    """Send one command as ``user`` (the user name / certificate CN the session authenticated with)
+    and wait for its reply (operator tools). No reply (e.g. refused by access control: an observer,
+    or a ``user`` that is not this session's) -> ``{"ok": False, "error": ...}``."""
+    att = {"zid": str(session.zid()), "timeout_s": timeout_s, "deadline_unix_s": time.time() + timeout_s}
     replies = session.get(
-        Keys(device_id).cmd(verb),
+        Keys(device_id).cmd(verb, user),
         payload=orjson.dumps(args or {}),
         attachment=orjson.dumps(att),
         timeout=timeout_s,

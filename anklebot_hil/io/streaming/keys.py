@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 ROOT = "anklebot"
+#: the default config's one operator (``io.security.credentials.OPERATOR_USER``)
+DEFAULT_OPERATOR = "operator"
 _FORBIDDEN = set("/*$?#@ ")
 
 
@@ -54,13 +56,28 @@ class Keys:
 
     @property
     def cmd_any(self) -> str:
-        """The one queryable serving every ``cmd/<verb>`` (unknown verbs get an error reply)."""
-        return f"{self.cmd_prefix}/*"
+        """The one queryable serving every ``cmd/<verb>[/<user>]`` (unknown verbs get an error reply)."""
+        return f"{self.cmd_prefix}/**"
 
-    def cmd(self, verb: str) -> str:
-        return f"{self.cmd_prefix}/{verb}"
+    def cmd_lane(self, verb: str) -> str:
+        """The queryable of one verb, whoever sends it (the stop lane)."""
+        return f"{self.cmd_prefix}/{verb}/**"
+
+    def cmd(self, verb: str, user: str = DEFAULT_OPERATOR) -> str:
+        """Where ``user`` sends ``verb``: ``.../cmd/<verb>/<user>``. Zenoh's access control admits a
+        query on it only from a peer authenticated as ``user`` (docs/security.md)."""
+        return f"{self.cmd_prefix}/{verb}/{user}"
+
+    def _cmd_chunks(self, key_expr: str) -> list[str]:
+        head = self.cmd_prefix + "/"
+        return key_expr[len(head) :].split("/") if key_expr.startswith(head) else [""]
 
     def verb_of(self, key_expr: str) -> str:
-        """The verb of a ``.../cmd/<verb>`` key ("" if the key is not under ``cmd/``)."""
-        head = self.cmd_prefix + "/"
-        return key_expr[len(head) :] if key_expr.startswith(head) else ""
+        """The verb of a ``.../cmd/<verb>[/...]`` key ("" if the key is not under ``cmd/``)."""
+        return self._cmd_chunks(key_expr)[0]
+
+    def sender_of(self, key_expr: str) -> str | None:
+        """The user named by a ``.../cmd/<verb>/<user>`` key (None for ``.../cmd/<verb>``); anything
+        else after the verb (more chunks, wildcards) is returned whole, for the gate to refuse."""
+        rest = self._cmd_chunks(key_expr)[1:]
+        return "/".join(rest) if rest else None
