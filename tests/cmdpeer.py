@@ -4,13 +4,15 @@ prints one JSON object with what it saw.
     python tests/cmdpeer.py '{"connect": "tcp/127.0.0.1:P", "device": "sec", "role": "observer",
                               "creds": DIR, "tls": {...}?, "send": [[verb, args], ...],
                               "flood": {"verb", "args" | "args_i", "rate", "n", "timeout",
-                                        "zids": "own" | "random"}?, "user": NAME?}'
+                                        "zids": "own" | "random", "sessions": k}?, "user": NAME?}'
 
 ``role``: "operator" / "observer" (usrpwd from ``creds``), "usrpwd" (the ``usrpwd`` dict
 ``{"user", "password"}``), "none" (no credentials), "wrong" (a wrong password), "tls" (the ``tls``
 dict is the client's transport/link/tls section). ``user``: the sender named in the command keys
 (default "operator"). ``args_i``: per-command arguments, ``{i}`` -> the command's index, ``{v}`` ->
 ``1 + i/100``. ``zids: "random"``: each flood command's attachment claims a fresh random Zenoh id.
+``sessions: k``: the flood goes out over ``k`` sessions of the same role, command ``i`` on session
+``i % k`` with that session's own Zenoh id.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def config(spec: dict) -> zenoh.Config:
     return zenoh.Config.from_json5(orjson.dumps(cfg).decode())
 
 
-def flood(session: zenoh.Session, spec: dict, device: str, user: str) -> dict:
+def flood(sessions: list[zenoh.Session], spec: dict, device: str, user: str) -> dict:
     """``n`` commands at ``rate``/s, each with its own timeout; replies collected by callbacks."""
     f = spec
     key = Keys(device).cmd(f["verb"], user)
@@ -55,7 +57,7 @@ def flood(session: zenoh.Session, spec: dict, device: str, user: str) -> dict:
     sent: list[float] = []
     replies: dict[int, tuple[float, dict]] = {}
     done = threading.Semaphore(0)
-    zid = str(session.zid())
+    zids = [str(s.zid()) for s in sessions]
 
     def on_reply(i: int):  # noqa: ANN202
         def cb(r: zenoh.Reply) -> None:
@@ -84,7 +86,8 @@ def flood(session: zenoh.Session, spec: dict, device: str, user: str) -> dict:
             time.sleep(t_next - now)
         t_next += period
         sent.append(time.monotonic())
-        claim = secrets.token_hex(16) if f.get("zids") == "random" else zid
+        session = sessions[i % len(sessions)]
+        claim = secrets.token_hex(16) if f.get("zids") == "random" else zids[i % len(sessions)]
         att = {"zid": claim, "timeout_s": f["timeout"], "deadline_unix_s": time.time() + f["timeout"]}
         session.get(
             key,
@@ -125,7 +128,13 @@ def main() -> None:
             for verb, args in spec.get("send", [])
         ]
         if "flood" in spec:
-            out["flood"] = flood(session, spec["flood"], spec["device"], user)
+            more = [zenoh.open(config(spec)) for _ in range(spec["flood"].get("sessions", 1) - 1)]
+            time.sleep(spec.get("settle_s", 0.3) if more else 0.0)
+            try:
+                out["flood"] = flood([session, *more], spec["flood"], spec["device"], user)
+            finally:
+                for s in more:
+                    s.close()
     finally:
         session.close()
     print(orjson.dumps(out).decode(), flush=True)

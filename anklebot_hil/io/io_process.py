@@ -155,6 +155,7 @@ def _child(
             rate_per_s=zen.get("command_rate_per_s", 20.0),
             burst=zen.get("command_burst", 20.0),
             claims=claims,
+            window=zen.get("command_window", 2),
         )
 
         def pump_replies() -> None:
