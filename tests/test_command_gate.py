@@ -11,6 +11,7 @@ from test_commands_inbox import FakeControl
 
 from anklebot_hil.io.command_gate import CommandGate, Identity
 from anklebot_hil.io.shm import SharedClaimTable
+from anklebot_hil.io.streaming.command_server import identify
 from anklebot_hil.loop.commands import (
     APPLIED,
     CLAIMED,
@@ -347,3 +348,28 @@ def test_fair_queue_does_not_forward_a_command_past_its_apply_by() -> None:
     assert [f[0] for f in r.forwarded] == [0]  # never handed to the loop
     r.at(0.91)
     assert r.replies[-1]["error"].startswith("expired") and r.gate.stats()["in_flight"] == 0
+
+
+def test_identify_trusts_only_what_zenoh_authenticated() -> None:
+    """The sender is the user the ACL bound to the key's last chunk; a claimed zid must be connected
+    (and, under mTLS, over a link with the same CN); without access control: anonymous."""
+    links = {"za": (True, None), "zt": (True, "operator")}
+
+    def link(z: str) -> tuple[bool, str | None]:
+        return links.get(z, (False, None))
+
+    users = ["operator", "operator2"]
+    ok = identify("operator2", "za", users, link)
+    assert (ok.user, ok.verified, ok.refusal) == ("operator2", True, None)
+    assert identify("operator", None, users, link).verified  # no zid claimed: the user alone
+    refused = {
+        (None, "za"): "the key names no sender",
+        ("root", "za"): "'root' is not a command identity",
+        ("operator", "feed"): "zid feed is not a peer connected",
+        ("operator2", "zt"): "zid zt is connected over a link authenticated as 'operator', not 'operator2'",
+    }
+    for (user, zid), why in refused.items():
+        i = identify(user, zid, users, link)
+        assert not i.verified and i.refusal is not None and i.refusal.startswith(why), (user, zid, i)
+    anon = identify("operator", "feed", None, link)
+    assert (anon.user, anon.verified, anon.refusal) == (None, False, None)  # admitted, as anonymous

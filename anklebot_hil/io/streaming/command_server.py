@@ -10,11 +10,11 @@ Zenoh's access control admits that key only from a peer authenticated as ``<user
 or certificate CN; ``io.security.credentials.bind_command_keys``), so the last key chunk *is* the
 authenticated identity. zenoh-python gives a queryable nothing else: ``Query.source_info`` is absent
 unless the querier writes it, ``Link.auth_identifier`` is None under usrpwd (the certificate CN under
-mTLS). The sender's Zenoh id comes from its attachment (``{"zid", "timeout_s", "deadline_unix_s"}``)
-and must be a peer connected to the daemon (under mTLS: over a link authenticated as the same CN).
-Anything else -- no user chunk, one the ACL does not bind, a zid that is not connected -- is refused
-with the reason (:attr:`Identity.refusal`). Without access control nobody is authenticated: every
-sender is the one anonymous identity (one rate bucket, one queue).
+mTLS). The sender's Zenoh id comes from its attachment (``{"zid", "timeout_s", "deadline_unix_s"}``); when
+it claims one, it must be a peer connected to the daemon (under mTLS: over a link authenticated as
+the same CN). Anything else -- no user chunk, one the ACL does not bind, a claimed zid that is not
+connected -- is refused with the reason (:attr:`Identity.refusal`). Without access control nobody
+is authenticated: every sender is the one anonymous identity (one rate bucket, one queue).
 """
 
 from __future__ import annotations
@@ -72,9 +72,7 @@ def identify(
         refusal = "the key names no sender: send to cmd/<verb>/<your user name> (send_command does)"
     elif not known:
         refusal = f"{key_user!r} is not a command identity of the daemon's access control"
-    elif zid is None:
-        refusal = "the attachment carries no zid"
-    else:
+    elif zid is not None:  # no zid claimed: the user alone (e.g. a plain ``get``), audited zid null
         connected, auth = link(zid)
         if not connected:
             refusal = f"zid {zid} is not a peer connected to the daemon"
