@@ -163,7 +163,8 @@ def _command_identities(acl: dict) -> list[tuple[str, dict]]:
 
 def bind_command_keys(acl: dict) -> dict:
     """``acl`` plus, for every command identity ``<name>``, a subject matching exactly that identity
-    and a rule letting it (and nobody else) query ``anklebot/*/cmd/*/<name>`` and get the reply.
+    and a rule letting it (and nobody else) query ``anklebot/*/cmd/*/<name>`` (the replies go out
+    under the config's own egress rule).
 
     The daemon takes a command's sender from that last key chunk: Zenoh's ACL admitted the query
     only from a peer authenticated as ``<name>`` (zenoh-python tells a queryable nothing else about
@@ -189,8 +190,8 @@ def bind_command_keys(acl: dict) -> dict:
             {
                 "id": sid,
                 "permission": "allow",
-                "flows": ["ingress", "egress"],
-                "messages": ["query", "reply"],
+                "flows": ["ingress"],
+                "messages": ["query"],
                 "key_exprs": [f"anklebot/*/cmd/*/{name}"],
             }
         )
