@@ -69,7 +69,8 @@ def test_observer_cannot_publish_fake_alive_or_command(tmp_path: Path) -> None:
                 "anklebot/*/alive", lambda s: alive.append(str(s.key_expr)), history=True
             )
         )
-        time.sleep(0.5)  # declarations reach the daemon
+        _wait(lambda: KEYS.alive in alive)  # the daemon's token seen: the operator's routes are up
+        time.sleep(0.5)  # and its declarations reached the daemon
         with d.stepping():
             for _ in range(5):
                 obs.put(KEYS.safety, SPOOF)
@@ -81,9 +82,12 @@ def test_observer_cannot_publish_fake_alive_or_command(tmp_path: Path) -> None:
                 obs.put(KEYS.safety, SPOOF)
                 obs.put(KEYS.state, SPOOF)
             time.sleep(0.5)
-        seen_alive = [
-            str(r.ok.key_expr) for r in op.liveliness().get("anklebot/*/alive", timeout=2.0) if r.ok
-        ]
+        seen_alive: list[str] = []
+        deadline = time.monotonic() + 30.0  # a loaded host may answer the first get late
+        while not seen_alive and time.monotonic() < deadline:
+            seen_alive = [
+                str(r.ok.key_expr) for r in op.liveliness().get("anklebot/*/alive", timeout=5.0) if r.ok
+            ]
         cmd_replies = [
             list(obs.get(key, payload=b'{"mode": "resistive"}', timeout=1.0))
             for key in (KEYS.cmd("set_mode"), f"{KEYS.cmd_prefix}/set_mode", f"{KEYS.cmd_prefix}/**")
