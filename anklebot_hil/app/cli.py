@@ -34,11 +34,14 @@ def _fail(msg: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
-def _load_profile(path: Path) -> Profile:
+def _load_profile(path: Path, what: str = "profile") -> Profile:
+    """Load (or fail in one line per problem) and say on stderr which profile is used."""
     try:
-        return load_profile(path)
+        prof = load_profile(path)
     except ProfileError as exc:
         _fail(str(exc))  # "FILE: field: reason", one line per problem
+    typer.echo(f"{what}: {prof.name} ({path})", err=True)
+    return prof
 
 
 @app.command()
@@ -69,6 +72,17 @@ def demo(
             "frames over shared memory) or 'thread' (beside the loop, sharing its GIL; for comparison)"
         ),
     ] = None,
+    emulator_profile: Annotated[
+        Path | None,
+        typer.Option(help="profile the emulator's true plant derives from (default: --profile)"),
+    ] = None,
+    plant_seed: Annotated[
+        int | None,
+        typer.Option(
+            help="emulated robot and user drawn from this seed: the ones 'identify --seed S' measured "
+            "(default: --seed); lockstep or --emulator thread"
+        ),
+    ] = None,
 ) -> None:
     """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default.
 
@@ -83,7 +97,10 @@ def demo(
         _fail(f"--emulator {emulator!r}: expected 'process' or 'thread'")
     if emulator is not None and not realtime:
         _fail("--emulator applies to --realtime only (lockstep runs the emulator in-process)")
+    if plant_seed is not None and realtime and emulator != "thread":
+        _fail("--plant-seed needs an in-process emulator: lockstep or --realtime --emulator thread")
     prof = _load_profile(profile)
+    emu_prof = _load_profile(emulator_profile, "emulated plant from") if emulator_profile else None
     try:
         check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
@@ -108,6 +125,9 @@ def demo(
         profile_path=profile,
         rt_priority=rt_priority,
         emulator=emulator or "process",
+        emulator_profile=emu_prof,
+        emulator_profile_path=emulator_profile,
+        plant_seed=plant_seed,
     )
     if as_json:
         sys.stdout.write(
@@ -137,6 +157,7 @@ def run(
         preflight_config(cfg, prof, config)  # before any process is spawned
     except ProfileError as exc:
         _fail(str(exc))  # "FILE: field: reason", exit 2
+    typer.echo(f"profile: {prof.name} ({cfg.profile})", err=True)
     code = run_service(cfg, prof, duration_s=duration, as_json=as_json)
     raise typer.Exit(code)
 
@@ -273,6 +294,8 @@ def study(
     from anklebot_hil.app.study import run_study
 
     _load_profile(profile)
+    if emulator_profile is not None:
+        _load_profile(emulator_profile, "emulated plant from")
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
     console = Console(stderr=True)
     t0 = time.perf_counter()
@@ -363,6 +386,10 @@ def replay(
         _fail(f"replay: {exc}")
     if res.note is not None:
         typer.secho(f"replay: {res.note}", err=True, fg=typer.colors.YELLOW)
+    if prof is None:
+        from anklebot_hil.io.mcap_log import profile_of_log
+
+        typer.echo(f"profile: {profile_of_log(res.metadata)}", err=True)
     console = Console()
     same = res.identical
     n = len(res.records)

@@ -35,7 +35,12 @@ def run_demo(
     device_id: str = "anklebot01",
     rt_priority: int | None = None,
     emulator: str = "process",
+    emulator_profile: Profile | None = None,
+    emulator_profile_path: Path | None = None,
+    plant_seed: int | None = None,
 ) -> dict:
+    """Run one emulated session and print/write its summary. ``emulator_profile`` (default: ``profile``)
+    and ``plant_seed`` (default: ``seed``) choose the emulated robot, as ``study`` does."""
     console = Console(stderr=True, quiet=quiet)
     # SIGTERM/SIGINT (to this PID or the whole group) only set the flag; the loop then ramps the
     # torque to zero, the MCAP file is finished, and the summary says "interrupted".
@@ -60,6 +65,8 @@ def run_demo(
                 "faults": faults or [],
                 "emulator": emulator if realtime else "lockstep",
                 "profile_path": str(profile_path) if profile_path else None,
+                "emulator_profile_path": str(emulator_profile_path or profile_path or ""),
+                "plant_seed": plant_seed,
             },
         )
     outputs = Outputs(
@@ -99,6 +106,8 @@ def run_demo(
                 rt_priority=rt_priority,
                 stop=stop.is_set,
                 emulator=emulator,
+                emulator_profile=emulator_profile,
+                plant_seed=plant_seed,
                 keep_records=False,  # the summary is streamed: memory flat in long sessions (#16)
             )
         finally:

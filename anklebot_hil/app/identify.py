@@ -26,6 +26,7 @@ from anklebot_hil.identification import frf as frfmod
 from anklebot_hil.identification.foot_iv import fit_foot
 from anklebot_hil.identification.frf import FitFailed
 from anklebot_hil.identification.friction import FrictionEstimate, Ramp, direct_estimate, paper_estimate
+from anklebot_hil.identification.profile_writer import friction_identified
 from anklebot_hil.identification.robot_side import RobotSide, robot_side_ls
 from anklebot_hil.loop.clock import LockstepClock
 from anklebot_hil.loop.command_sources import RandomTorque, TorqueRamps
@@ -251,6 +252,8 @@ def run_session(
                 daemon.cycle(t, late)
             run.cleared = ok and not daemon.supervisor.latched
         run.records = collector.records()
+        if progress is not None:  # the run is over (a ramp schedule ends before its duration bound)
+            progress(duration_s, duration_s)
     finally:
         run.wall_s = time.perf_counter() - wall0
         daemon.close()
@@ -495,6 +498,13 @@ class Protocol:
     impedance: list[ImpedanceResult] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    users: list[str] | None = None  # the users asked for (None: those in ``impedance``)
+
+
+def friction_wanted(profile: Profile, requested: bool | None) -> bool:
+    """Run the Eq. 5 ramps when asked (``True``) or, by default (``None``), when the profile's friction
+    has not been identified yet."""
+    return (not friction_identified(profile)) if requested is None else requested
 
 
 def identify_all(
@@ -505,25 +515,29 @@ def identify_all(
     duration_s: float = 60.0,
     seed: int = 0,
     slopes: list[float] | None = None,
+    friction: bool | None = None,
     progress: Callable[[str, float, float], None] | None = None,
 ) -> Protocol:
-    """Friction once, then every user x passive, resistive; a stop that does not clear ends the protocol."""
+    """Friction (see :func:`friction_wanted`), then each named user (default: all) x passive, resistive;
+    a stop that does not clear ends the protocol. The users not named are kept from ``profile``."""
     users = sorted(profile.users) if users is None else [str(u) for u in users]
     for u in users:
         check_impedance(profile, u, "passive", AMPLITUDE)
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    proto = Protocol()
+    proto = Protocol(users=users)
 
     def prog(name: str) -> Progress | None:
         return None if progress is None else (lambda t, total: progress(name, t, total))
 
-    fr = identify_friction(profile, slopes=slopes, seed=seed, log_dir=logs, progress=prog("friction"))
-    proto.friction = fr
-    halted = fr.run.stopped and not fr.run.cleared
-    fc = fr.paper.coulomb_nm if fr.paper else None
-    fv = fr.paper.viscous_total_nms - profile.robot.damping_nms_per_rad if fr.paper else None
+    halted, fc, fv = False, None, None
+    if friction_wanted(profile, friction):
+        fr = identify_friction(profile, slopes=slopes, seed=seed, log_dir=logs, progress=prog("friction"))
+        proto.friction = fr
+        halted = bool(fr.run.stopped) and not fr.run.cleared
+        fc = fr.paper.coulomb_nm if fr.paper else None
+        fv = fr.paper.viscous_total_nms - profile.robot.damping_nms_per_rad if fr.paper else None
     for u in users:
         for mode in ("passive", "resistive"):
             name = f"user{u}-{mode}"

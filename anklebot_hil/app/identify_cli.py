@@ -16,10 +16,12 @@ OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory")
 
 def _profile(path: Path):  # noqa: ANN202
     try:
-        return load_profile(path)
+        prof = load_profile(path)
     except ProfileError as exc:
         typer.secho(f"bad profile:\n{exc}", err=True, fg=typer.colors.RED)
         raise typer.Exit(2) from None
+    typer.echo(f"profile: {prof.name} ({path})", err=True)
+    return prof
 
 
 def _bar():  # noqa: ANN202
@@ -31,6 +33,15 @@ def _bar():  # noqa: ANN202
         TextColumn("{task.percentage:>3.0f}%"),
         TimeElapsedColumn(),
     )
+
+
+def _written(written: dict[str, str], head: str = "") -> None:
+    """What was written; exit 1 with one line saying why when identified.toml was not."""
+    items = [f"{k}: {v}" for k, v in written.items() if k != "not_written"]
+    typer.echo("; ".join(([head] if head else []) + items))
+    if "profile" not in written:
+        typer.secho(f"identified.toml not written: {written.get('not_written', '?')}", err=True, fg="red")
+        raise typer.Exit(1)
 
 
 def _refused(exc: Exception) -> None:
@@ -64,11 +75,11 @@ def friction(
             )
         except IdentifyError as exc:
             _refused(exc)
-    written = write_outputs(Protocol(friction=fr), prof, output, 0)
-    typer.echo(f"{fr.theta_note}\nreport: {written['report']}")
+    written = write_outputs(Protocol(friction=fr, users=[]), prof, output, 0)
+    typer.echo(fr.theta_note)
     if fr.error:
         typer.secho(fr.error, err=True, fg=typer.colors.YELLOW)
-        raise typer.Exit(1)
+    _written(written)
 
 
 @identify_app.command()
@@ -102,10 +113,9 @@ def impedance(
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(Protocol(impedance=[r]), prof, output, duration)
-    typer.echo(f"report: {written['report']}")
     if r.error:
         typer.secho(r.error, err=True, fg=typer.colors.YELLOW)
-        raise typer.Exit(1)
+    _written(written)
 
 
 @identify_app.command(name="all")
@@ -126,8 +136,16 @@ def all_(
     study_duration: Annotated[
         float | None, typer.Option(min=0.5, help="seconds per study session (default: the protocol's)")
     ] = None,
+    friction: Annotated[
+        bool | None,
+        typer.Option(
+            "--friction/--no-friction",
+            help="run the Eq. 5 ramps (default: only if the profile's friction is not identified yet)",
+        ),
+    ] = None,
 ) -> None:
-    """Friction once, then every user x passive, resistive; writes identified.toml + report.md."""
+    """Friction, then each user named (default: all) x passive, resistive; writes identified.toml (the
+    users not named kept from the input profile) + report.md."""
     from anklebot_hil.app.identify import IdentifyError, identify_all
     from anklebot_hil.app.identify_report import write_outputs
 
@@ -141,13 +159,13 @@ def all_(
             bar.update(tasks[name], completed=t / total)
 
         try:
-            proto = identify_all(prof, output, users=user, duration_s=duration, seed=seed, progress=progress)
+            proto = identify_all(
+                prof, output, users=user, duration_s=duration, seed=seed, friction=friction, progress=progress
+            )
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(proto, prof, output, duration)
-    typer.echo(f"wall time {proto.wall_s:.0f} s; " + ", ".join(f"{k}: {v}" for k, v in written.items()))
-    if "profile" not in written:
-        raise typer.Exit(1)
+    _written(written, f"wall time {proto.wall_s:.0f} s")
     if compare_study:
         _compare(profile, Path(written["profile"]), output, seed, user, study_duration)
 

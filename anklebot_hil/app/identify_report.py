@@ -190,14 +190,22 @@ def fig4(results: list[ImpedanceResult], path: Path) -> None:
     plt.close(fig)
 
 
+def _named(proto: Protocol) -> str:
+    if proto.users is None:
+        return ""
+    return f"; users identified: {', '.join(proto.users) or 'none'} (the others kept from the input)"
+
+
 def write_outputs(proto: Protocol, profile: Profile, out_dir: Path, duration_s: float) -> dict[str, str]:
-    """report.md, fig3.png, fig4.png and (only if complete) identified.toml; returns what was written."""
+    """report.md, fig3.png, fig4.png and (when everything asked for was fitted) identified.toml; returns
+    what was written, and under ``"not_written"`` why identified.toml was not."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, str] = {}
     lines = [
         "# Identification report",
         "",
-        f"Profile in: `{profile.name}`. Perturbation runs: {duration_s:g} s each (paper: 60 s). "
+        f"Profile in: `{profile.name}`{_named(proto)}. "
+        f"Perturbation runs: {duration_s:g} s each (paper: 60 s). "
         f"Protocol wall time: {proto.wall_s:.0f} s.",
         "",
     ]
@@ -229,10 +237,17 @@ def write_outputs(proto: Protocol, profile: Profile, out_dir: Path, duration_s: 
             users.setdefault(r.user, {})[r.mode.name.lower()] = r.values
     try:
         inertias = [r.robot.inertia for r in proto.impedance if r.robot is not None and r.values]
+        requested = proto.users if proto.users is not None else sorted({r.user for r in proto.impedance})
         prof, prov = identified_profile(
-            profile, fric, users, float(np.median(inertias)) if inertias else None
+            profile,
+            fric,
+            users,
+            float(np.median(inertias)) if inertias else None,
+            requested_users=requested,
+            friction_requested=fr is not None,
         )
     except IncompleteIdentification as exc:
+        written["not_written"] = str(exc)
         lines += ["", f"**identified.toml not written**: {exc}"]
     else:
         (out_dir / "identified.toml").write_text(to_toml(prof))

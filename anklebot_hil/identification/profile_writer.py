@@ -8,6 +8,11 @@ comes from the passive runs, where the relaxed foot is the plant; the resistive 
 value (the patient's delayed resistance, linearised, lowers it by ~10 %). The ramp's total viscous
 term ``c_v = tau_v + B_r`` gives ``tau_v = c_v - B_r`` the same way. Cooperative = mean of passive and
 resistive (paper Section 2.3.1; the profile's default when ``cooperative`` is unset).
+
+Only what was asked is replaced: the users not named and (when not re-identified) the friction are
+kept from the input profile, and the provenance says so per field. The description carries
+:data:`FRICTION_MARK` once friction has been identified, so a later ``identify`` of one user into that
+profile knows not to repeat the ramps.
 """
 
 from __future__ import annotations
@@ -15,8 +20,17 @@ from __future__ import annotations
 from anklebot_hil.device.profile import Profile
 
 
+FRICTION_MARK = "friction identified (anklebot-hil identify)"
+KEPT = "kept from the input profile"
+
+
 class IncompleteIdentification(ValueError):
-    """Not every field the profile claims was fitted or explicitly taken from the input."""
+    """Something that was asked for (friction, a named user's mode) was not fitted."""
+
+
+def friction_identified(profile: Profile) -> bool:
+    """Whether the profile's friction came from ``identify`` (its description says so)."""
+    return FRICTION_MARK in profile.description
 
 
 def identified_profile(
@@ -24,25 +38,26 @@ def identified_profile(
     friction: dict[str, float] | None,
     users: dict[str, dict[str, dict[str, float]]],
     robot_inertia: float | None = None,
+    *,
+    requested_users: list[str] | None = None,
+    friction_requested: bool = True,
 ) -> tuple[Profile, dict[str, str]]:
-    """(new profile, provenance ``field -> "identified" | "input profile: why"``).
+    """(new profile, provenance ``field -> "identified ..." | "kept from the input profile ..."``).
 
     ``friction``: {static_nm, coulomb_nm, viscous_total_nms}; ``users``: user -> mode -> {I_hr, B_hr, K_hr}
     for "passive" and "resistive"; ``robot_inertia``: I_r from the robot-side fits (None: the input
-    profile's). Raises :class:`IncompleteIdentification` naming what is missing.
+    profile's). ``requested_users`` (default: all of the profile's) must all be fitted, and the friction
+    when ``friction_requested``; the others are kept from ``base``. Raises
+    :class:`IncompleteIdentification` naming what is missing.
     """
-    missing = []
-    if friction is None:
-        missing.append("friction")
-    for u in base.users:
+    wanted = sorted(base.users) if requested_users is None else [str(u) for u in requested_users]
+    missing = ["friction"] if friction_requested and friction is None else []
+    for u in wanted:
         for mode in ("passive", "resistive"):
             if not users.get(u, {}).get(mode):
                 missing.append(f"users.{u}.{mode}")
     if missing:
-        raise IncompleteIdentification(
-            "not identified: " + ", ".join(missing) + " (no identified.toml written)"
-        )
-    assert friction is not None
+        raise IncompleteIdentification("not identified: " + ", ".join(missing))
     d = base.model_dump(exclude={"source"})
     br = base.robot.damping_nms_per_rad
     if robot_inertia is not None and robot_inertia > 0:
@@ -58,16 +73,22 @@ def identified_profile(
         "friction.stiction_velocity_rad_s": "input profile (below the encoder's velocity resolution)",
         "gravity": "input profile",
     }
-    d["friction"].update(
-        static_nm=friction["static_nm"],
-        coulomb_nm=min(friction["coulomb_nm"], friction["static_nm"]),
-        viscous_nms_per_rad=max(friction["viscous_total_nms"] - br, 0.0),
-    )
+    if friction is not None and friction_requested:
+        d["friction"].update(
+            static_nm=friction["static_nm"],
+            coulomb_nm=min(friction["coulomb_nm"], friction["static_nm"]),
+            viscous_nms_per_rad=max(friction["viscous_total_nms"] - br, 0.0),
+        )
+        fric_src = "identified (Eq. 5 ramps)"
+    else:
+        fric_src = KEPT + (" (identified earlier)" if friction_identified(base) else " (not re-identified)")
     for k in ("static_nm", "coulomb_nm", "viscous_nms_per_rad"):
-        prov[f"friction.{k}"] = "identified (Eq. 5 ramps)"
-    for u, modes in users.items():
-        if u not in d["users"]:
+        prov[f"friction.{k}"] = fric_src
+    for u in sorted(base.users):
+        if u not in wanted:
+            prov[f"users.{u}.*"] = KEPT + " (user not named)"
             continue
+        modes = users[u]
         du = d["users"][u]
         du["foot_inertia_kgm2"] = max(modes["passive"]["I_hr"] - ir, 1e-6)
         prov[f"users.{u}.foot_inertia_kgm2"] = "identified (passive I_hr - I_r)"
@@ -80,8 +101,13 @@ def identified_profile(
         du["cooperative"] = None
         prov[f"users.{u}.cooperative"] = "mean of passive and resistive (paper)"
         prov[f"users.{u}.mass_kg, com_m"] = "input profile"
-    d["name"] = base.name + "-identified"
-    d["description"] = f"{base.description} | impedances and friction identified (anklebot-hil identify)"
+    if not base.name.endswith("-identified"):
+        d["name"] = base.name + "-identified"
+    desc = base.description
+    note = f"users {', '.join(wanted)} identified (anklebot-hil identify)"
+    if friction is not None and friction_requested and not friction_identified(base):
+        note += f"; {FRICTION_MARK}"
+    d["description"] = f"{desc} | {note}" if desc else note
     return Profile.model_validate(d), prov
 
 

@@ -514,3 +514,16 @@ class McapLogger:
             rec = audit.popleft()
             data = orjson.dumps(rec, default=str)
             self._add("/command_audit", self._last_log_ns, data, self.counts["/command_audit"])
+
+
+def profile_of_log(md: Mapping[str, str]) -> str:
+    """``NAME (embedded in the log; written from PATH)``: the profile a session log was recorded with."""
+    path = md.get("profile_path") or ""
+    if not path:
+        try:
+            cfg = orjson.loads(md.get("configuration") or "{}")
+        except orjson.JSONDecodeError:
+            cfg = {}
+        path = (cfg.get("profile_path") or "") if isinstance(cfg, dict) else ""
+    name = md.get("profile_name") or "?"
+    return f"{name} (embedded in the log" + (f"; written from {path})" if path else ")")
