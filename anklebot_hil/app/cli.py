@@ -350,10 +350,13 @@ def analyze(
     from anklebot_hil.evaluation.analyze import AnalyzeError, analyze_files
 
     notes: list[str] = []
+    profiles: list[str] = []
     try:
-        report = analyze_files(files, output, drop_s=drop, notes=notes)
+        report = analyze_files(files, output, drop_s=drop, notes=notes, profiles=profiles)
     except (AnalyzeError, OSError) as exc:
         _fail(f"analyze: {exc}")
+    for p in profiles:
+        typer.echo(f"profile: {p}", err=True)
     for note in notes:  # damaged logs: what was used (docs/shutdown-and-errors.md)
         typer.secho(f"analyze: {note}", err=True, fg=typer.colors.YELLOW)
     typer.echo(f"report: {report}")

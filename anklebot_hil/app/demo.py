@@ -154,6 +154,18 @@ def print_summary(s: dict, console: Console) -> None:
     ff = s["feedforward"]
     onoff = {True: "on", False: "off"}
     console.print(f"feed-forward: friction {onoff[ff['friction']]}, gravity {onoff[ff['gravity']]}")
+    void = s.get("metrics", {}).get("void_because", [])
+    if void:  # the figures do not stand for the controller and observers: said, not tabulated
+        console.print(
+            "[bold red]metrics VOID[/]: " + "; ".join(void) + ". Tracking, NRMSE and lag of this session "
+            "are not valid (summary.json keeps them, with metrics.valid = false)."
+        )
+    else:
+        _metric_tables(s, console)
+    _timing_lines(s, console)
+
+
+def _metric_tables(s: dict, console: Console) -> None:
     t = Table(title=f"Tracking (first {s['transient_dropped_s']:.0f} s of each segment dropped)")
     for c in ("mode", "RMS error (rad)", "RMS of θ_ref (rad)", "relative", "corr(θ_ref, θ)"):
         t.add_column(c, justify="right")
@@ -173,6 +185,9 @@ def print_summary(s: dict, console: Console) -> None:
         for r in s["estimators"]:
             e.add_row(r["mode"], r["model"], r["estimator"], f"{r['nrmse']:.3f}", f"{r['lag_s']:+.3f}")
         console.print(e)
+
+
+def _timing_lines(s: dict, console: Console) -> None:
     tm = s["timing"]
     lt, cp = tm["lateness"], tm["compute"]
     console.print(

@@ -92,10 +92,15 @@ def analyze_files(
     plot_users: Iterable[int] | None = (1,),
     progress: Callable[[int, int, str], None] | None = None,
     notes: list[str] | None = None,
+    profiles: list[str] | None = None,
 ) -> Path:
-    """Write ``out_dir/report.md`` (+ figures, stats.json, observations.csv) from session logs."""
+    """Write ``out_dir/report.md`` (+ figures, stats.json, observations.csv) from session logs.
+
+    ``notes`` gets what is damaged, ``profiles`` each distinct profile the logs were recorded with
+    (:func:`~anklebot_hil.io.mcap_log.profile_of_log`)."""
     from anklebot_hil.app.study import figure_frame, observations_from_records
     from anklebot_hil.evaluation.report import write_report
+    from anklebot_hil.io.mcap_log import profile_of_log
 
     files = expand_paths(paths)
     out = Path(out_dir)
@@ -109,6 +114,8 @@ def analyze_files(
         s = load_session(f)
         if s.note is not None and notes is not None:
             notes.append(s.note)
+        if profiles is not None and (p := profile_of_log(s.metadata)) not in profiles:
+            profiles.append(p)
         key = s.key
         n = 2
         while key in series:  # the same user and experiment twice: keep both

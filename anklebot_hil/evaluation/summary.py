@@ -146,6 +146,29 @@ def figures_from_records(records: np.ndarray, ts: float, drop_s: float = DEFAULT
     )
 
 
+#: metrics are void above this fraction of overrun cycles (the estimates then miss samples)
+OVERRUN_VOID_FRACTION = 0.01
+#: a realtime session slower than this (simulated s per wall s) did not run at its rate
+REALTIME_FACTOR_MIN = 0.9
+
+
+def metrics_validity(
+    *, stops_latched: list[str], overruns: int, cycles: int, realtime: bool, speed_vs_realtime: float
+) -> dict:
+    """``{"valid": bool, "void_because": [reason, ...]}``: the session's tracking / NRMSE / lag figures
+    stand for the controller and observers only if no stop latched (the torque was ramped to zero), at
+    most :data:`OVERRUN_VOID_FRACTION` of the cycles overran and (realtime) the loop kept at least
+    :data:`REALTIME_FACTOR_MIN` of real time. Pure."""
+    why = []
+    if stops_latched:
+        why.append(f"a safety stop latched ({', '.join(stops_latched)}): torque ramped to zero")
+    if cycles > 0 and overruns > OVERRUN_VOID_FRACTION * cycles:
+        why.append(f"{overruns} of {cycles} cycles overran (> {OVERRUN_VOID_FRACTION:.0%})")
+    if realtime and speed_vs_realtime < REALTIME_FACTOR_MIN:
+        why.append(f"realtime factor {speed_vs_realtime:.2f} < {REALTIME_FACTOR_MIN}")
+    return {"valid": not why, "void_because": why}
+
+
 def session_summary(
     data: SummaryFigures | np.ndarray,
     daemon: Daemon,
@@ -161,9 +184,21 @@ def session_summary(
     """The end-of-session summary. ``data``: the figures of a
     :class:`~anklebot_hil.evaluation.streaming_summary.StreamingSummary` (no records held; its own
     ``drop_s`` is used) or all records (computed here with the batch functions and ``drop_s``)."""
+    from anklebot_hil.safety import STOP_MASK
+
     fig = figures_from_records(data, daemon.ts, drop_s) if isinstance(data, np.ndarray) else data
     exp = daemon.experiment
     sim_s = fig.cycles * daemon.ts
+    speed = (sim_s / wall_s) if wall_s > 0 else math.inf
+    timing = daemon.timing.summary()
+    sup = daemon.supervisor
+    validity = metrics_validity(
+        stops_latched=sup.flag_names((fig.flags_seen | sup.latched) & STOP_MASK),
+        overruns=int(timing.get("overruns", 0)),
+        cycles=fig.cycles,
+        realtime=realtime,
+        speed_vs_realtime=speed,
+    )
     return {
         "experiment": exp.number if exp else None,
         "experiment_name": exp.name if exp else None,
@@ -175,7 +210,8 @@ def session_summary(
         "cycles": fig.cycles,
         "simulated_s": sim_s,
         "wall_s": wall_s,
-        "speed_vs_realtime": (sim_s / wall_s) if wall_s > 0 else math.inf,
+        "speed_vs_realtime": speed,
+        "metrics": validity,
         "feedforward": {
             "friction": daemon.ctrl.friction_on,
             "gravity": daemon.ctrl.gravity_on,
@@ -183,7 +219,7 @@ def session_summary(
         "transient_dropped_s": fig.drop_s,
         "tracking_rms_rad": fig.tracking_rms_rad,
         "estimators": fig.estimators,
-        "timing": daemon.timing.summary(),
+        "timing": timing,
         "bus_load": bus_load,
         "frames": daemon.counters.as_dict(),
         "records_dropped": collector_dropped,
