@@ -18,14 +18,16 @@ def test_tiny_study_then_analyze(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     report = out / "report.md"
     assert report.exists() and str(report) in r.output
-    assert "12.13" in report.read_text()  # the paper's Kruskal-Wallis H next to ours
+    text = report.read_text()  # two users: the per-session metrics, not the six-user statistics
+    assert "Too few sessions for the statistics" in text and "12.13" not in text
     logs = sorted((out / "logs").glob("*.mcap"))
     assert [p.name for p in logs] == [f"user{u}_exp{e}.mcap" for u in (1, 2) for e in (1, 2)]
 
     r = runner.invoke(app, ["analyze", str(out / "logs"), "-o", str(tmp_path / "an")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "an" / "report.md").exists()
-    assert list((tmp_path / "an" / "figures").glob("timeseries_user1_exp*.png"))
+    figs = sorted(p.name for p in (tmp_path / "an" / "figures").glob("timeseries_*.png"))
+    assert figs == [f"timeseries_user{u}_exp{e}.png" for u in (1, 2) for e in (1, 2)]  # every user
     a = pd.read_csv(out / "observations.csv")
     b = pd.read_csv(tmp_path / "an" / "observations.csv")
     pd.testing.assert_frame_equal(a, b)

@@ -100,8 +100,9 @@ def test_degenerate_report_does_not_crash(tmp_path):
     assert "not testable" in text
     assert "meta did not state" in text
     small = stats.synthetic_observations(n_users=1, models=("interaction",))
-    report.write_report(tmp_path / "small", small, None, {"drop_initial_s": 1})
-    assert (tmp_path / "small" / "figures" / "nrmse_exp1_interaction.png").stat().st_size > 0
+    text = report.write_report(tmp_path / "small", small, None, {"drop_initial_s": 1}).read_text()
+    assert "Too few sessions for the statistics" in text and "does not reproduce" not in text
+    assert not (tmp_path / "small" / "figures" / "nrmse_exp1_interaction.png").exists()  # no N = 1 boxes
 
 
 def test_time_response_from_dict_without_active(tmp_path):

@@ -347,16 +347,38 @@ def analyze(
     ] = 2.0,
 ) -> None:
     """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
+    import pandas as pd
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     from anklebot_hil.evaluation.analyze import AnalyzeError, analyze_files
+    from anklebot_hil.evaluation.report import too_few_sessions
+    from anklebot_hil.evaluation.stats import clean_observations
 
     notes: list[str] = []
     profiles: list[str] = []
+    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     try:
-        report = analyze_files(files, output, drop_s=drop, notes=notes, profiles=profiles)
+        with Progress(*cols, console=Console(stderr=True)) as bar:
+            loading = bar.add_task("sessions", total=None)
+            writing = bar.add_task("report", total=1, start=False)
+
+            def progress(done: int, total: int, key: str) -> None:
+                bar.update(loading, completed=done, total=total, description=f"sessions (last: {key})")
+                if done == total:
+                    bar.start_task(writing)
+
+            report = analyze_files(
+                files, output, drop_s=drop, notes=notes, profiles=profiles, progress=progress
+            )
+            bar.update(writing, completed=1)
     except (AnalyzeError, OSError) as exc:
         _fail(f"analyze: {exc}")
     for p in profiles:
         typer.echo(f"profile: {p}", err=True)
+    few = too_few_sessions(clean_observations(pd.read_csv(output / "observations.csv"))[0])
+    for line in few or []:
+        typer.echo(line)
     for note in notes:  # damaged logs: what was used (docs/shutdown-and-errors.md)
         typer.secho(f"analyze: {note}", err=True, fg=typer.colors.YELLOW)
     typer.echo(f"report: {report}")
@@ -378,13 +400,24 @@ def replay(
 ) -> None:
     """Re-run the observers on a recorded session (same code as the daemon) and compare NRMSE."""
     from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from anklebot_hil.evaluation.replay import ReplayError, comparison_rows, fmt, replay_file, write_replay
 
     prof = _load_profile(profile) if profile is not None else None
+    cols = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"))
     try:
-        res = replay_file(file, set_ or [], profile=prof)
+        with Progress(*cols, TimeElapsedColumn(), console=Console(stderr=True)) as bar:
+            tasks = {"read": bar.add_task(f"reading {file.name}", total=1.0)}
+            tasks["replay"] = bar.add_task("replaying the observers", total=1.0, start=False)
+
+            def progress(stage: str, fraction: float) -> None:
+                if stage == "replay":
+                    bar.start_task(tasks["replay"])
+                bar.update(tasks[stage], completed=fraction)
+
+            res = replay_file(file, set_ or [], profile=prof, progress=progress)
     except ReplayError as exc:
         _fail(f"replay: {exc}")
     if res.note is not None:

@@ -89,15 +89,16 @@ def analyze_files(
     out_dir: str | Path,
     *,
     drop_s: float = DEFAULT_DROP_S,
-    plot_users: Iterable[int] | None = (1,),
+    plot_users: Iterable[int] | None = None,
     progress: Callable[[int, int, str], None] | None = None,
     notes: list[str] | None = None,
     profiles: list[str] | None = None,
 ) -> Path:
     """Write ``out_dir/report.md`` (+ figures, stats.json, observations.csv) from session logs.
 
-    ``notes`` gets what is damaged, ``profiles`` each distinct profile the logs were recorded with
-    (:func:`~anklebot_hil.io.mcap_log.profile_of_log`)."""
+    ``plot_users``: whose sessions get a time-response figure (default: every user present);
+    ``progress(i, n, key)`` after each session loaded; ``notes`` gets what is damaged, ``profiles`` each
+    distinct profile the logs were recorded with (:func:`~anklebot_hil.io.mcap_log.profile_of_log`)."""
     from anklebot_hil.app.study import figure_frame, observations_from_records
     from anklebot_hil.evaluation.report import write_report
     from anklebot_hil.io.mcap_log import profile_of_log

@@ -19,7 +19,7 @@ Limit: a restart of the same experiment for the same user is not replayed (no re
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -200,9 +200,15 @@ def build_set(setup: ReplaySetup, user: int, experiment: int, mode0: Mode) -> Ob
 
 
 # --------------------------------------------------------------------------------------------- run
-def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
+#: cycles between two calls of ``replay_records``' progress
+PROGRESS_CYCLES = 20_000
+
+
+def replay_records(
+    records: np.ndarray, setup: ReplaySetup, progress: Callable[[float], None] | None = None
+) -> np.ndarray:
     """Recomputed estimates, ``(n, n_observers)`` in ``bank.columns()`` order, cycle by cycle as the
-    daemon does."""
+    daemon does; ``progress(fraction done)`` every :data:`PROGRESS_CYCLES` cycles and at the end."""
     n = len(records)
     out = np.empty((n, len(bank.columns())))
     if n == 0:
@@ -236,6 +242,10 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
         out[k] = observers.step(
             float(row[th_c]), float(row[dth_c]), float(row[tau_c]), float(row[ref_c]), float(row[dref_c])
         )
+        if progress is not None and k % PROGRESS_CYCLES == 0:
+            progress(k / n)
+    if progress is not None:
+        progress(1.0)
     return out
 
 
@@ -314,17 +324,24 @@ def repair_session_ids(records: np.ndarray) -> tuple[np.ndarray, int]:
     return out, int(bad_rows.sum())
 
 
-def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | None = None) -> ReplayResult:
-    """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after."""
+def replay_file(
+    path: str | Path,
+    sets: Iterable[str] = (),
+    profile: Profile | None = None,
+    progress: Callable[[str, float], None] | None = None,
+) -> ReplayResult:
+    """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after.
+    ``progress(stage, fraction)``: stage ``read`` (bytes of the file) then ``replay`` (cycles)."""
     path = Path(path)
     sets = list(sets)
+    on_read = None if progress is None else (lambda done, size: progress("read", done / max(size, 1)))
     try:  # a damaged or foreign file: one line naming it and what is wrong (issue #16)
         info = read_session_info(path, topics={"/operator"})
         md = dict(info.metadata.get("session", {}))
         obs_md = info.metadata.get("observers", {})
         if not md.get("observers") and obs_md.get("observers"):  # written by the logger (loop/param_log.py)
             md["observers"] = obs_md["observers"]
-        records = load_records(path)
+        records = load_records(path, on_read)
         note = usable_note(path, len(records))
     except LogError as exc:
         raise ReplayError(str(exc)) from None
@@ -347,7 +364,7 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     setup.source = str(path)
     cols = [COL[c] for c in bank.columns()]
     recorded = records[:, cols].copy()
-    replayed = replay_records(records, setup)
+    replayed = replay_records(records, setup, None if progress is None else (lambda f: progress("replay", f)))
     new = records.copy()
     new[:, cols] = replayed
     return ReplayResult(new, recorded, replayed, setup, dict(md), sets, note)

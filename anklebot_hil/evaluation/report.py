@@ -41,6 +41,18 @@ UNTESTABLE = "not testable"
 NUMERIC_REL_TOL = 0.25
 
 
+#: Sessions (users) per group (one model x experiment x mode x estimator) each statistic needs.
+STAT_MIN_N: tuple[tuple[str, int], ...] = (
+    ("medians, IQR and the comparison with the paper (what reproduces)", 3),
+    ("Shapiro–Wilk normality per group", 3),
+    ("repeated-measures ANOVA, Experiment 1 (users with all three modes)", 3),
+    ("two-way ANOVA mode × trajectory (per cell)", 2),
+    ("Kruskal–Wallis and Dunn across estimators (per estimator)", 5),
+)
+#: Below this many sessions per group the report gives the per-session metrics, not the statistics.
+REPORT_MIN_N = 3
+
+
 @dataclass(frozen=True)
 class Check:
     """One paper claim tested against our data."""
@@ -95,6 +107,53 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     out = ["| " + " | ".join(_esc(h) for h in header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(_esc(c) for c in r) + " |" for r in rows]
     return out
+
+
+def sessions_per_group(clean: pd.DataFrame) -> pd.Series:
+    """Distinct users per (experiment, mode): the N of every estimator's group in that condition."""
+    if clean.empty:
+        return pd.Series(dtype=int)
+    return clean.groupby(["experiment", "mode"])["user"].nunique()
+
+
+def per_session_table(clean: pd.DataFrame) -> list[str]:
+    """Markdown: one row per session x mode x estimator, NRMSE and lag per model."""
+    wide = clean.pivot_table(
+        index=["user", "experiment", "mode", "estimator"], columns="model", values=["nrmse", "lag_s"]
+    )
+    models = sorted(clean["model"].unique())
+    header = ["user", "exp", "mode", "estimator"]
+    header += [f"NRMSE {m}" for m in models] + [f"lag {m} (s)" for m in models]
+    rows = []
+    for (u, e, mode, est), r in wide.iterrows():
+        cells = [_f(r.get(("nrmse", m)), 3) for m in models]
+        cells += [
+            f"{r.get(('lag_s', m)):+.3f}" if np.isfinite(r.get(("lag_s", m), np.nan)) else "–" for m in models
+        ]
+        rows.append([str(u), str(e), str(mode), str(est), *cells])
+    return _table(header, rows)
+
+
+def too_few_sessions(clean: pd.DataFrame) -> list[str] | None:
+    """None when every condition has :data:`REPORT_MIN_N` sessions; else markdown lines: the N per
+    condition, which statistics need more, and the per-session metrics (nothing "does not reproduce"
+    on N = 1)."""
+    per = sessions_per_group(clean)
+    n = int(per.min()) if len(per) else 0
+    if n >= REPORT_MIN_N:
+        return None
+    conds = ", ".join(f"Experiment {e} {m}: N = {k}" for (e, m), k in per.items()) or "no observations"
+    lines = [
+        f"**Too few sessions for the statistics**: {conds} (N = distinct users per experiment × mode, "
+        "the size of every estimator's group). The per-session metrics are below; no statistic is "
+        "computed and nothing is compared with the paper.",
+        "",
+    ]
+    lines += _table(
+        ["statistic", "needs N per group", "have", "status"],
+        [[name, str(need), str(n), "needs more" if n < need else "enough"] for name, need in STAT_MIN_N],
+    )
+    return lines + ["", "### Per-session metrics (NRMSE, Eq. 16; lag)", "", *per_session_table(clean)]
 
 
 def _peq(p: float | None) -> str:
@@ -625,7 +684,10 @@ def write_report(
         path = fig_dir / f"timeseries_{_slug(key)}.png"
         title = f"time response: {key}"
         ts_figs.append((str(key), draw(figures.plot_time_response, ts_map[key], path=path, title=title)))
-    all_stats = analyze_all(clean, p_adjust=p_adjust)
+    few = too_few_sessions(clean)
+    per_group = sessions_per_group(clean)
+    n_min = int(per_group.min()) if len(per_group) else 0
+    all_stats = analyze_all(clean, p_adjust=p_adjust) if few is None else {}
 
     # figures
     fig_paths: dict[str, list[tuple[str, Path]]] = {}
@@ -717,19 +779,23 @@ def write_report(
         "",
     ]
     all_checks: dict[str, list[Check]] = {}
-    lines += ["## What reproduces and what doesn't", ""]
-    lines += [
-        "Computed from the data below; each row states its criterion. The paper compared estimates with "
-        "the load cell, so the **interaction model** is the primary comparison.",
-        "",
-    ]
+    if few is not None:
+        lines += ["## Per-session metrics (too few sessions for the statistics)", "", *few, ""]
+    else:
+        lines += ["## What reproduces and what doesn't", ""]
+        lines += [
+            "Computed from the data below; each row states its criterion. The paper compared estimates "
+            "with the load cell, so the **interaction model** is the primary comparison.",
+            "",
+        ]
     for model, st in all_stats.items():
         checks = reproduction_checks(st, clean)
         all_checks[model] = checks
         lines += [f"### {_MODEL_TITLES.get(model, model)}", ""]
         lines += _checks_table(checks)
         lines.append("")
-    lines += new_observers.section(all_stats, clean, extra_estimators(), meta, diagnostics)
+    if few is None:
+        lines += new_observers.section(all_stats, clean, extra_estimators(), meta, diagnostics)
 
     for model, st in all_stats.items():
         lines += [f"## {_MODEL_TITLES.get(model, model)}", ""]
@@ -766,6 +832,10 @@ def write_report(
     payload = {
         "meta": {k: str(v) for k, v in meta.items()},
         "input_notes": input_notes,
+        "sessions_per_group": {f"exp{e}_{m}": int(k) for (e, m), k in per_group.items()},
+        "statistics_need_more": [
+            {"statistic": name, "needs_n": need, "have_n": n_min} for name, need in STAT_MIN_N if n_min < need
+        ],
         "models": {
             m: {
                 "stats": asdict(st) | {"summary": st.summary, "lags": st.lags},

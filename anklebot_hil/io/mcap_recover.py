@@ -198,13 +198,14 @@ def _numeric_row(msg: dict, fields: tuple[str, ...] | list[str]) -> list[float] 
     return row if row[0] == row[0] else None  # the cycle must be there
 
 
-def load_records(path: str | Path) -> np.ndarray:
-    """The logged records as a ``(n, N_FIELDS)`` float64 array in ``RECORD_FIELDS`` order.
+def load_records(path: str | Path, progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """The logged records as a ``(n, N_FIELDS)`` float64 array in ``RECORD_FIELDS`` order
+    (``progress(bytes_read, size)`` while reading).
 
     Rows are the cycles present on ``/state`` (sorted by cycle); columns of other channels that are
     missing for a cycle (e.g. ``/truth`` on a real robot, or the torn tail of a killed file) are NaN.
     """
-    return records_from_info(read_session_info(path, topics=set(mcap_row_topics())))
+    return records_from_info(read_session_info(path, topics=set(mcap_row_topics()), progress=progress))
 
 
 def records_from_info(info: SessionInfo) -> np.ndarray:
