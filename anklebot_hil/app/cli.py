@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated, Any, NoReturn
 
 import orjson
 import typer
@@ -27,6 +29,22 @@ ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOM
 from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
 
 app.add_typer(identify_app, name="identify")
+
+
+@contextmanager
+def _bars(*columns: Any) -> Iterator[Any]:
+    """Rich progress bars on stderr; on an error they are removed first, so that the error's one line
+    is all the command prints."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    with Progress(*columns, console=Console(stderr=True)) as bar:
+        try:
+            yield bar
+        except BaseException:
+            for task in list(bar.task_ids):
+                bar.remove_task(task)
+            raise
 
 
 def _fail(msg: str, code: int = 2) -> NoReturn:
@@ -348,8 +366,7 @@ def analyze(
 ) -> None:
     """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
     import pandas as pd
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
     from anklebot_hil.evaluation.analyze import AnalyzeError, analyze_files
     from anklebot_hil.evaluation.report import too_few_sessions
@@ -359,7 +376,7 @@ def analyze(
     profiles: list[str] = []
     cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     try:
-        with Progress(*cols, console=Console(stderr=True)) as bar:
+        with _bars(*cols) as bar:
             loading = bar.add_task("sessions", total=None)
             writing = bar.add_task("report", total=1, start=False)
 
@@ -400,7 +417,7 @@ def replay(
 ) -> None:
     """Re-run the observers on a recorded session (same code as the daemon) and compare NRMSE."""
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from anklebot_hil.evaluation.replay import ReplayError, comparison_rows, fmt, replay_file, write_replay
@@ -408,7 +425,7 @@ def replay(
     prof = _load_profile(profile) if profile is not None else None
     cols = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"))
     try:
-        with Progress(*cols, TimeElapsedColumn(), console=Console(stderr=True)) as bar:
+        with _bars(*cols, TimeElapsedColumn()) as bar:
             tasks = {"read": bar.add_task(f"reading {file.name}", total=1.0)}
             tasks["replay"] = bar.add_task("replaying the observers", total=1.0, start=False)
 
