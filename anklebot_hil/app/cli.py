@@ -18,13 +18,21 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # click's plain layout: a full-width description column at 80 columns
 )
 
 from anklebot_hil.app.credentials import credentials_app  # noqa: E402
 
 app.add_typer(credentials_app, name="credentials")
 
-ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
+#: the packaged profile, shown by name in --help (its path is printed when a command uses it)
+PROFILE_DEFAULT_HELP = "packaged anklebot"
+ProfileOpt = Annotated[
+    Path,
+    typer.Option(
+        "--profile", help="device profile (TOML)", metavar="FILE", show_default=PROFILE_DEFAULT_HELP
+    ),
+]
 
 from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
 
@@ -64,41 +72,55 @@ def _load_profile(path: Path, what: str = "profile") -> Profile:
 
 @app.command()
 def demo(
-    experiment: Annotated[int, typer.Option("--experiment", "-e", min=1, max=3, help="1 sine, 2/3 gait")] = 1,
-    user: Annotated[int, typer.Option("--user", "-u", min=1, help="synthetic user 1-6")] = 1,
-    duration: Annotated[float | None, typer.Option(help="seconds (default: the protocol's)")] = None,
+    experiment: Annotated[
+        int, typer.Option("--experiment", "-e", min=1, max=3, help="1 sine, 2/3 gait", metavar="N")
+    ] = 1,
+    user: Annotated[int, typer.Option("--user", "-u", min=1, help="synthetic user 1-6", metavar="N")] = 1,
+    duration: Annotated[
+        float | None, typer.Option(help="seconds (default: the protocol's)", metavar="S")
+    ] = None,
     realtime: Annotated[
         bool, typer.Option("--realtime", help="wall-clock 2 kHz instead of lockstep")
     ] = False,
-    seed: Annotated[int, typer.Option(help="emulator seed")] = 0,
-    output: Annotated[Path, typer.Option("--output", "-o", help="output directory")] = Path("runs"),
-    rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
+    seed: Annotated[int, typer.Option(help="emulator seed", metavar="N")] = 0,
+    output: Annotated[Path, typer.Option("--output", "-o", help="output directory", metavar="DIR")] = Path(
+        "runs"
+    ),
+    rate: Annotated[float, typer.Option(help="loop rate (Hz)", metavar="HZ")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
-    fault: Annotated[list[str] | None, typer.Option(help="emulator fault, e.g. drop:encoder@2.0+0.5")] = None,
+    fault: Annotated[
+        list[str] | None, typer.Option(help="emulator fault, e.g. drop:encoder@2.0+0.5", metavar="SPEC")
+    ] = None,
     log: Annotated[bool, typer.Option("--log/--no-log", help="write an MCAP session log")] = True,
     zenoh: Annotated[bool, typer.Option("--zenoh/--no-zenoh", help="publish on Zenoh (loopback)")] = False,
-    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config", metavar="FILE")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
     rt_priority: Annotated[
         int | None,
-        typer.Option(help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)"),
+        typer.Option(
+            help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)", metavar="N"
+        ),
     ] = None,
     emulator: Annotated[
         str | None,
         typer.Option(
             help="--realtime: where the emulator runs: 'process' (default; its own process and GIL, "
-            "frames over shared memory) or 'thread' (beside the loop, sharing its GIL; for comparison)"
+            "frames over shared memory) or 'thread' (beside the loop, sharing its GIL; for comparison)",
+            metavar="KIND",
         ),
     ] = None,
     emulator_profile: Annotated[
         Path | None,
-        typer.Option(help="profile the emulator's true plant derives from (default: --profile)"),
+        typer.Option(
+            help="profile the emulator's true plant derives from (default: --profile)", metavar="FILE"
+        ),
     ] = None,
     plant_seed: Annotated[
         int | None,
         typer.Option(
             help="emulated robot and user drawn from this seed: the ones 'identify --seed S' measured "
-            "(default: --seed); lockstep or --emulator thread"
+            "(default: --seed); lockstep or --emulator thread",
+            metavar="N",
         ),
     ] = None,
 ) -> None:
@@ -160,8 +182,8 @@ def demo(
 
 @app.command()
 def run(
-    config: Annotated[Path, typer.Option("--config", "-c", help="daemon config (TOML)")],
-    duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
+    config: Annotated[Path, typer.Option("--config", "-c", help="daemon config (TOML)", metavar="FILE")],
+    duration: Annotated[float | None, typer.Option(help="stop after this many seconds", metavar="S")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
 ) -> None:
     """The service entry point: bus, profile, Zenoh and logs from the config file."""
@@ -183,13 +205,17 @@ def run(
 @app.command()
 def monitor(
     connect: Annotated[
-        str | None, typer.Option(help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)")
+        str | None,
+        typer.Option(help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)", metavar="ENDPOINT"),
     ] = None,
-    device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
-    duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
+    device_id: Annotated[
+        str, typer.Option(help="device id (key prefix anklebot/<id>/)", metavar="ID")
+    ] = "anklebot01",
+    duration: Annotated[float | None, typer.Option(help="stop after this many seconds", metavar="S")] = None,
     plain: Annotated[bool, typer.Option("--plain", help="one text line per second (no full screen)")] = False,
     zenoh_config: Annotated[
-        Path | None, typer.Option(help="Zenoh JSON5 config for the monitor's session (e.g. credentials)")
+        Path | None,
+        typer.Option(help="Zenoh JSON5 config for the monitor's session (e.g. credentials)", metavar="FILE"),
     ] = None,
     operator: Annotated[
         bool,
@@ -208,16 +234,23 @@ def monitor(
 
 @app.command()
 def dashboard(
-    connect: Annotated[str | None, typer.Option(help="Zenoh endpoint of the daemon")] = None,
-    device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
+    connect: Annotated[
+        str | None, typer.Option(help="Zenoh endpoint of the daemon", metavar="ENDPOINT")
+    ] = None,
+    device_id: Annotated[
+        str, typer.Option(help="device id (key prefix anklebot/<id>/)", metavar="ID")
+    ] = "anklebot01",
     listen: Annotated[
-        str, typer.Option(help="HOST:PORT of the page (loopback by default)")
+        str, typer.Option(help="HOST:PORT of the page (loopback by default)", metavar="HOST:PORT")
     ] = "127.0.0.1:8080",
     allow_remote: Annotated[
         bool, typer.Option("--allow-remote", help="allow a non-loopback --listen (prints an access token)")
     ] = False,
     zenoh_config: Annotated[
-        Path | None, typer.Option(help="Zenoh JSON5 config for the dashboard's session (e.g. credentials)")
+        Path | None,
+        typer.Option(
+            help="Zenoh JSON5 config for the dashboard's session (e.g. credentials)", metavar="FILE"
+        ),
     ] = None,
     operator: Annotated[
         bool,
@@ -226,8 +259,10 @@ def dashboard(
     foxglove: Annotated[
         bool, typer.Option("--foxglove", help="also serve Foxglove's WebSocket protocol")
     ] = False,
-    foxglove_port: Annotated[int, typer.Option(help="Foxglove WebSocket port")] = 8765,
-    foxglove_every: Annotated[int, typer.Option(min=1, help="Foxglove: send every N-th cycle")] = 10,
+    foxglove_port: Annotated[int, typer.Option(help="Foxglove WebSocket port", metavar="PORT")] = 8765,
+    foxglove_every: Annotated[
+        int, typer.Option(min=1, help="Foxglove: send every N-th cycle", metavar="N")
+    ] = 10,
 ) -> None:
     """Browser dashboard (and optionally Foxglove live) in its own process, fed from Zenoh."""
     from anklebot_hil.app.dashboard.run import DashboardError, run_dashboard
@@ -250,7 +285,9 @@ def dashboard(
 
 @app.command()
 def doctor(
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="daemon config (TOML)")] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", "-c", help="daemon config (TOML)", metavar="FILE")
+    ] = None,
 ) -> None:
     """Check this host for running the service and say what to fix (non-zero exit if it cannot run)."""
     from anklebot_hil.app.doctor import run_doctor
@@ -280,26 +317,33 @@ def _int_list(text: str, what: str) -> list[int]:
 
 @app.command()
 def study(
-    output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path("reports/study"),
-    users: Annotated[str, typer.Option(help="users, e.g. 1-6 or 1,3")] = "1-6",
-    experiments: Annotated[str, typer.Option(help="experiments, e.g. 1,2,3")] = "1,2,3",
-    seed: Annotated[int, typer.Option(help="study seed (per-session seeds derive from it)")] = 0,
+    output: Annotated[Path, typer.Option("--output", "-o", help="report directory", metavar="DIR")] = Path(
+        "reports/study"
+    ),
+    users: Annotated[str, typer.Option(help="users, e.g. 1-6 or 1,3", metavar="LIST")] = "1-6",
+    experiments: Annotated[str, typer.Option(help="experiments, e.g. 1,2,3", metavar="LIST")] = "1,2,3",
+    seed: Annotated[int, typer.Option(help="study seed (per-session seeds derive from it)", metavar="N")] = 0,
     duration: Annotated[
-        float | None, typer.Option(min=0.5, help="seconds per session (default: the protocol's)")
+        float | None, typer.Option(min=0.5, help="seconds per session (default: the protocol's)", metavar="S")
     ] = None,
-    workers: Annotated[int | None, typer.Option(min=1, help="worker processes (default: CPUs)")] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="worker processes (default: CPUs)", metavar="N")
+    ] = None,
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
-    rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
+    rate: Annotated[float, typer.Option(help="loop rate (Hz)", metavar="HZ")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
     emulator_profile: Annotated[
         Path | None,
-        typer.Option(help="profile the emulator's true plant derives from (default: --profile)"),
+        typer.Option(
+            help="profile the emulator's true plant derives from (default: --profile)", metavar="FILE"
+        ),
     ] = None,
     plant_seed: Annotated[
         int | None,
         typer.Option(
             help="emulated robot and users drawn from this seed in every session: the ones "
-            "'identify --seed S' measured (default: drawn per session)"
+            "'identify --seed S' measured (default: drawn per session)",
+            metavar="N",
         ),
     ] = None,
 ) -> None:
@@ -356,15 +400,20 @@ def study(
 
 @app.command()
 def analyze(
-    files: Annotated[list[Path], typer.Argument(help="session MCAP files (a directory: its *.mcap)")],
-    output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path(
+    files: Annotated[
+        list[Path], typer.Argument(metavar="FILE", hidden=True)  # described in the docstring (help)
+    ],
+    output: Annotated[Path, typer.Option("--output", "-o", help="report directory", metavar="DIR")] = Path(
         "reports/analyze"
     ),
     drop: Annotated[
-        float, typer.Option(min=0.0, help="seconds dropped at the start of each mode segment")
+        float, typer.Option(min=0.0, help="seconds dropped at the start of each mode segment", metavar="S")
     ] = 2.0,
 ) -> None:
-    """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
+    """The study report (NRMSE, lag, statistics, figures) from recorded sessions.
+
+    FILE...: session MCAP files (a directory stands for its *.mcap).
+    """
     import pandas as pd
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
@@ -403,16 +452,24 @@ def analyze(
 
 @app.command()
 def replay(
-    file: Annotated[Path, typer.Argument(help="a session MCAP file", exists=True, dir_okay=False)],
+    file: Annotated[
+        Path, typer.Argument(help="a session MCAP file", exists=True, dir_okay=False, metavar="FILE")
+    ],
     set_: Annotated[
         list[str] | None,
-        typer.Option("--set", help="observer.param=value, e.g. kf_int.q=0.5 or gmo_act.K_I=8 (repeatable)"),
+        typer.Option(
+            "--set",
+            help="observer.param=value, e.g. kf_int.q=0.5 or gmo_act.K_I=8 (repeatable)",
+            metavar="NAME=VALUE",
+        ),
     ] = None,
     output: Annotated[
-        Path | None, typer.Option("--output", "-o", help="write the replayed session here (MCAP)")
+        Path | None,
+        typer.Option("--output", "-o", help="write the replayed session here (MCAP)", metavar="DIR"),
     ] = None,
     profile: Annotated[
-        Path | None, typer.Option("--profile", help="device profile (default: the one in the log)")
+        Path | None,
+        typer.Option("--profile", help="device profile (default: the one in the log)", metavar="FILE"),
     ] = None,
 ) -> None:
     """Re-run the observers on a recorded session (same code as the daemon) and compare NRMSE."""
@@ -475,10 +532,13 @@ def replay(
 
 @app.command()
 def export(
-    file: Annotated[Path, typer.Argument(help="a session MCAP file")],
-    format_: Annotated[str, typer.Option("--format", "-f", help="parquet, csv or mat")] = "parquet",
+    file: Annotated[Path, typer.Argument(help="a session MCAP file", metavar="FILE")],
+    format_: Annotated[
+        str, typer.Option("--format", "-f", help="parquet, csv or mat", metavar="FORMAT")
+    ] = "parquet",
     out: Annotated[
-        Path | None, typer.Option("--out", "-o", help="output directory (default: beside FILE)")
+        Path | None,
+        typer.Option("--out", "-o", help="output directory (default: beside FILE)", metavar="DIR"),
     ] = None,
 ) -> None:
     """Per-cycle table, events and command audit of a session log as Parquet, CSV or MATLAB .mat."""
@@ -516,9 +576,11 @@ def export(
 
 @app.command()
 def recover(
-    file: Annotated[Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)")],
+    file: Annotated[
+        Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)", metavar="FILE")
+    ],
     output: Annotated[
-        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap")
+        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap", metavar="DIR")
     ] = None,
 ) -> None:
     """Rewrite what a killed or damaged log still holds as a finished, indexed MCAP file."""

@@ -8,14 +8,15 @@ from typing import Annotated
 import typer
 
 credentials_app = typer.Typer(
-    help="Zenoh credentials for the operator and observer roles (docs/security.md)."
+    help="Zenoh credentials for the operator and observer roles (docs/security.md).", rich_markup_mode=None
 )
 
 
 @credentials_app.command("init")
 def init(
     directory: Annotated[
-        Path | None, typer.Option(help="credentials directory (default: $ANKLEBOT_HIL_CREDENTIALS_DIR)")
+        Path | None,
+        typer.Option(help="credentials directory (default: $ANKLEBOT_HIL_CREDENTIALS_DIR)", metavar="DIR"),
     ] = None,
     force: Annotated[bool, typer.Option(help="replace existing credentials (new passwords)")] = False,
 ) -> None:
@@ -32,10 +33,18 @@ def init(
 
 @credentials_app.command("certs")
 def certs(
-    directory: Annotated[Path, typer.Argument(help="output directory, e.g. /etc/anklebot-hil/tls")],
-    daemon_host: Annotated[list[str] | None, typer.Option(help="address/name clients connect to")] = None,
-    operator: Annotated[list[str] | None, typer.Option(help="operator certificate CN (repeatable)")] = None,
-    observer: Annotated[list[str] | None, typer.Option(help="observer certificate CN (repeatable)")] = None,
+    directory: Annotated[
+        Path, typer.Argument(help="output directory, e.g. /etc/anklebot-hil/tls", metavar="DIR")
+    ],
+    daemon_host: Annotated[
+        list[str] | None, typer.Option(help="address/name clients connect to", metavar="HOST")
+    ] = None,
+    operator: Annotated[
+        list[str] | None, typer.Option(help="operator certificate CN (repeatable)", metavar="CN")
+    ] = None,
+    observer: Annotated[
+        list[str] | None, typer.Option(help="observer certificate CN (repeatable)", metavar="CN")
+    ] = None,
 ) -> None:
     """A lab CA + daemon/operator/observer certificates for deploy/zenoh-lab.json5 (mTLS)."""
     from anklebot_hil.io.security.certs import create_lab_pki

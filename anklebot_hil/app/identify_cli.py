@@ -9,9 +9,15 @@ import typer
 
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
 
-identify_app = typer.Typer(help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True)
-ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
-OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory")]
+identify_app = typer.Typer(
+    help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True, rich_markup_mode=None
+)
+ProfileOpt = Annotated[
+    Path,
+    typer.Option("--profile", help="device profile (TOML)", metavar="FILE", show_default="packaged anklebot"),
+]
+OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory", metavar="DIR")]
+SeedOpt = Annotated[int, typer.Option(help="emulator seed (the plant identified)", metavar="N")]
 
 
 def _profile(path: Path):  # noqa: ANN202
@@ -52,9 +58,11 @@ def _refused(exc: Exception) -> None:
 @identify_app.command()
 def friction(
     profile: ProfileOpt = DEFAULT_PROFILE,
-    slope: Annotated[list[float] | None, typer.Option(help="ramp slope h, N m/s (repeat)")] = None,
-    theta_max: Annotated[float | None, typer.Option(help="ramp end angle, rad")] = None,
-    seed: int = 0,
+    slope: Annotated[
+        list[float] | None, typer.Option(help="ramp slope h, N m/s (repeat)", metavar="H")
+    ] = None,
+    theta_max: Annotated[float | None, typer.Option(help="ramp end angle, rad", metavar="RAD")] = None,
+    seed: SeedOpt = 0,
     output: OutOpt = Path("identification"),
 ) -> None:
     """Eq. 5 torque ramps in open-loop torque mode, both directions, each slope."""
@@ -84,12 +92,12 @@ def friction(
 
 @identify_app.command()
 def impedance(
-    user: Annotated[str, typer.Option("--user")],
-    mode: Annotated[str, typer.Option("--mode", help="passive | resistive")],
+    user: Annotated[str, typer.Option("--user", metavar="N")],
+    mode: Annotated[str, typer.Option("--mode", help="passive | resistive", metavar="MODE")],
     profile: ProfileOpt = DEFAULT_PROFILE,
-    duration: Annotated[float, typer.Option(help="perturbation length, s")] = 60.0,
-    amplitude: Annotated[float, typer.Option(help="perturbation peak, N m")] = 7.7,
-    seed: int = 0,
+    duration: Annotated[float, typer.Option(help="perturbation length, s", metavar="S")] = 60.0,
+    amplitude: Annotated[float, typer.Option(help="perturbation peak, N m", metavar="NM")] = 7.7,
+    seed: SeedOpt = 0,
     output: OutOpt = Path("identification"),
 ) -> None:
     """Random-torque perturbation at theta_ref = 0 and the Eq. 6 fit (uses the profile's friction)."""
@@ -122,9 +130,13 @@ def impedance(
 def all_(
     profile: ProfileOpt = DEFAULT_PROFILE,
     output: OutOpt = Path("identification"),
-    duration: Annotated[float, typer.Option(help="perturbation length per run, s (paper: 60)")] = 60.0,
-    user: Annotated[list[str] | None, typer.Option(help="users (default: all in the profile)")] = None,
-    seed: int = 0,
+    duration: Annotated[
+        float, typer.Option(help="perturbation length per run, s (paper: 60)", metavar="S")
+    ] = 60.0,
+    user: Annotated[
+        list[str] | None, typer.Option(help="users (default: all in the profile)", metavar="N")
+    ] = None,
+    seed: SeedOpt = 0,
     compare_study: Annotated[
         bool,
         typer.Option(
@@ -134,7 +146,8 @@ def all_(
         ),
     ] = False,
     study_duration: Annotated[
-        float | None, typer.Option(min=0.5, help="seconds per study session (default: the protocol's)")
+        float | None,
+        typer.Option(min=0.5, help="seconds per study session (default: the protocol's)", metavar="S"),
     ] = None,
     friction: Annotated[
         bool | None,
