@@ -60,14 +60,16 @@ def _fail(msg: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
-def _load_profile(path: Path, what: str = "profile") -> Profile:
-    """Load (or fail in one line per problem) and say on stderr which profile is used."""
+def _load_profile(path: Path) -> Profile:
     try:
-        prof = load_profile(path)
+        return load_profile(path)
     except ProfileError as exc:
         _fail(str(exc))  # "FILE: field: reason", one line per problem
+
+
+def _say_profile(prof: Profile, path: Path | str, what: str = "profile") -> None:
+    """One line on stderr: the profile a command uses (after its checks: an error stays one line)."""
     typer.echo(f"{what}: {prof.name} ({path})", err=True)
-    return prof
 
 
 @app.command()
@@ -140,7 +142,7 @@ def demo(
     if plant_seed is not None and realtime and emulator != "thread":
         _fail("--plant-seed needs an in-process emulator: lockstep or --realtime --emulator thread")
     prof = _load_profile(profile)
-    emu_prof = _load_profile(emulator_profile, "emulated plant from") if emulator_profile else None
+    emu_prof = _load_profile(emulator_profile) if emulator_profile else None
     try:
         check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
@@ -148,6 +150,9 @@ def demo(
         _fail(f"refusing to start: {exc}")
     except ProfileError as exc:
         _fail(str(exc))
+    _say_profile(prof, profile)
+    if emu_prof is not None:
+        _say_profile(emu_prof, emulator_profile or "", "emulated plant from")
     summary = run_demo(
         prof,
         experiment=experiment,
@@ -197,7 +202,7 @@ def run(
         preflight_config(cfg, prof, config)  # before any process is spawned
     except ProfileError as exc:
         _fail(str(exc))  # "FILE: field: reason", exit 2
-    typer.echo(f"profile: {prof.name} ({cfg.profile})", err=True)
+    _say_profile(prof, cfg.profile)
     code = run_service(cfg, prof, duration_s=duration, as_json=as_json)
     raise typer.Exit(code)
 
@@ -355,10 +360,12 @@ def study(
 
     from anklebot_hil.app.study import run_study
 
-    _load_profile(profile)
-    if emulator_profile is not None:
-        _load_profile(emulator_profile, "emulated plant from")
+    prof = _load_profile(profile)
+    emu_prof = _load_profile(emulator_profile) if emulator_profile is not None else None
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
+    _say_profile(prof, profile)
+    if emu_prof is not None:
+        _say_profile(emu_prof, emulator_profile or "", "emulated plant from")
     console = Console(stderr=True)
     t0 = time.perf_counter()
     with Progress(
@@ -500,6 +507,8 @@ def replay(
         from anklebot_hil.io.mcap_log import profile_of_log
 
         typer.echo(f"profile: {profile_of_log(res.metadata)}", err=True)
+    else:
+        _say_profile(prof, profile or "")
     console = Console()
     same = res.identical
     n = len(res.records)
