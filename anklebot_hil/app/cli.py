@@ -472,7 +472,7 @@ def replay(
     ] = None,
     output: Annotated[
         Path | None,
-        typer.Option("--output", "-o", help="write the replayed session here (MCAP)", metavar="DIR"),
+        typer.Option("--output", "-o", help="write the replayed session here (MCAP)", metavar="OUT"),
     ] = None,
     profile: Annotated[
         Path | None,
@@ -589,7 +589,7 @@ def recover(
         Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)", metavar="FILE")
     ],
     output: Annotated[
-        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap", metavar="DIR")
+        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap", metavar="OUT")
     ] = None,
 ) -> None:
     """Rewrite what a killed or damaged log still holds as a finished, indexed MCAP file."""
