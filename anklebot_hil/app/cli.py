@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import orjson
 import typer
@@ -18,17 +20,41 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # click's plain layout: a full-width description column at 80 columns
 )
 
 from anklebot_hil.app.credentials import credentials_app  # noqa: E402
 
 app.add_typer(credentials_app, name="credentials")
 
-ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
+#: the packaged profile, shown by name in --help (its path is printed when a command uses it)
+PROFILE_DEFAULT_HELP = "packaged anklebot"
+ProfileOpt = Annotated[
+    Path,
+    typer.Option(
+        "--profile", help="device profile (TOML)", metavar="FILE", show_default=PROFILE_DEFAULT_HELP
+    ),
+]
 
 from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
 
 app.add_typer(identify_app, name="identify")
+
+
+@contextmanager
+def _bars(*columns: Any) -> Iterator[Any]:
+    """Rich progress bars on stderr; on an error they are removed first, so that the error's one line
+    is all the command prints."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    with Progress(*columns, console=Console(stderr=True)) as bar:
+        try:
+            yield bar
+        except BaseException:
+            for task in list(bar.task_ids):
+                bar.remove_task(task)
+            raise
 
 
 def _load_profile(path: Path) -> Profile:
@@ -38,44 +64,76 @@ def _load_profile(path: Path) -> Profile:
         _fail(str(exc))  # "FILE: field: reason", one line per problem
 
 
+def _say_profile(prof: Profile, path: Path | str, what: str = "profile") -> None:
+    """One line on stderr: the profile a command uses (after its checks: an error stays one line)."""
+    typer.echo(f"{what}: {prof.name} ({path})", err=True)
+
+
 @app.command()
 def demo(
     experiment: Annotated[
         int,
-        typer.Option("--experiment", "-e", parser=cv.integer("--experiment", 1, 3), help="1 sine, 2/3 gait"),
+        typer.Option(
+            "--experiment",
+            "-e",
+            parser=cv.integer("--experiment", 1, 3),
+            help="1 sine, 2/3 gait",
+            metavar="N",
+        ),
     ] = 1,
     user: Annotated[
-        int, typer.Option("--user", "-u", parser=cv.integer("--user", 1), help="synthetic user 1-6")
+        int,
+        typer.Option("--user", "-u", parser=cv.integer("--user", 1), help="synthetic user 1-6", metavar="N"),
     ] = 1,
     duration: Annotated[
-        float | None, typer.Option(parser=cv.seconds("--duration"), help="seconds (default: the protocol's)")
+        float | None,
+        typer.Option(parser=cv.seconds("--duration"), help="seconds (default: the protocol's)", metavar="S"),
     ] = None,
     realtime: Annotated[
         bool, typer.Option("--realtime", help="wall-clock 2 kHz instead of lockstep")
     ] = False,
-    seed: Annotated[int, typer.Option(parser=cv.seed(), help="emulator seed")] = 0,
-    output: Annotated[Path, typer.Option("--output", "-o", help="output directory")] = Path("runs"),
-    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)")] = 2000.0,
+    seed: Annotated[int, typer.Option(parser=cv.seed(), help="emulator seed", metavar="N")] = 0,
+    output: Annotated[Path, typer.Option("--output", "-o", help="output directory", metavar="DIR")] = Path(
+        "runs"
+    ),
+    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)", metavar="HZ")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
     fault: Annotated[
-        list[str] | None, typer.Option(parser=cv.fault_spec, help="emulator fault, e.g. drop:encoder@2.0+0.5")
+        list[str] | None,
+        typer.Option(parser=cv.fault_spec, help="emulator fault, e.g. drop:encoder@2.0+0.5", metavar="SPEC"),
     ] = None,
     log: Annotated[bool, typer.Option("--log/--no-log", help="write an MCAP session log")] = True,
     zenoh: Annotated[bool, typer.Option("--zenoh/--no-zenoh", help="publish on Zenoh (loopback)")] = False,
-    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config")] = None,
+    zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config", metavar="FILE")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
     rt_priority: Annotated[
         int | None,
         typer.Option(
             parser=cv.fifo_priority("--rt-priority"),
             help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)",
+            metavar="N",
         ),
     ] = None,
     emulator: Annotated[
         str | None,
         typer.Option(
             help="--realtime: where the emulator runs: 'process' (default; its own process and GIL, "
-            "frames over shared memory) or 'thread' (beside the loop, sharing its GIL; for comparison)"
+            "frames over shared memory) or 'thread' (beside the loop, sharing its GIL; for comparison)",
+            metavar="KIND",
+        ),
+    ] = None,
+    emulator_profile: Annotated[
+        Path | None,
+        typer.Option(
+            help="profile the emulator's true plant derives from (default: --profile)", metavar="FILE"
+        ),
+    ] = None,
+    plant_seed: Annotated[
+        int | None,
+        typer.Option(
+            help="emulated robot and user drawn from this seed: the ones 'identify --seed S' measured "
+            "(default: --seed); lockstep or --emulator thread",
+            metavar="N",
         ),
     ] = None,
 ) -> None:
@@ -91,12 +149,18 @@ def demo(
         _fail(f"--emulator {emulator!r}: expected 'process' or 'thread'")
     if emulator is not None and not realtime:
         _fail("--emulator applies to --realtime only (lockstep runs the emulator in-process)")
+    if plant_seed is not None and realtime and emulator != "thread":
+        _fail("--plant-seed needs an in-process emulator: lockstep or --realtime --emulator thread")
     prof = _load_profile(profile)
     cv.check_rate(prof, rate)  # before the I/O process and the emulator start
+    emu_prof = _load_profile(emulator_profile) if emulator_profile else None
     try:
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
     except ProfileError as exc:
         _fail(str(exc))
+    _say_profile(prof, profile)
+    if emu_prof is not None:
+        _say_profile(emu_prof, emulator_profile or "", "emulated plant from")
     summary = run_demo(
         prof,
         experiment=experiment,
@@ -114,6 +178,9 @@ def demo(
         profile_path=profile,
         rt_priority=rt_priority,
         emulator=emulator or "process",
+        emulator_profile=emu_prof,
+        emulator_profile_path=emulator_profile,
+        plant_seed=plant_seed,
     )
     if as_json:
         sys.stdout.write(
@@ -128,9 +195,10 @@ def demo(
 
 @app.command()
 def run(
-    config: Annotated[Path, typer.Option("--config", "-c", help="daemon config (TOML)")],
+    config: Annotated[Path, typer.Option("--config", "-c", help="daemon config (TOML)", metavar="FILE")],
     duration: Annotated[
-        float | None, typer.Option(parser=cv.seconds("--duration"), help="stop after this many seconds")
+        float | None,
+        typer.Option(parser=cv.seconds("--duration"), help="stop after this many seconds", metavar="S"),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
 ) -> None:
@@ -145,6 +213,7 @@ def run(
         preflight_config(cfg, prof, config)  # before any process is spawned
     except ProfileError as exc:
         _fail(str(exc))  # "FILE: field: reason", exit 2
+    _say_profile(prof, cfg.profile)
     code = run_service(cfg, prof, duration_s=duration, as_json=as_json)
     raise typer.Exit(code)
 
@@ -152,15 +221,20 @@ def run(
 @app.command()
 def monitor(
     connect: Annotated[
-        str | None, typer.Option(help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)")
+        str | None,
+        typer.Option(help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)", metavar="ENDPOINT"),
     ] = None,
-    device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
+    device_id: Annotated[
+        str, typer.Option(help="device id (key prefix anklebot/<id>/)", metavar="ID")
+    ] = "anklebot01",
     duration: Annotated[
-        float | None, typer.Option(parser=cv.seconds("--duration"), help="stop after this many seconds")
+        float | None,
+        typer.Option(parser=cv.seconds("--duration"), help="stop after this many seconds", metavar="S"),
     ] = None,
     plain: Annotated[bool, typer.Option("--plain", help="one text line per second (no full screen)")] = False,
     zenoh_config: Annotated[
-        Path | None, typer.Option(help="Zenoh JSON5 config for the monitor's session (e.g. credentials)")
+        Path | None,
+        typer.Option(help="Zenoh JSON5 config for the monitor's session (e.g. credentials)", metavar="FILE"),
     ] = None,
     operator: Annotated[
         bool,
@@ -179,10 +253,14 @@ def monitor(
 
 @app.command()
 def dashboard(
-    connect: Annotated[str | None, typer.Option(help="Zenoh endpoint of the daemon")] = None,
-    device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
+    connect: Annotated[
+        str | None, typer.Option(help="Zenoh endpoint of the daemon", metavar="ENDPOINT")
+    ] = None,
+    device_id: Annotated[
+        str, typer.Option(help="device id (key prefix anklebot/<id>/)", metavar="ID")
+    ] = "anklebot01",
     listen: Annotated[
-        str, typer.Option(help="HOST:PORT of the page (loopback by default)")
+        str, typer.Option(help="HOST:PORT of the page (loopback by default)", metavar="HOST:PORT")
     ] = "127.0.0.1:8080",
     allow_remote: Annotated[
         bool,
@@ -194,7 +272,10 @@ def dashboard(
     ] = False,
     zenoh_config: Annotated[
         Path | None,
-        typer.Option(help="Zenoh JSON5 config for the dashboard's session, used as is (its own credentials)"),
+        typer.Option(
+            help="Zenoh JSON5 config for the dashboard's session, used as is (its own credentials)",
+            metavar="FILE",
+        ),
     ] = None,
     operator: Annotated[
         bool,
@@ -212,8 +293,10 @@ def dashboard(
             "authentication)",
         ),
     ] = False,
-    foxglove_port: Annotated[int, typer.Option(help="Foxglove WebSocket port")] = 8765,
-    foxglove_every: Annotated[int, typer.Option(min=1, help="Foxglove: send every N-th cycle")] = 10,
+    foxglove_port: Annotated[int, typer.Option(help="Foxglove WebSocket port", metavar="PORT")] = 8765,
+    foxglove_every: Annotated[
+        int, typer.Option(min=1, help="Foxglove: send every N-th cycle", metavar="N")
+    ] = 10,
 ) -> None:
     """Browser dashboard (and optionally Foxglove live) in its own process, fed from Zenoh.
 
@@ -239,7 +322,9 @@ def dashboard(
 
 @app.command()
 def doctor(
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="daemon config (TOML)")] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", "-c", help="daemon config (TOML)", metavar="FILE")
+    ] = None,
 ) -> None:
     """Check this host for running the service and say what to fix (non-zero exit if it cannot run)."""
     from anklebot_hil.app.doctor import run_doctor
@@ -269,28 +354,34 @@ def _int_list(text: str, what: str) -> list[int]:
 
 @app.command()
 def study(
-    output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path("reports/study"),
-    users: Annotated[str, typer.Option(help="users, e.g. 1-6 or 1,3")] = "1-6",
-    experiments: Annotated[str, typer.Option(help="experiments, e.g. 1,2,3")] = "1,2,3",
+    output: Annotated[Path, typer.Option("--output", "-o", help="report directory", metavar="DIR")] = Path(
+        "reports/study"
+    ),
+    users: Annotated[str, typer.Option(help="users, e.g. 1-6 or 1,3", metavar="LIST")] = "1-6",
+    experiments: Annotated[str, typer.Option(help="experiments, e.g. 1,2,3", metavar="LIST")] = "1,2,3",
     seed: Annotated[
-        int, typer.Option(parser=cv.seed(), help="study seed (per-session seeds derive from it)")
+        int, typer.Option(parser=cv.seed(), help="study seed (per-session seeds derive from it)", metavar="N")
     ] = 0,
     duration: Annotated[
         float | None,
         typer.Option(
             parser=cv.seconds("--duration", 0.5, lo_open=False),
             help="seconds per session (default: the protocol's)",
+            metavar="S",
         ),
     ] = None,
     workers: Annotated[
-        int | None, typer.Option(parser=cv.integer("--workers", 1), help="worker processes (default: CPUs)")
+        int | None,
+        typer.Option(parser=cv.integer("--workers", 1), help="worker processes (default: CPUs)", metavar="N"),
     ] = None,
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
-    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)")] = 2000.0,
+    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)", metavar="HZ")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
     emulator_profile: Annotated[
         Path | None,
-        typer.Option(help="profile the emulator's true plant derives from (default: --profile)"),
+        typer.Option(
+            help="profile the emulator's true plant derives from (default: --profile)", metavar="FILE"
+        ),
     ] = None,
     plant_seed: Annotated[
         int | None,
@@ -298,6 +389,7 @@ def study(
             parser=cv.seed("--plant-seed"),
             help="emulated robot and users drawn from this seed in every session: the ones "
             "'identify --seed S' measured (default: drawn per session)",
+            metavar="N",
         ),
     ] = None,
 ) -> None:
@@ -309,8 +401,13 @@ def study(
 
     from anklebot_hil.app.study import run_study
 
-    cv.check_rate(_load_profile(profile), rate)
+    prof = _load_profile(profile)
+    cv.check_rate(prof, rate)
+    emu_prof = _load_profile(emulator_profile) if emulator_profile is not None else None
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
+    _say_profile(prof, profile)
+    if emu_prof is not None:
+        _say_profile(emu_prof, emulator_profile or "", "emulated plant from")
     console = Console(stderr=True)
     t0 = time.perf_counter()
     with Progress(
@@ -352,8 +449,10 @@ def study(
 
 @app.command()
 def analyze(
-    files: Annotated[list[Path], typer.Argument(help="session MCAP files (a directory: its *.mcap)")],
-    output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path(
+    files: Annotated[
+        list[Path], typer.Argument(metavar="FILE", hidden=True)  # described in the docstring (help)
+    ],
+    output: Annotated[Path, typer.Option("--output", "-o", help="report directory", metavar="DIR")] = Path(
         "reports/analyze"
     ),
     drop: Annotated[
@@ -361,17 +460,45 @@ def analyze(
         typer.Option(
             parser=cv.seconds("--drop", lo_open=False),
             help="seconds dropped at the start of each mode segment",
+            metavar="S",
         ),
     ] = 2.0,
 ) -> None:
-    """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
+    """The study report (NRMSE, lag, statistics, figures) from recorded sessions.
+
+    FILE...: session MCAP files (a directory stands for its *.mcap).
+    """
+    import pandas as pd
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+
     from anklebot_hil.evaluation.analyze import AnalyzeError, analyze_files
+    from anklebot_hil.evaluation.report import too_few_sessions
+    from anklebot_hil.evaluation.stats import clean_observations
 
     notes: list[str] = []
+    profiles: list[str] = []
+    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     try:
-        report = analyze_files(files, output, drop_s=drop, notes=notes)
+        with _bars(*cols) as bar:
+            loading = bar.add_task("sessions", total=None)
+            writing = bar.add_task("report", total=1, start=False)
+
+            def progress(done: int, total: int, key: str) -> None:
+                bar.update(loading, completed=done, total=total, description=f"sessions (last: {key})")
+                if done == total:
+                    bar.start_task(writing)
+
+            report = analyze_files(
+                files, output, drop_s=drop, notes=notes, profiles=profiles, progress=progress
+            )
+            bar.update(writing, completed=1)
     except (AnalyzeError, OSError) as exc:
         _fail(f"analyze: {exc}")
+    for p in profiles:
+        typer.echo(f"profile: {p}", err=True)
+    few = too_few_sessions(clean_observations(pd.read_csv(output / "observations.csv"))[0])
+    for line in few or []:
+        typer.echo(line)
     for note in notes:  # damaged logs: what was used (docs/shutdown-and-errors.md)
         typer.secho(f"analyze: {note}", err=True, fg=typer.colors.YELLOW)
     typer.echo(f"report: {report}")
@@ -379,35 +506,57 @@ def analyze(
 
 @app.command()
 def replay(
-    file: Annotated[Path, typer.Argument(help="a session MCAP file", exists=True, dir_okay=False)],
+    file: Annotated[
+        Path, typer.Argument(help="a session MCAP file", exists=True, dir_okay=False, metavar="FILE")
+    ],
     set_: Annotated[
         list[str] | None,
         typer.Option(
             "--set",
             parser=cv.observer_set,
             help="observer.param=value, e.g. kf_int.q=0.5 or gmo_act.K_I=8 (repeatable)",
+            metavar="NAME=VALUE",
         ),
     ] = None,
     output: Annotated[
-        Path | None, typer.Option("--output", "-o", help="write the replayed session here (MCAP)")
+        Path | None,
+        typer.Option("--output", "-o", help="write the replayed session here (MCAP)", metavar="OUT"),
     ] = None,
     profile: Annotated[
-        Path | None, typer.Option("--profile", help="device profile (default: the one in the log)")
+        Path | None,
+        typer.Option("--profile", help="device profile (default: the one in the log)", metavar="FILE"),
     ] = None,
 ) -> None:
     """Re-run the observers on a recorded session (same code as the daemon) and compare NRMSE."""
     from rich.console import Console
+    from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from anklebot_hil.evaluation.replay import ReplayError, comparison_rows, fmt, replay_file, write_replay
 
     prof = _load_profile(profile) if profile is not None else None
+    cols = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"))
     try:
-        res = replay_file(file, set_ or [], profile=prof)
+        with _bars(*cols, TimeElapsedColumn()) as bar:
+            tasks = {"read": bar.add_task(f"reading {file.name}", total=1.0)}
+            tasks["replay"] = bar.add_task("replaying the observers", total=1.0, start=False)
+
+            def progress(stage: str, fraction: float) -> None:
+                if stage == "replay":
+                    bar.start_task(tasks["replay"])
+                bar.update(tasks[stage], completed=fraction)
+
+            res = replay_file(file, set_ or [], profile=prof, progress=progress)
     except ReplayError as exc:
         _fail(f"replay: {exc}")
     if res.note is not None:
         typer.secho(f"replay: {res.note}", err=True, fg=typer.colors.YELLOW)
+    if prof is None:
+        from anklebot_hil.io.mcap_log import profile_of_log
+
+        typer.echo(f"profile: {profile_of_log(res.metadata)}", err=True)
+    else:
+        _say_profile(prof, profile or "")
     console = Console()
     same = res.identical
     n = len(res.records)
@@ -440,10 +589,13 @@ def replay(
 
 @app.command()
 def export(
-    file: Annotated[Path, typer.Argument(help="a session MCAP file")],
-    format_: Annotated[str, typer.Option("--format", "-f", help="parquet, csv or mat")] = "parquet",
+    file: Annotated[Path, typer.Argument(help="a session MCAP file", metavar="FILE")],
+    format_: Annotated[
+        str, typer.Option("--format", "-f", help="parquet, csv or mat", metavar="FORMAT")
+    ] = "parquet",
     out: Annotated[
-        Path | None, typer.Option("--out", "-o", help="output directory (default: beside FILE)")
+        Path | None,
+        typer.Option("--out", "-o", help="output directory (default: beside FILE)", metavar="DIR"),
     ] = None,
 ) -> None:
     """Per-cycle table, events and command audit of a session log as Parquet, CSV or MATLAB .mat."""
@@ -481,9 +633,11 @@ def export(
 
 @app.command()
 def recover(
-    file: Annotated[Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)")],
+    file: Annotated[
+        Path, typer.Argument(help="a session MCAP file (e.g. left by a killed daemon)", metavar="FILE")
+    ],
     output: Annotated[
-        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap")
+        Path | None, typer.Option("--output", "-o", help="default: FILE.recovered.mcap", metavar="OUT")
     ] = None,
 ) -> None:
     """Rewrite what a killed or damaged log still holds as a finished, indexed MCAP file."""

@@ -36,7 +36,12 @@ def run_demo(
     device_id: str = "anklebot01",
     rt_priority: int | None = None,
     emulator: str = "process",
+    emulator_profile: Profile | None = None,
+    emulator_profile_path: Path | None = None,
+    plant_seed: int | None = None,
 ) -> dict:
+    """Run one emulated session and print/write its summary. ``emulator_profile`` (default: ``profile``)
+    and ``plant_seed`` (default: ``seed``) choose the emulated robot, as ``study`` does."""
     console = Console(stderr=True, quiet=quiet)
     # SIGTERM/SIGINT (to this PID or the whole group) only set the flag; the loop then ramps the
     # torque to zero, the MCAP file is finished, and the summary says "interrupted".
@@ -61,6 +66,8 @@ def run_demo(
                 "faults": faults or [],
                 "emulator": emulator if realtime else "lockstep",
                 "profile_path": str(profile_path) if profile_path else None,
+                "emulator_profile_path": str(emulator_profile_path or profile_path or ""),
+                "plant_seed": plant_seed,
             },
         )
     outputs = Outputs(
@@ -100,6 +107,8 @@ def run_demo(
                 rt_priority=rt_priority,
                 stop=stop.is_set,
                 emulator=emulator,
+                emulator_profile=emulator_profile,
+                plant_seed=plant_seed,
                 keep_records=False,  # the summary is streamed: memory flat in long sessions (#16)
             )
         finally:
@@ -166,6 +175,18 @@ def print_summary(s: dict, console: Console) -> None:
     ff = s["feedforward"]
     onoff = {True: "on", False: "off"}
     console.print(f"feed-forward: friction {onoff[ff['friction']]}, gravity {onoff[ff['gravity']]}")
+    void = s.get("metrics", {}).get("void_because", [])
+    if void:  # the figures do not stand for the controller and observers: said, not tabulated
+        console.print(
+            "[bold red]metrics VOID[/]: " + "; ".join(void) + ". Tracking, NRMSE and lag of this session "
+            "are not valid (summary.json keeps them, with metrics.valid = false)."
+        )
+    else:
+        _metric_tables(s, console)
+    _timing_lines(s, console)
+
+
+def _metric_tables(s: dict, console: Console) -> None:
     t = Table(title=f"Tracking (first {s['transient_dropped_s']:.0f} s of each segment dropped)")
     for c in ("mode", "RMS error (rad)", "RMS of θ_ref (rad)", "relative", "corr(θ_ref, θ)"):
         t.add_column(c, justify="right")
@@ -185,6 +206,9 @@ def print_summary(s: dict, console: Console) -> None:
         for r in s["estimators"]:
             e.add_row(r["mode"], r["model"], r["estimator"], f"{r['nrmse']:.3f}", f"{r['lag_s']:+.3f}")
         console.print(e)
+
+
+def _timing_lines(s: dict, console: Console) -> None:
     tm = s["timing"]
     lt, cp = tm["lateness"], tm["compute"]
     console.print(

@@ -10,10 +10,17 @@ import typer
 from anklebot_hil.app import cli_values as cv
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
 
-identify_app = typer.Typer(help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True)
-ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
-OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory")]
-SeedOpt = Annotated[int, typer.Option(parser=cv.seed(), help="emulator seed")]
+identify_app = typer.Typer(
+    help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True, rich_markup_mode=None
+)
+ProfileOpt = Annotated[
+    Path,
+    typer.Option("--profile", help="device profile (TOML)", metavar="FILE", show_default="packaged anklebot"),
+]
+OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory", metavar="DIR")]
+SeedOpt = Annotated[
+    int, typer.Option(parser=cv.seed(), help="emulator seed (the plant identified)", metavar="N")
+]
 
 
 def _frf_duration(value: object) -> float:
@@ -26,10 +33,12 @@ def _frf_duration(value: object) -> float:
 
 def _profile(path: Path):  # noqa: ANN202
     try:
-        return load_profile(path)
+        prof = load_profile(path)
     except ProfileError as exc:
         typer.secho(f"bad profile:\n{exc}", err=True, fg=typer.colors.RED)
         raise typer.Exit(2) from None
+    typer.echo(f"profile: {prof.name} ({path})", err=True)
+    return prof
 
 
 def _bar():  # noqa: ANN202
@@ -43,6 +52,15 @@ def _bar():  # noqa: ANN202
     )
 
 
+def _written(written: dict[str, str], head: str = "") -> None:
+    """What was written; exit 1 with one line saying why when identified.toml was not."""
+    items = [f"{k}: {v}" for k, v in written.items() if k != "not_written"]
+    typer.echo("; ".join(([head] if head else []) + items))
+    if "profile" not in written:
+        typer.secho(f"identified.toml not written: {written.get('not_written', '?')}", err=True, fg="red")
+        raise typer.Exit(1)
+
+
 def _refused(exc: Exception) -> None:
     typer.secho(f"refused (nothing moved): {exc}", err=True, fg=typer.colors.RED)
     raise typer.Exit(2)
@@ -54,13 +72,17 @@ def friction(
     slope: Annotated[
         list[float] | None,
         typer.Option(
-            parser=cv.number("--slope", 0.0, lo_open=True, unit="N m/s"), help="ramp slope h, N m/s (repeat)"
+            parser=cv.number("--slope", 0.0, lo_open=True, unit="N m/s"),
+            help="ramp slope h, N m/s (repeat)",
+            metavar="H",
         ),
     ] = None,
     theta_max: Annotated[
         float | None,
         typer.Option(
-            parser=cv.number("--theta-max", 0.0, lo_open=True, unit="rad"), help="ramp end angle, rad"
+            parser=cv.number("--theta-max", 0.0, lo_open=True, unit="rad"),
+            help="ramp end angle, rad",
+            metavar="RAD",
         ),
     ] = None,
     seed: SeedOpt = 0,
@@ -84,23 +106,27 @@ def friction(
             )
         except IdentifyError as exc:
             _refused(exc)
-    written = write_outputs(Protocol(friction=fr), prof, output, 0)
-    typer.echo(f"{fr.theta_note}\nreport: {written['report']}")
+    written = write_outputs(Protocol(friction=fr, users=[]), prof, output, 0)
+    typer.echo(fr.theta_note)
     if fr.error:
         typer.secho(fr.error, err=True, fg=typer.colors.YELLOW)
-        raise typer.Exit(1)
+    _written(written)
 
 
 @identify_app.command()
 def impedance(
-    user: Annotated[str, typer.Option("--user")],
-    mode: Annotated[str, typer.Option("--mode", help="passive | resistive")],
+    user: Annotated[str, typer.Option("--user", metavar="N")],
+    mode: Annotated[str, typer.Option("--mode", help="passive | resistive", metavar="MODE")],
     profile: ProfileOpt = DEFAULT_PROFILE,
-    duration: Annotated[float, typer.Option(parser=_frf_duration, help="perturbation length, s")] = 60.0,
+    duration: Annotated[
+        float, typer.Option(parser=_frf_duration, help="perturbation length, s", metavar="S")
+    ] = 60.0,
     amplitude: Annotated[
         float,
         typer.Option(
-            parser=cv.number("--amplitude", 0.0, lo_open=True, unit="N m"), help="perturbation peak, N m"
+            parser=cv.number("--amplitude", 0.0, lo_open=True, unit="N m"),
+            help="perturbation peak, N m",
+            metavar="NM",
         ),
     ] = 7.7,
     seed: SeedOpt = 0,
@@ -127,10 +153,9 @@ def impedance(
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(Protocol(impedance=[r]), prof, output, duration)
-    typer.echo(f"report: {written['report']}")
     if r.error:
         typer.secho(r.error, err=True, fg=typer.colors.YELLOW)
-        raise typer.Exit(1)
+    _written(written)
 
 
 @identify_app.command(name="all")
@@ -138,9 +163,12 @@ def all_(
     profile: ProfileOpt = DEFAULT_PROFILE,
     output: OutOpt = Path("identification"),
     duration: Annotated[
-        float, typer.Option(parser=_frf_duration, help="perturbation length per run, s (paper: 60)")
+        float,
+        typer.Option(parser=_frf_duration, help="perturbation length per run, s (paper: 60)", metavar="S"),
     ] = 60.0,
-    user: Annotated[list[str] | None, typer.Option(help="users (default: all in the profile)")] = None,
+    user: Annotated[
+        list[str] | None, typer.Option(help="users (default: all in the profile)", metavar="N")
+    ] = None,
     seed: SeedOpt = 0,
     compare_study: Annotated[
         bool,
@@ -155,10 +183,19 @@ def all_(
         typer.Option(
             parser=cv.seconds("--study-duration", 0.5, lo_open=False),
             help="seconds per study session (default: the protocol's)",
+            metavar="S",
+        ),
+    ] = None,
+    friction: Annotated[
+        bool | None,
+        typer.Option(
+            "--friction/--no-friction",
+            help="run the Eq. 5 ramps (default: only if the profile's friction is not identified yet)",
         ),
     ] = None,
 ) -> None:
-    """Friction once, then every user x passive, resistive; writes identified.toml + report.md."""
+    """Friction, then each user named (default: all) x passive, resistive; writes identified.toml (the
+    users not named kept from the input profile) + report.md."""
     from anklebot_hil.app.identify import IdentifyError, identify_all
     from anklebot_hil.app.identify_report import write_outputs
 
@@ -172,13 +209,13 @@ def all_(
             bar.update(tasks[name], completed=t / total)
 
         try:
-            proto = identify_all(prof, output, users=user, duration_s=duration, seed=seed, progress=progress)
+            proto = identify_all(
+                prof, output, users=user, duration_s=duration, seed=seed, friction=friction, progress=progress
+            )
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(proto, prof, output, duration)
-    typer.echo(f"wall time {proto.wall_s:.0f} s; " + ", ".join(f"{k}: {v}" for k, v in written.items()))
-    if "profile" not in written:
-        raise typer.Exit(1)
+    _written(written, f"wall time {proto.wall_s:.0f} s")
     if compare_study:
         _compare(profile, Path(written["profile"]), output, seed, user, study_duration)
 
