@@ -23,7 +23,7 @@ from anklebot_hil.app.credentials import credentials_app  # noqa: E402
 app.add_typer(credentials_app, name="credentials")
 
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
-
+from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt  # noqa: E402
 from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
 
 app.add_typer(identify_app, name="identify")
@@ -236,6 +236,8 @@ def study(
         float | None, typer.Option(min=0.5, help="seconds per session (default: the protocol's)")
     ] = None,
     workers: Annotated[int | None, typer.Option(min=1, help="worker processes (default: CPUs)")] = None,
+    cluster: ClusterOpt = True,
+    scheduler: SchedulerOpt = None,
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
     rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
@@ -257,6 +259,7 @@ def study(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from anklebot_hil.app.engine import EngineError
     from anklebot_hil.app.study import run_study
 
     _load_profile(profile)
@@ -290,8 +293,9 @@ def study(
                 progress=progress,
                 emulator_profile_path=emulator_profile,
                 plant_seed=plant_seed,
+                scheduler=scheduler,
             )
-        except (ValueError, KeyError) as exc:
+        except (ValueError, KeyError, EngineError) as exc:
             _fail(f"study: {exc}")
     n = len(user_list) * len(exp_list)
     console.print(f"{n} sessions in {time.perf_counter() - t0:.1f} s wall")

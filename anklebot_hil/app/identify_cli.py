@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
 
 identify_app = typer.Typer(help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True)
@@ -126,6 +127,8 @@ def all_(
     study_duration: Annotated[
         float | None, typer.Option(min=0.5, help="seconds per study session (default: the protocol's)")
     ] = None,
+    cluster: ClusterOpt = True,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Friction once, then every user x passive, resistive; writes identified.toml + report.md."""
     from anklebot_hil.app.identify import IdentifyError, identify_all
@@ -149,11 +152,17 @@ def all_(
     if "profile" not in written:
         raise typer.Exit(1)
     if compare_study:
-        _compare(profile, Path(written["profile"]), output, seed, user, study_duration)
+        _compare(profile, Path(written["profile"]), output, seed, user, study_duration, scheduler)
 
 
 def _compare(
-    profile: Path, identified: Path, output: Path, seed: int, users: list[str] | None, duration: float | None
+    profile: Path,
+    identified: Path,
+    output: Path,
+    seed: int,
+    users: list[str] | None,
+    duration: float | None,
+    scheduler: str | None = None,
 ) -> None:
     """The three studies (input, identified, emulator-truth profile), then the comparison section
     appended to report.md."""
@@ -163,6 +172,8 @@ def _compare(
 
     t0 = time.perf_counter()
     tasks: dict[str, int] = {}
+    from anklebot_hil.app.engine import EngineError
+
     with _bar() as bar:
 
         def progress(name: str, done: int, total: int) -> None:
@@ -170,16 +181,21 @@ def _compare(
                 tasks[name] = bar.add_task(f"study, {name} profile", total=total)
             bar.update(tasks[name], completed=done)
 
-        c = run_comparison(
-            profile,
-            identified,
-            output,
-            plant_seed=seed,
-            seed=seed,
-            users=[int(u) for u in users] if users else range(1, 7),
-            duration_s=duration,
-            progress=progress,
-        )
+        try:
+            c = run_comparison(
+                profile,
+                identified,
+                output,
+                plant_seed=seed,
+                seed=seed,
+                users=[int(u) for u in users] if users else range(1, 7),
+                duration_s=duration,
+                progress=progress,
+                scheduler=scheduler,
+            )
+        except EngineError as exc:
+            typer.secho(f"identify: {exc}", err=True, fg=typer.colors.RED)
+            raise typer.Exit(2) from None
     with (output / "report.md").open("a") as f:
         f.write("\n" + "\n".join(comparison_section(c, seed, seed)) + "\n")
     typer.echo(

@@ -91,6 +91,7 @@ def run_comparison(
     duration_s: float | None = None,
     workers: int | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    scheduler: str | None = None,
 ) -> Comparison:
     """Three studies (no logs) into ``out_dir/study-{default,identified,truth}``."""
     from anklebot_hil.app.study import run_study
@@ -118,6 +119,7 @@ def run_comparison(
             progress=step,
             emulator_profile_path=input_profile,
             plant_seed=plant_seed,
+            scheduler=scheduler,
         )
         obs[name] = pd.read_csv(d / "observations.csv")
     table = compare_tables(obs["default"], obs["identified"], obs["truth"])

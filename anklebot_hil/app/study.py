@@ -1,8 +1,8 @@
 """``anklebot-hil study``: the paper's protocol (six users x Experiments 1-3) on the emulator.
 
-Sessions run in lockstep in parallel worker processes; each returns its NRMSE/lag observations
-(per estimator and mode segment) and a decimated time series for the figures. The report
-(:mod:`anklebot_hil.evaluation.report`)
+Sessions run in lockstep as tasks of a Dask cluster (:mod:`anklebot_hil.app.engine`); each returns
+its NRMSE/lag observations (per estimator and mode segment) and a decimated time series for the
+figures. The report (:mod:`anklebot_hil.evaluation.report`)
 computes the statistics of Section 3.3 and sets them next to the paper's.
 """
 
@@ -12,13 +12,13 @@ import importlib
 import os
 import threading
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from anklebot_hil.app.engine import Engine, TaskFailure
 from anklebot_hil.core.experiments import get_experiment
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Profile, load_profile
@@ -196,11 +196,15 @@ def run_study(
     progress: Callable[[int, int, str], None] | None = None,
     emulator_profile_path: Path | None = None,
     plant_seed: int | None = None,
+    scheduler: str | None = None,
 ) -> Path:
     """Run the sessions, write ``out_dir/report.md`` (+ figures, observations.csv, logs/).
 
     ``plant_seed``: every session's emulator draws its true robot and users from this seed (the robot
-    ``identify --seed S`` measured) instead of from the session's own seed."""
+    ``identify --seed S`` measured) instead of from the session's own seed. Sessions are tasks of
+    the :class:`~anklebot_hil.app.engine.Engine`: a LocalCluster of ``workers`` processes, or the
+    Dask cluster at ``scheduler``; a session that fails twice is named in the report
+    (``failed_sessions``)."""
     from anklebot_hil.evaluation.report import write_report
 
     profile: Profile = load_profile(profile_path)
@@ -213,30 +217,33 @@ def run_study(
     log_dir = out_dir / "logs" if write_logs else None
     if log_dir is not None:
         log_dir.mkdir(exist_ok=True)
-    workers = workers or max(1, min(len(specs), os.cpu_count() or 1))
     results: list[dict] = []
+    failed: dict[str, str] = {}
     preload = threading.Thread(target=_import_report_modules, name="report-imports", daemon=True)
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futs = [
-            pool.submit(
-                run_session,
-                str(profile_path),
-                s,
-                rate_hz,
-                drop_s,
-                str(log_dir) if log_dir else None,
-                str(emulator_profile_path) if emulator_profile_path else None,
-                plant_seed,
-            )
-            for s in specs
-        ]
-        preload.start()  # after the first submit has forked every worker: none inherits a half-done import
-        for i, fut in enumerate(as_completed(futs), 1):
-            r = fut.result()
-            results.append(r)
+    args = [
+        (
+            str(profile_path),
+            s,
+            rate_hz,
+            drop_s,
+            str(log_dir) if log_dir else None,
+            str(emulator_profile_path) if emulator_profile_path else None,
+            plant_seed,
+        )
+        for s in specs
+    ]
+    with Engine(scheduler, workers or min(len(specs), os.cpu_count() or 1)) as engine:
+        preload.start()
+        for i, (key, r) in enumerate(engine.map(run_session, args, [s.key for s in specs]), 1):
+            if isinstance(r, TaskFailure):
+                failed[key] = r.error
+            else:
+                results.append(r)
             if progress is not None:
-                progress(i, len(specs), r["key"])
+                progress(i, len(specs), key)
         preload.join()
+        if not results:
+            raise ValueError(f"every session failed: {next(iter(failed.values()))}")
         results.sort(key=lambda r: r["key"])
         obs = pd.DataFrame([o for r in results for o in r["observations"]])
         obs.to_csv(out_dir / "observations.csv", index=False)
@@ -258,9 +265,10 @@ def run_study(
             f"gravity {profile.controller.gravity_feedforward}",
             "plot_sessions": [k for k in series if k.startswith("user1_")],
             "sessions_with_stop_flags": {r["key"]: r["stops"] for r in results if r["stops"]} or "none",
+            "failed_sessions": failed or "none",
         }
-        # inside the pool: its idle workers draw the figures while this process writes the text
-        return write_report(out_dir, obs, series, meta, diagnostics=diag, executor=pool)
+        # on the cluster: its idle workers draw the figures while this process writes the text
+        return write_report(out_dir, obs, series, meta, diagnostics=diag, executor=engine.executor)
 
 
 def tuning_seeds() -> dict[str, list[int]]:
