@@ -305,6 +305,72 @@ def study(
 
 
 @app.command()
+def tune(
+    sessions: Annotated[
+        list[Path], typer.Argument(help="session MCAPs of one patient, or folders of them (a study's output)")
+    ],
+    output: Annotated[Path, typer.Option("--output", "-o", help="output directory")] = Path("reports/tune"),
+    eval_sessions: Annotated[
+        list[Path] | None,
+        typer.Option("--eval", help="held-out sessions (default: a seeded third of SESSIONS, by session)"),
+    ] = None,
+    param: Annotated[
+        list[str] | None, typer.Option(help="instance.param to tune, e.g. kf_int.q (default: every tunable)")
+    ] = None,
+    trials: Annotated[int, typer.Option(min=1, help="trials per observer")] = 100,
+    seed: Annotated[int, typer.Option(help="sampler seed (same seed, same trials)")] = 0,
+    storage: Annotated[
+        str | None, typer.Option(help="Optuna storage URL (default: sqlite in --output; resumable)")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="LocalCluster workers (default: CPUs)")] = None,
+    cluster: ClusterOpt = True,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """Tune the observers' parameters on recorded sessions (replay, NRMSE vs the load cell, Optuna)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from anklebot_hil.app.engine import EngineError
+    from anklebot_hil.app.tune import TuneError, run_tune
+
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("[bold]trials"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("best (mean over observers) {task.description}"),
+        TimeRemainingColumn(),
+        console=console,
+    ) as bar:
+        task = bar.add_task("–", total=trials)
+
+        def progress(done: int, total: int, best: float) -> None:
+            bar.update(task, completed=done, total=total, description=f"{best:.4f}")
+
+        try:
+            res = run_tune(
+                sessions,
+                output,
+                eval_sessions=eval_sessions or (),
+                params=param or (),
+                n_trials=trials,
+                seed=seed,
+                storage=storage,
+                scheduler=scheduler,
+                workers=workers,
+                progress=progress,
+            )
+        except (TuneError, EngineError) as exc:
+            _fail(f"tune: {exc}")
+    console.print(f"{res.trials} trials in {res.wall_s:.1f} s: {res.trials_per_min:.2f} trials/min")
+    for r in res.results:
+        console.print(f"{r.instance}: {r.verdict} {r.after}")
+    if res.fragment is not None:
+        typer.echo(f"observers: {res.fragment}")
+    typer.echo(f"report: {res.report}")
+
+
+@app.command()
 def analyze(
     files: Annotated[list[Path], typer.Argument(help="session MCAP files (a directory: its *.mcap)")],
     output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path(

@@ -200,11 +200,12 @@ def build_set(setup: ReplaySetup, user: int, experiment: int, mode0: Mode) -> Ob
 
 
 # --------------------------------------------------------------------------------------------- run
-def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
+def replay_records(records: np.ndarray, setup: ReplaySetup, only: Sequence[int] | None = None) -> np.ndarray:
     """Recomputed estimates, ``(n, n_observers)`` in ``bank.columns()`` order, cycle by cycle as the
-    daemon does."""
+    daemon does; ``only``: just these observers (bank indices), ``(n, len(only))`` in that order, the
+    same numbers as their columns of the whole bank's replay (each observer reads only its inputs)."""
     n = len(records)
-    out = np.empty((n, len(bank.columns())))
+    out = np.empty((n, len(bank.columns()) if only is None else len(only)))
     if n == 0:
         return out
     th_c, dth_c, tau_c = (COL[f] for f in INPUT_FIELDS)
@@ -213,7 +214,7 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
     exps = records[:, COL["experiment"]]
     modes = records[:, COL["mode"]]
     key: tuple[float, float] | None = None
-    observers = ObserverSet([], {})
+    observers = full = ObserverSet([], {})
     mode = Mode.PASSIVE
     changes = sorted(setup.changes)
     nxt = 0  # next change to apply
@@ -225,9 +226,10 @@ def replay_records(records: np.ndarray, setup: ReplaySetup) -> np.ndarray:
             key = (u, e)
             uid, exp = int(u), int(e)
             mode = _first_mode(exp, int(modes[k]))
-            observers = build_set(setup, uid, exp, mode)
+            full = build_set(setup, uid, exp, mode)
+            observers = full if only is None else ObserverSet([full[i] for i in only], full.active)
         while nxt < len(changes) and changes[nxt][0] <= cycles[k]:  # as Daemon._apply_staged: before update
-            _apply_change(observers, changes[nxt])
+            _apply_change(full, changes[nxt])
             nxt += 1
         m = modes[k]
         if m != mode:
@@ -314,10 +316,12 @@ def repair_session_ids(records: np.ndarray) -> tuple[np.ndarray, int]:
     return out, int(bad_rows.sum())
 
 
-def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | None = None) -> ReplayResult:
-    """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after."""
+def load_replay(
+    path: str | Path, sets: Iterable[str] = (), profile: Profile | None = None
+) -> tuple[np.ndarray, ReplaySetup, dict[str, str], str | None]:
+    """A session's records (damaged ids repaired), its :class:`ReplaySetup` (``sets`` applied, the
+    logged changes), metadata and damage note; :class:`ReplayError` naming ``path`` if unusable."""
     path = Path(path)
-    sets = list(sets)
     try:  # a damaged or foreign file: one line naming it and what is wrong (issue #16)
         info = read_session_info(path, topics={"/operator"})
         md = dict(info.metadata.get("session", {}))
@@ -345,6 +349,13 @@ def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | N
     setup.params = apply_sets(setup.params, sets)
     setup.changes = changes_from_log(info.topics.get("/operator", []))
     setup.source = str(path)
+    return records, setup, md, note
+
+
+def replay_file(path: str | Path, sets: Iterable[str] = (), profile: Profile | None = None) -> ReplayResult:
+    """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after."""
+    sets = list(sets)
+    records, setup, md, note = load_replay(path, sets, profile)
     cols = [COL[c] for c in bank.columns()]
     recorded = records[:, cols].copy()
     replayed = replay_records(records, setup)
