@@ -334,34 +334,37 @@ def tune(
     from anklebot_hil.app.tune import TuneError, run_tune
 
     console = Console(stderr=True)
-    with Progress(
+    bar = Progress(
         TextColumn("[bold]trials"),
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("best (mean over observers) {task.description}"),
         TimeRemainingColumn(),
         console=console,
-    ) as bar:
-        task = bar.add_task("–", total=trials)
+    )
+    task = bar.add_task("–", total=trials)
 
-        def progress(done: int, total: int, best: float) -> None:
-            bar.update(task, completed=done, total=total, description=f"{best:.4f}")
+    def progress(done: int, total: int, best: float) -> None:  # the bar shows once the inputs are checked
+        bar.start()
+        bar.update(task, completed=done, total=total, description=f"{best:.4f}")
 
-        try:
-            res = run_tune(
-                sessions,
-                output,
-                eval_sessions=eval_sessions or (),
-                params=param or (),
-                n_trials=trials,
-                seed=seed,
-                storage=storage,
-                scheduler=scheduler,
-                workers=workers,
-                progress=progress,
-            )
-        except (TuneError, EngineError) as exc:
-            _fail(f"tune: {exc}")
+    try:
+        res = run_tune(
+            sessions,
+            output,
+            eval_sessions=eval_sessions or (),
+            params=param or (),
+            n_trials=trials,
+            seed=seed,
+            storage=storage,
+            scheduler=scheduler,
+            workers=workers,
+            progress=progress,
+        )
+    except (TuneError, EngineError) as exc:
+        _fail(f"tune: {exc}")
+    finally:
+        bar.stop()
     console.print(f"{res.trials} trials in {res.wall_s:.1f} s: {res.trials_per_min:.2f} trials/min")
     for r in res.results:
         console.print(f"{r.instance}: {r.verdict} {r.after}")

@@ -275,6 +275,8 @@ def run_tune(
             if not st.trials:
                 st.enqueue_trial(logged[inst])
         done = min(len(st.trials) for st in studies.values())
+        if progress is not None:
+            progress(done, n_trials, float(np.mean([_best(st) for st in studies.values()])))
 
         def rows_for(paths: Sequence[Path], values: Mapping[str, Mapping[str, float]]) -> list:
             keys = [p.stem for p in paths]
