@@ -26,7 +26,9 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two short lockstep sessions (Experiment 2, 4 s: one 2-s passive segment after the drop)."""
     d = tmp_path_factory.mktemp("sessions")
     for user in (1, 2):
-        run_session(str(DEFAULT_PROFILE), SessionSpec(user, 2, 10 + user, 4.0), 2000.0, DEFAULT_DROP_S, str(d))
+        run_session(
+            str(DEFAULT_PROFILE), SessionSpec(user, 2, 10 + user, 4.0), 2000.0, DEFAULT_DROP_S, str(d)
+        )
     return d
 
 
