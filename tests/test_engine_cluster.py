@@ -92,7 +92,7 @@ def test_study_on_a_scheduler_equals_the_local_run_and_survives_a_killed_worker(
     killed: list[int] = []
 
     def kill_one(done: int, total: int, key: str) -> None:
-        if not killed:  # the first session is back: the others are running or queued on the workers
+        if done and not killed:  # the first session is back: the others are running or queued on the workers
             os.kill(workers[0].pid, signal.SIGKILL)
             killed.append(workers[0].pid)
 

@@ -114,3 +114,15 @@ def test_bad_input_one_line_nonzero_nothing_written(
     err = res.stderr.strip()
     assert expect in err and len(err.splitlines()) == 1, err
     assert not out.exists()
+
+
+def test_study_with_an_unreachable_scheduler_is_one_line_and_writes_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "study"
+    res = CliRunner().invoke(
+        app,
+        ["study", "-o", str(out), "--users", "1", "--experiments", "2", "--scheduler", "tcp://127.0.0.1:9"],
+    )
+    assert res.exit_code == 2, res.output
+    err = res.stderr.strip()
+    assert "scheduler tcp://127.0.0.1:9 unreachable" in err and len(err.splitlines()) == 1, err
+    assert not out.exists()

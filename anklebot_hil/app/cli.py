@@ -266,37 +266,40 @@ def study(
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
     console = Console(stderr=True)
     t0 = time.perf_counter()
-    with Progress(
+    bar = Progress(
         TextColumn("[bold]sessions"),
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("{task.description}"),
         TimeElapsedColumn(),
         console=console,
-    ) as bar:
-        task = bar.add_task("", total=len(user_list) * len(exp_list))
+    )
+    task = bar.add_task("", total=len(user_list) * len(exp_list))
 
-        def progress(done: int, total: int, key: str) -> None:
-            bar.update(task, completed=done, total=total, description=f"last: {key}")
+    def progress(done: int, total: int, key: str) -> None:  # shown once the cluster is up
+        bar.start()
+        bar.update(task, completed=done, total=total, description=f"last: {key}" if key else "")
 
-        try:
-            report = run_study(
-                profile,
-                output,
-                users=user_list,
-                experiments=exp_list,
-                seed=seed,
-                duration_s=duration,
-                rate_hz=rate,
-                workers=workers,
-                write_logs=logs,
-                progress=progress,
-                emulator_profile_path=emulator_profile,
-                plant_seed=plant_seed,
-                scheduler=scheduler,
-            )
-        except (ValueError, KeyError, EngineError) as exc:
-            _fail(f"study: {exc}")
+    try:
+        report = run_study(
+            profile,
+            output,
+            users=user_list,
+            experiments=exp_list,
+            seed=seed,
+            duration_s=duration,
+            rate_hz=rate,
+            workers=workers,
+            write_logs=logs,
+            progress=progress,
+            emulator_profile_path=emulator_profile,
+            plant_seed=plant_seed,
+            scheduler=scheduler,
+        )
+    except (ValueError, KeyError, EngineError) as exc:
+        bar.stop()
+        _fail(f"study: {exc}")
+    bar.stop()
     n = len(user_list) * len(exp_list)
     console.print(f"{n} sessions in {time.perf_counter() - t0:.1f} s wall")
     if logs:

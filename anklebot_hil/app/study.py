@@ -213,10 +213,7 @@ def run_study(
     for u in users:
         profile.user(u)
     specs = study_specs(list(users), list(experiments), seed, duration_s)
-    out_dir.mkdir(parents=True, exist_ok=True)
     log_dir = out_dir / "logs" if write_logs else None
-    if log_dir is not None:
-        log_dir.mkdir(exist_ok=True)
     results: list[dict] = []
     failed: dict[str, str] = {}
     preload = threading.Thread(target=_import_report_modules, name="report-imports", daemon=True)
@@ -233,7 +230,12 @@ def run_study(
         for s in specs
     ]
     with Engine(scheduler, workers or min(len(specs), os.cpu_count() or 1)) as engine:
+        out_dir.mkdir(parents=True, exist_ok=True)  # once the cluster answers: nothing written if not
+        if log_dir is not None:
+            log_dir.mkdir(exist_ok=True)
         preload.start()
+        if progress is not None:
+            progress(0, len(specs), "")
         for i, (key, r) in enumerate(engine.map(run_session, args, [s.key for s in specs]), 1):
             if isinstance(r, TaskFailure):
                 failed[key] = r.error
