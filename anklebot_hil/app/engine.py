@@ -62,7 +62,11 @@ class Engine:
         import dask
         from distributed import Client, LocalCluster
 
-        dask.config.set({"distributed.scheduler.allowed-failures": TRIES})
+        # a worker that died with a task is the task's failure; the workers' statistical profiler (a
+        # stack walk every 10 ms under the GIL) is of no use to a simulation and costs it time
+        dask.config.set(
+            {"distributed.scheduler.allowed-failures": TRIES - 1, "distributed.worker.profile.enabled": False}
+        )
         if self.scheduler is not None:
             try:
                 self.client = Client(self.scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
