@@ -105,7 +105,7 @@ def check_session(path: Path) -> int:
     from anklebot_hil.evaluation.replay import ReplayError
 
     try:
-        records, _ = _session(str(path))
+        records, _ = _session(*_key(path))
     except ReplayError as exc:
         raise TuneError(str(exc)) from None
     if not np.isfinite(records[:, COL["tau_lc_nm"]]).any():
@@ -113,8 +113,13 @@ def check_session(path: Path) -> int:
     return int(records[0, COL["user"]])
 
 
+def _key(path: str | Path) -> tuple[str, int]:
+    """A session file and its modification time (a worker's cache never serves a changed file)."""
+    return str(path), Path(path).stat().st_mtime_ns
+
+
 @functools.lru_cache(maxsize=32)
-def _session(path: str) -> tuple[np.ndarray, Any]:
+def _session(path: str, mtime_ns: int) -> tuple[np.ndarray, Any]:
     """A session's records and replay setup, loaded once per worker process."""
     from anklebot_hil.evaluation.replay import load_replay
 
@@ -133,7 +138,7 @@ def evaluate_session(
     from anklebot_hil.evaluation.summary import mode_segments
     from anklebot_hil.observers import bank
 
-    records, setup = _session(path)
+    records, setup = _session(*_key(path))
     names = bank.names()
     per = list(setup.params)
     only = [names.index(i) for i in params]
@@ -331,7 +336,7 @@ def _logged_params(path: Path, by_inst: Mapping[str, Sequence[Param]]) -> dict[s
     """The parameters the first tuning session ran with (trial 0, the "before")."""
     from anklebot_hil.observers import bank
 
-    _, setup = _session(str(path))
+    _, setup = _session(*_key(path))
     names = bank.names()
     return {
         inst: {p.field: float(getattr(setup.params[names.index(inst)], p.field)) for p in ps}
