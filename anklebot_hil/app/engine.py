@@ -79,7 +79,7 @@ class Engine:
                 n_workers=n,
                 threads_per_worker=1,
                 processes=True,
-                dashboard_address=None,
+                dashboard_address="127.0.0.1:0",  # loopback, any free port
                 host="127.0.0.1",
                 silence_logs=40,  # errors only: a study's progress bar owns the terminal
             )
