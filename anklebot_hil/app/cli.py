@@ -36,6 +36,7 @@ ProfileOpt = Annotated[
     ),
 ]
 
+from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt  # noqa: E402
 from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
 
 app.add_typer(identify_app, name="identify")
@@ -374,6 +375,8 @@ def study(
         int | None,
         typer.Option(parser=cv.integer("--workers", 1), help="worker processes (default: CPUs)", metavar="N"),
     ] = None,
+    cluster: ClusterOpt = True,
+    scheduler: SchedulerOpt = None,
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
     rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)", metavar="HZ")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
@@ -399,6 +402,7 @@ def study(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from anklebot_hil.app.engine import EngineError
     from anklebot_hil.app.study import run_study
 
     prof = _load_profile(profile)
@@ -410,41 +414,114 @@ def study(
         _say_profile(emu_prof, emulator_profile or "", "emulated plant from")
     console = Console(stderr=True)
     t0 = time.perf_counter()
-    with Progress(
+    bar = Progress(
         TextColumn("[bold]sessions"),
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("{task.description}"),
         TimeElapsedColumn(),
         console=console,
-    ) as bar:
-        task = bar.add_task("", total=len(user_list) * len(exp_list))
+    )
+    task = bar.add_task("", total=len(user_list) * len(exp_list))
 
-        def progress(done: int, total: int, key: str) -> None:
-            bar.update(task, completed=done, total=total, description=f"last: {key}")
+    def progress(done: int, total: int, key: str) -> None:  # shown once the cluster is up
+        bar.start()
+        bar.update(task, completed=done, total=total, description=f"last: {key}" if key else "")
 
-        try:
-            report = run_study(
-                profile,
-                output,
-                users=user_list,
-                experiments=exp_list,
-                seed=seed,
-                duration_s=duration,
-                rate_hz=rate,
-                workers=workers,
-                write_logs=logs,
-                progress=progress,
-                emulator_profile_path=emulator_profile,
-                plant_seed=plant_seed,
-            )
-        except (ValueError, KeyError) as exc:
-            _fail(f"study: {exc}")
+    try:
+        report = run_study(
+            profile,
+            output,
+            users=user_list,
+            experiments=exp_list,
+            seed=seed,
+            duration_s=duration,
+            rate_hz=rate,
+            workers=workers,
+            write_logs=logs,
+            progress=progress,
+            emulator_profile_path=emulator_profile,
+            plant_seed=plant_seed,
+            scheduler=scheduler,
+        )
+    except (ValueError, KeyError, EngineError) as exc:
+        bar.stop()
+        _fail(f"study: {exc}")
+    bar.stop()
     n = len(user_list) * len(exp_list)
     console.print(f"{n} sessions in {time.perf_counter() - t0:.1f} s wall")
     if logs:
         console.print(f"session logs: {output / 'logs'}")
     typer.echo(f"report: {report}")
+
+
+@app.command()
+def tune(
+    sessions: Annotated[
+        list[Path], typer.Argument(help="session MCAPs of one patient, or folders of them (a study's output)")
+    ],
+    output: Annotated[Path, typer.Option("--output", "-o", help="output directory")] = Path("reports/tune"),
+    eval_sessions: Annotated[
+        list[Path] | None,
+        typer.Option("--eval", help="held-out sessions (default: a seeded third of SESSIONS, by session)"),
+    ] = None,
+    param: Annotated[
+        list[str] | None, typer.Option(help="instance.param to tune, e.g. kf_int.q (default: every tunable)")
+    ] = None,
+    trials: Annotated[int, typer.Option(min=1, help="trials per observer")] = 100,
+    seed: Annotated[int, typer.Option(help="sampler seed (same seed, same trials)")] = 0,
+    storage: Annotated[
+        str | None, typer.Option(help="Optuna storage URL (default: sqlite in --output; resumable)")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="LocalCluster workers (default: CPUs)")] = None,
+    cluster: ClusterOpt = True,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """Tune the observers' parameters on recorded sessions (replay, NRMSE vs the load cell, Optuna)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from anklebot_hil.app.engine import EngineError
+    from anklebot_hil.app.tune import TuneError, run_tune
+
+    console = Console(stderr=True)
+    bar = Progress(
+        TextColumn("[bold]trials"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("best (mean over observers) {task.description}"),
+        TimeRemainingColumn(),
+        console=console,
+    )
+    task = bar.add_task("–", total=trials)
+
+    def progress(done: int, total: int, best: float) -> None:  # the bar shows once the inputs are checked
+        bar.start()
+        bar.update(task, completed=done, total=total, description=f"{best:.4f}")
+
+    try:
+        res = run_tune(
+            sessions,
+            output,
+            eval_sessions=eval_sessions or (),
+            params=param or (),
+            n_trials=trials,
+            seed=seed,
+            storage=storage,
+            scheduler=scheduler,
+            workers=workers,
+            progress=progress,
+        )
+    except (TuneError, EngineError) as exc:
+        _fail(f"tune: {exc}")
+    finally:
+        bar.stop()
+    console.print(f"{res.trials} trials in {res.wall_s:.1f} s: {res.trials_per_min:.2f} trials/min")
+    for r in res.results:
+        console.print(f"{r.instance}: {r.verdict} {r.after}")
+    if res.fragment is not None:
+        typer.echo(f"observers: {res.fragment}")
+    typer.echo(f"report: {res.report}")
 
 
 @app.command()

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from anklebot_hil.app import cli_values as cv
+from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
 
 identify_app = typer.Typer(
@@ -193,6 +194,8 @@ def all_(
             help="run the Eq. 5 ramps (default: only if the profile's friction is not identified yet)",
         ),
     ] = None,
+    cluster: ClusterOpt = True,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Friction, then each user named (default: all) x passive, resistive; writes identified.toml (the
     users not named kept from the input profile) + report.md."""
@@ -217,11 +220,17 @@ def all_(
     written = write_outputs(proto, prof, output, duration)
     _written(written, f"wall time {proto.wall_s:.0f} s")
     if compare_study:
-        _compare(profile, Path(written["profile"]), output, seed, user, study_duration)
+        _compare(profile, Path(written["profile"]), output, seed, user, study_duration, scheduler)
 
 
 def _compare(
-    profile: Path, identified: Path, output: Path, seed: int, users: list[str] | None, duration: float | None
+    profile: Path,
+    identified: Path,
+    output: Path,
+    seed: int,
+    users: list[str] | None,
+    duration: float | None,
+    scheduler: str | None = None,
 ) -> None:
     """The three studies (input, identified, emulator-truth profile), then the comparison section
     appended to report.md."""
@@ -231,6 +240,8 @@ def _compare(
 
     t0 = time.perf_counter()
     tasks: dict[str, int] = {}
+    from anklebot_hil.app.engine import EngineError
+
     with _bar() as bar:
 
         def progress(name: str, done: int, total: int) -> None:
@@ -238,16 +249,21 @@ def _compare(
                 tasks[name] = bar.add_task(f"study, {name} profile", total=total)
             bar.update(tasks[name], completed=done)
 
-        c = run_comparison(
-            profile,
-            identified,
-            output,
-            plant_seed=seed,
-            seed=seed,
-            users=[int(u) for u in users] if users else range(1, 7),
-            duration_s=duration,
-            progress=progress,
-        )
+        try:
+            c = run_comparison(
+                profile,
+                identified,
+                output,
+                plant_seed=seed,
+                seed=seed,
+                users=[int(u) for u in users] if users else range(1, 7),
+                duration_s=duration,
+                progress=progress,
+                scheduler=scheduler,
+            )
+        except EngineError as exc:
+            typer.secho(f"identify: {exc}", err=True, fg=typer.colors.RED)
+            raise typer.Exit(2) from None
     with (output / "report.md").open("a") as f:
         f.write("\n" + "\n".join(comparison_section(c, seed, seed)) + "\n")
     typer.echo(

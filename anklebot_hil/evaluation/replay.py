@@ -205,12 +205,17 @@ PROGRESS_CYCLES = 20_000
 
 
 def replay_records(
-    records: np.ndarray, setup: ReplaySetup, progress: Callable[[float], None] | None = None
+    records: np.ndarray,
+    setup: ReplaySetup,
+    only: Sequence[int] | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> np.ndarray:
     """Recomputed estimates, ``(n, n_observers)`` in ``bank.columns()`` order, cycle by cycle as the
-    daemon does; ``progress(fraction done)`` every :data:`PROGRESS_CYCLES` cycles and at the end."""
+    daemon does; ``only``: just these observers (bank indices), ``(n, len(only))`` in that order, the
+    same numbers as their columns of the whole bank's replay (each observer reads only its inputs);
+    ``progress(fraction done)`` every :data:`PROGRESS_CYCLES` cycles and at the end."""
     n = len(records)
-    out = np.empty((n, len(bank.columns())))
+    out = np.empty((n, len(bank.columns()) if only is None else len(only)))
     if n == 0:
         return out
     th_c, dth_c, tau_c = (COL[f] for f in INPUT_FIELDS)
@@ -219,7 +224,7 @@ def replay_records(
     exps = records[:, COL["experiment"]]
     modes = records[:, COL["mode"]]
     key: tuple[float, float] | None = None
-    observers = ObserverSet([], {})
+    observers = full = ObserverSet([], {})
     mode = Mode.PASSIVE
     changes = sorted(setup.changes)
     nxt = 0  # next change to apply
@@ -231,9 +236,10 @@ def replay_records(
             key = (u, e)
             uid, exp = int(u), int(e)
             mode = _first_mode(exp, int(modes[k]))
-            observers = build_set(setup, uid, exp, mode)
+            full = build_set(setup, uid, exp, mode)
+            observers = full if only is None else ObserverSet([full[i] for i in only], full.active)
         while nxt < len(changes) and changes[nxt][0] <= cycles[k]:  # as Daemon._apply_staged: before update
-            _apply_change(observers, changes[nxt])
+            _apply_change(full, changes[nxt])
             nxt += 1
         m = modes[k]
         if m != mode:
@@ -324,17 +330,15 @@ def repair_session_ids(records: np.ndarray) -> tuple[np.ndarray, int]:
     return out, int(bad_rows.sum())
 
 
-def replay_file(
+def load_replay(
     path: str | Path,
     sets: Iterable[str] = (),
     profile: Profile | None = None,
-    progress: Callable[[str, float], None] | None = None,
-) -> ReplayResult:
-    """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after.
-    ``progress(stage, fraction)``: stage ``read`` (bytes of the file) then ``replay`` (cycles)."""
+    on_read: Callable[[int, int], None] | None = None,
+) -> tuple[np.ndarray, ReplaySetup, dict[str, str], str | None]:
+    """A session's records (damaged ids repaired), its :class:`ReplaySetup` (``sets`` applied, the
+    logged changes), metadata and damage note; :class:`ReplayError` naming ``path`` if unusable."""
     path = Path(path)
-    sets = list(sets)
-    on_read = None if progress is None else (lambda done, size: progress("read", done / max(size, 1)))
     try:  # a damaged or foreign file: one line naming it and what is wrong (issue #16)
         info = read_session_info(path, topics={"/operator"})
         md = dict(info.metadata.get("session", {}))
@@ -362,9 +366,24 @@ def replay_file(
     setup.params = apply_sets(setup.params, sets)
     setup.changes = changes_from_log(info.topics.get("/operator", []))
     setup.source = str(path)
+    return records, setup, md, note
+
+
+def replay_file(
+    path: str | Path,
+    sets: Iterable[str] = (),
+    profile: Profile | None = None,
+    progress: Callable[[str, float], None] | None = None,
+) -> ReplayResult:
+    """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after.
+    ``progress(stage, fraction)``: stage ``read`` (bytes of the file) then ``replay`` (cycles)."""
+    sets = list(sets)
+    on_read = None if progress is None else (lambda done, size: progress("read", done / max(size, 1)))
+    records, setup, md, note = load_replay(path, sets, profile, on_read)
     cols = [COL[c] for c in bank.columns()]
     recorded = records[:, cols].copy()
-    replayed = replay_records(records, setup, None if progress is None else (lambda f: progress("replay", f)))
+    on_step = None if progress is None else (lambda f: progress("replay", f))
+    replayed = replay_records(records, setup, progress=on_step)
     new = records.copy()
     new[:, cols] = replayed
     return ReplayResult(new, recorded, replayed, setup, dict(md), sets, note)
