@@ -409,9 +409,6 @@ def study(
     cv.check_rate(prof, rate)
     emu_prof = _load_profile(emulator_profile) if emulator_profile is not None else None
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
-    _say_profile(prof, profile)
-    if emu_prof is not None:
-        _say_profile(emu_prof, emulator_profile or "", "emulated plant from")
     console = Console(stderr=True)
     t0 = time.perf_counter()
     bar = Progress(
@@ -424,8 +421,18 @@ def study(
     )
     task = bar.add_task("", total=len(user_list) * len(exp_list))
 
+    started: list[bool] = []
+
+    def say_profile() -> None:  # once the cluster is up: a refusal before it stays one line
+        started.append(True)
+        _say_profile(prof, profile)
+        if emu_prof is not None:
+            _say_profile(emu_prof, emulator_profile or "", "emulated plant from")
+
     def progress(done: int, total: int, key: str) -> None:  # shown once the cluster is up
-        bar.start()
+        if not started:
+            say_profile()
+            bar.start()
         bar.update(task, completed=done, total=total, description=f"last: {key}" if key else "")
 
     try:
@@ -445,8 +452,11 @@ def study(
             scheduler=scheduler,
         )
     except (ValueError, KeyError, EngineError) as exc:
-        bar.stop()
+        if started:
+            bar.stop()
         _fail(f"study: {exc}")
+    if not started:
+        say_profile()
     bar.stop()
     n = len(user_list) * len(exp_list)
     console.print(f"{n} sessions in {time.perf_counter() - t0:.1f} s wall")
