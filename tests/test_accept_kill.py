@@ -22,6 +22,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from anklebot_hil.io.mcap_log import ROWS_PER_SLICE
+from anklebot_hil.io.mcap_columns import RECORDS_TOPIC, decode_rows
 from anklebot_hil.io.mcap_recover import read_session_info, recover
 from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
 
@@ -147,6 +148,12 @@ def the_mcap(tmp: Path) -> Path:
     return files[0]
 
 
+def indexed_rows(reader) -> int:  # noqa: ANN001 - a seeking mcap reader
+    """Cycles reachable through the file's index (rows of its ``/records`` blocks)."""
+    assert reader.get_summary() is not None and reader.get_summary().chunk_indexes
+    return sum(len(decode_rows(m.data)) for _, _, m in reader.iter_messages(topics=[RECORDS_TOPIC]))
+
+
 def check_schemas_and_cycles(info, expect_cycles: int | None = None) -> int:  # noqa: ANN001
     """Every message validates against its channel's embedded schema; /state cycles are 0..n-1."""
     for topic, msgs in info.topics.items():
@@ -191,10 +198,7 @@ def test_sigkill_demo_process(tmp_path: Path) -> None:
     print(f"SIGKILL demo: kill at t={kill_t:.3f} s, last logged t={last_t:.3f} s, complete={info.complete}")
     assert info.complete, f"logger did not finish the file: {info.error}"  # what happens: finished cleanly
     with open(the_mcap(tmp_path), "rb") as fh:
-        summary = make_reader(fh).get_summary()
-    assert summary is not None
-    state_id = next(c.id for c in summary.channels.values() if c.topic == "/state")
-    assert summary.statistics.channel_message_counts[state_id] == n
+        assert indexed_rows(make_reader(fh)) == n
     # every row in shared memory was written: at least each row published before the kill (both come
     # from the same ring; causal, not a wall-clock bound, so it holds on a loaded host)
     assert last_t >= published_t, (last_t, published_t)
@@ -231,14 +235,9 @@ def test_sigkill_process_group(tmp_path: Path) -> None:
     )
     assert published_t - last_t <= MAX_LOSS_S  # the logger flushes every 0.5 s
     rep = recover(path, tmp_path / "recovered.mcap")
-    assert rep.messages["/state"] == n and not rep.complete
+    assert rep.rows == n and not rep.complete
     with open(tmp_path / "recovered.mcap", "rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
-        assert summary is not None
-        state_id = next(c.id for c in summary.channels.values() if c.topic == "/state")
-        assert summary.statistics.channel_message_counts[state_id] == n
-        assert sum(1 for _ in reader.iter_messages(topics=["/state"])) == n
+        assert indexed_rows(make_reader(fh)) == n
     assert "session" in info.metadata
 
 
@@ -264,14 +263,11 @@ def test_sigterm_finishes_indexed_file(tmp_path: Path) -> None:
         reader = make_reader(fh)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
-        counts = {
-            c.topic: summary.statistics.channel_message_counts.get(i, 0) for i, c in summary.channels.items()
-        }
-        n_indexed = sum(1 for _ in reader.iter_messages(topics=["/state"]))
+        n_indexed = indexed_rows(reader)
     info = read_session_info(path)
     assert info.complete
     n = check_schemas_and_cycles(info)
-    assert counts["/state"] == n_indexed == n == summary_json["mcap_stats"]["rows"]
+    assert n_indexed == n == summary_json["mcap_stats"]["rows"]
     assert info.topics["/state"][-1]["t_s"] >= 2.9  # cycles < 2000/s on a loaded host (skipped deadlines)
     assert summary_json["mcap_stats"]["dropped"] == 0
 

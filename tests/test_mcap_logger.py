@@ -19,7 +19,8 @@ from mcap.reader import SeekingReader, make_reader
 
 from anklebot_hil.core.record import COL, N_FIELDS, RECORD_FIELDS, RecordRing
 from anklebot_hil.device.profile import load_profile
-from anklebot_hil.io.mcap_log import CanFrameLog, McapLogger, build_session_metadata, session_filename
+from anklebot_hil.io.mcap_columns import ENCODING, SCHEMA_ENCODING, decode_rows
+from anklebot_hil.io.mcap_log import ROWS_PER_SLICE, CanFrameLog, McapLogger, build_session_metadata, session_filename
 from anklebot_hil.io.mcap_recover import load_records, read_session, read_session_info, recover
 from anklebot_hil.io.streaming.fields import MCAP_ROW_TOPICS
 from anklebot_hil.loop.commands import CommandInbox
@@ -66,9 +67,13 @@ def test_filename_format() -> None:
     assert session_filename("ab1", datetime(2025, 3, 4, 5, 6, 7, tzinfo=UTC)) == "ab1_20250304T050607Z.mcap"
 
 
-def test_closed_file_is_indexed_typed_and_complete(tmp_path: Path) -> None:
+@pytest.mark.parametrize("layout", ["columns", "json"])
+def test_closed_file_is_indexed_typed_and_complete(tmp_path: Path, layout: str) -> None:
+    """Both layouts (columnar, and the per-cycle JSON of older logs) read back to the same messages."""
     ring, can, inbox = RecordRing(1 << 14), CanFrameLog(), CommandInbox()
-    logger = McapLogger(ring, tmp_path, "dev", metadata(), can=can, inbox=inbox, poll_period_s=0.005).start()
+    logger = McapLogger(
+        ring, tmp_path, "dev", metadata(), can=can, inbox=inbox, poll_period_s=0.005, layout=layout
+    ).start()
     n = 3000
     rows = []
     for k in range(n):
@@ -106,12 +111,17 @@ def test_closed_file_is_indexed_typed_and_complete(tmp_path: Path) -> None:
             "/operator": 1,
             "/safety": 3,
         }
-        assert counts == expected
         md = {m.name: m.metadata for m in reader.iter_metadata()}
         assert md["session"]["friction_feedforward"] == "true"
+        if layout == "columns":
+            check_columnar(reader, counts, n, n_truth)
+        else:
+            assert counts == expected
         validators = {}
         seen = {}
         for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding == ENCODING:
+                continue
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             v = validators.setdefault(
                 channel.topic, jsonschema.Draft202012Validator(orjson.loads(schema.data))
@@ -137,6 +147,26 @@ def test_closed_file_is_indexed_typed_and_complete(tmp_path: Path) -> None:
         "data_hex": "050102",
     }
     assert topics["/operator"][0]["verb"] == "set_mode"
+    info = read_session_info(path)  # the per-cycle messages, whatever the layout, with their schemas
+    assert {t: len(m) for t, m in info.topics.items() if m} == expected
+    for topic in expected:
+        v = jsonschema.Draft202012Validator(info.schemas[topic])
+        assert all(v.is_valid(m) for m in info.topics[topic][::97]), topic
+    assert info.log_times["/state"][:3] == [0, 500_000, 1_000_000]
+
+
+def check_columnar(reader: SeekingReader, counts: dict[str, int], n: int, n_truth: int) -> None:
+    """A block of at most ROWS_PER_SLICE cycles per /records message, one CAN block per drain."""
+    assert set(counts) == {"/records", "/can/rx", "/can/tx", "/operator", "/safety"}
+    assert n / ROWS_PER_SLICE <= counts["/records"] < n / 10
+    assert counts["/can/rx"] < n / 10
+    rows = 0
+    for schema, channel, message in reader.iter_messages(topics=["/records"]):
+        assert schema.encoding == SCHEMA_ENCODING and channel.message_encoding == ENCODING
+        assert orjson.loads(schema.data)["fields"] == list(RECORD_FIELDS)
+        assert message.sequence == rows and message.log_time == round(rows * DT * 1e9)
+        rows += len(decode_rows(message.data))
+    assert rows == n
 
 
 WRITER = textwrap.dedent(
@@ -210,7 +240,7 @@ def test_sigkill_loses_at_most_about_one_second(tmp_path: Path) -> None:
     assert info.metadata["session"]["gravity_feedforward"] == "false"
     # the seeking reader cannot use it, but recover() makes an indexed copy
     fixed = recover(path, tmp_path / "fixed.mcap")
-    assert fixed.messages["/state"] == len(cycles) and not fixed.complete
+    assert fixed.rows == len(cycles) and not fixed.complete
     with open(fixed.out_path, "rb") as fh:
         summary = make_reader(fh).get_summary()
         assert summary is not None and summary.statistics.message_count == sum(fixed.messages.values())
@@ -228,7 +258,9 @@ def test_sigterm_sigint_close_leaves_a_finished_file(tmp_path: Path, sig: int) -
     assert info.complete and len(info.topics["/state"]) == produced
     with open(path, "rb") as fh:
         summary = make_reader(fh).get_summary()
-        assert summary is not None and summary.statistics.message_count >= 5 * produced
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count >= produced / ROWS_PER_SLICE  # /records blocks
+        assert summary.chunk_indexes  # the index is written: a seeking reader opens it
 
 
 def test_truncated_anywhere_reads_a_prefix(tmp_path: Path) -> None:

@@ -477,7 +477,7 @@ def recover(
         rep = recover_file(file, out)
     except LogError as exc:
         _fail(f"recover: {exc}")
-    n = rep.messages.get("/state", 0)
+    n = rep.rows
     if n == 0:
         out.unlink(missing_ok=True)
         _fail(f"recover: {file}: no usable cycles on /state" + (f" ({rep.error})" if rep.error else ""))

@@ -109,7 +109,14 @@ def _child(
         sink = _AuditSink()
         can = SharedCanLog(can_cap, name=can_name)
         logger = McapLogger(
-            ring, log["dir"], log["device_id"], log["metadata"], can=can, inbox=sink, flag_names=flag_names
+            ring,
+            log["dir"],
+            log["device_id"],
+            log["metadata"],
+            can=can,
+            inbox=sink,
+            flag_names=flag_names,
+            layout=log.get("layout", "columns"),
         )
         logger.reader.tail = 0  # rows written before we attached are logged too
         if log_health is not None:  # the loop raises LOG_WRITE_FAILED from this shared word

@@ -1,13 +1,13 @@
 """Session logging to MCAP: a thread that drains its own :class:`RingReader` (off the hot loop).
 
-One file per session, ``<logdir>/<device_id>_<YYYYmmddTHHMMSSZ>.mcap`` (UTC at start). Every channel
-uses ``json`` messages with a ``jsonschema`` schema, so Foxglove shows typed fields:
+One file per session, ``<logdir>/<device_id>_<YYYYmmddTHHMMSSZ>.mcap`` (UTC at start). Channels
+(layout ``"columns"``, the default; :mod:`anklebot_hil.io.mcap_columns`):
 
-- one message per cycle on ``/state``, ``/estimates``, ``/commands`` (torque command and feed-forward),
-  ``/timing`` and ``/truth`` (only cycles with emulator ground truth); together they hold every
-  column of ``RECORD_FIELDS`` (joined on ``cycle``, see :func:`anklebot_hil.io.mcap_recover.load_records`);
-- ``/safety``: one message per change of (flags, severity);
-- ``/can/rx``, ``/can/tx``: raw frames queued by the loop via :meth:`CanFrameLog.log_can_frame`;
+- ``/records``: every column of ``RECORD_FIELDS``, a block of up to ``ROWS_PER_SLICE`` cycles per
+  message, lossless binary columns (read back with :func:`anklebot_hil.io.mcap_recover.load_records`);
+- ``/can/rx``, ``/can/tx``: raw frames queued by the loop via :meth:`CanFrameLog.log_can_frame`, one
+  binary block per drain;
+- ``/safety``: one JSON message per change of (flags, severity);
 - ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`);
 - ``/command_audit``: every command the daemon's gate saw, with identity and outcome (io/command_gate.py;
   not ``/commands``, which is the per-cycle torque command).
@@ -20,6 +20,10 @@ Crash safety: chunks are compressed (zstd when ``zstandard`` is installed, else 
 chunk is closed and written every ``flush_period_s`` (default 0.5 s wall clock), so a SIGKILL loses
 at most about that plus one drain period. :meth:`McapLogger.close` (call it on SIGTERM/SIGINT)
 writes the summary and indexes. A killed file is read with :mod:`anklebot_hil.io.mcap_recover`.
+
+Layout ``"json"`` (the format of logs written before the columnar one, kept to write such logs for
+tests and ``benchmarks/log_size.py``): one ``json`` message per cycle on ``/state``, ``/estimates``,
+``/commands``, ``/timing``, ``/truth`` (cycles with ground truth) and one per CAN frame.
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ from mcap.writer import CompressionType, Writer
 
 from anklebot_hil.core.record import COL, RecordRing, record_fields
 from anklebot_hil.io.atomic import os_error_text
+from anklebot_hil.io.mcap_columns import ENCODING, RECORDS_TOPIC, SCHEMA_ENCODING, encode_can, encode_rows
+from anklebot_hil.io.mcap_columns import schema_data as columns_schema
 from anklebot_hil.io.mcap_fast_add import AddMessage, fast_add_message
 from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
 from anklebot_hil.io.ports import AuditSource, FrameSource
@@ -210,13 +216,17 @@ class McapLogger:
         can: FrameSource | None = None,
         inbox: AuditSource | None = None,
         compression: str = "auto",
-        chunk_size: int = 512 * 1024,
+        chunk_size: int | None = None,
         flush_period_s: float = 0.5,
         poll_period_s: float = 0.02,
         flag_names: Mapping[int, str] | None = None,
         fsync: bool = False,
         start_time: datetime | None = None,
+        layout: str = "columns",
     ) -> None:
+        if layout not in ("columns", "json"):
+            raise ValueError(f"layout must be 'columns' or 'json', got {layout!r}")
+        self.layout = layout
         missing = [k for k in REQUIRED_METADATA if k not in metadata]
         if missing:
             raise ValueError(f"session metadata lacks {missing} (use build_session_metadata)")
@@ -230,7 +240,9 @@ class McapLogger:
         self.can = can
         self.inbox = inbox
         self.compression = pick_compression(compression)
-        self.chunk_size = chunk_size
+        # columnar rows are ~300 B: 128 KiB is ~0.2 s of cycles per chunk (a truncated file keeps all
+        # but its last chunk); the JSON layout's ~1.6 kB per cycle kept the 512 KiB of older logs
+        self.chunk_size = chunk_size or (128 * 1024 if layout == "columns" else 512 * 1024)
         self.flush_period_s = flush_period_s
         self.poll_period_s = poll_period_s
         self.flag_names = dict(flag_names) if flag_names else None
@@ -290,13 +302,26 @@ class McapLogger:
             self._ch[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self.counts[topic] = 0
 
+        def columns_channel(topic: str, kind: str, fields: tuple[str, ...]) -> None:
+            sid = w.register_schema(
+                name=f"anklebot_hil.{kind}", encoding=SCHEMA_ENCODING, data=columns_schema(fields, kind)
+            )
+            self._ch[topic] = w.register_channel(topic=topic, message_encoding=ENCODING, schema_id=sid)
+            self.counts[topic] = 0
+
         self._topics = mcap_row_topics()  # the record layout at open (incl. registered observers)
         self._builders = {topic: message_builder(fields) for topic, fields in self._topics.items()}
-        for topic in self._topics:
-            channel(topic, f"mcap_{topic.strip('/')}.json")
+        if self.layout == "json":
+            for topic in self._topics:
+                channel(topic, f"mcap_{topic.strip('/')}.json")
+        else:
+            columns_channel(RECORDS_TOPIC, "records", record_fields())
         channel("/safety", "safety.json")
-        channel("/can/rx", "mcap_can.json")
-        channel("/can/tx", "mcap_can.json")
+        for topic in CAN_TOPICS.values():
+            if self.layout == "json":
+                channel(topic, "mcap_can.json")
+            else:
+                columns_channel(topic, "can", ("t_s", "id", "dlc", "data"))
         channel("/operator", "mcap_operator.json")
         channel("/command_audit", "mcap_command_audit.json")  # every log has the layout of a live one
         w.add_metadata("session", self.metadata)
@@ -430,6 +455,26 @@ class McapLogger:
         t = np.where(np.isfinite(t) & (t >= 0), t, 0.0)
         all_ns = np.rint(t * 1e9).astype(np.int64)
         cycles = np.nan_to_num(rows[:, _C_CYCLE]).astype(np.int64)
+        if self.layout == "columns":
+            self._write_blocks(rows, all_ns, cycles)
+        else:
+            self._write_json_rows(rows, all_ns, cycles)
+        self._write_safety(rows, cycles, t)
+        self._last_log_ns = int(all_ns[-1])
+
+    def _write_blocks(self, rows: np.ndarray, all_ns: np.ndarray, cycles: np.ndarray) -> None:
+        """One ``/records`` message per slice: log time and sequence of its first cycle."""
+        cid = self._ch[RECORDS_TOPIC]
+        add = self._add_message
+        assert add is not None
+        for start in range(0, len(rows), ROWS_PER_SLICE):
+            lt = int(all_ns[start])
+            add(cid, lt, encode_rows(rows[start : start + ROWS_PER_SLICE]), lt, int(cycles[start]) & 0xFFFFFFFF)
+            self.counts[RECORDS_TOPIC] += 1
+            time.sleep(0)
+
+    def _write_json_rows(self, rows: np.ndarray, all_ns: np.ndarray, cycles: np.ndarray) -> None:
+        """Legacy layout: one JSON message per cycle and row topic."""
         truth_rows = np.isfinite(rows[:, _TRUTH_IDX]).any(axis=1)
         for start in range(0, len(rows), ROWS_PER_SLICE):  # slices: the loop thread gets the GIL between
             sl = slice(start, start + ROWS_PER_SLICE)
@@ -450,8 +495,6 @@ class McapLogger:
                     add(cid, lt, orjson.dumps(build(*vals)), lt, c & 0xFFFFFFFF)
                 self.counts[topic] += len(sub)
             time.sleep(0)
-        self._write_safety(rows, cycles, t)
-        self._last_log_ns = int(all_ns[-1])
 
     def _write_safety(self, rows: np.ndarray, cycles: np.ndarray, t: np.ndarray) -> None:
         flags = np.nan_to_num(rows[:, _C_FLAGS]).astype(np.int64)
@@ -479,6 +522,15 @@ class McapLogger:
         self._last_safety = (int(flags[-1]), int(sev[-1]))
 
     def _write_can(self, frames: list[tuple[str, float, int, bytes]]) -> None:
+        if self.layout == "json":
+            self._write_can_json(frames)
+            return
+        for direction, topic in CAN_TOPICS.items():
+            block = [(t, arb_id, data) for d, t, arb_id, data in frames if d == direction]
+            if block:
+                self._add(topic, _ns(block[0][0]), encode_can(block), self.counts[topic])
+
+    def _write_can_json(self, frames: list[tuple[str, float, int, bytes]]) -> None:
         for direction, t, arb_id, data in frames:
             topic = CAN_TOPICS.get(direction)
             if topic is None:

@@ -29,7 +29,9 @@ class Outputs:
         batch_ms: float = 10.0,
         ring_capacity: int = 1 << 16,
         startup_grace_s: float = 1.5,
+        log_layout: str = "columns",
     ) -> None:
+        """``log_layout``: the MCAP layout (``"columns"``; ``"json"``: the older per-cycle layout)."""
         self.device_id = device_id
         self.inbox: CommandInbox | None = CommandInbox() if zenoh else None
         self.io = None
@@ -41,7 +43,9 @@ class Outputs:
             from anklebot_hil.io.io_process import IOProcess
 
             self.io = IOProcess(
-                log={"dir": log_dir, "device_id": device_id, "metadata": metadata or {}} if log_dir else None,
+                log={"dir": log_dir, "device_id": device_id, "metadata": metadata or {}, "layout": log_layout}
+                if log_dir
+                else None,
                 zenoh={
                     "device_id": device_id,
                     "config": zenoh_config,
