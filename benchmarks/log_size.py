@@ -30,7 +30,9 @@ def logged_session(out: Path, layout: str, duration_s: float) -> Path:
     md = build_session_metadata(profile, user=1, experiment=1, device_id="bench")
     outputs = Outputs(device_id="bench", log_dir=out / layout, metadata=md, log_layout=layout)
     try:
-        run_emulated(profile, experiment=1, duration_s=duration_s, seed=1, outputs=outputs, keep_records=False)
+        run_emulated(
+            profile, experiment=1, duration_s=duration_s, seed=1, outputs=outputs, keep_records=False
+        )
     finally:
         path = Path(outputs.close()["mcap"])
     return path

@@ -21,8 +21,8 @@ import jsonschema
 import zenoh
 from mcap.reader import make_reader
 
-from anklebot_hil.io.mcap_log import ROWS_PER_SLICE
 from anklebot_hil.io.mcap_columns import RECORDS_TOPIC, decode_rows
+from anklebot_hil.io.mcap_log import ROWS_PER_SLICE
 from anklebot_hil.io.mcap_recover import read_session_info, recover
 from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
 

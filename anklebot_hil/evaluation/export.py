@@ -226,7 +226,7 @@ def session_tables(path: str | Path, progress: Callable[[int, int], None] | None
     Raises :class:`ExportError` for a missing, foreign or empty file, or one with no usable cycle."""
     topics = {*mcap_row_topics(), *EVENT_TOPICS, AUDIT_TOPIC}
     try:
-        info = read_session_info(path, topics=topics, progress=progress)
+        info = read_session_info(path, topics=topics, progress=progress, expand=False)
         records = records_from_info(info)
         note = note_from_info(path, info, len(records))
     except LogError as exc:

@@ -9,9 +9,10 @@ per logger drain (docs/streaming.md, "MCAP session logs"). Message encoding :dat
 - CAN: header ``<4sI`` (``b"ABC1"``, n frames), the n times (float64 column), n ids (uint32 LE),
   n data lengths (uint8), then the frames' data bytes back to back.
 
-A float64 column is stored as its 64-bit patterns, each minus the previous one (wrapping), split into
-eight byte planes (all first bytes, then all second bytes, ...): smooth signals then share their high
-bytes, which the chunk compression (zstd) removes. Decoding is exact to the bit (NaN payloads too).
+A float64 column is stored as its 64-bit patterns differenced twice along the column (as unsigned
+integers, wrapping), split into eight byte planes (all first bytes, then all second bytes, ...): ramps
+and smooth signals then leave runs of zero bytes, which the chunk compression (zstd) removes.
+Decoding is exact to the bit (NaN payloads too).
 The schema record (encoding :data:`SCHEMA_ENCODING`) is JSON: ``{"fields": [...], "codec": ...}``.
 """
 
@@ -29,7 +30,8 @@ RECORDS_TOPIC = "/records"
 _REC = struct.Struct("<4sHI")
 _CAN = struct.Struct("<4sI")
 _REC_MAGIC, _CAN_MAGIC = b"ABR1", b"ABC1"
-CODEC = "float64 columns: 64-bit pattern minus previous (wrapping), split into 8 byte planes"
+ORDER = 2  # differences taken twice: a ramp (t_s, cycle, theta_ref) becomes zeros
+CODEC = "float64 columns: 64-bit patterns differenced twice (wrapping), split into 8 byte planes"
 
 
 class ColumnsError(ValueError):
@@ -47,9 +49,10 @@ def schema_fields(data: bytes) -> tuple[str, list[str]]:
 
 
 def _pack(cols: np.ndarray) -> bytes:
-    """``(F, n)`` float64 -> delta-of-bit-pattern byte planes."""
+    """``(F, n)`` float64 -> second differences of the bit patterns, as byte planes."""
     u = np.ascontiguousarray(cols, dtype=np.float64).view(np.uint64).copy()
-    u[:, 1:] -= u[:, :-1].copy()
+    for _ in range(ORDER):
+        u[:, 1:] -= u[:, :-1].copy()
     f, n = u.shape
     return u.view(np.uint8).reshape(f, n, 8).transpose(0, 2, 1).tobytes()
 
@@ -57,7 +60,9 @@ def _pack(cols: np.ndarray) -> bytes:
 def _unpack(buf: bytes | memoryview, f: int, n: int) -> np.ndarray:
     planes = np.frombuffer(buf, dtype=np.uint8, count=f * n * 8).reshape(f, 8, n)
     u = np.ascontiguousarray(planes.transpose(0, 2, 1)).view(np.uint64).reshape(f, n)
-    return np.cumsum(u, axis=1, dtype=np.uint64).view(np.float64)
+    for _ in range(ORDER):
+        u = np.cumsum(u, axis=1, dtype=np.uint64)
+    return u.view(np.float64)
 
 
 def encode_rows(rows: np.ndarray) -> bytes:

@@ -44,7 +44,8 @@ def usable_note(path: str | Path, n_cycles: int) -> str | None:
     """
     from anklebot_hil.io.mcap_recover import read_session_info
 
-    info = read_session_info(path, topics={"/state"})  # the cycles' channel: its damage is what counts
+    # the cycles' channel: its damage is what counts
+    info = read_session_info(path, topics={"/state"}, expand=False)
     return note_from_info(path, info, n_cycles)
 
 

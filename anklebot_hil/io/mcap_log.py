@@ -469,7 +469,13 @@ class McapLogger:
         assert add is not None
         for start in range(0, len(rows), ROWS_PER_SLICE):
             lt = int(all_ns[start])
-            add(cid, lt, encode_rows(rows[start : start + ROWS_PER_SLICE]), lt, int(cycles[start]) & 0xFFFFFFFF)
+            add(
+                cid,
+                lt,
+                encode_rows(rows[start : start + ROWS_PER_SLICE]),
+                lt,
+                int(cycles[start]) & 0xFFFFFFFF,
+            )
             self.counts[RECORDS_TOPIC] += 1
             time.sleep(0)
 

@@ -228,7 +228,9 @@ def _add_can(info: SessionInfo, topic: str, frames: list[tuple[float, int, bytes
     """A CAN block as the per-frame messages of the JSON layout."""
     msgs = info.topics[topic]
     for t, arb_id, data in frames:
-        msgs.append({"t_s": t, "id": arb_id, "id_hex": f"0x{arb_id:X}", "dlc": len(data), "data_hex": data.hex()})
+        msgs.append(
+            {"t_s": t, "id": arb_id, "id_hex": f"0x{arb_id:X}", "dlc": len(data), "data_hex": data.hex()}
+        )
     info.log_times[topic].extend(_ns_of(np.array([f[0] for f in frames], dtype=np.float64)))
 
 

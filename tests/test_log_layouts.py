@@ -1,0 +1,76 @@
+"""The columnar MCAP layout: a third of the per-cycle JSON layout's bytes, nothing lost, and every
+reader (load_records, replay, export, analyze, recover) reads logs of both layouts alike."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from anklebot_hil.app.session import run_emulated
+from anklebot_hil.core.record import COL, records_digest
+from anklebot_hil.device.profile import load_profile
+from anklebot_hil.evaluation.analyze import load_session
+from anklebot_hil.evaluation.export import export_session
+from anklebot_hil.evaluation.replay import replay_file
+from anklebot_hil.io.mcap_log import build_session_metadata
+from anklebot_hil.io.mcap_recover import load_records, read_session_info, recover
+from anklebot_hil.io.outputs import Outputs
+
+LAYOUTS = ("json", "columns")
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The same 3 s lockstep session (deterministic) logged live by the daemon's I/O process, per layout;
+    ``json`` is the layout every log had before the columnar one."""
+    d = tmp_path_factory.mktemp("layouts")
+    profile = load_profile()
+    out = {}
+    for layout in LAYOUTS:
+        md = build_session_metadata(profile, user=1, experiment=1, device_id="lay")
+        outputs = Outputs(device_id="lay", log_dir=d / layout, metadata=md, log_layout=layout)
+        try:
+            run_emulated(profile, experiment=1, duration_s=3, seed=1, outputs=outputs, keep_records=False)
+        finally:
+            out[layout] = Path(outputs.close()["mcap"])
+    return out
+
+
+def test_columnar_log_is_at_most_a_third_of_the_json_log(logs: dict[str, Path]) -> None:
+    old, new = (logs[k].stat().st_size for k in LAYOUTS)
+    assert new <= old / 3, (old, new)  # measured 0.30 (3 s); benchmarks/log_size.py: per hour
+
+
+def test_both_layouts_hold_the_same_rows_and_frames(logs: dict[str, Path]) -> None:
+    old, new = (load_records(logs[k]) for k in LAYOUTS)
+    assert len(new) == 6000 and records_digest(old) == records_digest(new)  # all but wall-clock compute_s
+    old_info, new_info = (read_session_info(logs[k]) for k in LAYOUTS)
+    assert new_info.columnar and not old_info.columnar
+    for topic in ("/state", "/estimates", "/commands", "/timing", "/truth", "/safety"):
+        a, b = old_info.topics[topic], new_info.topics[topic]
+        assert len(a) == len(b) > 0, topic
+        drop = {"compute_s"}  # wall clock
+        assert [{k: v for k, v in m.items() if k not in drop} for m in a] == [
+            {k: v for k, v in m.items() if k not in drop} for m in b
+        ], topic
+        assert old_info.log_times[topic] == new_info.log_times[topic], topic
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_replay_export_analyze_recover_read_both_layouts(
+    logs: dict[str, Path], layout: str, tmp_path: Path
+) -> None:
+    path = logs[layout]
+    rec = load_records(path)
+    assert all(replay_file(path).identical.values())  # bit-exact replay
+    res = export_session(path, "parquet", tmp_path)
+    table = pq.read_table(next(p for p in res.paths if p.name.endswith(".cycles.parquet")))
+    assert table.num_rows == len(rec)
+    assert np.array_equal(table.column(0).to_numpy(), rec[:, COL["cycle"]])
+    assert load_session(path).records.shape == rec.shape
+    rep = recover(path, tmp_path / "r.mcap")
+    assert rep.rows == len(rec) and rep.complete
+    assert records_digest(load_records(tmp_path / "r.mcap")) == records_digest(rec)
