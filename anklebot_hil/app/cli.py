@@ -30,6 +30,10 @@ from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (
 
 app.add_typer(identify_app, name="identify")
 
+from anklebot_hil.app.sessions_cli import sessions_app  # noqa: E402 - sub-app (issue 39)
+
+app.add_typer(sessions_app, name="sessions")
+
 
 def _load_profile(path: Path) -> Profile:
     try:
