@@ -131,6 +131,10 @@ def run_demo(
     written = write_summary(output, summary, console)
     if written is not None:
         summary["outputs"]["summary"] = written
+    from anklebot_hil.io.catalogue import register_session  # the session catalogue (io/catalogue.py)
+
+    if (why := register_session(closed.get("mcap"))) is not None:
+        console.print(f"[yellow]{why}")
     if not quiet:
         print_summary(summary, console)
     return summary

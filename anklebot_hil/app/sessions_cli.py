@@ -35,8 +35,12 @@ def _print(names: list[str], rows: list[dict]) -> None:
 def list_cmd(
     db: DbOpt = DEFAULT_DB,
     user: Annotated[int | None, typer.Option("--user", metavar="N", help="only this user")] = None,
-    since: Annotated[str | None, typer.Option("--since", metavar="DATE", help="started on/after (UTC)")] = None,
-    flag: Annotated[str | None, typer.Option("--flag", metavar="NAME", help="only sessions that latched it")] = None,
+    since: Annotated[
+        str | None, typer.Option("--since", metavar="DATE", help="started on/after (UTC)")
+    ] = None,
+    flag: Annotated[
+        str | None, typer.Option("--flag", metavar="NAME", help="only sessions that latched it")
+    ] = None,
 ) -> None:
     """Sessions in the catalogue, newest first."""
     from anklebot_hil.io.catalogue import Catalogue, CatalogueError
@@ -45,7 +49,16 @@ def list_cmd(
         rows = Catalogue(db).list(user=user, since=_since(since), flag=flag)
     except CatalogueError as exc:
         _fail(str(exc))
-    names = ["start_utc", "user_id", "experiment", "device", "profile_name", "duration_s", "flags_latched", "path"]
+    names = [
+        "start_utc",
+        "user_id",
+        "experiment",
+        "device",
+        "profile_name",
+        "duration_s",
+        "flags_latched",
+        "path",
+    ]
     _print(names, rows)
     typer.echo(f"{len(rows)} session(s)", err=True)
 
@@ -65,7 +78,9 @@ def query_cmd(sql: Annotated[str, typer.Argument(metavar="SQL")], db: DbOpt = DE
 @sessions_app.command("index")
 def index_cmd(
     directory: Annotated[Path, typer.Argument(metavar="DIR", help="directory of MCAP logs (recursive)")],
-    db: Annotated[Path | None, typer.Option("--db", metavar="PATH", help="default: DIR/sessions.duckdb")] = None,
+    db: Annotated[
+        Path | None, typer.Option("--db", metavar="PATH", help="default: DIR/sessions.duckdb")
+    ] = None,
 ) -> None:
     """Register every MCAP file under DIR (damaged files are listed, not fatal)."""
     from rich.console import Console

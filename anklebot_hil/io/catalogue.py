@@ -171,7 +171,9 @@ def session_row(path: str | Path) -> tuple[dict[str, Any], list[dict]]:
         "note": note,
         "registered_utc": datetime.now(UTC).replace(tzinfo=None),
     }
-    return row, [{"path": str(p), **{k: e[k] for k in ("mode", "estimator", "model", "nrmse", "lag_s")}} for e in est]
+    return row, [
+        {"path": str(p), **{k: e[k] for k in ("mode", "estimator", "model", "nrmse", "lag_s")}} for e in est
+    ]
 
 
 class Catalogue:
@@ -217,7 +219,9 @@ class Catalogue:
             cols = ", ".join(SESSION_COLUMNS)
             marks = ", ".join("?" for _ in SESSION_COLUMNS)
             con.execute(f"INSERT INTO sessions ({cols}) VALUES ({marks})", [row[c] for c in SESSION_COLUMNS])  # noqa: S608
-            est = [[e["path"], e["mode"], e["estimator"], e["model"], e["nrmse"], e["lag_s"]] for e in estimates]
+            est = [
+                [e["path"], e["mode"], e["estimator"], e["model"], e["nrmse"], e["lag_s"]] for e in estimates
+            ]
             if est:
                 con.executemany("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?)", est)
             con.execute("COMMIT")
@@ -229,7 +233,9 @@ class Catalogue:
         self.register(row, est)
         return row
 
-    def index(self, directory: str | Path, progress: Callable[[int, int, Path], None] | None = None) -> IndexResult:
+    def index(
+        self, directory: str | Path, progress: Callable[[int, int, Path], None] | None = None
+    ) -> IndexResult:
         """Register every ``*.mcap`` under ``directory``; damaged files are listed, not fatal."""
         from anklebot_hil.io.mcap_damage import LogError
 
@@ -248,7 +254,9 @@ class Catalogue:
             self.register(row, est)
         return out
 
-    def list(self, user: int | None = None, since: datetime | None = None, flag: str | None = None) -> list[dict]:
+    def list(
+        self, user: int | None = None, since: datetime | None = None, flag: str | None = None
+    ) -> list[dict]:
         """Sessions, newest first, filtered by user, start on/after ``since``, a latched flag name."""
         where, args = [], []
         if user is not None:
