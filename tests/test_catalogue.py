@@ -9,6 +9,7 @@ from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+import orjson
 import pytest
 from typer.testing import CliRunner
 
@@ -22,7 +23,7 @@ from anklebot_hil.io.offline_log import write_records_mcap
 
 @pytest.fixture(scope="module")
 def logdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """27 sessions of 7 s (users 1-3, days 1-27 of March 2026, every 9th with VELOCITY latched) + 3 damaged."""
+    """27 sessions of 7 s (users 1-3, 1-27 March 2026, every 9th with VELOCITY latched) + 3 damaged."""
     d = tmp_path_factory.mktemp("catalogue")
     profile = load_profile()
     res = run_emulated(profile, experiment=1, duration_s=7, seed=1)  # segments > the 2 s metrics drop
@@ -90,7 +91,8 @@ def test_query_reads_estimates(logdir: Path) -> None:
     cat = Catalogue(default_path(logdir))
     cat.index(logdir)
     _, rows = cat.query(
-        "SELECT count(DISTINCT e.path) AS n, bool_and(nrmse >= 0) AS ok FROM estimates e JOIN sessions s USING (path)"
+        "SELECT count(DISTINCT e.path) AS n, bool_and(nrmse >= 0) AS ok"
+        " FROM estimates e JOIN sessions s USING (path)"
     )
     assert rows == [{"n": 27, "ok": True}]
     r = CliRunner().invoke(
@@ -108,15 +110,24 @@ def test_query_reads_estimates(logdir: Path) -> None:
     assert r.exit_code != 0 and "query:" in r.output and "Traceback" not in r.output
 
 
-def test_a_demo_registers_itself(tmp_path: Path) -> None:
-    r = CliRunner().invoke(app, ["demo", "--duration", "0.5", "--output", str(tmp_path), "--user", "2"])
-    assert r.exit_code == 0, r.output
-    rows = Catalogue(default_path(tmp_path)).list(user=2)
-    assert len(rows) == 1 and rows[0]["path"] == str(next(tmp_path.glob("*.mcap")).resolve())
-    assert rows[0]["cycles"] == 1000
+def test_a_demo_registers_itself_and_keeps_its_own_summary(tmp_path: Path) -> None:
+    for user in (2, 3):
+        r = CliRunner().invoke(
+            app, ["demo", "--duration", "0.5", "--output", str(tmp_path), "--user", str(user)]
+        )
+        assert r.exit_code == 0, r.output
+    rows = Catalogue(default_path(tmp_path)).list()
+    logs = sorted(tmp_path.glob("*.mcap"))
+    assert len(logs) == 2 and sorted(r["path"] for r in rows) == [str(p.resolve()) for p in logs]
+    assert [r["user_id"] for r in Catalogue(default_path(tmp_path)).list(user=2)] == [2]
+    assert all(r["cycles"] == 1000 for r in rows)
+    summaries = {p: orjson.loads(p.with_suffix(".summary.json").read_bytes()) for p in logs}  # one each
+    assert sorted(s["user"] for s in summaries.values()) == [2, 3]
+    latest = orjson.loads((tmp_path / "summary.json").read_bytes())
+    assert latest["user"] == 3  # summary.json: a copy of the latest session's
 
 
-HOLD = "import duckdb, sys; c = duckdb.connect(sys.argv[1]); print('held', flush=True); sys.stdin.read(); c.close()"
+HOLD = "import duckdb, sys; c = duckdb.connect(sys.argv[1]); print('held', flush=True); sys.stdin.read()"
 
 
 def test_second_writer_waits_or_says_locked(logdir: Path, tmp_path: Path) -> None:

@@ -119,7 +119,7 @@ def run_demo(
         for k in ("mcap_stats", "zenoh", "error"):
             if k in closed:
                 summary[k] = closed[k]
-        write_summary(output, summary, console)
+        write_summary(output, summary, console, closed.get("mcap"))
         console.print(f"stopped by {interrupted}; outputs closed: {summary['outputs']}")
         return summary
     summary = result.summary
@@ -128,7 +128,7 @@ def run_demo(
         summary["error"] = closed["error"]
     if "zenoh" in closed:
         summary["zenoh"] = closed["zenoh"]
-    written = write_summary(output, summary, console)
+    written = write_summary(output, summary, console, closed.get("mcap"))
     if written is not None:
         summary["outputs"]["summary"] = written
     from anklebot_hil.io.catalogue import register_session  # the session catalogue (io/catalogue.py)
@@ -140,17 +140,22 @@ def run_demo(
     return summary
 
 
-def write_summary(output: Path, summary: dict, console: Console) -> str | None:
-    """``output/summary.json``, written atomically (:func:`~anklebot_hil.io.atomic.write_atomic`).
+def write_summary(output: Path, summary: dict, console: Console, mcap: str | None = None) -> str | None:
+    """``<mcap stem>.summary.json`` beside the session's log and ``output/summary.json`` (a copy of the
+    latest session's, for compatibility), written atomically (:func:`~anklebot_hil.io.atomic.write_atomic`).
 
     A write that fails (disk full, I/O error) is ``LOG_WRITE_FAILED``, as for the MCAP log: one line on
     the console and in the summary's ``error`` (the demo exits 5, docs/shutdown-and-errors.md), the
     previous file left as it was, and the summary still returned (``--json`` prints it). Returns the
-    path written, or None.
+    per-session path (``summary.json`` without a log), or None.
     """
-    path = output / "summary.json"
+    paths = [Path(mcap).with_suffix(".summary.json")] if mcap else []
+    paths.append(output / "summary.json")
+    path = paths[0]
     try:
-        write_atomic(path, orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY))
+        data = orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)
+        for path in paths:
+            write_atomic(path, data)
     except OSError as exc:
         why = os_error_text(exc)
         msg = f"LOG_WRITE_FAILED: summary {path} not written ({why}); any previous one is unchanged"
@@ -158,7 +163,7 @@ def write_summary(output: Path, summary: dict, console: Console) -> str | None:
         summary["error"] = f"{summary['error']}; {msg}" if "error" in summary else msg
         summary["summary_write_failed"] = why
         return None
-    return str(path)
+    return str(paths[0])
 
 
 def print_summary(s: dict, console: Console) -> None:

@@ -132,6 +132,7 @@ class Run:
     fw: object
     source: object
     mcap: str | None = None
+    catalogue_warning: str | None = None  # why the session is not in the catalogue, if it is not
     stopped: str = ""  # names of the stop-level flags that aborted the run ("" = none)
     cleared: bool = True
     wall_s: float = 0.0
@@ -259,6 +260,9 @@ def run_session(
         daemon.close()
         res = outputs.close()
         run.mcap = res.get("mcap")
+        from anklebot_hil.io.catalogue import register_session  # the session catalogue, beside the logs
+
+        run.catalogue_warning = register_session(run.mcap)
         for b in (d_bus, f_bus, d_sim, f_sim):
             b.shutdown()
     return run
