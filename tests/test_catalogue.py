@@ -64,15 +64,15 @@ def test_index_registers_27_and_lists_3_damaged(logdir: Path) -> None:
 def test_list_filters_by_user_since_and_flag(logdir: Path) -> None:
     cat = Catalogue(default_path(logdir))
     cat.index(logdir)
-    assert len(cat.list()) == 27
-    u2 = cat.list(user=2)
+    assert len(cat.find()) == 27
+    u2 = cat.find(user=2)
     assert len(u2) == 9 and {r["user_id"] for r in u2} == {2}
-    since = cat.list(since=datetime.fromisoformat("2026-03-25T00:00:00+00:00"))
+    since = cat.find(since=datetime.fromisoformat("2026-03-25T00:00:00+00:00"))
     assert sorted(Path(r["path"]).name for r in since) == ["s24.mcap", "s25.mcap", "s26.mcap"]
-    vel = cat.list(flag="VELOCITY")
+    vel = cat.find(flag="VELOCITY")
     assert sorted(Path(r["path"]).name for r in vel) == ["s00.mcap", "s09.mcap", "s18.mcap"]
     assert all(r["flags_latched"] == ["VELOCITY"] for r in vel)
-    row = cat.list(user=1)[-1]
+    row = cat.find(user=1)[-1]
     assert row["profile_name"] == "anklebot" and len(row["profile_sha256"]) == 64
     assert row["cycles"] == 14000 and row["duration_s"] == pytest.approx(13999 * 5e-4)
     assert row["size_bytes"] == Path(row["path"]).stat().st_size and row["experiment"] == 1
@@ -116,10 +116,10 @@ def test_a_demo_registers_itself_and_keeps_its_own_summary(tmp_path: Path) -> No
             app, ["demo", "--duration", "0.5", "--output", str(tmp_path), "--user", str(user)]
         )
         assert r.exit_code == 0, r.output
-    rows = Catalogue(default_path(tmp_path)).list()
+    rows = Catalogue(default_path(tmp_path)).find()
     logs = sorted(tmp_path.glob("*.mcap"))
     assert len(logs) == 2 and sorted(r["path"] for r in rows) == [str(p.resolve()) for p in logs]
-    assert [r["user_id"] for r in Catalogue(default_path(tmp_path)).list(user=2)] == [2]
+    assert [r["user_id"] for r in Catalogue(default_path(tmp_path)).find(user=2)] == [2]
     assert all(r["cycles"] == 1000 for r in rows)
     summaries = {p: orjson.loads(p.with_suffix(".summary.json").read_bytes()) for p in logs}  # one each
     assert sorted(s["user"] for s in summaries.values()) == [2, 3]
@@ -144,5 +144,5 @@ def test_second_writer_waits_or_says_locked(logdir: Path, tmp_path: Path) -> Non
         holder.stdin.close()  # the other writer finishes
         holder.wait(30)
     Catalogue(db, timeout_s=30).register_file(logdir / "s01.mcap")
-    assert len(Catalogue(db).list()) == 1
-    assert np.isfinite(Catalogue(db).list()[0]["duration_s"])
+    assert len(Catalogue(db).find()) == 1
+    assert np.isfinite(Catalogue(db).find()[0]["duration_s"])

@@ -46,7 +46,7 @@ def list_cmd(
     from anklebot_hil.io.catalogue import Catalogue, CatalogueError
 
     try:
-        rows = Catalogue(db).list(user=user, since=_since(since), flag=flag)
+        rows = Catalogue(db).find(user=user, since=_since(since), flag=flag)
     except CatalogueError as exc:
         _fail(str(exc))
     names = [

@@ -254,11 +254,12 @@ class Catalogue:
             self.register(row, est)
         return out
 
-    def list(
+    def find(
         self, user: int | None = None, since: datetime | None = None, flag: str | None = None
     ) -> list[dict]:
         """Sessions, newest first, filtered by user, start on/after ``since``, a latched flag name."""
-        where, args = [], []
+        where: list[str] = []
+        args: list[Any] = []
         if user is not None:
             where.append("user_id = ?")
             args.append(user)
