@@ -50,7 +50,7 @@ def test_file_size_limit_stops_the_log_not_the_loop(tmp_path: Path) -> None:
     info = read_session_info(path)
     assert not info.complete and info.error is not None  # unfinished: what was flushed is there
     rep = recover(path, tmp_path / "recovered.mcap")
-    n = rep.messages["/state"]
+    n = rep.rows
     assert 0 < n < 4000
     got = read_session_info(tmp_path / "recovered.mcap")
     assert got.complete and [m["cycle"] for m in got.topics["/state"]] == list(range(n))

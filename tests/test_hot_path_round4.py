@@ -10,7 +10,6 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 
 from anklebot_hil.app.session import run_emulated
 from anklebot_hil.core.experiments import get_experiment
@@ -20,6 +19,7 @@ from anklebot_hil.device.inproc_bus import inproc_pair
 from anklebot_hil.device.profile import Mode, load_profile
 from anklebot_hil.evaluation.metrics import xcorr_lag, xcorr_lags
 from anklebot_hil.evaluation.summary import estimator_table, figures_from_records
+from anklebot_hil.io.mcap_recover import read_session_info
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.observers import default_observers
 
@@ -193,6 +193,5 @@ def test_a_deferred_attach_logs_the_rows_written_before_the_io_process_was_up(tm
         out.ring.commit()
     res = out.close()  # completes the attach, then finishes the log
     assert "error" not in res and daemon.log_health is not None
-    with open(res["mcap"], "rb") as f:
-        cycles = [m.sequence for _, ch, m in make_reader(f).iter_messages(topics=["/state"])]
+    cycles = [m["cycle"] for m in read_session_info(res["mcap"]).topics["/state"]]
     assert cycles == list(range(500))

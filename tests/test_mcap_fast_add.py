@@ -12,8 +12,9 @@ from mcap.writer import CompressionType, Writer
 from test_mcap_logger import DT, fill, metadata
 
 from anklebot_hil.core.record import RecordRing
+from anklebot_hil.io.mcap_columns import RECORDS_TOPIC, decode_rows
 from anklebot_hil.io.mcap_fast_add import fast_add_message
-from anklebot_hil.io.mcap_log import McapLogger
+from anklebot_hil.io.mcap_log import ROWS_PER_SLICE, McapLogger
 from anklebot_hil.io.mcap_packed_index import pack_chunk_indexes
 
 
@@ -70,6 +71,6 @@ def test_session_logger_uses_it(tmp_path: Path) -> None:
     logger.drain()
     path = logger.close()
     with open(path, "rb") as f:
-        msgs = list(make_reader(f).iter_messages(topics=["/state"]))
-    assert len(msgs) == 500
-    assert [m.log_time for _, _, m in msgs][:2] == [0, round(DT * 1e9)]
+        msgs = list(make_reader(f).iter_messages(topics=[RECORDS_TOPIC]))
+    assert sum(len(decode_rows(m.data)) for _, _, m in msgs) == 500  # blocks of ROWS_PER_SLICE cycles
+    assert [m.log_time for _, _, m in msgs][:2] == [0, round(ROWS_PER_SLICE * DT * 1e9)]

@@ -15,7 +15,8 @@ from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 from test_mcap_logger import DT, fill, metadata
 
-from anklebot_hil.core.record import RecordRing
+from anklebot_hil.core.record import COL, RecordRing
+from anklebot_hil.io.mcap_columns import RECORDS_TOPIC, decode_rows
 from anklebot_hil.io.mcap_log import McapLogger
 from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
 
@@ -92,7 +93,7 @@ def test_session_logger_packs_its_writer(tmp_path: Path) -> None:
     index.spill_at = 4096  # the default 64 KiB is ~400 chunks
     for k in range(3000):
         fill(ring, k, truth=True)
-        if k % 500 == 0:
+        if k % 10 == 0:  # blocks of 10 cycles (~3 kB): a few per 8 KiB chunk
             logger.drain()
     logger.drain()
     assert index.nbytes > index.in_memory  # spilled to disk during the session
@@ -104,8 +105,8 @@ def test_session_logger_packs_its_writer(tmp_path: Path) -> None:
         s = r.get_summary()
         assert s is not None and s.statistics is not None and s.statistics.chunk_count > 20
         assert len(s.chunk_indexes) == s.statistics.chunk_count
-        last = max(m.log_time for _, _, m in r.iter_messages(topics=["/state"]))
-    assert last == round(2999 * DT * 1e9)
+        blocks = [decode_rows(m.data) for _, _, m in r.iter_messages(topics=[RECORDS_TOPIC])]
+    assert blocks[-1][-1, COL["t_s"]] == 2999 * DT and sum(map(len, blocks)) == 3000
 
 
 def test_writer_of_another_layout_is_left_alone() -> None:

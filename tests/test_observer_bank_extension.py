@@ -12,7 +12,6 @@ import numpy as np
 import orjson
 import pytest
 import zenoh
-from mcap.reader import make_reader
 from pydantic import BaseModel, ConfigDict, Field
 
 from anklebot_hil.app.session import run_emulated, virtual_buses
@@ -21,6 +20,7 @@ from anklebot_hil.core.record import BASE_FIELDS, COL, record_fields
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.evaluation.replay import replay_file
 from anklebot_hil.io.mcap_log import build_session_metadata
+from anklebot_hil.io.mcap_recover import read_session_info
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.schema import build_schemas
@@ -116,15 +116,14 @@ def test_a_fifth_observer_is_everywhere(zero: None, tmp_path: Path) -> None:
     )
 
     # MCAP /estimates: the channel's own schema has the columns, every message validates
-    with open(mcap, "rb") as fh:
-        n = 0
-        for schema, _channel, message in make_reader(fh).iter_messages(topics=["/estimates"]):
-            v = jsonschema.Draft202012Validator(orjson.loads(schema.data))
-            msg = orjson.loads(message.data)
-            if n < 50:
-                v.validate(msg)
-            assert msg["est_zero_int_nm"] == 0.0 and msg["est_zero_act_nm"] == 0.0
-            n += 1
+    info = read_session_info(mcap, topics={"/estimates"})
+    n = 0
+    v = jsonschema.Draft202012Validator(info.schemas["/estimates"])
+    for msg in info.topics["/estimates"]:
+        if n < 50:
+            v.validate(msg)
+        assert msg["est_zero_int_nm"] == 0.0 and msg["est_zero_act_nm"] == 0.0
+        n += 1
     assert n == len(rec)
 
     # Zenoh estimates stream, valid against the (live) estimates_batch schema
