@@ -257,6 +257,7 @@ def check_log(out: Path, res: Outcome) -> list[str]:
     """The MCAP is finished and indexed, complete up to its last cycle, and the motor ramped to zero."""
     from mcap.reader import make_reader
 
+    from anklebot_hil.io.mcap_columns import RECORDS_TOPIC, decode_rows
     from anklebot_hil.io.mcap_recover import read_session_info
 
     files = sorted(out.glob("*.mcap"))
@@ -272,16 +273,16 @@ def check_log(out: Path, res: Outcome) -> list[str]:
         summary = make_reader(fh).get_summary()
     if summary is None or summary.statistics is None:
         return ["MCAP has no summary/index"]
-    counts = {
-        c.topic: summary.statistics.channel_message_counts.get(i, 0) for i, c in summary.channels.items()
-    }
     state = info.topics.get("/state", [])
     cycles = [m["cycle"] for m in state]
     if cycles != list(range(len(cycles))):
         problems.append("/state cycles not contiguous")
-    for topic in ("/state", "/commands", "/estimates"):
-        if counts.get(topic) != len(cycles):
-            problems.append(f"{topic}: {counts.get(topic)} indexed vs {len(cycles)} cycles")
+    with open(files[0], "rb") as fh:  # every cycle reachable through the index (/records blocks)
+        indexed = sum(
+            len(decode_rows(m.data)) for _, _, m in make_reader(fh).iter_messages(topics=[RECORDS_TOPIC])
+        )
+    if indexed != len(cycles):
+        problems.append(f"/records: {indexed} cycles indexed vs {len(cycles)} read")
     if res.kind == "demo" and res.stdout.strip():
         rows = json.loads(res.stdout).get("mcap_stats", {}).get("rows")
         if rows != len(cycles):

@@ -391,7 +391,7 @@ def test_foxglove_channels_and_schemas_match_the_mcap_and_messages_arrive(
     from anklebot_hil.io.mcap_log import McapLogger
 
     meta = {"friction_feedforward": "on", "gravity_feedforward": "on"}
-    logger = McapLogger(stack["ring"], tmp_path, DEVICE, meta).start()
+    logger = McapLogger(stack["ring"], tmp_path, DEVICE, meta, layout="json").start()  # per-cycle schemas
     time.sleep(0.5)
     path = logger.close()
     with open(path, "rb") as f:
