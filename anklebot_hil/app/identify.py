@@ -9,6 +9,7 @@ what the daemon sees (encoder angle, motor current, its own commands); the emula
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -132,7 +133,6 @@ class Run:
     fw: object
     source: object
     mcap: str | None = None
-    catalogue_warning: str | None = None  # why the session is not in the catalogue, if it is not
     stopped: str = ""  # names of the stop-level flags that aborted the run ("" = none)
     cleared: bool = True
     wall_s: float = 0.0
@@ -262,7 +262,8 @@ def run_session(
         run.mcap = res.get("mcap")
         from anklebot_hil.io.catalogue import register_session  # the session catalogue, beside the logs
 
-        run.catalogue_warning = register_session(run.mcap)
+        if (why := register_session(run.mcap)) is not None:
+            logging.getLogger("anklebot_hil").warning("%s", why)
         for b in (d_bus, f_bus, d_sim, f_sim):
             b.shutdown()
     return run
