@@ -105,5 +105,5 @@ def index_cmd(
         except CatalogueError as exc:
             _fail(str(exc))
     for f, why in res.damaged:
-        typer.echo(f"damaged: {f}: {why}")
+        typer.echo(f"damaged: {why}" if why.startswith(str(f)) else f"damaged: {f}: {why}")
     typer.echo(f"{len(res.registered)} session(s) registered in {target}, {len(res.damaged)} damaged file(s)")

@@ -114,9 +114,13 @@ def _segments(records: np.ndarray) -> list[dict]:
 
 
 def _mode_int(records: np.ndarray, col: str) -> int | None:
+    """The most frequent integer value of a column (None if it has none)."""
     v = records[:, COL[col]]
-    v = v[np.isfinite(v)]
-    return int(np.bincount(v.astype(np.int64) - int(v.min())).argmax() + int(v.min())) if len(v) else None
+    v = v[np.isfinite(v) & (np.abs(v) < 2**31)]
+    if not len(v):
+        return None
+    values, counts = np.unique(v.astype(np.int64), return_counts=True)
+    return int(values[counts.argmax()])
 
 
 def _start(md: dict[str, str], path: Path) -> datetime:

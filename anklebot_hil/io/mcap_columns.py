@@ -44,8 +44,15 @@ def schema_data(fields: Sequence[str], kind: str) -> bytes:
 
 
 def schema_fields(data: bytes) -> tuple[str, list[str]]:
-    doc = orjson.loads(data)
-    return str(doc["kind"]), [str(f) for f in doc["fields"]]
+    """(kind, fields) of a schema record; :class:`ColumnsError` for a codec this reader does not know."""
+    try:
+        doc = orjson.loads(data)
+        kind, fields, codec = str(doc["kind"]), [str(f) for f in doc["fields"]], doc.get("codec")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ColumnsError(f"columns schema undecodable: {exc}") from None
+    if codec != CODEC:
+        raise ColumnsError(f"columns codec {codec!r} unknown (this reader decodes {CODEC!r})")
+    return kind, fields
 
 
 def _pack(cols: np.ndarray) -> bytes:

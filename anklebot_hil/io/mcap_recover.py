@@ -132,7 +132,11 @@ def read_session_info(
                     info.schemas[rec.topic] = orjson.loads(sch.data)
                 elif sch is not None and sch.encoding == SCHEMA_ENCODING and rec.topic == RECORDS_TOPIC:
                     info.columnar = True
-                    row_fields = schema_fields(sch.data)[1]
+                    try:
+                        row_fields = schema_fields(sch.data)[1]
+                    except ColumnsError as exc:  # every block then fails its column count: said below
+                        row_fields = []
+                        info.error = f"{rec.topic}: {exc}"
             elif isinstance(rec, Message):
                 ch = channels.get(rec.channel_id)
                 if ch is None:
