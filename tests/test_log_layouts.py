@@ -15,6 +15,14 @@ from anklebot_hil.device.profile import load_profile
 from anklebot_hil.evaluation.analyze import load_session
 from anklebot_hil.evaluation.export import export_session
 from anklebot_hil.evaluation.replay import replay_file
+from anklebot_hil.io.mcap_columns import (
+    ColumnsError,
+    decode_can,
+    decode_rows,
+    encode_can,
+    encode_rows,
+    schema_fields,
+)
 from anklebot_hil.io.mcap_log import build_session_metadata
 from anklebot_hil.io.mcap_recover import load_records, read_session_info, recover
 from anklebot_hil.io.outputs import Outputs
@@ -74,3 +82,21 @@ def test_replay_export_analyze_recover_read_both_layouts(
     rep = recover(path, tmp_path / "r.mcap")
     assert rep.rows == len(rec) and rep.complete
     assert records_digest(load_records(tmp_path / "r.mcap")) == records_digest(rec)
+
+
+def test_codec_is_bit_exact_and_refuses_damage() -> None:
+    rng = np.random.default_rng(3)
+    rows = rng.normal(size=(200, 36))
+    rows[:, 0] = np.arange(200)
+    rows[5, 3], rows[6, 3], rows[7, 3] = np.nan, np.inf, -0.0
+    rows[8, 4] = np.frombuffer(np.uint64(0x7FF8DEADBEEF0001).tobytes(), np.float64)[0]  # a NaN payload
+    data = encode_rows(rows)
+    assert decode_rows(data).tobytes() == rows.tobytes()
+    with pytest.raises(ColumnsError, match="bad header or length"):
+        decode_rows(data[:-1])
+    frames = [(0.0005, 0x181, b"\x01\x02\x03"), (0.0005, 0x7FF, b""), (0.001, 0x201, bytes(range(8)))]
+    assert decode_can(encode_can(frames)) == frames
+    with pytest.raises(ColumnsError):
+        decode_can(encode_can(frames)[:-2])
+    with pytest.raises(ColumnsError, match="codec"):
+        schema_fields(b'{"kind": "records", "fields": ["cycle"], "codec": "something else"}')
