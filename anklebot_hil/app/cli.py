@@ -41,6 +41,10 @@ from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (
 
 app.add_typer(identify_app, name="identify")
 
+from anklebot_hil.app.sessions_cli import sessions_app  # noqa: E402 - sub-app (issue 39)
+
+app.add_typer(sessions_app, name="sessions")
+
 
 @contextmanager
 def _bars(*columns: Any) -> Iterator[Any]:
@@ -736,7 +740,7 @@ def recover(
         rep = recover_file(file, out)
     except LogError as exc:
         _fail(f"recover: {exc}")
-    n = rep.messages.get("/state", 0)
+    n = rep.rows
     if n == 0:
         out.unlink(missing_ok=True)
         _fail(f"recover: {file}: no usable cycles on /state" + (f" ({rep.error})" if rep.error else ""))

@@ -9,6 +9,7 @@ what the daemon sees (encoder angle, motor current, its own commands); the emula
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -262,6 +263,10 @@ def run_session(
         daemon.close()
         res = outputs.close()
         run.mcap = res.get("mcap")
+        from anklebot_hil.io.catalogue import register_session  # the session catalogue, beside the logs
+
+        if (why := register_session(run.mcap)) is not None:
+            logging.getLogger("anklebot_hil").warning("%s", why)
         for b in (d_bus, f_bus, d_sim, f_sim):
             b.shutdown()
     return run
