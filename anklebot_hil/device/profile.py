@@ -11,8 +11,9 @@ from enum import IntEnum
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from anklebot_hil.device import hardware
 from anklebot_hil.device.resources import DEFAULT_PROFILE
 
 
@@ -176,6 +177,16 @@ class Can(_Strict):
     fd: bool = False
     data_bitrate: int = Field(default=5_000_000, gt=0, le=8_000_000)
     max_bus_load: float = Field(default=0.80, gt=0, le=1.0)
+    #: the hardware implementation (device/hardware.py): "dbc" = the anklebot firmware's frames
+    protocol: str = "dbc"
+
+    @field_validator("protocol")
+    @classmethod
+    def _known_protocol(cls, v: str) -> str:
+        try:
+            return hardware.check_name(v)
+        except hardware.UnknownHardware as exc:
+            raise ValueError(str(exc)) from None
 
 
 class Profile(_Strict):

@@ -120,11 +120,6 @@ class EncodeFailed(ProtocolError):
     """A value that cannot be put on the wire (NaN, inf, out of range, unknown signal)."""
 
 
-def seq_delta(prev: int, new: int) -> int:
-    """Rolling uint8 sequence step ``(new - prev) mod 256``: 1 = next, 0 = repeat/stale, >1 = gap."""
-    return (new - prev) & 0xFF
-
-
 def counts_to_rad(counts: int) -> float:
     """ENCODER.angle_counts to radians (before the profile's zero offset)."""
     return counts * (2.0 * math.pi / COUNTS_PER_REV)

@@ -1,17 +1,17 @@
 """The fixed-rate daemon cycle (paper Fig. 2): receive, sense, schedule, estimate, control, supervise,
 send, record.
 
-Imperative shell around the pure core (controller, observer bank, supervisor). Frame freshness lives
-in :mod:`anklebot_hil.loop.frames`, unit conversion in :mod:`anklebot_hil.device.units` (shared with
-the emulator), the observers in :mod:`anklebot_hil.observers.bank`. The hot path allocates nothing
-heavy, does no I/O besides CAN, no logging and no JSON: each cycle's record goes into a preallocated
+Imperative shell around the pure core (controller, observer bank, supervisor). The robot is a
+:class:`~anklebot_hil.device.hardware.Hardware` (``read`` / ``write`` / a lifecycle), the
+implementation the profile's ``[can] protocol`` names: the cycle never sees a frame. The observers are
+in :mod:`anklebot_hil.observers.bank`. The hot path allocates nothing heavy, does no I/O besides the
+hardware's, no logging and no JSON: each cycle's record goes into a preallocated
 :class:`~anklebot_hil.core.record.RecordRing` that the I/O process (MCAP logger, Zenoh publisher)
 reads through shared memory.
 """
 
 from __future__ import annotations
 
-import errno
 import struct
 import time
 from collections.abc import Callable
@@ -25,25 +25,18 @@ from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.core.timing import LoopTiming
-from anklebot_hil.device.profile import Mode, Profile
-from anklebot_hil.device.protocol import (
-    EncodeFailed,
-    FaultBit,
-    MalformedFrame,
-    MessagePool,
-    Protocol,
-)
-from anklebot_hil.device.units import Units
-from anklebot_hil.loop import param_log
-from anklebot_hil.loop.commands import CommandInbox, reply
-from anklebot_hil.loop.frames import (
+from anklebot_hil.device.frames import (  # re-exported (CAN_ERR_*: SocketCAN error classes)
     CAN_ERR_BUSOFF,
     CAN_ERR_RESTARTED,
     SENSORS,
     UPTIME_WRAP_S,
     FrameCounters,
-    Freshness,
 )
+from anklebot_hil.device.hardware import Hardware, HardwareSetup, HwState
+from anklebot_hil.device.hardware import build as build_hardware
+from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.loop import param_log
+from anklebot_hil.loop.commands import CommandInbox, reply
 from anklebot_hil.observers import ObserverParams, bank
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor
 
@@ -51,7 +44,8 @@ __all__ = ["CAN_ERR_BUSOFF", "CAN_ERR_RESTARTED", "SENSORS", "UPTIME_WRAP_S", "D
 
 
 class CanLog(TypingProtocol):
-    """Where raw frames go for the log (``mcap_log.CanFrameLog`` or ``shm.SharedCanLog``)."""
+    """Where raw frames go for the log (``mcap_log.CanFrameLog`` or ``shm.SharedCanLog``), for the
+    hardware implementations that have frames (:class:`~anklebot_hil.device.hardware.HardwareSetup`)."""
 
     def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None: ...
 
@@ -65,13 +59,10 @@ class SimLink(TypingProtocol):
     """
 
     def truth_sample(self) -> tuple[float, float, float, float]:
-        """``(theta, dtheta, tau_int, tau_a)`` of the plant now (what SIM_TRUTH_A/B carry)."""
+        """``(theta, dtheta, tau_int, tau_a)`` of the plant now (what the sim bus would carry)."""
         ...
 
     def display(self, theta_ref: float, mode: int) -> None: ...
-
-
-NAN = float("nan")
 
 
 class CommandSource(TypingProtocol):
@@ -88,12 +79,17 @@ class CommandSource(TypingProtocol):
 
 
 class Daemon:
-    """One daemon instance: owns the buses' use, the controller, observers and supervisor."""
+    """One daemon instance: owns the hardware's use, the controller, observers and supervisor.
+
+    ``hardware``: the robot, if built by the caller; else the profile's ``[can] protocol`` built on
+    ``bus`` (and ``sim_bus``, ``can_log``; ``protocol`` is the ``dbc`` implementation's loaded DBC).
+    ``sim_link`` (an in-process emulator's truth and display) is used when there is no ``sim_bus``.
+    """
 
     def __init__(
         self,
         profile: Profile,
-        bus: can.BusABC,
+        bus: can.BusABC | None,
         *,
         rate_hz: float = 2000.0,
         sim_bus: can.BusABC | None = None,
@@ -105,82 +101,49 @@ class Daemon:
         observer_params: dict[str, Any] | ObserverParams | None = None,
         safety: dict[str, Any] | SafetyConfig | None = None,
         ring: RecordRing | None = None,
-        protocol: Protocol | None = None,
+        protocol: Any = None,
         can_log: CanLog | None = None,
         sim_link: SimLink | None = None,
         realtime: bool = False,
         inbox: CommandInbox | None = None,
         command_source: CommandSource | None = None,
+        hardware: Hardware | None = None,
     ) -> None:
         self.profile = profile
         self.command_source = command_source
         self.bus = bus
-        self.sim_bus = sim_bus
-        self.sim_link = sim_link
+        self.sim_link = sim_link if sim_bus is None else None
         self.inbox = inbox
         self.rate_hz = rate_hz
         self.ts = 1.0 / rate_hz
-        self.proto = protocol or Protocol()
+        if hardware is None:
+            opts = {"protocol": protocol} if protocol is not None else None
+            hardware = build_hardware(HardwareSetup(profile, bus, rate_hz, sim_bus, can_log, opts))
+        self.hw = hardware
+        self.sensors = hardware.sensors
         self.ring = ring or RecordRing()
         self.timing = LoopTiming(self.ts, realtime=realtime)
-        self.counters = FrameCounters()
-        self.can_log = can_log  # raw frames for the MCAP log (O(1) per frame, never blocks)
+        self.counters: FrameCounters = self.sensors.counters
         self.ctrl = ImpedanceController(profile)
         self.vel = VelocityFilter(self.ts, profile.encoder.velocity_cutoff_hz)
         self.obs_params = ObserverParams.model_validate(observer_params or {})
         self.supervisor = Supervisor(profile, self.ts, SafetyConfig.model_validate(safety or {}))
         self.sinp = self.supervisor.input
         self.ramp = ShutdownRamp(self.ts, self.supervisor.config.shutdown_ramp_s)
-        self.units = Units.of(profile)  # counts -> rad, A -> N m, N -> N m (the emulator writes the inverse)
         self._ramp_s = ramp_s
-        # sensor state
-        self.freshness = Freshness(self.counters)
-        self._slots = self.freshness.slots
-        self.theta = 0.0
+        # sensor state (the hardware's Sensors; the velocity filter's output)
+        self._slots = self.sensors.slots
         self.dtheta = 0.0
-        self.current_a = 0.0
-        self.motor_enabled_fw = False
-        self.fw_estop = False
-        self.fw_watchdog = False
-        self.lc_force = 0.0
-        self.lc_saturated = False
-        self.fw_status_word = 0
-        self.fw_state = 0
-        self.fw_uptime = -1
-        self.fw_status_age = 0
-        self.fw_reboots = 0
-        self.truth = [NAN, NAN, NAN, NAN]
         # command state
         self.cycle_no = 0
-        self.cmd_seq = 0
         self.tau_cmd = 0.0
         self.enable_requested = True
-        self.reset_pending = False
+        hardware.lifecycle.activate()  # the motor enable is requested from the start
         self.mode_override: Mode | None = None
         self.t_now = 0.0
         self._t_start = time.monotonic()
         self.bus_load: dict | None = None  # set by the shell after the start-up bus-load check
         self._last_t: float | None = None
-        self._hb_every = max(1, int(round(rate_hz / 10.0)))
-        self._hb_counter = 0
-        p = self.proto
-        self._id_cmd, self._pack_cmd = p.id.MOTOR_CMD, p.packer("MOTOR_CMD")
-        self._id_hb, self._pack_hb = p.id.DAEMON_HEARTBEAT, p.packer("DAEMON_HEARTBEAT")
-        self._id_disp, self._pack_disp = p.id.SIM_DISPLAY, p.packer("SIM_DISPLAY")
-        self._tx_pool = MessagePool(  # 4 reused can.Message per sent frame type
-            {fid: p.lengths[p.names[fid]] for fid in (self._id_cmd, self._id_hb, self._id_disp)}
-        )
-        self._decoders = {
-            self.proto.id.ENCODER: self._on_encoder,
-            self.proto.id.MOTOR_CURRENT: self._on_current,
-            self.proto.id.LOAD_CELL: self._on_load_cell,
-            self.proto.id.FW_STATUS: self._on_status,
-            self.proto.id.FW_HEARTBEAT: self._on_fw_heartbeat,
-        }
-        self._sim_decoders = {
-            self.proto.id.SIM_TRUTH_A: self._on_truth_a,
-            self.proto.id.SIM_TRUTH_B: self._on_truth_b,
-        }
         # work too slow for the loop (DAREs) is staged on a helper thread and swapped in by the loop
         self._staging = ThreadPoolExecutor(max_workers=1, thread_name_prefix="daemon-staging")
         self._staged: Future | None = None
@@ -267,16 +230,18 @@ class Daemon:
             names = ", ".join(self.supervisor.flag_names(latched))
             return False, f"stop-level faults latched ({names}): send reset_faults first"
         self.enable_requested = True
+        self.hw.lifecycle.activate()
         return True, "motor enable requested"
 
     def disable_motor(self) -> tuple[bool, str]:
         self.enable_requested = False
+        self.hw.lifecycle.deactivate()
         return True, "motor disabled"
 
     def reset_faults(self) -> tuple[bool, str]:
         ok, why = self.supervisor.request_reset()
         if ok:
-            self.reset_pending = True  # MOTOR_CMD.reset_faults goes out once, for the firmware's latches
+            self.hw.lifecycle.reset()  # the device clears its own latches (one reset command)
         return ok, why
 
     def set_observer_param(self, observer: str, param: str, value: float) -> tuple[bool, str]:
@@ -339,22 +304,11 @@ class Daemon:
     def wait_for_firmware(
         self, timeout_s: float, poll_s: float = 0.001, stop: Callable[[], bool] | None = None
     ) -> bool:
-        """Before the loop starts: drain the bus until every sensor frame type has arrived (handshake).
-
-        Freshness ages restart from zero afterwards, so a slow firmware boot is not a missing frame.
+        """Before the loop starts: configure the hardware (:meth:`Hardware.configure`: until every sensor
+        has reported; its ages restart afterwards, so a slow firmware boot is not a missing frame).
         ``stop()`` true (SIGTERM during the wait) gives up at once (returns False).
         """
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and not (stop is not None and stop()):
-            self._drain(self.bus, self._decoders, 0.0)
-            if self.sim_bus is not None:
-                self._drain(self.sim_bus, self._sim_decoders, 0.0)
-            if self.freshness.all_seen():
-                self.freshness.restart_ages()
-                self.fw_status_age = 0
-                return True
-            time.sleep(poll_s)
-        return False
+        return self.hw.configure(timeout_s, poll_s, stop)
 
     def begin_shutdown(self) -> None:
         """SIGTERM: ramp the torque to zero, then disable the motor (see :class:`ShutdownRamp`)."""
@@ -395,10 +349,11 @@ class Daemon:
             "motor_enable_requested": self.enable_requested,
             "motor_enabled": bool(dec.motor_enable and self.enable_requested and self.running),
             "firmware": {
-                "state": self.fw_state,
-                "fault_word": self.fw_status_word,
-                "reboots": self.fw_reboots,
+                "state": self.sensors.state,
+                "fault_word": self.sensors.fault_word,
+                "reboots": self.sensors.reboots,
             },
+            "hardware": {"protocol": self.hw.name, "state": self.hw.lifecycle.state.name.lower()},
             "safety": {
                 "flags": sup.flag_names(dec.flags),
                 "severity": dec.severity,
@@ -415,109 +370,6 @@ class Daemon:
             "observers": [o.describe() for o in self.observers],
         }
 
-    # ----------------------------------------------------------------- frame handlers
-    def _fresh(self, name: str, seq: int) -> bool:
-        """Sequence bookkeeping of a sensor frame (:meth:`Freshness.accept`); False = do not use it."""
-        return self.freshness.accept(name, seq)
-
-    def _on_encoder(self, s: dict) -> None:
-        if self._fresh("encoder", s["seq"]):
-            self.theta = self.units.theta(s["angle_counts"])
-
-    def _on_current(self, s: dict) -> None:
-        if self._fresh("current", s["seq"]):
-            self.current_a = s["current_a"]
-            self.motor_enabled_fw = bool(s["enabled"])
-            self.fw_estop = bool(s["estop"])
-            self.fw_watchdog = bool(s["watchdog_tripped"])
-
-    def _on_load_cell(self, s: dict) -> None:
-        if self._fresh("load_cell", s["seq"]):
-            self.lc_force = s["force_n"]
-            self.lc_saturated = bool(s["saturated"])
-
-    def _on_status(self, s: dict) -> None:
-        self.fw_status_age = -1  # becomes 0 at the end of this cycle's drain
-        word = int(s["fault_word"])
-        # a reboot: uptime went backwards, or the firmware's REBOOT fault bit newly set (uptime_s has a 1 s
-        # resolution, so a reboot within the first second of uptime does not show in it)
-        new_reboot_bit = word & ~self.fw_status_word & FaultBit.REBOOT
-        self.fw_status_word = word
-        self.fw_state = int(s["state"])
-        up = int(s["uptime_s"])
-        wrapped = self.fw_uptime >= UPTIME_WRAP_S - 600 and up < 600  # u16 seconds wrap after ~18 h
-        if (0 <= up < self.fw_uptime and not wrapped) or new_reboot_bit:
-            self.fw_reboots += 1
-        self.fw_uptime = up
-
-    def _on_fw_heartbeat(self, s: dict) -> None:
-        self.fw_state = int(s["state"])
-
-    def _on_truth_a(self, s: dict) -> None:
-        self.truth[0] = s["theta_rad"]
-        self.truth[1] = s["dtheta_rad_s"]
-
-    def _on_truth_b(self, s: dict) -> None:
-        self.truth[2] = s["tau_int_nm"]
-        self.truth[3] = s["tau_a_nm"]
-
-    def _drain(self, bus: can.BusABC, handlers: dict, t: float) -> None:
-        proto = self.proto
-        counters = self.counters
-        log = self.can_log
-        while True:
-            msg = bus.recv(0.0)
-            if msg is None:
-                return
-            counters.received += 1
-            if log is not None:
-                log.log_rx(t, msg.arbitration_id, msg.data)
-            if msg.is_error_frame:
-                self.sinp.can_error_frames += 1
-                if msg.arbitration_id & CAN_ERR_BUSOFF:
-                    self.sinp.can_bus_off = True
-                elif msg.arbitration_id & CAN_ERR_RESTARTED:
-                    self.sinp.can_bus_off = False
-                continue
-            handler = handlers.get(msg.arbitration_id)
-            if handler is None:
-                counters.unknown += 1
-                counters.malformed += 1
-                self.sinp.malformed_frames += 1
-                continue
-            try:  # the Message (not id + data): extended/remote frames aliasing a protocol ID are malformed
-                _, signals = proto.decode(msg)
-            except MalformedFrame:
-                counters.malformed += 1
-                self.sinp.malformed_frames += 1
-                continue
-            handler(signals)
-
-    def _send(
-        self, bus: can.BusABC, frame_id: int, pack: Callable[..., bytes], values: tuple, t: float
-    ) -> bool:
-        try:
-            data = pack(*values)
-        except EncodeFailed:
-            self.counters.encode_failures += 1
-            return False
-        # a preallocated Message rewritten (no allocation per send): a peer on a zero-copy bus
-        # (device/inproc_bus.py) may lag 3 frames of a type behind before its object is rewritten
-        msg = self._tx_pool.message(frame_id, data)
-        try:
-            bus.send(msg, timeout=0.0)
-        except can.CanError as exc:
-            self.counters.send_failures += 1
-            if getattr(exc, "error_code", None) == errno.ENOBUFS:
-                self.sinp.can_tx_queue_full += 1
-            # a full queue loses the frame too: it counts toward the CAN_TX_LOST streak
-            self.sinp.can_send_failures += 1
-            return False
-        self.counters.sent += 1
-        if self.can_log is not None:
-            self.can_log.log_tx(t, frame_id, data)
-        return True
-
     # ----------------------------------------------------------------- the cycle (paper Fig. 2)
     def cycle(self, t: float, lateness: float = 0.0) -> None:
         """One control period at controller time ``t`` (s)."""
@@ -525,8 +377,8 @@ class Daemon:
         self.t_now = t
         if self._staged is not None:
             self._apply_staged()
-        self._receive(t)  # CAN in: decode, sequence numbers, freshness
-        theta, dtheta, tau_r, tau_lc = self._sense()  # encoder, velocity filter, current, load cell
+        self._receive(t)  # hardware in: measurements, sequence numbers, freshness
+        theta, dtheta, tau_r, tau_lc = self._sense()  # angle, velocity filter, motor torque, load cell
         mode, kv, bv, theta_ref, dtheta_ref = self._schedule(t)  # protocol segment and reference
         # observers (never fed back into control); the SAKF also reads the reference
         ests = self.observers.step(theta, dtheta, tau_r, theta_ref, dtheta_ref)
@@ -540,14 +392,16 @@ class Daemon:
         if self.ramp.state:  # faded to zero by the shutdown ramp after SIGTERM
             tau_req = self.ramp.step(tau_req)
         dec = self._supervise(t, theta, dtheta, tau_req, ests)  # before the command is sent
+        if dec.latched and self.hw.lifecycle.state != HwState.FAULT:
+            self.hw.lifecycle.error()  # a stop-level fault latched: the hardware in FAULT until reset
         enable = dec.motor_enable and self.enable_requested and self.running and self.ramp.motor_enable
         tau_cmd = dec.tau_out if enable else 0.0
         self.tau_cmd = tau_cmd
-        self._transmit(t, tau_cmd, enable, theta_ref, mode)  # CAN out: command, heartbeat, display
+        self._transmit(t, tau_cmd, enable, theta_ref, mode)  # hardware out: command (and display)
         # record: the whole row in one struct.pack_into (RECORD_FIELDS order: the paper's six estimates
         # in the middle, the others after compute_s)
         e = ests
-        tr = self.truth
+        tr = self.sensors.truth
         slots = self._slots
         compute = time.perf_counter() - c0
         self._row.pack_into(
@@ -556,7 +410,7 @@ class Daemon:
             int(mode), theta_ref, dtheta_ref, theta, dtheta, tau_r, tau_cmd, tau_ff, tau_lc,
             1.0 if enable else 0.0, kv, bv, e[0], e[1], e[2], e[3], e[4], e[5],
             tr[0], tr[1], tr[2], tr[3], dec.flags, dec.severity,
-            slots["encoder"].seq, slots["current"].seq, slots["load_cell"].seq, self.cmd_seq,
+            slots["encoder"].seq, slots["current"].seq, slots["load_cell"].seq, self.sensors.cmd_seq,
             lateness, compute, *e[6:],
         )  # fmt: skip
         self.ring.commit()
@@ -566,24 +420,19 @@ class Daemon:
         self.timing.add(self.sinp.dt, lateness, compute)
 
     def _receive(self, t: float) -> None:
-        """Drain both buses; then every sensor's freshness for this cycle."""
-        self.freshness.begin_cycle()
-        self._drain(self.bus, self._decoders, t)
-        if self.sim_bus is not None:
-            self._drain(self.sim_bus, self._sim_decoders, t)
-        elif self.sim_link is not None:
-            self.truth[:] = self.sim_link.truth_sample()
-        self.fw_status_age += 1
-        self.freshness.end_drain()
+        """The hardware's :meth:`~Hardware.read`; the emulator's truth from the in-process sim link."""
+        s = self.hw.read(t)
+        if self.sim_link is not None:
+            s.truth[:] = self.sim_link.truth_sample()
 
     def _sense(self) -> tuple[float, float, float, float]:
         """``(theta, dtheta, tau_r, tau_lc)`` in rad, rad/s, N m, N m from the latest samples."""
-        theta = self.theta
+        s = self.sensors
+        theta = s.theta
         enc = self._slots["encoder"]
         dtheta = self.vel.update(theta, enc.periods) if enc.fresh else self.vel.value
         self.dtheta = dtheta
-        u = self.units
-        return theta, dtheta, u.tau_of_current(self.current_a), u.tau_of_force(self.lc_force)
+        return theta, dtheta, s.tau_motor_nm, s.tau_lc_nm
 
     def _schedule(self, t: float) -> tuple[Mode, float, float, float, float]:
         """``(mode, kv, bv, theta_ref, dtheta_ref)`` of the experiment at ``t``; ends it when due.
@@ -614,6 +463,7 @@ class Daemon:
     def _supervise(self, t: float, theta: float, dtheta: float, tau_req: float, ests: list[float]):  # noqa: ANN202
         """Fill the supervisor's input from this cycle's state and evaluate it (a ``Decision``)."""
         si = self.sinp
+        s = self.sensors
         slots = self._slots
         enc, cur, lc = slots["encoder"], slots["current"], slots["load_cell"]
         si.t = t
@@ -621,19 +471,21 @@ class Daemon:
         si.dtheta = dtheta
         si.tau_requested = tau_req
         si.tau_previous = self.tau_cmd
-        si.load_cell_force_n = self.lc_force
-        si.load_cell_saturated = self.lc_saturated
-        si.motor_current_a = self.current_a
-        si.motor_enabled_fw = self.motor_enabled_fw
+        si.load_cell_force_n = s.force_n
+        si.load_cell_saturated = s.force_saturated
+        si.motor_current_a = s.current_a
+        si.motor_enabled_fw = s.drive_enabled
         si.age_encoder, si.age_current, si.age_load_cell = enc.age, cur.age, lc.age
         si.gaps_encoder, si.gaps_current, si.gaps_load_cell = (
             enc.gaps_this_cycle, cur.gaps_this_cycle, lc.gaps_this_cycle
         )  # fmt: skip
-        si.fw_fault_word = self.fw_status_word
-        si.fw_estop = self.fw_estop
-        si.fw_state = self.fw_state
-        si.fw_status_age = self.fw_status_age
-        si.fw_reboots = self.fw_reboots
+        si.fw_fault_word = s.fault_word
+        si.fw_estop = s.estop
+        si.fw_state = s.state
+        si.fw_status_age = s.status_age
+        si.fw_reboots = s.reboots
+        si.can_error_frames, si.can_send_failures = s.error_frames, s.send_failures
+        si.can_tx_queue_full, si.malformed_frames, si.can_bus_off = s.tx_queue_full, s.malformed, s.bus_off
         si.estimates = ests
         si.overrun_streak = self.timing.overrun_streak
         si.staging_failures = self._staging_failed
@@ -643,26 +495,14 @@ class Daemon:
         dec = self.supervisor.evaluate(si)
         # per-cycle deltas, counted since the last evaluation
         si.can_error_frames = si.can_send_failures = si.can_tx_queue_full = si.malformed_frames = 0
+        s.error_frames = s.send_failures = s.tx_queue_full = s.malformed = 0
         si.staging_failures = self._staging_failed = 0
         return dec
 
     def _transmit(self, t: float, tau_cmd: float, enable: bool, theta_ref: float, mode: Mode) -> None:
-        """MOTOR_CMD every cycle, DAEMON_HEARTBEAT at 10 Hz, the emulator's display."""
-        self.cmd_seq = (self.cmd_seq + 1) & 0xFF
-        reset = self.reset_pending
-        self.reset_pending = False
-        self._send(
-            self.bus, self._id_cmd, self._pack_cmd, (tau_cmd, int(enable), int(reset), self.cmd_seq), t
-        )
-        self._hb_counter += 1
-        if self._hb_counter >= self._hb_every:
-            self._hb_counter = 0
-            state = 2 if enable else 1
-            self._send(self.bus, self._id_hb, self._pack_hb, (self.cycle_no & 0xFF, state), t)
-        if self.sim_bus is not None:
-            disp = (theta_ref, int(mode), self.cmd_seq)
-            self._send(self.sim_bus, self._id_disp, self._pack_disp, disp, t)
-        elif self.sim_link is not None:
+        """The hardware's :meth:`~Hardware.write`; the display to the in-process sim link."""
+        self.hw.write(t, tau_cmd, enable, theta_ref, int(mode))
+        if self.sim_link is not None:
             self.sim_link.display(theta_ref, int(mode))
 
 

@@ -1,21 +1,24 @@
 """Frame reception bookkeeping: counters, per-sensor sequence numbers and freshness.
 
-The daemon decodes frames (:meth:`~anklebot_hil.loop.daemon.Daemon._drain`); this module decides
-whether a sensor frame's value may be used (:meth:`Freshness.accept`) and how old each sensor's
-latest value is at the end of a cycle's drain (:meth:`Freshness.end_drain`). Plain Python on the hot
-path: no allocation per frame.
+A hardware implementation decodes frames (e.g. :class:`~anklebot_hil.device.dbc_hardware.DbcHardware`);
+this module decides whether a sensor frame's value may be used (:meth:`Freshness.accept`) and how old
+each sensor's latest value is at the end of a cycle's drain (:meth:`Freshness.end_drain`). Plain
+Python on the hot path: no allocation per frame.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from anklebot_hil.device.protocol import seq_delta
-
 SENSORS = ("encoder", "current", "load_cell")
 UPTIME_WRAP_S = 1 << 16  # FW_STATUS.uptime_s is 16 bits
 CAN_ERR_BUSOFF = 0x40  # SocketCAN error classes (linux/can/error.h)
 CAN_ERR_RESTARTED = 0x100
+
+
+def seq_delta(prev: int, new: int) -> int:
+    """Rolling uint8 sequence step ``(new - prev) mod 256``: 1 = next, 0 = repeat/stale, >1 = gap."""
+    return (new - prev) & 0xFF
 
 
 @dataclass
