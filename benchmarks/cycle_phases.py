@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 
 from anklebot_hil.app.session import run_emulated  # noqa: E402
 from anklebot_hil.core.record import COL  # noqa: E402
+from anklebot_hil.device.dbc_hardware import DbcHardware  # noqa: E402
 from anklebot_hil.device.profile import load_profile  # noqa: E402
 from anklebot_hil.loop import daemon as daemon_module  # noqa: E402
 
@@ -38,7 +39,8 @@ def wrap_phases(acc: dict[str, float]) -> None:
     """Replace each phase method of ``Daemon`` by a timed call that adds its seconds to ``acc``."""
     from anklebot_hil.hot_path import hot_path_build
 
-    if "anklebot_hil.loop.daemon" in hot_path_build().compiled:  # its calls would bypass the wrappers
+    compiled = hot_path_build().compiled
+    if {"anklebot_hil.loop.daemon", "anklebot_hil.device.dbc_hardware"} & set(compiled):  # bypass wrappers
         raise SystemExit("cycle_phases.py: Daemon is compiled here; run it on the pure-Python tree")
     cls = daemon_module.Daemon
     pc = time.perf_counter
@@ -53,8 +55,8 @@ def wrap_phases(acc: dict[str, float]) -> None:
 
         setattr(cls, name, timed)
 
-    # the sim channel's share of the two transport phases when it is a bus (lockstep calls the
-    # firmware object, the emulator process its sim link, inside _receive / _transmit instead)
+    # the sim channel's share of the two transport phases when it is a bus (the dbc hardware's; lockstep
+    # calls the firmware object, the emulator process its sim link, inside _receive / _transmit instead)
     def on_sim_bus(f: Callable[..., Any], key: str) -> Callable[..., Any]:
         def timed(self: Any, bus: Any, *a: Any) -> Any:
             if bus is not self.sim_bus:
@@ -66,8 +68,9 @@ def wrap_phases(acc: dict[str, float]) -> None:
 
         return timed
 
-    cls._drain = on_sim_bus(cls._drain, "sim rx")
-    cls._send = on_sim_bus(cls._send, "sim tx")
+    hw: Any = DbcHardware
+    hw._drain = on_sim_bus(hw._drain, "sim rx")
+    hw._send = on_sim_bus(hw._send, "sim tx")
 
 
 def one_run(acc: dict[str, float], realtime: bool, seconds: float, rt: int | None) -> dict[str, float]:

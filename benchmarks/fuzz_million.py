@@ -112,7 +112,7 @@ def main() -> int:
     rng = np.random.default_rng(a.seed)
     bus = ScriptedBus(proto)
     d = Daemon(profile, bus, experiment=1, user=1, duration_s=1e6, protocol=proto)
-    handlers = set(d._decoders)
+    handlers = set(d.hw._decoders)  # the dbc hardware's sensor frames
     t_gen = time.perf_counter()
     frames = make_frames(rng, a.frames, proto)
     t_gen = time.perf_counter() - t_gen

@@ -67,7 +67,7 @@ def _sigkill_attempt() -> None:
     last_cmd = {"wall": 0.0, "tick": -1}
     trips: list[dict] = []
     real_send = d_bus.send
-    cmd_id = daemon.proto.id.MOTOR_CMD
+    cmd_id = fw.proto.id.MOTOR_CMD
 
     def send(msg, timeout=None):  # noqa: ANN001, ANN202
         real_send(msg, timeout)

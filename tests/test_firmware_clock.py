@@ -51,7 +51,7 @@ def paced_pair(**run_kwargs: float) -> Iterator[PacedPair]:
     d_bus, f_bus, _, _, channel = virtual_buses()
     fw = Firmware(PROFILE, 1, f_bus, seed=0, rate_hz=RATE)
     daemon = Daemon(PROFILE, d_bus, rate_hz=RATE, experiment=1, user=1, duration_s=60.0, sim_link=fw)
-    ids = daemon.proto.ids
+    ids = fw.proto.ids
     pair = PacedPair(fw, daemon, FrameSync("virtual", channel, ids["MOTOR_CMD"]),
                      FrameSync("virtual", channel, ids["LOAD_CELL"]))  # fmt: skip
 
@@ -156,7 +156,7 @@ def test_frames_lost_before_the_loop_are_counted_apart_from_the_loops_own():
     d_bus, f_bus, _, _, _ = virtual_buses()
     fw = Firmware(PROFILE, 1, f_bus, seed=0, rate_hz=RATE)
     daemon = Daemon(PROFILE, d_bus, rate_hz=RATE, experiment=1, user=1, duration_s=60.0, sim_link=fw)
-    enc = daemon.proto.ids["ENCODER"]
+    enc = fw.proto.ids["ENCODER"]
 
     def tick_losing_one_encoder_frame() -> None:  # the firmware sends; one ENCODER never arrives
         fw.tick()

@@ -35,6 +35,7 @@ from cantools.database.can import Message as DbcMessage
 
 from anklebot_hil.device import dbc_codecs
 from anklebot_hil.device.codec import CodecRangeError, CompiledCodec, compile_codec, signal_bounds
+from anklebot_hil.device.frames import seq_delta as seq_delta  # re-exported: the frames' sequence step
 from anklebot_hil.device.resources import DEFAULT_DBC
 
 COUNTS_PER_REV = 1 << 16
