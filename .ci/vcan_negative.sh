@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Negative check of .ci/vcan_check.sh: a broken daemon must make the SocketCAN step FAIL.
-#   ignore-encoder  the daemon drops every ENCODER frame (Daemon._on_encoder is a no-op)
-#   send-nothing    the daemon never puts a frame on the bus (Daemon._send is a no-op)
+#   ignore-encoder  the daemon drops every ENCODER frame (DbcHardware._on_encoder is a no-op)
+#   send-nothing    the daemon never puts a frame on the bus (DbcHardware._send is a no-op)
 #   wrong-dbc       the daemon runs with a DBC whose MOTOR_CMD has another frame id ([bus].dbc)
 # Each case boots the vcan VM once (TCG: minutes). Passes only if every case makes vcan_check.sh exit 1
 # (its assertions failed, or the broken daemon itself exited non-zero in the guest); a VM or emulator that
@@ -20,7 +20,7 @@ trap 'rm -rf "$N"' EXIT
 
 shim() { # shim NAME PYTHON-PATCH: an `anklebot-hil` that runs the real CLI with one patch applied
 	cat >"$N/$1.py" <<PYEOF
-from anklebot_hil.loop.daemon import Daemon
+from anklebot_hil.device.dbc_hardware import DbcHardware
 $2
 from anklebot_hil.app.cli import main
 main()
@@ -33,8 +33,8 @@ grep -q '^BO_ 1900 MOTOR_CMD:' "$N/wrong.dbc" || { echo "vcan_negative: could no
 bad=0
 for c in "${CASES[@]}"; do
 	case $c in
-	ignore-encoder) env=(DAEMON_CMD="$(shim "$c" 'Daemon._on_encoder = lambda self, s: None')") ;;
-	send-nothing) env=(DAEMON_CMD="$(shim "$c" 'Daemon._send = lambda self, *a: True')") ;;
+	ignore-encoder) env=(DAEMON_CMD="$(shim "$c" 'DbcHardware._on_encoder = lambda self, s: None')") ;;
+	send-nothing) env=(DAEMON_CMD="$(shim "$c" 'DbcHardware._send = lambda self, *a: True')") ;;
 	wrong-dbc) env=(DAEMON_DBC="$N/wrong.dbc") ;;
 	*) echo "vcan_negative: unknown case $c" >&2; exit 2 ;;
 	esac
