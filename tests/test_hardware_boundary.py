@@ -10,12 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.device import hardware
 from anklebot_hil.device.frames import SENSORS
 from anklebot_hil.device.hardware import HardwareSetup, HwState, Lifecycle, Sensors
-from anklebot_hil.device.profile import ProfileError, load_profile
+from anklebot_hil.device.profile import ProfileError, load_profile, load_toml
 from anklebot_hil.device.protocol import FRAMES, FwState
 from anklebot_hil.device.resources import DEFAULT_PROFILE
 from anklebot_hil.device.units import Units
@@ -75,13 +76,19 @@ class LoopbackHardware:
         return True
 
 
+def profile_file(tmp_path: Path, protocol: str) -> Path:
+    """The package's profile with ``[can] protocol`` set."""
+    data = load_toml(DEFAULT_PROFILE)
+    data["can"]["protocol"] = protocol
+    path = tmp_path / f"{protocol}.toml"
+    path.write_text(tomli_w.dumps(data))
+    return path
+
+
 @pytest.fixture
 def loopback_profile(tmp_path: Path):  # noqa: ANN201
     hardware.register("loopback", LoopbackHardware)
-    text = DEFAULT_PROFILE.read_text().replace("[can]\n", '[can]\nprotocol = "loopback"\n', 1)
-    path = tmp_path / "loopback.toml"
-    path.write_text(text)
-    yield load_profile(path)
+    yield load_profile(profile_file(tmp_path, "loopback"))
     hardware._REGISTRY.pop("loopback", None)
 
 
@@ -153,15 +160,18 @@ def test_commands_and_supervisor_drive_the_lifecycle(loopback_profile) -> None:
 def test_an_unknown_protocol_is_a_one_line_error_naming_file_field_value_and_the_known_names(
     tmp_path: Path,
 ) -> None:
-    path = tmp_path / "bad.toml"
-    path.write_text(DEFAULT_PROFILE.read_text().replace("[can]\n", '[can]\nprotocol = "canopn"\n', 1))
+    path = profile_file(tmp_path, "canopn")
     with pytest.raises(ProfileError) as err:
         load_profile(path)
     msg = str(err.value)
     assert "\n" not in msg
     assert msg.startswith(f"{path}: can.protocol: ")
     assert "'canopn'" in msg and "(known: dbc)" in msg
-    assert load_profile().can.protocol == "dbc"  # the default, without the field in the file
+    assert load_profile().can.protocol == "dbc"
+    data = load_toml(DEFAULT_PROFILE)
+    del data["can"]["protocol"]
+    (tmp_path / "default.toml").write_text(tomli_w.dumps(data))
+    assert load_profile(tmp_path / "default.toml").can.protocol == "dbc"  # the default
 
 
 def test_the_cycle_and_its_consumers_know_no_frames() -> None:
