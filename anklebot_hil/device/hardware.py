@@ -18,7 +18,6 @@ import importlib.util
 import pkgutil
 import re
 from collections.abc import Callable
-from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -164,19 +163,28 @@ class Hardware(Protocol):
         ...
 
 
-@dataclass(frozen=True)
 class HardwareSetup:
     """What the daemon hands an implementation's factory. ``sim_bus``: the emulator's truth and display
     channel, if it has one; ``can_log``: where raw frames go (``loop.daemon.CanLog``), for
     implementations that have frames; ``options``: implementation-specific (the ``dbc`` one takes
-    ``protocol``, a loaded :class:`~anklebot_hil.device.protocol.Protocol`)."""
+    ``protocol``, a loaded :class:`~anklebot_hil.device.protocol.Protocol`). A plain class, not a
+    dataclass: compiled, a dataclass would need ``Profile`` at run time (imported for types only)."""
 
-    profile: Profile
-    bus: can.BusABC | None
-    rate_hz: float
-    sim_bus: can.BusABC | None = None
-    can_log: Any = None
-    options: dict[str, Any] | None = None
+    def __init__(
+        self,
+        profile: Profile,
+        bus: can.BusABC | None,
+        rate_hz: float,
+        sim_bus: can.BusABC | None = None,
+        can_log: Any = None,
+        options: dict[str, Any] | None = None,
+    ) -> None:
+        self.profile = profile
+        self.bus = bus
+        self.rate_hz = rate_hz
+        self.sim_bus = sim_bus
+        self.can_log = can_log
+        self.options = options
 
 
 Factory = Callable[[HardwareSetup], Hardware]
