@@ -9,7 +9,7 @@ through a locked :class:`queue.Queue`: ~10 µs per frame on a slow host, 4-5 fra
 Contract (why zero-copy is safe here): a receiver must not modify a received message, and a sender
 that reuses a ``Message`` object must not change it before the peer has read it. In lockstep the
 clock orders the two sides (the firmware drains the bus every tick, before the daemon sends again);
-the daemon rotates a small pool of preallocated messages (see ``Daemon._send``), so a peer may lag
+the daemon rotates a small pool of preallocated messages (see ``DbcHardware._send``), so a peer may lag
 a few frames. Unlike ``virtual``, ``timestamp``/``channel``/``is_rx`` of a message are not rewritten
 (nothing in the loop reads them). A bounded receive queue turns a peer that stopped reading into a
 ``CanOperationError`` on send (counted by the daemon), not unbounded memory.
