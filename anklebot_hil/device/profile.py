@@ -21,6 +21,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
 from anklebot_hil.device import hardware
 from anklebot_hil.device.bounds import (
@@ -299,8 +300,10 @@ class Can(_Strict):
     def _known_protocol(cls, v: str) -> str:
         try:
             return hardware.check_name(v)
-        except hardware.UnknownHardware as exc:
-            raise ValueError(str(exc)) from None
+        except hardware.UnknownHardware:  # the loader adds ", got 'NAME'"
+            known = ", ".join(hardware.known())
+            msg = "no such hardware (known: {known})"
+            raise PydanticCustomError("unknown_hardware", msg, {"known": known}) from None
 
 
 #: static friction at most this fraction of the torque limit (the frozen-encoder threshold, a
