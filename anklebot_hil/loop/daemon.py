@@ -33,7 +33,7 @@ from anklebot_hil.device.frames import (  # re-exported (CAN_ERR_*: SocketCAN er
     UPTIME_WRAP_S,
     FrameCounters,
 )
-from anklebot_hil.device.hardware import Hardware, HardwareSetup, HwState
+from anklebot_hil.device.hardware import Hardware, HardwareSetup, HwState, Sensors
 from anklebot_hil.device.hardware import build as build_hardware
 from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.loop import param_log
@@ -121,6 +121,9 @@ class Daemon:
             opts = {"protocol": protocol} if protocol is not None else None
             hardware = build_hardware(HardwareSetup(profile, bus, rate_hz, sim_bus, can_log, opts))
         self.hw = hardware
+        # bound once: a compiled cycle calls a Protocol-typed object's methods through a generic lookup
+        self._hw_read: Callable[[float], Sensors] = hardware.read
+        self._hw_write: Callable[[float, float, bool, float, int], None] = hardware.write
         self.sensors = hardware.sensors
         self.ring = ring or RecordRing()
         self.timing = LoopTiming(self.ts, realtime=realtime)
@@ -429,7 +432,7 @@ class Daemon:
 
     def _receive(self, t: float) -> None:
         """The hardware's :meth:`~Hardware.read`; the emulator's truth from the in-process sim link."""
-        s = self.hw.read(t)
+        s = self._hw_read(t)
         if self.sim_link is not None:
             s.truth[:] = self.sim_link.truth_sample()
 
@@ -509,7 +512,7 @@ class Daemon:
 
     def _transmit(self, t: float, tau_cmd: float, enable: bool, theta_ref: float, mode: Mode) -> None:
         """The hardware's :meth:`~Hardware.write`; the display to the in-process sim link."""
-        self.hw.write(t, tau_cmd, enable, theta_ref, int(mode))
+        self._hw_write(t, tau_cmd, enable, theta_ref, int(mode))
         if self.sim_link is not None:
             self.sim_link.display(theta_ref, int(mode))
 
