@@ -21,7 +21,9 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
+from anklebot_hil.device import hardware
 from anklebot_hil.device.bounds import (
     ERROR_TYPE,
     Within,
@@ -290,6 +292,18 @@ class Can(_Strict):
     fd: bool = False
     data_bitrate: int = Field(default=5_000_000, gt=0, le=8_000_000)
     max_bus_load: float = Field(default=0.80, gt=0, le=1.0)
+    #: the hardware implementation (device/hardware.py): "dbc" = the anklebot firmware's frames
+    protocol: str = "dbc"
+
+    @field_validator("protocol")
+    @classmethod
+    def _known_protocol(cls, v: str) -> str:
+        try:
+            return hardware.check_name(v)
+        except hardware.UnknownHardware:  # the loader adds ", got 'NAME'"
+            known = ", ".join(hardware.known())
+            msg = "no such hardware (known: {known})"
+            raise PydanticCustomError("unknown_hardware", msg, {"known": known}) from None
 
 
 #: static friction at most this fraction of the torque limit (the frozen-encoder threshold, a

@@ -35,6 +35,7 @@ from cantools.database.can import Message as DbcMessage
 
 from anklebot_hil.device import dbc_codecs
 from anklebot_hil.device.codec import CodecRangeError, CompiledCodec, compile_codec, signal_bounds
+from anklebot_hil.device.frames import seq_delta as seq_delta  # re-exported: the frames' sequence step
 from anklebot_hil.device.resources import DEFAULT_DBC
 
 COUNTS_PER_REV = 1 << 16
@@ -118,11 +119,6 @@ class MalformedFrame(ProtocolError):
 
 class EncodeFailed(ProtocolError):
     """A value that cannot be put on the wire (NaN, inf, out of range, unknown signal)."""
-
-
-def seq_delta(prev: int, new: int) -> int:
-    """Rolling uint8 sequence step ``(new - prev) mod 256``: 1 = next, 0 = repeat/stale, >1 = gap."""
-    return (new - prev) & 0xFF
 
 
 def counts_to_rad(counts: int) -> float:
