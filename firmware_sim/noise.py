@@ -14,20 +14,23 @@ def child_rngs(seed: int | None, n: int) -> list[np.random.Generator]:
 
 
 class Gauss:
-    """Standard-normal samples drawn in blocks; ``next()`` costs a list index, not a numpy call."""
+    """Standard-normal samples drawn in blocks; ``next()`` costs a list index, not a numpy call.
+    ``uniform=True``: uniform samples on [0, 1) instead."""
 
-    __slots__ = ("_rng", "_buf", "_i", "_n")
+    __slots__ = ("_rng", "_buf", "_i", "_n", "_uniform")
 
-    def __init__(self, rng: np.random.Generator, block: int = 4096) -> None:
+    def __init__(self, rng: np.random.Generator, block: int = 4096, uniform: bool = False) -> None:
         self._rng = rng
         self._n = block
         self._buf: list[float] = []
         self._i = block
+        self._uniform = uniform
 
     def next(self) -> float:
         i = self._i
         if i >= self._n:
-            self._buf = self._rng.standard_normal(self._n).tolist()
+            rng = self._rng
+            self._buf = (rng.random(self._n) if self._uniform else rng.standard_normal(self._n)).tolist()
             i = 0
         self._i = i + 1
         return self._buf[i]

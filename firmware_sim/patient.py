@@ -21,6 +21,11 @@ trained tracker would; the feedback part is not anticipated. Effort noise: seede
 filtered (4 Hz), steady-state std ``profile.emulator.effort_noise_nm`` x a per-mode gain, added after the
 delay. ``|u|`` is capped at ``max_torque_nm``.
 
+Forms (:mod:`firmware_sim.patients`, ``PatientParams.form`` = the profile's ``[emulator.patient]``): a
+form scales or replaces the intended torque before the delay (``fatigue``, ``bursts``) or adds an
+involuntary torque after it (``spastic``, ``clonus``, ``tremor``), in every mode; the default
+``tracking`` is this patient unchanged.
+
 Stability: the delayed gains are kept below the non-delayed ones they act against (``k_r``, ``k_t`` below
 the joint stiffness; ``b_r``, ``b_t`` below the joint damping), for which the loop is stable for any delay.
 """
@@ -34,8 +39,10 @@ from typing import Any
 import numpy as np
 
 from anklebot_hil.core.frozen import reduce_by_constructor
+from anklebot_hil.device.patient_forms import PatientForm
 from anklebot_hil.device.profile import Mode, Profile
 from firmware_sim.noise import LowPassNoise
+from firmware_sim.patients import FormModel, make_form
 from firmware_sim.plant import PlantParams
 
 
@@ -60,11 +67,17 @@ class PatientParams:
     max_torque_nm: float = 20.0
     impedance_tau_s: float = 0.15
     dref_cutoff_hz: float = 8.0  # low-pass of the differentiated screen reference
+    #: the form (``[emulator.patient]``, :mod:`firmware_sim.patients`); ``None``: ``tracking``
+    form: PatientForm | None = None
 
     @classmethod
     def from_profile(cls, profile: Profile, **overrides: object) -> PatientParams:
         e = profile.emulator
-        kw: dict[str, object] = {"delay_s": e.muscle_delay_ms * 1e-3, "effort_noise_nm": e.effort_noise_nm}
+        kw: dict[str, object] = {
+            "delay_s": e.muscle_delay_ms * 1e-3,
+            "effort_noise_nm": e.effort_noise_nm,
+            "form": e.patient,
+        }
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
 
@@ -98,6 +111,9 @@ class Patient:
         "stiffness",
         "mode",
         "intent",
+        "form",
+        "_vol",
+        "_invol",
     )
 
     def __init__(
@@ -131,6 +147,9 @@ class Patient:
         self.damping, self.stiffness = self._imp[Mode(mode)]
         self.mode = Mode(mode)
         self.intent = 0.0
+        self.form: FormModel = make_form(params.form, dt, gen)  # after the noise: its stream is spawned
+        self._vol = self.form.VOLUNTARY
+        self._invol = self.form.INVOLUNTARY
 
     @property
     def delay_samples(self) -> int:
@@ -174,6 +193,8 @@ class Patient:
             dtheta_ref = self._dref
         n = self._n
         u_now = self._intent(mode, theta, dtheta, theta_ref, dtheta_ref)
+        if self._vol:
+            u_now = self.form.voluntary(u_now, int(mode))
         if n == 0:
             u, m = u_now, int(mode)
         else:
@@ -188,4 +209,8 @@ class Patient:
         self.damping += al * (b_t - self.damping)
         self.stiffness += al * (k_t - self.stiffness)
         self.intent = u
+        if self._invol:  # involuntary torque after the delay; the sum capped like the intent
+            lim = self.pp.max_torque_nm
+            u += self.form.involuntary(theta, dtheta, m)
+            u = lim if u > lim else (-lim if u < -lim else u)
         return u + self._gain[m] * self._noise.next()

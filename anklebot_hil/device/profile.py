@@ -30,6 +30,7 @@ from anklebot_hil.device.bounds import (
     out_of_range,
     unsafe_for_testing,
 )
+from anklebot_hil.device.patient_forms import FORMS, PatientForm, Tracking
 from anklebot_hil.device.resources import DEFAULT_PROFILE
 
 
@@ -283,6 +284,8 @@ class Emulator(_Strict):
     muscle_delay_ms: float = Field(default=120.0, ge=0, le=500)
     effort_noise_nm: float = Field(default=0.15, ge=0)
     sensors: Sensors = Sensors()
+    #: the form of patient (``firmware_sim.patients``): ``[emulator.patient] form = "spastic"`` + parameters
+    patient: PatientForm = Tracking()
 
 
 class Can(_Strict):
@@ -394,3 +397,14 @@ def load_profile(path: Path | str = DEFAULT_PROFILE) -> Profile:
         return Profile.model_validate(data)
     except ValidationError as err:
         raise ProfileError(format_validation_error(path, err)) from None
+
+
+def with_patient_form(profile: Profile, form: str | None) -> Profile:
+    """``profile`` with ``[emulator.patient]`` replaced by the form ``form`` at its default parameters
+    (``--patient-form NAME``); ``None`` or the profile's own form: ``profile`` unchanged."""
+    if form is None or form == profile.emulator.patient.form:
+        return profile
+    if form not in FORMS:
+        raise ProfileError(f"--patient-form: unknown form {form!r} (one of {', '.join(FORMS)})")
+    emulator = profile.emulator.model_copy(update={"patient": FORMS[form]()})
+    return profile.model_copy(update={"emulator": emulator})
