@@ -27,7 +27,8 @@ import typer
 
 from anklebot_hil.device.canopen_profile import DEFAULT_CANOPEN_PROFILE, load_canopen_profile
 from anklebot_hil.device.frame_sync import FrameSync
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
+from anklebot_hil.device.patient_forms import CLI_HELP
+from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile, with_patient_form
 from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 from firmware_sim.canopen_devices import CanopenEmulator
 from firmware_sim.faults import PROTOCOLS, FaultPlan, FaultSpecError, check_protocol
@@ -63,6 +64,7 @@ def main(
     seed: Annotated[int, typer.Option(help="seed of parameters, patient, sensors and faults")] = 0,
     fault: Annotated[list[str] | None, typer.Option(help="fault spec, repeatable (see faults.py)")] = None,
     mode: Annotated[int, typer.Option(min=0, max=2, help="initial patient mode 0/1/2")] = 0,
+    patient_form: Annotated[str | None, typer.Option(help=CLI_HELP)] = None,
     identification_error: Annotated[
         float | None, typer.Option(help="true/nominal parameter error (default: profile)")
     ] = None,
@@ -102,6 +104,7 @@ def main(
             prof, co_settings = load_canopen_profile(profile)
         else:
             prof = load_profile(profile or DEFAULT_PROFILE)
+        prof = with_patient_form(prof, patient_form)
     except ProfileError as exc:
         _fail(f"bad profile:\n{exc}")
     try:

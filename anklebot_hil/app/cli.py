@@ -9,7 +9,14 @@ from typing import Annotated, NoReturn
 import orjson
 import typer
 
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Profile, ProfileError, load_profile
+from anklebot_hil.device.patient_forms import CLI_HELP, FORMS
+from anklebot_hil.device.profile import (
+    DEFAULT_PROFILE,
+    Profile,
+    ProfileError,
+    load_profile,
+    with_patient_form,
+)
 
 app = typer.Typer(
     help="Real-time hardware-in-the-loop daemon for Anklebot-class ankle robots.",
@@ -23,6 +30,7 @@ from anklebot_hil.app.credentials import credentials_app  # noqa: E402
 app.add_typer(credentials_app, name="credentials")
 
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
+PatientFormOpt = Annotated[str | None, typer.Option("--patient-form", help=CLI_HELP)]
 
 from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
 
@@ -34,9 +42,9 @@ def _fail(msg: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
-def _load_profile(path: Path) -> Profile:
+def _load_profile(path: Path, patient_form: str | None = None) -> Profile:
     try:
-        return load_profile(path)
+        return with_patient_form(load_profile(path), patient_form)
     except ProfileError as exc:
         _fail(str(exc))  # "FILE: field: reason", one line per problem
 
@@ -69,6 +77,7 @@ def demo(
             "frames over shared memory) or 'thread' (beside the loop, sharing its GIL; for comparison)"
         ),
     ] = None,
+    patient_form: PatientFormOpt = None,
 ) -> None:
     """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default.
 
@@ -83,7 +92,7 @@ def demo(
         _fail(f"--emulator {emulator!r}: expected 'process' or 'thread'")
     if emulator is not None and not realtime:
         _fail("--emulator applies to --realtime only (lockstep runs the emulator in-process)")
-    prof = _load_profile(profile)
+    prof = _load_profile(profile, patient_form)
     try:
         check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
@@ -239,6 +248,20 @@ def _int_list(text: str, what: str) -> list[int]:
     return sorted(out)
 
 
+def _form_list(text: str | None) -> list[str] | None:
+    """``--patient-forms``: ``all`` or a comma list of known forms (``None``: the profile's own)."""
+    if text is None:
+        return None
+    names = list(FORMS) if text.strip() == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in FORMS]
+    if bad or not names:
+        _fail(
+            f"--patient-forms {text!r}: unknown form {', '.join(bad) or '(none)'} "
+            f"(one of {', '.join(FORMS)}, or all)"
+        )
+    return names
+
+
 @app.command()
 def study(
     output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path("reports/study"),
@@ -263,6 +286,14 @@ def study(
             "'identify --seed S' measured (default: drawn per session)"
         ),
     ] = None,
+    patient_form: PatientFormOpt = None,
+    patient_forms: Annotated[
+        str | None,
+        typer.Option(
+            help="run the protocol once per form: a comma list (tracking,spastic,...) or 'all'; "
+            "observations.csv then has a patient_form column and the report one table per form"
+        ),
+    ] = None,
 ) -> None:
     """The paper's protocol (users x Experiments 1-3) on the emulator in lockstep, then the report."""
     import time
@@ -274,6 +305,9 @@ def study(
 
     _load_profile(profile)
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
+    if patient_form is not None and patient_forms is not None:
+        _fail("--patient-form and --patient-forms: give one of them")
+    form_list = _form_list(patient_forms if patient_forms is not None else patient_form)
     console = Console(stderr=True)
     t0 = time.perf_counter()
     with Progress(
@@ -284,7 +318,7 @@ def study(
         TimeElapsedColumn(),
         console=console,
     ) as bar:
-        task = bar.add_task("", total=len(user_list) * len(exp_list))
+        task = bar.add_task("", total=len(user_list) * len(exp_list) * len(form_list or [None]))
 
         def progress(done: int, total: int, key: str) -> None:
             bar.update(task, completed=done, total=total, description=f"last: {key}")
@@ -303,10 +337,11 @@ def study(
                 progress=progress,
                 emulator_profile_path=emulator_profile,
                 plant_seed=plant_seed,
+                patient_forms=form_list,
             )
         except (ValueError, KeyError) as exc:
             _fail(f"study: {exc}")
-    n = len(user_list) * len(exp_list)
+    n = len(user_list) * len(exp_list) * len(form_list or [None])
     console.print(f"{n} sessions in {time.perf_counter() - t0:.1f} s wall")
     if logs:
         console.print(f"session logs: {output / 'logs'}")

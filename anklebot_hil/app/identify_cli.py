@@ -7,18 +7,36 @@ from typing import Annotated
 
 import typer
 
-from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
+from anklebot_hil.device.patient_forms import CLI_HELP
+from anklebot_hil.device.profile import (
+    DEFAULT_PROFILE,
+    Profile,
+    ProfileError,
+    load_profile,
+    with_patient_form,
+)
 
 identify_app = typer.Typer(help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True)
 ProfileOpt = Annotated[Path, typer.Option("--profile", help="device profile (TOML)")]
 OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory")]
+PatientFormOpt = Annotated[str | None, typer.Option("--patient-form", help=CLI_HELP)]
 
 
-def _profile(path: Path):  # noqa: ANN202
+def _profile(path: Path) -> Profile:
     try:
         return load_profile(path)
     except ProfileError as exc:
         typer.secho(f"bad profile:\n{exc}", err=True, fg=typer.colors.RED)
+        raise typer.Exit(2) from None
+
+
+def _emulated(prof: Profile, form: str | None) -> Profile:
+    """The profile the identification runs on: ``prof`` with the emulated patient ``--patient-form``
+    (the identified profile is written from ``prof``: the form is the emulator's, not the robot's)."""
+    try:
+        return with_patient_form(prof, form)
+    except ProfileError as exc:
+        typer.secho(str(exc), err=True, fg=typer.colors.RED)
         raise typer.Exit(2) from None
 
 
@@ -80,17 +98,19 @@ def impedance(
     amplitude: Annotated[float, typer.Option(help="perturbation peak, N m")] = 7.7,
     seed: int = 0,
     output: OutOpt = Path("identification"),
+    patient_form: PatientFormOpt = None,
 ) -> None:
     """Random-torque perturbation at theta_ref = 0 and the Eq. 6 fit (uses the profile's friction)."""
     from anklebot_hil.app.identify import IdentifyError, Protocol, identify_impedance
     from anklebot_hil.app.identify_report import write_outputs
 
     prof = _profile(profile)
+    emulated = _emulated(prof, patient_form)
     with _bar() as bar:
         task = bar.add_task(f"user {user} {mode}", total=1.0)
         try:
             r = identify_impedance(
-                prof,
+                emulated,
                 user,
                 mode,
                 duration_s=duration,
@@ -126,6 +146,7 @@ def all_(
     study_duration: Annotated[
         float | None, typer.Option(min=0.5, help="seconds per study session (default: the protocol's)")
     ] = None,
+    patient_form: PatientFormOpt = None,
 ) -> None:
     """Friction once, then every user x passive, resistive; writes identified.toml + report.md."""
     from anklebot_hil.app.identify import IdentifyError, identify_all
@@ -141,7 +162,14 @@ def all_(
             bar.update(tasks[name], completed=t / total)
 
         try:
-            proto = identify_all(prof, output, users=user, duration_s=duration, seed=seed, progress=progress)
+            proto = identify_all(
+                _emulated(prof, patient_form),
+                output,
+                users=user,
+                duration_s=duration,
+                seed=seed,
+                progress=progress,
+            )
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(proto, prof, output, duration)

@@ -21,7 +21,7 @@ import pandas as pd
 
 from anklebot_hil.core.experiments import get_experiment
 from anklebot_hil.core.record import COL
-from anklebot_hil.device.profile import Profile, load_profile
+from anklebot_hil.device.profile import Profile, load_profile, with_patient_form
 from anklebot_hil.evaluation.summary import DEFAULT_DROP_S, estimator_table
 from anklebot_hil.safety import FLAGS, Severity
 
@@ -55,10 +55,13 @@ class SessionSpec:
     experiment: int
     seed: int
     duration_s: float | None = None
+    #: the emulated patient's form (``--patient-forms``); ``None``: the emulator profile's own
+    patient_form: str | None = None
 
     @property
     def key(self) -> str:
-        return f"user{self.user}_exp{self.experiment}"
+        tail = f"_{self.patient_form}" if self.patient_form is not None else ""
+        return f"user{self.user}_exp{self.experiment}{tail}"
 
 
 def observations_from_records(
@@ -120,9 +123,10 @@ def run_session(
     from anklebot_hil.app.session import run_emulated
 
     profile = load_profile(profile_path)
+    emulator_profile = load_profile(emulator_profile_path) if emulator_profile_path else profile
     res = run_emulated(
         profile,
-        emulator_profile=load_profile(emulator_profile_path) if emulator_profile_path else None,
+        emulator_profile=with_patient_form(emulator_profile, spec.patient_form),
         experiment=spec.experiment,
         user=spec.user,
         duration_s=spec.duration_s,
@@ -133,9 +137,12 @@ def run_session(
     ts = 1.0 / rate_hz
     figures = res.extras["figures"]  # computed from the records: its estimator table is the report's
     table = figures.estimators if figures.drop_s == drop_s else None
+    observations = observations_from_records(res.records, ts, spec.user, spec.experiment, drop_s, table)
+    if spec.patient_form is not None:  # the column only when forms were asked for: old readers unchanged
+        observations = [{**o, "patient_form": spec.patient_form} for o in observations]
     out = {
         "key": spec.key,
-        "observations": observations_from_records(res.records, ts, spec.user, spec.experiment, drop_s, table),
+        "observations": observations,
         "diagnostics": diagnostics_from_records(res.records, profile, spec.user, spec.experiment, drop_s),
         "figure": figure_frame(res.records),
         "tracking": res.summary["tracking_rms_rad"],
@@ -176,9 +183,20 @@ def _import_report_modules() -> None:
 
 
 def study_specs(
-    users: Iterable[int], experiments: Iterable[int], seed: int, duration_s: float | None
+    users: Iterable[int],
+    experiments: Iterable[int],
+    seed: int,
+    duration_s: float | None,
+    patient_forms: Iterable[str | None] = (None,),
 ) -> list[SessionSpec]:
-    return [SessionSpec(u, e, seed * 1000 + 10 * u + e, duration_s) for u in users for e in experiments]
+    """One session per (form, user, experiment); a session's seed does not depend on the form, so
+    every form meets the same robots, users and noise."""
+    return [
+        SessionSpec(u, e, seed * 1000 + 10 * u + e, duration_s, f)
+        for f in patient_forms
+        for u in users
+        for e in experiments
+    ]
 
 
 def run_study(
@@ -196,8 +214,13 @@ def run_study(
     progress: Callable[[int, int, str], None] | None = None,
     emulator_profile_path: Path | None = None,
     plant_seed: int | None = None,
+    patient_forms: Iterable[str] | None = None,
 ) -> Path:
     """Run the sessions, write ``out_dir/report.md`` (+ figures, observations.csv, logs/).
+
+    ``patient_forms``: run the protocol once per form (``observations.csv`` gains ``patient_form``; the
+    report's statistics are the first form's, followed by one table per form and the SAKF's ratio to
+    the best paper observer per form and condition). ``None``: the emulator profile's own form.
 
     ``plant_seed``: every session's emulator draws its true robot and users from this seed (the robot
     ``identify --seed S`` measured) instead of from the session's own seed."""
@@ -208,7 +231,10 @@ def run_study(
         get_experiment(e)
     for u in users:
         profile.user(u)
-    specs = study_specs(list(users), list(experiments), seed, duration_s)
+    forms: list[str | None] = [None] if patient_forms is None else list(patient_forms)
+    for f in forms:
+        with_patient_form(profile, f)  # an unknown form: ProfileError before anything runs
+    specs = study_specs(list(users), list(experiments), seed, duration_s, forms)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_dir = out_dir / "logs" if write_logs else None
     if log_dir is not None:
@@ -238,8 +264,11 @@ def run_study(
                 progress(i, len(specs), r["key"])
         preload.join()
         results.sort(key=lambda r: r["key"])
-        obs = pd.DataFrame([o for r in results for o in r["observations"]])
+        obs = obs_all = pd.DataFrame([o for r in results for o in r["observations"]])
         obs.to_csv(out_dir / "observations.csv", index=False)
+        if forms[0] is not None:  # the full statistics on the first form; every form's tables after them
+            results = [r for r in results if r["key"].endswith(f"_{forms[0]}")]
+            obs = obs[obs["patient_form"] == forms[0]]
         diag = pd.DataFrame([d for r in results for d in r["diagnostics"]])
         diag.to_csv(out_dir / "diagnostics.csv", index=False)
         series = {r["key"]: r["figure"] for r in results}
@@ -259,8 +288,15 @@ def run_study(
             "plot_sessions": [k for k in series if k.startswith("user1_")],
             "sessions_with_stop_flags": {r["key"]: r["stops"] for r in results if r["stops"]} or "none",
         }
+        if forms[0] is not None:
+            meta["patient_forms"] = ", ".join(str(f) for f in forms) + f" (statistics below: {forms[0]})"
         # inside the pool: its idle workers draw the figures while this process writes the text
-        return write_report(out_dir, obs, series, meta, diagnostics=diag, executor=pool)
+        report = write_report(out_dir, obs, series, meta, diagnostics=diag, executor=pool)
+    if forms[0] is not None:
+        from anklebot_hil.evaluation.patient_forms import append_forms_section
+
+        append_forms_section(report, obs_all, [str(f) for f in forms])
+    return report
 
 
 def tuning_seeds() -> dict[str, list[int]]:

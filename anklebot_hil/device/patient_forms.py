@@ -39,9 +39,9 @@ class Spastic(_Form):
     reflex_delay_ms: Annotated[
         float, Within(20.0, 100.0, "ms", "short-latency triceps surae stretch reflex, 30-60 ms")
     ] = 40.0
-    catch_onset_ms: Annotated[float, Within(1.0, 100.0, "ms", "twitch rise time of the reflex contraction")] = (
-        15.0
-    )
+    catch_onset_ms: Annotated[
+        float, Within(1.0, 100.0, "ms", "twitch rise time of the reflex contraction")
+    ] = 15.0
     release_ms: Annotated[
         float, Within(20.0, 2000.0, "ms", "release of the catch once the stretch slows (clasp-knife)")
     ] = 250.0
@@ -85,9 +85,7 @@ class Bursts(_Form):
     form: Literal["bursts"] = "bursts"
     mean_interval_s: Annotated[float, Within(0.5, 60.0, "s", "mean time between pushes (Poisson)")] = 3.0
     min_duration_s: Annotated[float, Within(0.1, 5.0, "s", "a voluntary push lasts 0.1 s to seconds")] = 0.3
-    max_duration_s: Annotated[float, Within(0.1, 10.0, "s", "a voluntary push lasts 0.1 s to seconds")] = (
-        1.5
-    )
+    max_duration_s: Annotated[float, Within(0.1, 10.0, "s", "a voluntary push lasts 0.1 s to seconds")] = 1.5
     max_amplitude_nm: Annotated[
         float, Within(0.0, 15.0, "N m", "a push, well below a patient's maximal voluntary ~20-100 N m")
     ] = 4.0
@@ -117,6 +115,12 @@ class Fatigue(_Form):
 
 
 PatientForm = Annotated[Tracking | Spastic | Clonus | Tremor | Bursts | Fatigue, Field(discriminator="form")]
+
+#: ``--patient-form``'s help (demo, study, identify, ``python -m firmware_sim``)
+CLI_HELP = (
+    "the emulated patient's form, with its default parameters, instead of the profile's "
+    "[emulator.patient]: tracking, spastic, clonus, tremor, bursts, fatigue (docs/emulator.md)"
+)
 
 #: form name -> its model (``--patient-form NAME`` builds the form with its default parameters)
 FORMS: dict[str, type[_Form]] = {

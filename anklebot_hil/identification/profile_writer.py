@@ -94,4 +94,7 @@ def to_toml(profile: Profile) -> str:
             return {str(k): clean(v) for k, v in x.items() if v is not None}
         return x
 
-    return tomli_w.dumps(clean(profile.model_dump(exclude={"source"})))  # type: ignore[arg-type]
+    d = profile.model_dump(exclude={"source"})
+    if d["emulator"]["patient"] == {"form": "tracking"}:  # the default form: no table, as before forms
+        del d["emulator"]["patient"]
+    return tomli_w.dumps(clean(d))  # type: ignore[arg-type]

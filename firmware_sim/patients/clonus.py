@@ -1,16 +1,17 @@
 """``clonus``: a stretch-triggered, decaying 5-8 Hz rhythmic contraction of the plantarflexors.
 
 Ankle clonus is a self-sustained oscillation of the stretch-reflex loop, set off by a brisk stretch of
-the triceps surae, at 5-8 Hz (Hidler & Rymer 1999; Beres-Jones et al. 2003; Rack et al. 1984). Here the
-contraction is rectified (the plantarflexors pull, they do not push) and its envelope decays:
+the triceps surae, at 5-8 Hz (Hidler & Rymer 1999; Beres-Jones et al. 2003). Here the net ankle torque
+oscillates about its tonic level, starting with a plantarflexing half-beat (the stretched muscle's
+reflex), and its envelope decays:
 
     trigger: th'(t - d) > v_trig and the previous train has faded below 10 %  ->  A = A_0, phi = 0
     phi' = 2 pi f,   A' = -A / tau_d
-    tau_clonus = -A (1 - cos phi) / 2
+    tau_clonus = -A sin phi
 
 Parameters (``[emulator.patient]``): ``frequency_hz`` f [5, 8] Hz (6), ``amplitude_nm`` A_0 [0, 10] N m
 (2), ``decay_s`` tau_d [0.1, 10] s (1), ``trigger_velocity_rad_s`` v_trig [0.05, 3] rad/s (0.25),
-``reflex_delay_ms`` d [20, 100] ms (40). The spectrum of ``tau_clonus`` (mean removed) peaks at f. Added
+``reflex_delay_ms`` d [20, 100] ms (40). The spectrum of ``tau_clonus`` peaks at f. Added
 to the tracking patient's torque in every mode; no randomness.
 """
 
@@ -49,4 +50,4 @@ class ClonusModel(FormModel):
         phi = self._phi + self._dphi
         self._phi = phi - TWO_PI if phi >= TWO_PI else phi
         self._a = a * self._decay
-        return -0.5 * a * (1.0 - math.cos(phi))
+        return -a * math.sin(phi)
