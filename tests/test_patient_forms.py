@@ -83,7 +83,7 @@ def test_clonus_on_the_emulator_peaks_at_its_frequency_after_a_brisk_stretch() -
     onset = int(np.flatnonzero(x)[0])
     assert x[onset + 5] < 0 and x.min() < -1.5 and x.max() > 1.0  # plantarflexing first, A_0 = 2 N m
     beat = round(1.0 / 6.0 / DT)
-    first, later = np.abs(x[:beat * 3]).max(), np.abs(x[round(2.5 / DT) : round(2.5 / DT) + beat * 3]).max()
+    first, later = np.abs(x[: beat * 3]).max(), np.abs(x[round(2.5 / DT) : round(2.5 / DT) + beat * 3]).max()
     assert later < 0.25 * first  # decaying (tau_d = 1 s)
 
 
@@ -164,7 +164,7 @@ def test_every_form_on_the_emulator_stays_within_max_torque(form: str) -> None:
         s = physics_step(robot.plant, robot.patient, robot.sensors, tau, 0.2 * math.sin(k * DT), 2)
         peak = max(peak, abs(s.tau_a))
     assert 0.0 < peak <= lim + noise
-    assert robot.patient.form.NAME == form
+    assert form == robot.patient.form.NAME
 
 
 def _profile_with(tmp_path: Path, table: str) -> Path:
