@@ -220,3 +220,19 @@ def test_emulator_cli_refuses_an_unknown_form_in_one_line() -> None:
     assert p.returncode == 2
     assert "--patient-form: unknown form 'nope' (one of tracking, spastic, clonus" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize(
+    ("form", "warns"),
+    [("tracking", ""), ("spastic", "not a tremor"), ("tremor", "tremor-like")],
+)
+def test_identify_warns_when_the_passive_patient_was_not_relaxed(form: str, warns: str) -> None:
+    from anklebot_hil.app.identify import identify_impedance
+
+    r = identify_impedance(with_patient_form(PROFILE, form), 1, "passive", duration_s=12.0, seed=0)
+    assert r.error == "" and r.foot_fit is not None
+    if not warns:
+        assert r.warning == "" and r.foot_fit.residual_share < 0.2
+    else:
+        assert r.warning.startswith("patient not relaxed during the passive trial") and warns in r.warning
+        assert r.foot_fit.residual_share > 0.6

@@ -366,6 +366,26 @@ class ImpedanceResult:
     foot_fit: foot_iv.FootFit | None = None
     foot_frf: frfmod.Frf | None = None  # theta / foot torque (Fig. 4)
     robot: RobotSide | None = None
+    warning: str = ""  # passive: the fit's residuals say the patient was not relaxed
+
+
+def relaxed_warning(foot: foot_iv.FootFit) -> str:
+    """A passive trial's warning when the linear foot leaves more than
+    :data:`~anklebot_hil.identification.foot_iv.RELAXED_RESIDUAL_MAX` of the torque unexplained: the
+    patient was not relaxed (spasticity, tremor), and the passive impedance written is biased."""
+    if not foot.residual_share > foot_iv.RELAXED_RESIDUAL_MAX:
+        return ""
+    lo, hi = foot_iv.TREMOR_BAND_HZ
+    kind = (
+        f"tremor-like: {foot.tremor_band_share:.0%} of it in {lo:g}-{hi:g} Hz"
+        if foot.tremor_band_share > 0.5
+        else "not a tremor: a stretch reflex (spasticity) or voluntary effort"
+    )
+    return (
+        f"patient not relaxed during the passive trial: the fit leaves {foot.residual_share:.0%} of the "
+        f"foot torque's variance unexplained (relaxed: <= {foot_iv.RELAXED_RESIDUAL_MAX:.0%}; {kind}); "
+        "the passive impedance is biased"
+    )
 
 
 def identify_impedance(
@@ -444,6 +464,8 @@ def identify_impedance(
         res.error = str(exc)
         return res
     res.foot_fit, res.robot = foot, robot
+    if m == Mode.PASSIVE:
+        res.warning = relaxed_warning(foot)
     # for Fig. 4: the foot's theta / torque through the instrument, stick-capture impulses taken out
     corrected = -tau_lc - foot.gamma * foot_iv.capture_impulses(y, fs)
     res.foot_frf = frfmod.instrumented_ratio(x, y, corrected, fs)

@@ -123,6 +123,8 @@ def impedance(
             _refused(exc)
     written = write_outputs(Protocol(impedance=[r]), prof, output, duration)
     typer.echo(f"report: {written['report']}")
+    if r.warning:
+        typer.secho(f"warning: user {r.user}: {r.warning}", err=True, fg=typer.colors.YELLOW)
     if r.error:
         typer.secho(r.error, err=True, fg=typer.colors.YELLOW)
         raise typer.Exit(1)
@@ -173,6 +175,9 @@ def all_(
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(proto, prof, output, duration)
+    for r in proto.impedance:
+        if r.warning:
+            typer.secho(f"warning: user {r.user}: {r.warning}", err=True, fg=typer.colors.YELLOW)
     typer.echo(f"wall time {proto.wall_s:.0f} s; " + ", ".join(f"{k}: {v}" for k, v in written.items()))
     if "profile" not in written:
         raise typer.Exit(1)

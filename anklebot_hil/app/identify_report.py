@@ -207,6 +207,11 @@ def write_outputs(proto: Protocol, profile: Profile, out_dir: Path, duration_s: 
         fig3(fr, out_dir / "fig3_friction.png")
         written["fig3"] = str(out_dir / "fig3_friction.png")
     lines += impedance_section(proto.impedance)
+    lines += [
+        f"- **warning**, user {r.user} {r.mode.name.lower()}: {r.warning}"
+        for r in proto.impedance
+        if r.warning
+    ]
     fig4(
         [r for r in proto.impedance if r.user == proto.impedance[0].user] if proto.impedance else [],
         out_dir / "fig4_frf.png",

@@ -42,6 +42,10 @@ from scipy.signal import butter, sosfiltfilt
 
 from anklebot_hil.identification.frf import FitFailed, check_physical, segment_ci
 
+#: a relaxed patient leaves at most this share of the foot torque's variance unexplained (emulator:
+#: 0.1 relaxed, 1.1 with the default tremor, 5.4 spastic; docs/identification.md)
+RELAXED_RESIDUAL_MAX = 0.3
+TREMOR_BAND_HZ = (3.5, 8.5)
 LAGS = tuple(range(0, 129, 8))  # instrument lags, periods (0-64 ms: the foot's response time scale)
 
 
@@ -57,6 +61,11 @@ class FootFit:
     n_samples: int
     cutoff_hz: float
     ci95: dict[str, float] = field(default_factory=dict)
+    #: var(residual) / var(filtered foot torque) of the whole-record fit: what the linear foot leaves
+    #: unexplained (a relaxed patient's effort noise: ~0.1 on the emulator)
+    residual_share: float = float("nan")
+    #: share of the residual's 0.5-20 Hz power within :data:`TREMOR_BAND_HZ`
+    tremor_band_share: float = float("nan")
 
 
 def derivatives(theta: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray]:
@@ -87,6 +96,13 @@ def _solve(
     x: np.ndarray, theta: np.ndarray, y: np.ndarray, fs: float, cutoff_hz: float, impulses: bool
 ) -> np.ndarray:
     """2SLS of ``L(y)`` on ``L([a, v, th, 1, s])`` with instruments ``L([x lagged..., 1, s])``."""
+    return _solve_residual(x, theta, y, fs, cutoff_hz, impulses)[0]
+
+
+def _solve_residual(
+    x: np.ndarray, theta: np.ndarray, y: np.ndarray, fs: float, cutoff_hz: float, impulses: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_solve`'s solution, its residual ``L(y) - L(reg) sol`` and ``L(y)`` (filter edges cut)."""
     sos = butter(2, cutoff_hz, fs=fs, output="sos")
     a, v = derivatives(theta, fs)
     one = np.ones_like(theta)
@@ -99,7 +115,17 @@ def _solve(
     reg, inst, yl = reg[sl], inst[sl], yl[sl]
     proj, *_ = np.linalg.lstsq(inst, reg, rcond=None)
     sol, *_ = np.linalg.lstsq(inst @ proj, yl, rcond=None)
-    return sol
+    return sol, yl - reg @ sol, yl
+
+
+def residual_diagnostics(resid: np.ndarray, yl: np.ndarray, fs: float) -> tuple[float, float]:
+    """(``residual_share``, ``tremor_band_share``) of :class:`FootFit`."""
+    share = float(np.var(resid) / np.var(yl)) if np.var(yl) > 0 else float("nan")
+    f = np.fft.rfftfreq(len(resid), 1.0 / fs)
+    p = np.abs(np.fft.rfft((resid - resid.mean()) * np.hanning(len(resid)))) ** 2
+    total = p[(f >= 0.5) & (f <= 20.0)].sum()
+    band = p[(f >= TREMOR_BAND_HZ[0]) & (f <= TREMOR_BAND_HZ[1])].sum()
+    return share, float(band / total) if total > 0 else float("nan")
 
 
 def _held_command(
@@ -141,7 +167,7 @@ def fit_foot(
         raise FitFailed(f"record too short for the foot fit ({n / fs:.1f} s < {min_seconds:g} s)")
     if not np.any(np.diff(theta)):
         raise FitFailed("the joint did not move (encoder constant)")
-    sol = _solve(x, theta, y, fs, cutoff_hz, impulses)
+    sol, resid, yl = _solve_residual(x, theta, y, fs, cutoff_hz, impulses)
     i, b, k = _held_command(sol, fs, robot)
     check_physical(i, b, k)
     parts = []
@@ -152,4 +178,5 @@ def fit_foot(
             parts.append(_held_command(_solve(x[sl], theta[sl], y[sl], fs, cutoff_hz, impulses), fs, robot))
     captures = int(np.count_nonzero(capture_impulses(theta, fs)))
     gamma = float(sol[4]) if impulses else 0.0
-    return FootFit(i, b, k, gamma, captures, n, cutoff_hz, segment_ci(parts))
+    share, tremor = residual_diagnostics(resid, yl, fs)
+    return FootFit(i, b, k, gamma, captures, n, cutoff_hz, segment_ci(parts), share, tremor)
