@@ -67,3 +67,17 @@ def test_study_cli_refuses_an_unknown_form_before_running() -> None:
     res = CliRunner().invoke(app, ["study", "--patient-forms", "tracking,wobbly", "--no-logs"])
     assert res.exit_code == 2
     assert "--patient-forms 'tracking,wobbly': unknown form wobbly (one of tracking, spastic" in res.output
+
+
+def test_flags_table_names_each_flag_and_its_sessions_per_form() -> None:
+    from anklebot_hil.evaluation.patient_forms import flags_section
+
+    flags = {
+        "user1_exp1_tracking": [],
+        "user2_exp1_tracking": [],
+        "user1_exp1_clonus": ["VELOCITY_LIMIT"],
+        "user2_exp3_clonus": ["VELOCITY_LIMIT", "TORQUE_SAT"],
+    }
+    text = "\n".join(flags_section(["tracking", "clonus"], flags))
+    assert "| tracking | 2 | none |" in text
+    assert "| clonus | 2 | TORQUE_SAT: user2_exp3; VELOCITY_LIMIT: user1_exp1, user2_exp3 |" in text

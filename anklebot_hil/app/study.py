@@ -147,6 +147,7 @@ def run_session(
         "figure": figure_frame(res.records),
         "tracking": res.summary["tracking_rms_rad"],
         "stops": [f for f in res.summary["safety"]["flags_seen"] if f in STOP_NAMES],
+        "flags": list(res.summary["safety"]["flags_seen"]),
         "wall_s": res.summary["wall_s"],
         "cycles": res.summary["cycles"],
         "frames": res.summary["frames"],
@@ -264,6 +265,7 @@ def run_study(
                 progress(i, len(specs), r["key"])
         preload.join()
         results.sort(key=lambda r: r["key"])
+        flags = {r["key"]: r["flags"] for r in results}
         obs = obs_all = pd.DataFrame([o for r in results for o in r["observations"]])
         obs.to_csv(out_dir / "observations.csv", index=False)
         if forms[0] is not None:  # the full statistics on the first form; every form's tables after them
@@ -295,7 +297,7 @@ def run_study(
     if forms[0] is not None:
         from anklebot_hil.evaluation.patient_forms import append_forms_section
 
-        append_forms_section(report, obs_all, [str(f) for f in forms])
+        append_forms_section(report, obs_all, [str(f) for f in forms], flags)
     return report
 
 

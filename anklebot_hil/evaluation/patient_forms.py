@@ -118,12 +118,33 @@ def forms_section(obs: pd.DataFrame, forms: list[str], fig_path: str) -> list[st
     return lines
 
 
-def append_forms_section(report: Path, obs: pd.DataFrame, forms: list[str]) -> None:
-    """Append :func:`forms_section` to ``report`` (and write ``patient_form_ratios.csv`` and the figure
-    beside it)."""
+def flags_section(forms: list[str], flags_by_session: dict[str, list[str]]) -> list[str]:
+    """Markdown: per form, the sessions in which each safety flag was raised (``user<u>_exp<e>_<form>``
+    keys), so that a limit a spastic catch or a clonus truly exceeds is named, and a false flag seen."""
+    lines = ["### Safety flags per form", "", "Sessions in which each flag was raised at least once.", ""]
+    rows = []
+    for form in forms:
+        keys = {k: v for k, v in flags_by_session.items() if k.endswith(f"_{form}")}
+        seen: dict[str, list[str]] = {}
+        for k, names in sorted(keys.items()):
+            for n in names:
+                seen.setdefault(n, []).append(k.removesuffix(f"_{form}"))
+        cell = "; ".join(f"{n}: {', '.join(s)}" for n, s in sorted(seen.items())) or "none"
+        rows.append([form, str(len(keys)), cell])
+    return lines + _table(["form", "sessions", "flags (sessions)"], rows) + [""]
+
+
+def append_forms_section(
+    report: Path, obs: pd.DataFrame, forms: list[str], flags_by_session: dict[str, list[str]] | None = None
+) -> None:
+    """Append :func:`forms_section` (and :func:`flags_section`) to ``report``; write
+    ``patient_form_ratios.csv`` and the figure beside it."""
     out = report.parent
     rt = ratios(obs, forms)
     rt.to_csv(out / "patient_form_ratios.csv", index=False)
     fig = plot_ratios(rt, out / "figures" / "patient_form_ratios.png")
+    lines = forms_section(obs, forms, str(fig.relative_to(out)))
+    if flags_by_session is not None:
+        lines += flags_section(forms, flags_by_session)
     with report.open("a", encoding="utf-8") as fh:
-        fh.write("\n" + "\n".join(forms_section(obs, forms, str(fig.relative_to(out)))) + "\n")
+        fh.write("\n" + "\n".join(lines) + "\n")
