@@ -13,7 +13,14 @@ import typer
 
 from anklebot_hil.app import cli_values as cv
 from anklebot_hil.app.cli_values import fail as _fail
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Profile, ProfileError, load_profile
+from anklebot_hil.device.patient_forms import CLI_HELP, FORMS
+from anklebot_hil.device.profile import (
+    DEFAULT_PROFILE,
+    Profile,
+    ProfileError,
+    load_profile,
+    with_patient_form,
+)
 
 app = typer.Typer(
     help="Real-time hardware-in-the-loop daemon for Anklebot-class ankle robots.",
@@ -35,6 +42,7 @@ ProfileOpt = Annotated[
         "--profile", help="device profile (TOML)", metavar="FILE", show_default=PROFILE_DEFAULT_HELP
     ),
 ]
+PatientFormOpt = Annotated[str | None, typer.Option("--patient-form", help=CLI_HELP, metavar="NAME")]
 
 from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt  # noqa: E402
 from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (issue 9)
@@ -62,9 +70,9 @@ def _bars(*columns: Any) -> Iterator[Any]:
             raise
 
 
-def _load_profile(path: Path) -> Profile:
+def _load_profile(path: Path, patient_form: str | None = None) -> Profile:
     try:
-        return load_profile(path)
+        return with_patient_form(load_profile(path), patient_form)
     except ProfileError as exc:
         _fail(str(exc))  # "FILE: field: reason", one line per problem
 
@@ -141,6 +149,7 @@ def demo(
             metavar="N",
         ),
     ] = None,
+    patient_form: PatientFormOpt = None,
 ) -> None:
     """Emulator + daemon together: Experiment 1, user 1, lockstep, 60 s by default.
 
@@ -156,9 +165,9 @@ def demo(
         _fail("--emulator applies to --realtime only (lockstep runs the emulator in-process)")
     if plant_seed is not None and realtime and emulator != "thread":
         _fail("--plant-seed needs an in-process emulator: lockstep or --realtime --emulator thread")
-    prof = _load_profile(profile)
+    prof = _load_profile(profile, patient_form)
     cv.check_rate(prof, rate)  # before the I/O process and the emulator start
-    emu_prof = _load_profile(emulator_profile) if emulator_profile else None
+    emu_prof = _load_profile(emulator_profile, patient_form) if emulator_profile else None
     try:
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
     except ProfileError as exc:
@@ -357,6 +366,20 @@ def _int_list(text: str, what: str) -> list[int]:
     return sorted(out)
 
 
+def _form_list(text: str | None) -> list[str] | None:
+    """``--patient-forms``: ``all`` or a comma list of known forms (``None``: the profile's own)."""
+    if text is None:
+        return None
+    names = list(FORMS) if text.strip() == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in FORMS]
+    if bad or not names:
+        _fail(
+            f"--patient-forms {text!r}: unknown form {', '.join(bad) or '(none)'} "
+            f"(one of {', '.join(FORMS)}, or all)"
+        )
+    return names
+
+
 @app.command()
 def study(
     output: Annotated[Path, typer.Option("--output", "-o", help="report directory", metavar="DIR")] = Path(
@@ -399,6 +422,14 @@ def study(
             metavar="N",
         ),
     ] = None,
+    patient_form: PatientFormOpt = None,
+    patient_forms: Annotated[
+        str | None,
+        typer.Option(
+            help="run the protocol once per form: a comma list (tracking,spastic,...) or 'all'; "
+            "observations.csv then has a patient_form column and the report one table per form"
+        ),
+    ] = None,
 ) -> None:
     """The paper's protocol (users x Experiments 1-3) on the emulator in lockstep, then the report."""
     import time
@@ -413,6 +444,9 @@ def study(
     cv.check_rate(prof, rate)
     emu_prof = _load_profile(emulator_profile) if emulator_profile is not None else None
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
+    if patient_form is not None and patient_forms is not None:
+        _fail("--patient-form and --patient-forms: give one of them")
+    form_list = _form_list(patient_forms if patient_forms is not None else patient_form)
     console = Console(stderr=True)
     t0 = time.perf_counter()
     bar = Progress(
@@ -423,7 +457,7 @@ def study(
         TimeElapsedColumn(),
         console=console,
     )
-    task = bar.add_task("", total=len(user_list) * len(exp_list))
+    task = bar.add_task("", total=len(user_list) * len(exp_list) * len(form_list or [None]))
 
     started: list[bool] = []
 
@@ -454,6 +488,7 @@ def study(
             emulator_profile_path=emulator_profile,
             plant_seed=plant_seed,
             scheduler=scheduler,
+            patient_forms=form_list,
         )
     except (ValueError, KeyError, EngineError) as exc:
         if started:
@@ -462,7 +497,7 @@ def study(
     if not started:
         say_profile()
     bar.stop()
-    n = len(user_list) * len(exp_list)
+    n = len(user_list) * len(exp_list) * len(form_list or [None])
     console.print(f"{n} sessions in {time.perf_counter() - t0:.1f} s wall")
     if logs:
         console.print(f"session logs: {output / 'logs'}")

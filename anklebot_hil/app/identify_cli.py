@@ -9,7 +9,14 @@ import typer
 
 from anklebot_hil.app import cli_values as cv
 from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt
-from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
+from anklebot_hil.device.patient_forms import CLI_HELP
+from anklebot_hil.device.profile import (
+    DEFAULT_PROFILE,
+    Profile,
+    ProfileError,
+    load_profile,
+    with_patient_form,
+)
 
 identify_app = typer.Typer(
     help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True, rich_markup_mode=None
@@ -19,6 +26,7 @@ ProfileOpt = Annotated[
     typer.Option("--profile", help="device profile (TOML)", metavar="FILE", show_default="packaged anklebot"),
 ]
 OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory", metavar="DIR")]
+PatientFormOpt = Annotated[str | None, typer.Option("--patient-form", help=CLI_HELP, metavar="NAME")]
 SeedOpt = Annotated[
     int, typer.Option(parser=cv.seed(), help="emulator seed (the plant identified)", metavar="N")
 ]
@@ -32,7 +40,7 @@ def _frf_duration(value: object) -> float:
     return parse(value)  # type: ignore[return-value]
 
 
-def _profile(path: Path):  # noqa: ANN202
+def _profile(path: Path) -> Profile:
     try:
         prof = load_profile(path)
     except ProfileError as exc:
@@ -40,6 +48,16 @@ def _profile(path: Path):  # noqa: ANN202
         raise typer.Exit(2) from None
     typer.echo(f"profile: {prof.name} ({path})", err=True)
     return prof
+
+
+def _emulated(prof: Profile, form: str | None) -> Profile:
+    """The profile the identification runs on: ``prof`` with the emulated patient ``--patient-form``
+    (the identified profile is written from ``prof``: the form is the emulator's, not the robot's)."""
+    try:
+        return with_patient_form(prof, form)
+    except ProfileError as exc:
+        typer.secho(str(exc), err=True, fg=typer.colors.RED)
+        raise typer.Exit(2) from None
 
 
 def _bar():  # noqa: ANN202
@@ -132,17 +150,19 @@ def impedance(
     ] = 7.7,
     seed: SeedOpt = 0,
     output: OutOpt = Path("identification"),
+    patient_form: PatientFormOpt = None,
 ) -> None:
     """Random-torque perturbation at theta_ref = 0 and the Eq. 6 fit (uses the profile's friction)."""
     from anklebot_hil.app.identify import IdentifyError, Protocol, identify_impedance
     from anklebot_hil.app.identify_report import write_outputs
 
     prof = _profile(profile)
+    emulated = _emulated(prof, patient_form)
     with _bar() as bar:
         task = bar.add_task(f"user {user} {mode}", total=1.0)
         try:
             r = identify_impedance(
-                prof,
+                emulated,
                 user,
                 mode,
                 duration_s=duration,
@@ -154,6 +174,8 @@ def impedance(
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(Protocol(impedance=[r]), prof, output, duration)
+    if r.warning:
+        typer.secho(f"warning: user {r.user}: {r.warning}", err=True, fg=typer.colors.YELLOW)
     if r.error:
         typer.secho(r.error, err=True, fg=typer.colors.YELLOW)
     _written(written)
@@ -196,6 +218,7 @@ def all_(
     ] = None,
     cluster: ClusterOpt = True,
     scheduler: SchedulerOpt = None,
+    patient_form: PatientFormOpt = None,
 ) -> None:
     """Friction, then each user named (default: all) x passive, resistive; writes identified.toml (the
     users not named kept from the input profile) + report.md."""
@@ -213,11 +236,20 @@ def all_(
 
         try:
             proto = identify_all(
-                prof, output, users=user, duration_s=duration, seed=seed, friction=friction, progress=progress
+                _emulated(prof, patient_form),
+                output,
+                users=user,
+                duration_s=duration,
+                seed=seed,
+                friction=friction,
+                progress=progress,
             )
         except IdentifyError as exc:
             _refused(exc)
     written = write_outputs(proto, prof, output, duration)
+    for r in proto.impedance:
+        if r.warning:
+            typer.secho(f"warning: user {r.user}: {r.warning}", err=True, fg=typer.colors.YELLOW)
     _written(written, f"wall time {proto.wall_s:.0f} s")
     if compare_study:
         _compare(profile, Path(written["profile"]), output, seed, user, study_duration, scheduler)
