@@ -427,7 +427,8 @@ def study(
         str | None,
         typer.Option(
             help="run the protocol once per form: a comma list (tracking,spastic,...) or 'all'; "
-            "observations.csv then has a patient_form column and the report one table per form"
+            "observations.csv then has a patient_form column and the report one table per form",
+            metavar="LIST",
         ),
     ] = None,
 ) -> None:
@@ -507,26 +508,45 @@ def study(
 @app.command()
 def tune(
     sessions: Annotated[
-        list[Path], typer.Argument(help="session MCAPs of one patient, or folders of them (a study's output)")
+        list[Path], typer.Argument(metavar="SESSIONS", hidden=True)  # described in the docstring (help)
     ],
-    output: Annotated[Path, typer.Option("--output", "-o", help="output directory")] = Path("reports/tune"),
+    output: Annotated[Path, typer.Option("--output", "-o", help="output directory", metavar="DIR")] = Path(
+        "reports/tune"
+    ),
     eval_sessions: Annotated[
         list[Path] | None,
-        typer.Option("--eval", help="held-out sessions (default: a seeded third of SESSIONS, by session)"),
+        typer.Option(
+            "--eval",
+            help="held-out sessions (default: a seeded third of SESSIONS, by session)",
+            metavar="FILE",
+        ),
     ] = None,
     param: Annotated[
-        list[str] | None, typer.Option(help="instance.param to tune, e.g. kf_int.q (default: every tunable)")
+        list[str] | None,
+        typer.Option(help="instance.param to tune, e.g. kf_int.q (default: every tunable)", metavar="NAME"),
     ] = None,
-    trials: Annotated[int, typer.Option(min=1, help="trials per observer")] = 100,
-    seed: Annotated[int, typer.Option(help="sampler seed (same seed, same trials)")] = 0,
+    trials: Annotated[
+        int, typer.Option(parser=cv.integer("--trials", 1), help="trials per observer", metavar="N")
+    ] = 100,
+    seed: Annotated[
+        int, typer.Option(parser=cv.seed(), help="sampler seed (same seed, same trials)", metavar="N")
+    ] = 0,
     storage: Annotated[
-        str | None, typer.Option(help="Optuna storage URL (default: sqlite in --output; resumable)")
+        str | None,
+        typer.Option(help="Optuna storage URL (default: sqlite in --output; resumable)", metavar="URL"),
     ] = None,
-    workers: Annotated[int | None, typer.Option(min=1, help="LocalCluster workers (default: CPUs)")] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            parser=cv.integer("--workers", 1), help="LocalCluster workers (default: CPUs)", metavar="N"
+        ),
+    ] = None,
     cluster: ClusterOpt = True,
     scheduler: SchedulerOpt = None,
 ) -> None:
-    """Tune the observers' parameters on recorded sessions (replay, NRMSE vs the load cell, Optuna)."""
+    """Tune the observers' parameters on recorded sessions (replay, NRMSE vs the load cell, Optuna).
+
+    SESSIONS: session MCAPs of one patient, or folders of them (a study's output)."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 

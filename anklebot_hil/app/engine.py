@@ -23,12 +23,17 @@ import typer
 
 #: the heavy jobs' engine (app/engine.py): a LocalCluster by default, or an existing Dask scheduler
 ClusterOpt = Annotated[
-    bool, typer.Option("--cluster", help="run on a Dask LocalCluster, one worker per core (the default)")
+    bool,
+    typer.Option(
+        "--cluster", help="run on a Dask LocalCluster, one worker per core (the default)", show_default=False
+    ),
 ]
 SchedulerOpt = Annotated[
     str | None,
     typer.Option(
-        "--scheduler", help="run on the existing Dask cluster at this address, e.g. tcp://HOST:8786"
+        "--scheduler",
+        help="run on the existing Dask cluster at this address, e.g. tcp://HOST:8786",
+        metavar="ADDRESS",
     ),
 ]
 #: a task is tried this many times in all (Dask's ``retries`` is the number of extra tries)

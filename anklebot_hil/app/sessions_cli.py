@@ -64,8 +64,13 @@ def list_cmd(
 
 
 @sessions_app.command("query")
-def query_cmd(sql: Annotated[str, typer.Argument(metavar="SQL")], db: DbOpt = DEFAULT_DB) -> None:
-    """Run SQL on the catalogue (tables ``sessions``, ``estimates``; read-only)."""
+def query_cmd(
+    sql: Annotated[str, typer.Argument(metavar="SQL", hidden=True)],  # described in the docstring (help)
+    db: DbOpt = DEFAULT_DB,
+) -> None:
+    """Run SQL on the catalogue (tables ``sessions``, ``estimates``; read-only).
+
+    SQL: one query, e.g. "select path, duration_s from sessions where user = 3"."""
     from anklebot_hil.io.catalogue import Catalogue, CatalogueError
 
     try:
