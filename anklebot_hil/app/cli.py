@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated
 
 import orjson
 import typer
 
+from anklebot_hil.app import cli_values as cv
+from anklebot_hil.app.cli_values import fail as _fail
 from anklebot_hil.device.profile import DEFAULT_PROFILE, Profile, ProfileError, load_profile
 
 app = typer.Typer(
@@ -29,11 +31,6 @@ from anklebot_hil.app.identify_cli import identify_app  # noqa: E402 - sub-app (
 app.add_typer(identify_app, name="identify")
 
 
-def _fail(msg: str, code: int = 2) -> NoReturn:
-    typer.secho(msg, err=True, fg=typer.colors.RED)
-    raise typer.Exit(code)
-
-
 def _load_profile(path: Path) -> Profile:
     try:
         return load_profile(path)
@@ -43,24 +40,36 @@ def _load_profile(path: Path) -> Profile:
 
 @app.command()
 def demo(
-    experiment: Annotated[int, typer.Option("--experiment", "-e", min=1, max=3, help="1 sine, 2/3 gait")] = 1,
-    user: Annotated[int, typer.Option("--user", "-u", min=1, help="synthetic user 1-6")] = 1,
-    duration: Annotated[float | None, typer.Option(help="seconds (default: the protocol's)")] = None,
+    experiment: Annotated[
+        int,
+        typer.Option("--experiment", "-e", parser=cv.integer("--experiment", 1, 3), help="1 sine, 2/3 gait"),
+    ] = 1,
+    user: Annotated[
+        int, typer.Option("--user", "-u", parser=cv.integer("--user", 1), help="synthetic user 1-6")
+    ] = 1,
+    duration: Annotated[
+        float | None, typer.Option(parser=cv.seconds("--duration"), help="seconds (default: the protocol's)")
+    ] = None,
     realtime: Annotated[
         bool, typer.Option("--realtime", help="wall-clock 2 kHz instead of lockstep")
     ] = False,
-    seed: Annotated[int, typer.Option(help="emulator seed")] = 0,
+    seed: Annotated[int, typer.Option(parser=cv.seed(), help="emulator seed")] = 0,
     output: Annotated[Path, typer.Option("--output", "-o", help="output directory")] = Path("runs"),
-    rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
+    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
-    fault: Annotated[list[str] | None, typer.Option(help="emulator fault, e.g. drop:encoder@2.0+0.5")] = None,
+    fault: Annotated[
+        list[str] | None, typer.Option(parser=cv.fault_spec, help="emulator fault, e.g. drop:encoder@2.0+0.5")
+    ] = None,
     log: Annotated[bool, typer.Option("--log/--no-log", help="write an MCAP session log")] = True,
     zenoh: Annotated[bool, typer.Option("--zenoh/--no-zenoh", help="publish on Zenoh (loopback)")] = False,
     zenoh_config: Annotated[Path | None, typer.Option(help="Zenoh JSON5 config")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
     rt_priority: Annotated[
         int | None,
-        typer.Option(help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)"),
+        typer.Option(
+            parser=cv.fifo_priority("--rt-priority"),
+            help="--realtime: SCHED_FIFO priority for the loop (needs root/CAP_SYS_NICE)",
+        ),
     ] = None,
     emulator: Annotated[
         str | None,
@@ -77,18 +86,15 @@ def demo(
     """
     from anklebot_hil.app.demo import run_demo
     from anklebot_hil.app.preflight import preflight_demo
-    from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
 
     if emulator is not None and emulator not in ("process", "thread"):
         _fail(f"--emulator {emulator!r}: expected 'process' or 'thread'")
     if emulator is not None and not realtime:
         _fail("--emulator applies to --realtime only (lockstep runs the emulator in-process)")
     prof = _load_profile(profile)
+    cv.check_rate(prof, rate)  # before the I/O process and the emulator start
     try:
-        check_profile_bus_load(prof.can, rate)  # before the I/O process and the emulator start
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
-    except BusLoadError as exc:
-        _fail(f"refusing to start: {exc}")
     except ProfileError as exc:
         _fail(str(exc))
     summary = run_demo(
@@ -123,7 +129,9 @@ def demo(
 @app.command()
 def run(
     config: Annotated[Path, typer.Option("--config", "-c", help="daemon config (TOML)")],
-    duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
+    duration: Annotated[
+        float | None, typer.Option(parser=cv.seconds("--duration"), help="stop after this many seconds")
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
 ) -> None:
     """The service entry point: bus, profile, Zenoh and logs from the config file."""
@@ -143,15 +151,30 @@ def run(
 
 @app.command()
 def monitor(
-    connect: Annotated[str, typer.Option(help="Zenoh endpoint of the daemon")] = "tcp/127.0.0.1:7447",
+    connect: Annotated[
+        str | None, typer.Option(help="Zenoh endpoint of the daemon (default tcp/127.0.0.1:7447)")
+    ] = None,
     device_id: Annotated[str, typer.Option(help="device id (key prefix anklebot/<id>/)")] = "anklebot01",
-    duration: Annotated[float | None, typer.Option(help="stop after this many seconds")] = None,
+    duration: Annotated[
+        float | None, typer.Option(parser=cv.seconds("--duration"), help="stop after this many seconds")
+    ] = None,
     plain: Annotated[bool, typer.Option("--plain", help="one text line per second (no full screen)")] = False,
+    zenoh_config: Annotated[
+        Path | None, typer.Option(help="Zenoh JSON5 config for the monitor's session (e.g. credentials)")
+    ] = None,
+    operator: Annotated[
+        bool,
+        typer.Option("--operator", help="log in with the operator credential (default: the observer's)"),
+    ] = False,
 ) -> None:
     """Live terminal dashboard: a Zenoh subscriber in its own process."""
-    from anklebot_hil.app.monitor import run_monitor
+    from anklebot_hil.app.monitor import MonitorError, monitor_login, run_monitor
 
-    run_monitor(connect, device_id, duration_s=duration, plain=plain)
+    try:
+        login = monitor_login(connect, zenoh_config, operator)
+        run_monitor(device_id=device_id, duration_s=duration, plain=plain, login=login)
+    except MonitorError as exc:
+        _fail(f"monitor: {exc}", 1)
 
 
 @app.command()
@@ -231,13 +254,21 @@ def study(
     output: Annotated[Path, typer.Option("--output", "-o", help="report directory")] = Path("reports/study"),
     users: Annotated[str, typer.Option(help="users, e.g. 1-6 or 1,3")] = "1-6",
     experiments: Annotated[str, typer.Option(help="experiments, e.g. 1,2,3")] = "1,2,3",
-    seed: Annotated[int, typer.Option(help="study seed (per-session seeds derive from it)")] = 0,
+    seed: Annotated[
+        int, typer.Option(parser=cv.seed(), help="study seed (per-session seeds derive from it)")
+    ] = 0,
     duration: Annotated[
-        float | None, typer.Option(min=0.5, help="seconds per session (default: the protocol's)")
+        float | None,
+        typer.Option(
+            parser=cv.seconds("--duration", 0.5, lo_open=False),
+            help="seconds per session (default: the protocol's)",
+        ),
     ] = None,
-    workers: Annotated[int | None, typer.Option(min=1, help="worker processes (default: CPUs)")] = None,
+    workers: Annotated[
+        int | None, typer.Option(parser=cv.integer("--workers", 1), help="worker processes (default: CPUs)")
+    ] = None,
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
-    rate: Annotated[float, typer.Option(help="loop rate (Hz)")] = 2000.0,
+    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
     emulator_profile: Annotated[
         Path | None,
@@ -246,8 +277,9 @@ def study(
     plant_seed: Annotated[
         int | None,
         typer.Option(
+            parser=cv.seed("--plant-seed"),
             help="emulated robot and users drawn from this seed in every session: the ones "
-            "'identify --seed S' measured (default: drawn per session)"
+            "'identify --seed S' measured (default: drawn per session)",
         ),
     ] = None,
 ) -> None:
@@ -259,7 +291,7 @@ def study(
 
     from anklebot_hil.app.study import run_study
 
-    _load_profile(profile)
+    cv.check_rate(_load_profile(profile), rate)
     user_list, exp_list = _int_list(users, "users"), _int_list(experiments, "experiments")
     console = Console(stderr=True)
     t0 = time.perf_counter()
@@ -307,7 +339,11 @@ def analyze(
         "reports/analyze"
     ),
     drop: Annotated[
-        float, typer.Option(min=0.0, help="seconds dropped at the start of each mode segment")
+        float,
+        typer.Option(
+            parser=cv.seconds("--drop", lo_open=False),
+            help="seconds dropped at the start of each mode segment",
+        ),
     ] = 2.0,
 ) -> None:
     """The study report (NRMSE, lag, statistics, figures) from recorded sessions."""
@@ -328,7 +364,11 @@ def replay(
     file: Annotated[Path, typer.Argument(help="a session MCAP file", exists=True, dir_okay=False)],
     set_: Annotated[
         list[str] | None,
-        typer.Option("--set", help="observer.param=value, e.g. kf_int.q=0.5 or gmo_act.K_I=8 (repeatable)"),
+        typer.Option(
+            "--set",
+            parser=cv.observer_set,
+            help="observer.param=value, e.g. kf_int.q=0.5 or gmo_act.K_I=8 (repeatable)",
+        ),
     ] = None,
     output: Annotated[
         Path | None, typer.Option("--output", "-o", help="write the replayed session here (MCAP)")
@@ -378,6 +418,47 @@ def replay(
     console.print(t)
     if output is not None:
         console.print(f"replayed session: {write_replay(res, output)}")
+
+
+@app.command()
+def export(
+    file: Annotated[Path, typer.Argument(help="a session MCAP file")],
+    format_: Annotated[str, typer.Option("--format", "-f", help="parquet, csv or mat")] = "parquet",
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="output directory (default: beside FILE)")
+    ] = None,
+) -> None:
+    """Per-cycle table, events and command audit of a session log as Parquet, CSV or MATLAB .mat."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from anklebot_hil.evaluation.export import ExportError, check_input, export_session
+
+    try:
+        check_input(file, format_)  # before the progress bar
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>3.0f}%"),
+            TimeElapsedColumn(),
+            console=Console(stderr=True),
+        ) as bar:
+            tasks = {"read": bar.add_task(f"reading {file.name}", total=1.0)}
+            tasks["write"] = bar.add_task(f"writing {format_}", total=1.0, start=False)
+
+            def progress(stage: str, fraction: float) -> None:
+                if stage == "write":
+                    bar.update(tasks["read"], completed=1.0)
+                    bar.start_task(tasks["write"])
+                bar.update(tasks[stage], completed=fraction)
+
+            res = export_session(file, format_, out, progress=progress)
+    except ExportError as exc:
+        _fail(f"export: {exc}")
+    if res.note is not None:
+        typer.secho(f"export: {res.note}", err=True, fg=typer.colors.YELLOW)
+    rows = ", ".join(f"{name} {n}" for name, n in res.rows.items())
+    typer.echo(f"{file}: {rows} rows -> " + ", ".join(map(str, res.paths)))
 
 
 @app.command()

@@ -5,12 +5,31 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from anklebot_hil.device.bounds import bounds_lifted, fmt, out_of_range
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, format_validation_error, load_toml
 from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
 from anklebot_hil.observers.base import ObserverParams
-from anklebot_hil.safety.config import SafetyConfig
+from anklebot_hil.safety.config import MAX_LOOP_HZ, STOP_WITHIN_S, SafetyConfig
+
+#: [loop].rate_hz and every --rate: at 50 Hz the loop sends one MOTOR_CMD per 20 ms firmware command
+#: watchdog (``emulator.watchdog_ms``); the [safety] stop counts raise the lower end (:func:`min_rate_hz`),
+#: the CAN bus load caps the upper one (``device/busload.py``; 2 127 Hz on the packaged 1 Mbit/s profile)
+RATE_MIN_HZ, RATE_MAX_HZ = 50.0, MAX_LOOP_HZ
+MAX_DURATION_S = 24 * 3600.0  #: [experiment].duration_s and every --duration
+
+
+def min_rate_hz(safety: SafetyConfig) -> tuple[float, str]:
+    """The lowest ``[loop].rate_hz`` a config with ``safety`` passes (:class:`DaemonConfig`'s rule: every
+    count-based stop fires within STOP_WITHIN_S), and why."""
+    name, n = max(safety.stop_cycle_fields().items(), key=lambda kv: kv[1])
+    if n / STOP_WITHIN_S <= RATE_MIN_HZ:
+        return RATE_MIN_HZ, "the range of [loop].rate_hz"
+    return (
+        n / STOP_WITHIN_S,
+        f"[loop].rate_hz with [safety].{name} = {n:g}: a stop within {STOP_WITHIN_S:g} s",
+    )
 
 
 class _Strict(BaseModel):
@@ -38,7 +57,7 @@ class SimBusConfig(BusConfig):
 
 
 class LoopConfig(_Strict):
-    rate_hz: float = Field(default=2000.0, ge=50.0, le=5000.0)
+    rate_hz: float = Field(default=2000.0, ge=RATE_MIN_HZ, le=RATE_MAX_HZ)
     # realtime: wall-clock deadlines (the lab default); lockstep: simulated, as fast as possible;
     # firmware: one cycle per firmware tick, started by its `sync_frame` (loop.clock.FirmwareClock)
     clock: Literal["realtime", "lockstep", "firmware"] = "realtime"
@@ -53,7 +72,7 @@ class LoopConfig(_Strict):
 class ExperimentConfig(_Strict):
     number: int = Field(default=1, ge=1, le=3)
     user: int = Field(default=1, ge=1)
-    duration_s: float | None = Field(default=None, gt=0, le=24 * 3600)
+    duration_s: float | None = Field(default=None, gt=0, le=MAX_DURATION_S)
     autostart: bool = True
     ramp_s: float = Field(default=2.0, ge=0, le=30)
 
@@ -80,6 +99,16 @@ class DaemonConfig(_Strict):
     log: LogConfig = LogConfig()
     safety: SafetyConfig = SafetyConfig()  # typed tables: a typo is a "file: field: reason" error
     observers: ObserverParams = ObserverParams()
+
+    @model_validator(mode="after")
+    def _stops_within_a_second(self) -> DaemonConfig:
+        """Each count-based stop of ``[safety]`` fires within STOP_WITHIN_S at ``[loop].rate_hz``."""
+        most = STOP_WITHIN_S * self.loop.rate_hz
+        for name, value in self.safety.stop_cycle_fields().items():
+            if value > most and not bounds_lifted():
+                why = f"a stop within {STOP_WITHIN_S:g} s at loop.rate_hz = {fmt(self.loop.rate_hz)}"
+                raise out_of_range(value, f"(0, {fmt(most)}] cycles", why, field=f"safety.{name}")
+        return self
 
     def resolve_paths(self, base: Path) -> DaemonConfig:
         """Relative paths in a config file are relative to that file's folder."""
