@@ -17,6 +17,7 @@ Spec syntax (CLI ``--fault``, :meth:`Fault.parse`, several joined by ``;`` in :m
     duplicate:current@1+0.1         send MOTOR_CURRENT twice
     dlc:encoder@3+0.01,dlc=2        wrong DLC (default: one byte short)
     freeze:load_cell@4+1            sensor value frozen at its value when the fault starts
+    freeze:motor_encoder@4+1        MOTOR_CURRENT.motor_counts frozen (the current and bits go on)
     stuck:encoder@4+1,value=0.3     sensor reports a constant (rad, A or N)
     noise:load_cell@5+0.5,sigma=5   additive Gaussian noise burst (rad, A or N)
     range:current@6+0.01            value outside the DBC range on the wire (daemon: MalformedFrame RANGE);
@@ -29,7 +30,8 @@ Spec syntax (CLI ``--fault``, :meth:`Fault.parse`, several joined by ``;`` in :m
     fwfault:overtemp@14+1           latch a FW_STATUS fault bit (FaultBit name) while active
 
 Tx targets: ``encoder current load_cell status heartbeat truth sensors all``; sensor targets (freeze,
-stuck, noise, range): ``encoder current load_cell``.
+stuck, noise, range): ``encoder current load_cell``, and ``motor_encoder`` for freeze, stuck and noise
+(values in joint rad).
 
 The CANopen devices (:mod:`firmware_sim.canopen_devices`) take ``drop``/``duplicate``/``dlc`` of the tx
 targets ``drive_tpdo force_tpdo tpdo``, ``drop:cmd`` (RPDO1 lost), ``silence`` and these kinds (node
@@ -82,6 +84,9 @@ RX_TARGETS: Mapping[str, str] = MappingProxyType(
     {"cmd": "MOTOR_CMD", "daemon_heartbeat": "DAEMON_HEARTBEAT", "display": "SIM_DISPLAY"}
 )
 SENSOR_TARGETS = ("encoder", "current", "load_cell")
+#: value faults (freeze, stuck, noise) also take the motor-side encoder (MOTOR_CURRENT.motor_counts; its
+#: value in joint rad, the angle the count is computed from); every 16-bit count is in range
+VALUE_TARGETS = (*SENSOR_TARGETS, "motor_encoder")
 
 # kind -> (allowed targets or None for no target, allowed params with defaults)
 KINDS: Mapping[str, tuple[tuple[str, ...] | None, dict[str, float]]] = MappingProxyType(
@@ -90,9 +95,9 @@ KINDS: Mapping[str, tuple[tuple[str, ...] | None, dict[str, float]]] = MappingPr
         "delay": (tuple(TX_TARGETS), {"ms": 1.0}),
         "duplicate": (tuple(TX_TARGETS), {"n": 1.0}),
         "dlc": (tuple(TX_TARGETS), {"dlc": -1.0}),
-        "freeze": (SENSOR_TARGETS, {}),
-        "stuck": (SENSOR_TARGETS, {"value": 0.0}),
-        "noise": (SENSOR_TARGETS, {"sigma": 1.0}),
+        "freeze": (VALUE_TARGETS, {}),
+        "stuck": (VALUE_TARGETS, {"value": 0.0}),
+        "noise": (VALUE_TARGETS, {"sigma": 1.0}),
         "range": (SENSOR_TARGETS, {}),
         "unknown": (None, {"id": 0x555, "dlc": 8.0}),
         "silence": (None, {}),

@@ -19,7 +19,8 @@ Uses the shared protocol (``anklebot_hil.device.protocol`` over ``device_profile
    A DAEMON_HEARTBEAT with state FAULT or STOPPING switches the motor off (not latched);
 4. simulated patient (:mod:`firmware_sim.patient`) from the last SIM_DISPLAY (reference, instructed mode),
    then the plant (:mod:`firmware_sim.plant`) over ``Ts`` with the applied torque (torque-gain error);
-5. sample the sensors (:mod:`firmware_sim.sensors`) and send ENCODER, MOTOR_CURRENT, LOAD_CELL with
+5. sample the sensors (:mod:`firmware_sim.sensors`) and send ENCODER, MOTOR_CURRENT (with the
+   motor-side encoder count), LOAD_CELL with
    ``seq = k mod 256``; FW_STATUS every 10 ms and at once when ``fault_word`` or ``state`` changes;
    FW_HEARTBEAT every 100 ms; SIM_TRUTH_A/B on ``sim_bus`` (same seq), or the plant state into
    ``sim_link`` (the emulator process's shared-memory sim channel:
@@ -258,7 +259,7 @@ class Firmware:
         self._estop_pressed = False
         self._reboot_until = -1
         self._handled_reboots: set[Fault] = set()
-        self._last_values = {"encoder": 0.0, "current": 0.0, "load_cell": 0.0}
+        self._last_values = {"encoder": 0.0, "current": 0.0, "load_cell": 0.0, "motor_encoder": 0.0}
 
     # ------------------------------------------------------------------------------------------- state
     def _reset_node(self) -> None:
@@ -550,7 +551,7 @@ class Firmware:
         current = sens.motor_current(self.tau_cmd)
         force, sat = sens.load_cell(st.tau_int)
         lv = self._last_values
-        lv["encoder"], lv["current"], lv["load_cell"] = theta, current, force
+        lv["encoder"], lv["current"], lv["load_cell"], lv["motor_encoder"] = theta, current, force, theta
         fault_bit = 1 if self.fault_word else 0
         wd = 1 if self.watchdog_tripped else 0
         estop = 1 if self._estop_pressed else 0
@@ -560,15 +561,17 @@ class Firmware:
             theta_f = self._apply_sensor_fault("encoder", theta, af)
             current_f = self._apply_sensor_fault("current", current, af)
             force_f = self._apply_sensor_fault("load_cell", force, af)
+            motor_f = self._apply_sensor_fault("motor_encoder", theta, af)
+            mc = sens.motor_counts(theta if motor_f is None else motor_f)
             enc = (
                 b"\xff\x7f" + bytes((seq,))
                 if theta_f is None
                 else pk["ENCODER"](sens.encoder_counts(theta_f), seq)
             )
             cur = (
-                b"\xff\x7f" + bytes((en | fault_bit << 1 | estop << 2 | wd << 3, seq))
+                b"\xff\x7f" + bytes((en | fault_bit << 1 | estop << 2 | wd << 3, seq)) + mc.to_bytes(2, "little")
                 if current_f is None
-                else pk["MOTOR_CURRENT"](_clip(current_f, 20.0), en, fault_bit, estop, wd, seq)
+                else pk["MOTOR_CURRENT"](_clip(current_f, 20.0), en, fault_bit, estop, wd, seq, mc)
             )
             lc = (
                 b"\xff\x7f" + bytes((1, seq))
@@ -579,7 +582,9 @@ class Firmware:
             )
         else:
             enc = pk["ENCODER"](sens.encoder_counts(theta), seq)
-            cur = pk["MOTOR_CURRENT"](_clip(current, 20.0), en, fault_bit, estop, wd, seq)
+            cur = pk["MOTOR_CURRENT"](
+                _clip(current, 20.0), en, fault_bit, estop, wd, seq, sens.motor_counts(theta)
+            )
             lc = pk["LOAD_CELL"](force, 1 if sat else 0, seq)
         if sat:
             self._count("load_cell_saturated")

@@ -4,6 +4,9 @@ Pure, float-only per sample; seeded.
 
 * **Joint encoder**: ``counts = round(theta * cpr / 2 pi) + zero_offset_counts`` (``profile.encoder``);
   the daemon recovers ``theta = (counts - zero_offset) 2 pi / cpr`` (quantum 2 pi / 65536 = 9.6e-5 rad).
+* **Motor encoder** (the drive's own, motor side): ``round(theta * N * cpr_m / 2 pi) + offset mod 2^16``
+  (``profile.motor_encoder``, ``emulator.sensors.motor_encoder_offset_counts``), noise-free and drawing
+  no random number: a rigid transmission without backlash.
 * **Motor current / torque gain**: the drive's current loop delivers ``i = tau_cmd / (k_t N)`` with the
   *nominal* torque constant, but the true joint torque per amp differs by a seeded gain error
   ``g = 1 + U(-e, e)`` (e = ``torque_gain_error``, 3 %), so the plant receives ``g tau_cmd``. The reported
@@ -42,6 +45,7 @@ class Sensors:
         "lc_offset_n",
         "lc_noise_n",
         "range_n",
+        "motor_offset",
         "_g",
         "_k",
         "units",
@@ -66,6 +70,7 @@ class Sensors:
         self.lc_offset_n = lc.offset_n + s.load_cell_tare_n
         self.lc_noise_n = s.load_cell_noise_n if noise else 0.0
         self.range_n = lc.range_n
+        self.motor_offset = s.motor_encoder_offset_counts
         self._g = Gauss(gen)
 
     # --- encoder -----------------------------------------------------------------------------------
@@ -76,6 +81,10 @@ class Sensors:
 
     def counts_to_theta(self, counts: int) -> float:
         return self.units.theta(counts)
+
+    def motor_counts(self, theta: float) -> int:
+        """``MOTOR_CURRENT.motor_counts`` of the joint angle ``theta`` (no noise, no random number)."""
+        return self.units.motor_counts(theta, self.motor_offset)
 
     # --- actuator ----------------------------------------------------------------------------------
     def applied_torque(self, tau_cmd: float) -> float:

@@ -21,7 +21,7 @@ DIGESTS: dict[str, str] = {
     "FW_STATUS": "bb044f1326d95f8d",
     "MOTOR_CMD": "e102493f91be7004",
     "ENCODER": "19224abe0d9beb80",
-    "MOTOR_CURRENT": "d74ccf67b9ae3355",
+    "MOTOR_CURRENT": "4dd6ad8e000e64b8",
     "LOAD_CELL": "773d324db61be766",
     "DAEMON_HEARTBEAT": "b485f207350cf116",
     "FW_HEARTBEAT": "08a7f515aa871294",
@@ -227,7 +227,7 @@ def unpack_ENCODER(data: Any) -> dict[str, float | int]:
     }
 
 
-def pack_MOTOR_CURRENT(v0: object, v1: object, v2: object, v3: object, v4: object, v5: object) -> bytes:
+def pack_MOTOR_CURRENT(v0: object, v1: object, v2: object, v3: object, v4: object, v5: object, v6: object) -> bytes:
     if isinstance(v0, float):
         f0: float = v0
         if not -20.000000001 <= f0 <= 20.000000001:
@@ -309,7 +309,21 @@ def pack_MOTOR_CURRENT(v0: object, v1: object, v2: object, v3: object, v4: objec
             raise CodecRangeError("seq", v5, -1e-06, 255.000001)
         if not 0 <= r5 <= 255:
             raise CodecRangeError("seq", v5, -1e-06, 255.000001)
-    return ((r0 & 0xffff) | (r1 & 0x1) << 16 | (r2 & 0x1) << 17 | (r3 & 0x1) << 18 | (r4 & 0x1) << 19 | (r5 & 0xff) << 24).to_bytes(4, "little")
+    if type(v6) is int and 0 <= v6 <= 65535:
+        r6 = v6
+    else:
+        if isinstance(v6, float):
+            f6: float = v6
+            if not -1e-06 <= f6 <= 65535.000001:
+                raise CodecRangeError("motor_counts", v6, -1e-06, 65535.000001)
+            r6 = round(f6)
+        elif isinstance(v6, int) and 0 <= v6 <= 65535:
+            r6 = round(v6)
+        else:
+            raise CodecRangeError("motor_counts", v6, -1e-06, 65535.000001)
+        if not 0 <= r6 <= 65535:
+            raise CodecRangeError("motor_counts", v6, -1e-06, 65535.000001)
+    return ((r0 & 0xffff) | (r1 & 0x1) << 16 | (r2 & 0x1) << 17 | (r3 & 0x1) << 18 | (r4 & 0x1) << 19 | (r5 & 0xff) << 24 | (r6 & 0xffff) << 32).to_bytes(6, "little")
 
 
 def unpack_MOTOR_CURRENT(data: Any) -> dict[str, float | int]:
@@ -325,6 +339,7 @@ def unpack_MOTOR_CURRENT(data: Any) -> dict[str, float | int]:
     r3 = (w >> 18) & 0x1
     r4 = (w >> 19) & 0x1
     r5 = (w >> 24) & 0xff
+    r6 = (w >> 32) & 0xffff
     return {
         "current_a": x0,
         "enabled": r1,
@@ -332,6 +347,7 @@ def unpack_MOTOR_CURRENT(data: Any) -> dict[str, float | int]:
         "estop": r3,
         "watchdog_tripped": r4,
         "seq": r5,
+        "motor_counts": r6,
     }
 
 

@@ -1,8 +1,8 @@
 """The ``dbc`` hardware: our firmware's own frames (``anklebot.dbc``) behind
 :class:`~anklebot_hil.device.hardware.Hardware`.
 
-Reads ENCODER, MOTOR_CURRENT, LOAD_CELL, FW_STATUS and FW_HEARTBEAT from the control bus (and the
-emulator's SIM_TRUTH_A/B from the sim bus, if there is one) into the
+Reads ENCODER, MOTOR_CURRENT (with the motor-side encoder count, unwrapped here), LOAD_CELL, FW_STATUS
+and FW_HEARTBEAT from the control bus (and the emulator's SIM_TRUTH_A/B from the sim bus, if there is one) into the
 :class:`~anklebot_hil.device.hardware.Sensors`; writes MOTOR_CMD every cycle, DAEMON_HEARTBEAT at
 10 Hz and SIM_DISPLAY (docs/protocol.md). Unit conversion with :mod:`anklebot_hil.device.units`,
 sequence numbers and freshness with :mod:`anklebot_hil.device.frames`. Per cycle: no allocation besides
@@ -62,6 +62,8 @@ class DbcHardware:
             proto.id.SIM_TRUTH_B: self._on_truth_b,
         }
         self._fw_uptime = -1
+        self._motor_raw = -1  # last MOTOR_CURRENT.motor_counts (-1: none yet)
+        self._motor_acc = 0  # unwrapped motor count since the first frame
 
     # ----------------------------------------------------------------- Hardware
     def read(self, t: float) -> Sensors:
@@ -129,6 +131,15 @@ class DbcHardware:
             s.drive_enabled = bool(sig["enabled"])
             s.estop = bool(sig["estop"])
             s.watchdog = bool(sig["watchdog_tripped"])
+            # the 16-bit count unwrapped by difference: the profile keeps the joint's whole range within
+            # half a wrap (profile.MotorEncoder), so no loss of frames makes the step ambiguous
+            raw = sig["motor_counts"]
+            if self._motor_raw >= 0:
+                self._motor_acc += ((raw - self._motor_raw + 0x8000) & 0xFFFF) - 0x8000
+            else:
+                self._motor_acc = raw
+            self._motor_raw = raw
+            s.motor_angle_rad = self.units.motor_angle(self._motor_acc)
 
     def _on_load_cell(self, sig: dict) -> None:
         s = self.sensors

@@ -58,7 +58,7 @@ class Sensors:
     """
 
     __slots__ = (
-        "theta", "current_a", "tau_motor_nm", "force_n", "tau_lc_nm", "force_saturated",
+        "theta", "motor_angle_rad", "current_a", "tau_motor_nm", "force_n", "tau_lc_nm", "force_saturated",
         "drive_enabled", "estop", "watchdog", "fault_word", "state", "status_age", "reboots",
         "counters", "freshness", "slots", "cmd_seq", "truth",
         "error_frames", "send_failures", "tx_queue_full", "malformed", "bus_off",
@@ -66,6 +66,9 @@ class Sensors:
 
     def __init__(self, counters: FrameCounters | None = None) -> None:
         self.theta = 0.0  # joint angle (rad), zero offset removed
+        # motor-side encoder (rad of the motor shaft, continuous, arbitrary origin), sampled with the
+        # motor current (its freshness is the current's); NaN = this hardware reports none
+        self.motor_angle_rad = NAN
         self.current_a = 0.0  # motor current (A, as reported or derived from the torque)
         self.tau_motor_nm = 0.0  # joint torque of the motor (N m): tau_r of the observers
         self.force_n = 0.0  # load-cell force (N, before tare)

@@ -6,6 +6,7 @@ dotted field path and the reason (:class:`ProfileError`).
 
 from __future__ import annotations
 
+import math
 import tomllib
 from enum import IntEnum
 from pathlib import Path
@@ -130,6 +131,40 @@ class Encoder(_Strict):
         if cpr is not None and not bounds_lifted() and abs(v) >= cpr:
             raise out_of_range(v, f"({-cpr}, {cpr}) counts", "within one encoder revolution")
         return v
+
+
+#: the motor-side count is 16 bits, unwrapped by difference: half a wrap must exceed any joint motion
+MOTOR_COUNT_HALF_WRAP = 1 << 15
+
+
+class MotorEncoder(_Strict):
+    """The drive's own (motor-side) encoder, reported in ``MOTOR_CURRENT.motor_counts`` (16 bits,
+    wrapping): a second, independent measure of joint motion through the transmission, which the
+    supervisor compares with the joint encoder (``safety/plausibility.py``, ENC_FROZEN / ENC_MISMATCH)."""
+
+    counts_per_rev: Annotated[
+        int,
+        Within(256, 65536, "counts", "per motor revolution: 256 counts x a 20:1 ratio is 1.2 mrad of joint"),
+    ] = Field(
+        default=4096,
+        description="counts per motor revolution; with the ratio at most 2^15 counts per joint range "
+        "(checked below), so the 16-bit count cannot wrap ambiguously between two frames",
+    )
+    lost_motion_rad: Annotated[
+        float,
+        Within(
+            0.0,
+            0.03,
+            "rad",
+            open_lo=True,
+            why="joint-side backlash + compliance; above 0.03 rad a frozen encoder is caught too close "
+            "to the 0.05 rad harm bound",
+        ),
+    ] = Field(
+        default=0.01,
+        description="largest change of (joint angle - motor angle / ratio) a healthy transmission "
+        "shows over a session: backlash plus the compliance deflection across the torque range",
+    )
 
 
 class LoadCell(_Strict):
@@ -271,6 +306,8 @@ class Sensors(_Strict):
     torque_gain_error: float = Field(default=0.03, ge=0, le=0.5)
     load_cell_noise_n: float = Field(default=0.15, ge=0)
     load_cell_tare_n: float = Field(default=0.4)
+    #: origin of the emulated motor-side count (MOTOR_CURRENT.motor_counts at theta = 0)
+    motor_encoder_offset_counts: int = Field(default=0, ge=0, le=65535)
 
 
 class Emulator(_Strict):
@@ -326,6 +363,7 @@ class Profile(_Strict):
     can: Can = Can()
     actuator: Actuator
     encoder: Encoder
+    motor_encoder: MotorEncoder = MotorEncoder()
     load_cell: LoadCell
     range_of_motion: RangeOfMotion
     friction: Friction = Friction()
@@ -352,6 +390,21 @@ class Profile(_Strict):
                 f"[0, {fmt(cap)}] N m",
                 "half of actuator.torque_limit_nm: the frozen-encoder threshold must stay reachable",
                 field="friction.static_nm",
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _motor_count_unwraps(self) -> Profile:
+        rom = self.range_of_motion
+        span = rom.hard_max_rad - rom.hard_min_rad
+        per_rad = self.motor_encoder.counts_per_rev * self.actuator.transmission_ratio / (2.0 * math.pi)
+        if span * per_rad >= MOTOR_COUNT_HALF_WRAP and not bounds_lifted():
+            cap = int(MOTOR_COUNT_HALF_WRAP * 2.0 * math.pi / (span * self.actuator.transmission_ratio))
+            raise out_of_range(
+                self.motor_encoder.counts_per_rev,
+                f"[256, {cap}] counts",
+                "the joint's hard range must stay within half the 16-bit motor count's wrap",
+                field="motor_encoder.counts_per_rev",
             )
         return self
 

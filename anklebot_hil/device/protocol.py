@@ -47,7 +47,7 @@ FRAMES: Mapping[str, tuple[str, ...]] = MappingProxyType(
         "FW_STATUS": ("fault_word", "state", "counter", "uptime_s"),
         "MOTOR_CMD": ("torque_setpoint_nm", "enable", "reset_faults", "seq"),
         "ENCODER": ("angle_counts", "seq"),
-        "MOTOR_CURRENT": ("current_a", "enabled", "fault", "estop", "watchdog_tripped", "seq"),
+        "MOTOR_CURRENT": ("current_a", "enabled", "fault", "estop", "watchdog_tripped", "seq", "motor_counts"),
         "LOAD_CELL": ("force_n", "saturated", "seq"),
         "DAEMON_HEARTBEAT": ("counter", "state"),
         "FW_HEARTBEAT": ("counter", "state"),

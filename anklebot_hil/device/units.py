@@ -33,6 +33,9 @@ class Units:
     lc_scale: float
     lc_nm_per_n: float  # scale * lever arm
     lc_offset_n: float  # the profile's tare, subtracted by the daemon
+    motor_rad_per_count: float  # motor shaft: 2 pi / motor_encoder.counts_per_rev
+    motor_counts_per_joint_rad: float  # ratio * motor counts_per_rev / 2 pi
+    ratio: float  # actuator.transmission_ratio
 
     @classmethod
     def of(cls, profile: Profile) -> Units:
@@ -48,6 +51,11 @@ class Units:
             lc_scale=lc.scale,
             lc_nm_per_n=lc.scale * lc.lever_arm_m,
             lc_offset_n=lc.offset_n,
+            motor_rad_per_count=2.0 * math.pi / profile.motor_encoder.counts_per_rev,
+            motor_counts_per_joint_rad=profile.actuator.transmission_ratio
+            * profile.motor_encoder.counts_per_rev
+            / (2.0 * math.pi),
+            ratio=profile.actuator.transmission_ratio,
         )
 
     # --- encoder --------------------------------------------------------------------------------
@@ -64,6 +72,17 @@ class Units:
         half = cpr >> 1
         c = (c + half) % cpr - half
         return -32768 if c < -32768 else (32767 if c > 32767 else c)
+
+    def motor_counts(self, theta: float, offset: int = 0) -> int:
+        """``MOTOR_CURRENT.motor_counts`` of a joint angle (rad): the motor-side count through the
+        transmission, rounded half away from zero, plus ``offset``, mod 2^16."""
+        x = theta * self.motor_counts_per_joint_rad
+        c = int(x + 0.5) if x >= 0.0 else -int(-x + 0.5)
+        return (c + offset) & 0xFFFF
+
+    def motor_angle(self, counts: int) -> float:
+        """Motor shaft angle (rad) of an unwrapped motor count."""
+        return counts * self.motor_rad_per_count
 
     # --- actuator -------------------------------------------------------------------------------
     def tau_of_current(self, current_a: float) -> float:

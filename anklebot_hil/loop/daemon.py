@@ -483,6 +483,8 @@ class Daemon:
         si.load_cell_saturated = s.force_saturated
         si.motor_current_a = s.current_a
         si.motor_enabled_fw = s.drive_enabled
+        si.motor_angle_rad = s.motor_angle_rad
+        si.seq_encoder, si.seq_current = enc.seq, cur.seq
         si.age_encoder, si.age_current, si.age_load_cell = enc.age, cur.age, lc.age
         si.gaps_encoder, si.gaps_current, si.gaps_load_cell = (
             enc.gaps_this_cycle, cur.gaps_this_cycle, lc.gaps_this_cycle

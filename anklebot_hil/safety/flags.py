@@ -121,9 +121,11 @@ FLAGS: tuple[FlagSpec, ...] = (
              "publish, log, operator event; the previous set keeps running"),
     # --- sensor plausibility: frozen value, live sequence counter (safety/plausibility.py) -------
     FlagSpec(38, "ENC_FROZEN", S, True,
-             "ENCODER count unchanged over {frozen_enc} new frames while |tau_r + tau_lc| > "
-             "{frozen_tau:.2f} N m (beyond static friction: the joint cannot be at rest)", _STOP,
-             0, "raised on the frame that reaches the count"),
+             "ENCODER count unchanged while the motor encoder (motor angle / ratio, same tick) moved "
+             "more than {xcheck_bound:.4f} rad from it (lost motion + one count of each); or unchanged "
+             "over {frozen_enc} new frames while |tau_r + tau_lc| > {frozen_tau:.2f} N m (beyond static "
+             "friction: the joint cannot be at rest)", _STOP,
+             0, "raised on the frame that shows it"),
     FlagSpec(39, "CUR_FROZEN", S, True,
              "{frozen_n} consecutive new MOTOR_CURRENT frames bit-identical while the drive is enabled",
              _STOP, 0, "raised on the frame that reaches the count"),
@@ -134,6 +136,12 @@ FLAGS: tuple[FlagSpec, ...] = (
     FlagSpec(41, "LOG_WRITE_FAILED", W, False,
              "the MCAP log cannot be written (disk full, file too large, I/O error): logging stopped "
              "(state, from then on)", "publish, status, journal, non-zero exit; the loop keeps controlling"),
+    # --- sensor plausibility: the two encoders disagree (safety/plausibility.py) ---------------
+    FlagSpec(42, "ENC_MISMATCH", S, True,
+             "joint and motor encoder (motor angle / ratio, same tick) differ by more than "
+             "{xcheck_bound:.4f} rad from their first agreement while the joint count moved (a frozen "
+             "motor encoder, a slipping transmission, a joint-encoder jump)", _STOP,
+             0, "raised on the frame that shows it"),
 )  # fmt: skip
 
 N_FLAGS = len(FLAGS)
@@ -220,6 +228,7 @@ ENC_FROZEN = MASK["ENC_FROZEN"]
 CUR_FROZEN = MASK["CUR_FROZEN"]
 LC_FROZEN = MASK["LC_FROZEN"]
 LOG_WRITE_FAILED = MASK["LOG_WRITE_FAILED"]
+ENC_MISMATCH = MASK["ENC_MISMATCH"]
 
 
 def flag_names(mask: int) -> list[str]:

@@ -19,7 +19,15 @@ justification: ``docs/safety-plausibility.md``.
   is required because the encoder has no noise to lose. Limit: a joint creeping under kinetic friction
   has ``|R| ~ tau_c + (tau_v + B_r)|v|``, inside the band a joint at rest may hold, and the load cell's
   change is the patient's to make; so a frozen encoder on a slowly moving joint is not detected before it
-  is 0.05 rad off (issue #36; measured matrix and argument: docs/safety-plausibility.md).
+  is 0.05 rad off by this rule alone (issue #36; docs/safety-plausibility.md). Hence:
+* **Encoder cross-check** (the drive's motor-side encoder, ``MOTOR_CURRENT.motor_counts``): joint angle
+  and motor angle / ratio of the same firmware tick (paired by sequence number, up to 7 ticks apart)
+  differ by a constant plus the transmission's lost motion (backlash, compliance). The first pair sets
+  the constant; a later pair off it by more than ``motor_encoder.lost_motion_rad`` plus one count of
+  each encoder is a failed sensor, whatever the friction and the patient: ``ENC_FROZEN`` if the joint
+  count has not changed since the last pair within the bound, else ``ENC_MISMATCH``. The state holds
+  until the next pair (a reset is refused while they disagree); a firmware reboot (the drive's count
+  restarts) takes a new constant. Noise-free on both sides, so one pair is enough.
 """
 
 from __future__ import annotations
@@ -29,6 +37,10 @@ import math
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.safety import flags as F
 from anklebot_hil.safety.config import SafetyConfig
+
+
+_RING = 8  # ticks of skew between ENCODER and MOTOR_CURRENT that still pair (power of two)
+_MASK = _RING - 1
 
 
 def repeat_probability(sigma: float, quantum: float, n: int) -> float:
@@ -57,6 +69,15 @@ class FrozenSensorCheck:
         "_cur_n",
         "_lc_last",
         "_lc_n",
+        "xcheck_bound_rad",
+        "_inv_ratio",
+        "_j_seq",
+        "_j_val",
+        "_m_seq",
+        "_m_val",
+        "_offset",
+        "_agree_theta",
+        "_xcheck",
     )
 
     def __init__(self, profile: Profile, cfg: SafetyConfig) -> None:
@@ -70,6 +91,18 @@ class FrozenSensorCheck:
         self._lc_gain = lc.scale * lc.lever_arm_m
         self._lc_offset = lc.offset_n
         self._lc_range = lc.range_n
+        # cross-check: lost motion + one joint count + one motor count (seen at the joint)
+        ratio = profile.actuator.transmission_ratio
+        self._inv_ratio = 1.0 / ratio
+        self.xcheck_bound_rad = (
+            profile.motor_encoder.lost_motion_rad
+            + 2.0 * math.pi / profile.encoder.counts_per_rev
+            + 2.0 * math.pi / (profile.motor_encoder.counts_per_rev * ratio)
+        )
+        self._j_seq = [-1] * _RING  # joint angle per tick (seq & 7): seq, value
+        self._j_val = [0.0] * _RING
+        self._m_seq = [-2] * _RING  # motor angle / ratio per tick
+        self._m_val = [0.0] * _RING
         self.reset()
 
     def reset(self) -> None:
@@ -80,6 +113,16 @@ class FrozenSensorCheck:
         self._cur_n = 0  # consecutive new MOTOR_CURRENT frames equal to the previous one
         self._lc_last = nan
         self._lc_n = 0
+        self.reanchor()
+
+    def reanchor(self) -> None:
+        """Forget the joint/motor constant (the next pair sets it): the drive's count restarted."""
+        for i in range(_RING):
+            self._j_seq[i] = -1
+            self._m_seq[i] = -2
+        self._offset = math.nan
+        self._agree_theta = math.nan
+        self._xcheck = 0
 
     @property
     def counts(self) -> tuple[int, int, int]:
@@ -96,9 +139,42 @@ class FrozenSensorCheck:
         age_load_cell: int,
         force_n: float,
         saturated: bool,
+        seq_encoder: int = -1,
+        seq_current: int = -1,
+        motor_angle_rad: float = math.nan,
     ) -> int:
-        """Advance the counters on the new frames of this cycle (``age == 0``); returns the active bits."""
+        """Advance the counters on the new frames of this cycle (``age == 0``); returns the active bits.
+        ``motor_angle_rad`` NaN: no motor encoder (no cross-check)."""
         out = 0
+        # --- encoder cross-check: pair the two encoders' samples of one tick
+        pj = pm = math.nan
+        if age_encoder == 0 and seq_encoder >= 0:
+            i = seq_encoder & _MASK
+            self._j_seq[i] = seq_encoder
+            self._j_val[i] = theta
+            if self._m_seq[i] == seq_encoder:
+                pj = theta
+                pm = self._m_val[i]
+        if age_current == 0 and seq_current >= 0 and motor_angle_rad == motor_angle_rad:
+            i = seq_current & _MASK
+            m = motor_angle_rad * self._inv_ratio
+            self._m_seq[i] = seq_current
+            self._m_val[i] = m
+            if self._j_seq[i] == seq_current:
+                pj = self._j_val[i]
+                pm = m
+        if pj == pj:
+            d = pj - pm
+            off = self._offset
+            if off != off:
+                self._offset = off = d
+            d -= off
+            if -self.xcheck_bound_rad <= d <= self.xcheck_bound_rad:
+                self._xcheck = 0
+                self._agree_theta = pj
+            elif not self._xcheck:  # the first pair beyond the bound says which sensor stood still
+                self._xcheck = F.ENC_FROZEN if pj == self._agree_theta else F.ENC_MISMATCH
+        out |= self._xcheck
         lc_ok = not saturated and -self._lc_range < force_n < self._lc_range
         # --- load cell: bit-identical repeats
         if age_load_cell == 0:

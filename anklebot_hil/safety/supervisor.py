@@ -62,6 +62,11 @@ class SafetyInput:
     # motor current (A, as reported) and the drive's "enabled" bit (MOTOR_CURRENT.enabled)
     motor_current_a: float = 0.0
     motor_enabled_fw: bool = False
+    # motor-side encoder (rad of the motor shaft, continuous; NaN = none), sampled with the current
+    motor_angle_rad: float = float("nan")
+    # sequence numbers (firmware tick mod 256) of the latest encoder and current samples
+    seq_encoder: int = -1
+    seq_current: int = -1
     # freshness: cycles since the last NEW frame of the type (0 = a new frame this cycle)
     age_encoder: int = 0
     age_current: int = 0
@@ -202,6 +207,7 @@ class Supervisor:
             "frozen_n": self.frozen.n_identical,
             "frozen_enc": self.frozen.n_encoder,
             "frozen_tau": self.frozen.torque_bound_nm,
+            "xcheck_bound": self.frozen.xcheck_bound_rad,
         }
 
     def describe(self) -> str:
@@ -340,6 +346,9 @@ class Supervisor:
             inp.age_load_cell,
             force,
             inp.load_cell_saturated,
+            inp.seq_encoder,
+            inp.seq_current,
+            inp.motor_angle_rad,
         )
 
         # --- CAN
@@ -379,6 +388,7 @@ class Supervisor:
         if reboots != self._reboots:
             act |= F.FW_REBOOT
             self._reboots = reboots
+            self.frozen.reanchor()  # a rebooted drive's motor count has a new origin
         if inp.fw_status_age > self._status_timeout:
             act |= F.FW_STATUS_LOST
 
