@@ -1,20 +1,25 @@
-"""Frozen encoder (issue #36, point 2): when would a check have to flag, and what do the sensors show?
+"""Frozen encoder (issue #36, point 2): is it flagged before the joint is 0.05 rad off, without false alarms?
 
-    .venv/bin/python benchmarks/frozen_encoder_matrix.py matrix          # ~1.5 min of CPU
+    .venv/bin/python benchmarks/frozen_encoder_matrix.py matrix          # ~3 min of CPU
     .venv/bin/python benchmarks/frozen_encoder_matrix.py study --seeds 0 1 2   # ~5 min per seed
 
 ``matrix``: lockstep sessions (simulated time) with ``freeze:encoder@T+10`` at three moments in every
-experiment and mode; per cell the cycles until the emulator's true angle departs 0.05 rad from the
-frozen reading (the harm bound), the first ``ENC_FROZEN`` (cycles after the onset, true departure then),
-and the evidence the daemon had at the 0.05 rad moment: the robot-side torque balance
-``R = tau_r + tau_lc`` (range over the interval) and the load-cell change since the freeze.
+experiment and mode; per cell the first ``ENC_FROZEN`` (cycles after the onset), the emulator's true
+departure from the frozen reading then and at most over the 4 s after the onset, and whether the
+torque stayed 0 after the flag (the motor-encoder cross-check, safety/plausibility.py). For contrast the
+same cell with both encoders frozen (``freeze:motor_encoder`` too: the cross-check sees no disagreement,
+only the torque-balance rule is left): cycles to 0.05 rad, its ``ENC_FROZEN``, and the evidence the
+daemon had until 0.05 rad: the robot-side torque balance ``R = tau_r + tau_lc`` (range over the
+interval) and the load-cell change since the freeze, with two rejected rules replayed on its records.
 
 ``study``: the study's sessions (6 users x 3 experiments, study seeds, ``app.study.study_specs``) without
-a fault; counts false ``ENC_FROZEN`` and, over every healthy stick phase (encoder count unchanged for
->= 10 frames after the first 2 s), the largest ``|R|`` and the largest load-cell change 10 ms after the
-last count change (EMA, 5 ms), per mode. Where these healthy figures overlap the matrix's evidence, no
-threshold on that signal separates a stuck joint from a frozen encoder (docs/safety-plausibility.md).
-Not a test: the figures are quoted in docs/safety-plausibility.md.
+a fault; counts false ``ENC_FROZEN`` / ``ENC_MISMATCH`` and, over every healthy stick phase (encoder
+count unchanged for >= 10 frames after the first 2 s), the largest ``|R|`` and the largest load-cell
+change 10 ms after the last count change (EMA, 5 ms), per mode. Where these healthy figures overlap the
+matrix's evidence, no threshold on that signal separates a stuck joint from a frozen encoder
+(docs/safety-plausibility.md). Not a test (tests/test_frozen_encoder_matrix.py asserts the bound): the
+figures are quoted in
+docs/safety-plausibility.md.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from anklebot_hil.safety import MASK
 RATE = 2000.0
 HARM_RAD = 0.05
 ENC = MASK["ENC_FROZEN"]
+XCHECK = MASK["ENC_FROZEN"] | MASK["ENC_MISMATCH"]
 #: (experiment, user, seed, freeze start s): Exp 1 passive 0-20 s, resistive 20-40 s, cooperative 40-60 s
 #: (sine 0.25 Hz: reversals at odd t, fastest at even t); the gait's moments span its velocity range.
 CELLS: tuple[tuple[int, int, int, float], ...] = (
@@ -131,42 +137,62 @@ def _stop_after(n: int):  # noqa: ANN202
     return stop
 
 
-def cell(profile, experiment: int, user: int, seed: int, t0: float, after_s: float = 4.0) -> dict:  # noqa: ANN001
-    """One matrix cell (full-length protocol, so the segment boundaries are the study's)."""
+def run_cell(
+    profile, experiment: int, user: int, seed: int, t0: float, faults: list[str], after_s: float = 4.0
+):  # noqa: ANN001, ANN201
+    """Records of one matrix cell (full-length protocol up to ``t0 + after_s``, so the segment
+    boundaries are the study's) and the index of the onset cycle."""
     k0 = int(round(t0 * RATE))
-    res = run_emulated(
+    r = run_emulated(
         profile,
         experiment=experiment,
         user=user,
         seed=seed,
-        faults=[f"freeze:encoder@{t0}+10"],
+        faults=faults,
         stop=_stop_after(k0 + int(after_s * RATE)),
-    )
-    r = res.records
-    ks = np.searchsorted(r[:, COL["cycle"]], k0)
-    th_f = r[ks, COL["theta_rad"]]
-    dep = np.abs(r[:, COL["true_theta_rad"]] - th_f)
-    late = np.flatnonzero(dep[ks:] > HARM_RAD)
-    k50 = ks + int(late[0]) if len(late) else None
+    ).records
+    return r, int(np.searchsorted(r[:, COL["cycle"]], k0))
+
+
+def cell(profile, experiment: int, user: int, seed: int, t0: float) -> dict:  # noqa: ANN001
+    """One matrix cell: the joint encoder frozen (cross-check), then both encoders frozen (contrast)."""
+    r, ks = run_cell(profile, experiment, user, seed, t0, [f"freeze:encoder@{t0}+10"])
+    dep = np.abs(r[:, COL["true_theta_rad"]] - r[ks, COL["theta_rad"]])
     fl = r[:, COL["flags"]].astype(np.int64)
-    hit = np.flatnonzero((fl[ks:] & ENC) != 0)
-    kf = ks + int(hit[0]) if len(hit) else None
-    end = k50 if k50 is not None else len(r) - 1
-    rr = r[ks : end + 1, COL["tau_r_nm"]] + r[ks : end + 1, COL["tau_lc_nm"]]
-    lc = r[ks : end + 1, COL["tau_lc_nm"]] - r[ks, COL["tau_lc_nm"]]
-    rules = {"lc": _first(load_cell_rule(r), ks), "stop": _first(stopping_rule(profile, r), ks)}
-    return {
-        "rules": {k: (v, None if v is None else float(dep[ks + v])) for k, v in rules.items()},
+    kf = _first((fl & ENC) != 0, ks)
+    out = {
         "experiment": experiment,
         "mode": Mode(int(r[ks, COL["mode"]])).name.lower(),
         "t0": t0,
         "dref": float(r[ks, COL["dtheta_ref_rad_s"]]),
+        "flag_cycles": kf,
+        "dep_at_flag": None if kf is None else float(dep[ks + kf]),
+        "dep_max": float(dep[ks:].max()),
+        "torque_zero_after": kf is not None and bool((r[ks + kf :, COL["tau_cmd_nm"]] == 0.0).all()),
+        "mismatch": bool((fl[ks:] & MASK["ENC_MISMATCH"]).any()),
+    }
+    # contrast: both encoders frozen, only the torque-balance rule can see it
+    r, ks = run_cell(
+        profile, experiment, user, seed, t0, [f"freeze:encoder@{t0}+10", f"freeze:motor_encoder@{t0}+10"]
+    )
+    dep = np.abs(r[:, COL["true_theta_rad"]] - r[ks, COL["theta_rad"]])
+    late = np.flatnonzero(dep[ks:] > HARM_RAD)
+    k50 = ks + int(late[0]) if len(late) else None
+    fl = r[:, COL["flags"]].astype(np.int64)
+    kb = _first((fl & ENC) != 0, ks)
+    end = k50 if k50 is not None else len(r) - 1
+    rr = r[ks : end + 1, COL["tau_r_nm"]] + r[ks : end + 1, COL["tau_lc_nm"]]
+    lc = r[ks : end + 1, COL["tau_lc_nm"]] - r[ks, COL["tau_lc_nm"]]
+    rules = {"lc": _first(load_cell_rule(r), ks), "stop": _first(stopping_rule(profile, r), ks)}
+    out["both"] = {
+        "rules": {k: (v, None if v is None else float(dep[ks + v])) for k, v in rules.items()},
         "cycles_to_harm": None if k50 is None else k50 - ks,
-        "flag_cycles": None if kf is None else kf - ks,
-        "dep_at_flag": None if kf is None else float(dep[kf]),
+        "flag_cycles": kb,
+        "dep_at_flag": None if kb is None else float(dep[ks + kb]),
         "R_range": (float(np.abs(rr).min()), float(np.abs(rr).max())),
         "dlc_max": float(np.abs(lc).max()),
     }
+    return out
 
 
 def _rule(x: tuple[int | None, float | None]) -> str:
@@ -176,20 +202,39 @@ def _rule(x: tuple[int | None, float | None]) -> str:
 def matrix() -> None:
     profile = load_profile()
     print(
-        "| exp | mode | freeze at (s) | ref velocity (rad/s) | cycles to 0.05 rad | ENC_FROZEN after (cycles)"
-        " | true departure at flag (rad) | \\|R\\| until 0.05 rad (N m) | max \\|d tau_lc\\| (N m)"
-        " | load-cell rule (cycles, departure) | stopping rule (cycles, departure) |"
+        "| exp | mode | freeze at (s) | ref velocity (rad/s) | ENC_FROZEN after (cycles)"
+        " | true departure at flag (rad) | max true departure in 4 s (rad) | torque 0 after flag |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
+    both = []
     for e, u, s, t0 in CELLS:
         c = cell(profile, e, u, s, t0)
         flag = "none" if c["flag_cycles"] is None else str(c["flag_cycles"])
-        dep = "-" if c["dep_at_flag"] is None else f"{c['dep_at_flag']:.3f}"
-        lo, hi = c["R_range"]
+        dep = "-" if c["dep_at_flag"] is None else f"{c['dep_at_flag']:.4f}"
         print(
-            f"| {e} | {c['mode']} | {t0:g} | {c['dref']:+.3f} | {c['cycles_to_harm']} | {flag} | {dep} "
-            f"| {lo:.2f}-{hi:.2f} | {c['dlc_max']:.2f} | {_rule(c['rules']['lc'])} "
-            f"| {_rule(c['rules']['stop'])} |",
+            f"| {e} | {c['mode']} | {t0:g} | {c['dref']:+.3f} | {flag} | {dep} | {c['dep_max']:.4f} "
+            f"| {'yes' if c['torque_zero_after'] else 'NO'} |",
+            flush=True,
+        )
+        both.append(c)
+    print("\nBoth encoders frozen (the cross-check sees no disagreement; the torque-balance rule alone):\n")
+    print(
+        "| exp | mode | freeze at (s) | cycles to 0.05 rad | ENC_FROZEN after (cycles)"
+        " | true departure at flag (rad) | \\|R\\| until 0.05 rad (N m)"
+        " | max \\|d tau_lc\\| (N m)"
+        " | load-cell rule (cycles, departure)"
+        " | stopping rule (cycles, departure) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for c in both:
+        b = c["both"]
+        flag = "none" if b["flag_cycles"] is None else str(b["flag_cycles"])
+        dep = "-" if b["dep_at_flag"] is None else f"{b['dep_at_flag']:.3f}"
+        lo, hi = b["R_range"]
+        print(
+            f"| {c['experiment']} | {c['mode']} | {c['t0']:g} | {b['cycles_to_harm']} | {flag} | {dep} "
+            f"| {lo:.2f}-{hi:.2f} | {b['dlc_max']:.2f} | {_rule(b['rules']['lc'])} "
+            f"| {_rule(b['rules']['stop'])} |",
             flush=True,
         )
 
@@ -218,13 +263,13 @@ def study(seeds: list[int]) -> None:
             r = run_emulated(profile, experiment=spec.experiment, user=spec.user, seed=spec.seed).records
             sessions += 1
             fl = r[:, COL["flags"]].astype(np.int64)
-            false_flags += int(((fl & ENC) != 0).any())
+            false_flags += int(((fl & XCHECK) != 0).any())
             for m, (big, dlc) in stick_evidence(r).items():
                 worst[m][0] = max(worst[m][0], big)
                 worst[m][1] = max(worst[m][1], dlc)
             print(f"seed {seed} user {spec.user} exp {spec.experiment}: done", flush=True)
     cpu = time.process_time() - cpu0
-    print(f"{sessions} sessions, {cpu:.0f} s CPU; sessions with ENC_FROZEN: {false_flags}")
+    print(f"{sessions} sessions, {cpu:.0f} s CPU; sessions with ENC_FROZEN or ENC_MISMATCH: {false_flags}")
     for m in sorted(worst):
         big, dlc = worst[m]
         name = Mode(m).name.lower()

@@ -29,7 +29,7 @@ BAD = {
         (["--rate", "10"], "--rate", "10", RATE),  # the emulated plant diverges (math domain error)
         (["--rate", "inf"], "--rate", "inf", RATE),
         (["--rate", "fast"], "--rate", "'fast'", "not a number"),
-        (["--rate", "3000"], "--rate", "3000 Hz", "max control rate for this schedule is 2127 Hz"),
+        (["--rate", "3000"], "--rate", "3000 Hz", "max control rate for this schedule is 2018 Hz"),
         (["--duration", "-1"], "--duration", "-1", DURATION),
         (["--duration", "0"], "--duration", "0", DURATION),
         (["--duration", "nan"], "--duration", "nan", DURATION),

@@ -10,8 +10,8 @@ runner = CliRunner()
 def test_demo_refuses_a_rate_above_the_bus_load_limit():
     res = runner.invoke(app, ["demo", "--rate", "4000", "--no-log", "--duration", "1"])
     assert res.exit_code == 2
-    assert res.output.startswith("command line: --rate: 4000 Hz: CAN bus load 149.3 %"), res.output
-    assert "max control rate for this schedule is 2127 Hz" in res.output
+    assert res.output.startswith("command line: --rate: 4000 Hz: CAN bus load 157.3 %"), res.output
+    assert "max control rate for this schedule is 2018 Hz" in res.output
 
 
 def test_run_with_a_bad_config_names_file_field_and_reason(tmp_path):

@@ -182,7 +182,7 @@ for fid in (None, "0x110", 1.5, [1], 0x7FF):
     except MalformedFrame:
         pass
 try:
-    p.decode(p.id.MOTOR_CURRENT, (0x7FFF).to_bytes(4, "little"))  # 32.767 A, outside [-20, 20]
+    p.decode(p.id.MOTOR_CURRENT, (0x7FFF).to_bytes(6, "little"))  # 32.767 A, outside [-20, 20]
     wrong.append("32.767 A decoded")
 except MalformedFrame as exc:
     assert exc.kind is MalformedKind.RANGE, exc.kind

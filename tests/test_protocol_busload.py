@@ -55,7 +55,7 @@ def test_schedule_comes_from_dbc():
     assert sim == {"SIM_TRUTH_A", "SIM_TRUTH_B", "SIM_DISPLAY"}
 
 
-@pytest.mark.parametrize(("rate", "expected"), [(2000, 0.753), (1000, 0.383), (500, 0.198), (200, 0.087)])
+@pytest.mark.parametrize(("rate", "expected"), [(2000, 0.793), (1000, 0.403), (500, 0.208), (200, 0.091)])
 def test_classic_1mbit_figures(rate, expected):
     load = bus_load(rate, 1_000_000)
     assert load.fraction == pytest.approx(expected, abs=5e-4)

@@ -55,7 +55,15 @@ def _log_text() -> tuple[str, list[str]]:
         ("MOTOR_CMD", {"torque_setpoint_nm": -1.5, "enable": 1, "reset_faults": 0, "seq": 6}),
         (
             "MOTOR_CURRENT",
-            {"current_a": 7.5, "enabled": 1, "fault": 0, "estop": 1, "watchdog_tripped": 0, "seq": 5},
+            {
+                "current_a": 7.5,
+                "enabled": 1,
+                "fault": 0,
+                "estop": 1,
+                "watchdog_tripped": 0,
+                "seq": 5,
+                "motor_counts": 65535,
+            },
         ),
         ("LOAD_CELL", {"force_n": -49.99, "saturated": 0, "seq": 5}),
         ("FW_STATUS", {"fault_word": 3, "state": 3, "counter": 1, "uptime_s": 10}),
@@ -76,7 +84,8 @@ def _log_text() -> tuple[str, list[str]]:
     expected = [
         "ENCODER(angle_counts: -1234 counts, seq: 5)",
         "MOTOR_CMD(torque_setpoint_nm: -1.5 N.m, enable: 1, reset_faults: 0, seq: 6)",
-        "MOTOR_CURRENT(current_a: 7.5 A, enabled: 1, fault: 0, estop: 1, watchdog_tripped: 0, seq: 5)",
+        "MOTOR_CURRENT(current_a: 7.5 A, enabled: 1, fault: 0, estop: 1, watchdog_tripped: 0, seq: 5, "
+        "motor_counts: 65535 counts)",
         "LOAD_CELL(force_n: -49.99 N, saturated: 0, seq: 5)",
         "FW_STATUS(fault_word: 3, state: fault, counter: 1, uptime_s: 10 s)",
         "DAEMON_HEARTBEAT(counter: 9, state: running)",

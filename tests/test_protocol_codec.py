@@ -40,7 +40,7 @@ EXPECTED = {
     "FW_STATUS": (0x080, 6),
     "MOTOR_CMD": (0x100, 4),
     "ENCODER": (0x110, 3),
-    "MOTOR_CURRENT": (0x111, 4),
+    "MOTOR_CURRENT": (0x111, 6),
     "LOAD_CELL": (0x112, 4),
     "DAEMON_HEARTBEAT": (0x700, 2),
     "FW_HEARTBEAT": (0x701, 2),
@@ -280,10 +280,10 @@ def test_garbage_payloads_are_malformed(payload):
 
 
 def test_out_of_range_raw_is_malformed():
-    over = (20001).to_bytes(2, "little", signed=True) + b"\x00\x00"
-    for fid in (0x100, 0x111):
+    over = (20001).to_bytes(2, "little", signed=True)
+    for fid, dlc in ((0x100, 4), (0x111, 6)):
         with pytest.raises(MalformedFrame) as exc:
-            PROTO.decode(fid, over)
+            PROTO.decode(fid, over + bytes(dlc - 2))
         assert exc.value.kind is MalformedKind.RANGE
     with pytest.raises(MalformedFrame):
         PROTO.decode(0x112, (-10001).to_bytes(2, "little", signed=True) + b"\x00\x00")

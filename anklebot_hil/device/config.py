@@ -15,7 +15,7 @@ from anklebot_hil.safety.config import MAX_LOOP_HZ, STOP_WITHIN_S, SafetyConfig
 
 #: [loop].rate_hz and every --rate: at 50 Hz the loop sends one MOTOR_CMD per 20 ms firmware command
 #: watchdog (``emulator.watchdog_ms``); the [safety] stop counts raise the lower end (:func:`min_rate_hz`),
-#: the CAN bus load caps the upper one (``device/busload.py``; 2 127 Hz on the packaged 1 Mbit/s profile)
+#: the CAN bus load caps the upper one (``device/busload.py``; 2 018 Hz on the packaged 1 Mbit/s profile)
 RATE_MIN_HZ, RATE_MAX_HZ = 50.0, MAX_LOOP_HZ
 MAX_DURATION_S = 24 * 3600.0  #: [experiment].duration_s and every --duration
 
