@@ -67,8 +67,9 @@ def _flagged_before_harm(experiment: int, user: int, t0: float, after_s: float) 
     assert len(hit), f"no ENC_FROZEN; the true angle went {dep.max():.4f} rad off"
     k_flag = int(hit[0])
     assert dep[: k_flag + 1].max() < HARM_RAD, (k_flag, float(dep[k_flag]))
-    # the cross-check's bound (lost motion 0.01 rad + one count of each encoder), not the 0.05 rad harm
-    assert dep[k_flag] < 0.0103, float(dep[k_flag])
+    # the cross-check's bound (lost motion 0.01 rad + one count of each encoder, 0.0102 rad) plus at most
+    # one tick of motion (6 rad/s x 0.5 ms), far inside the 0.05 rad harm bound
+    assert dep[k_flag] < 0.0102 + 0.003, float(dep[k_flag])
     assert (r[ks + k_flag :, COL["tau_cmd_nm"]] == 0.0).all()  # torque 0 from the flag on (latched)
 
 
