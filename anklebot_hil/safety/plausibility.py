@@ -75,6 +75,9 @@ class FrozenSensorCheck:
         "_j_val",
         "_m_seq",
         "_m_val",
+        "_j_at",
+        "_m_at",
+        "_calls",
         "_offset",
         "_agree_theta",
         "_xcheck",
@@ -103,6 +106,9 @@ class FrozenSensorCheck:
         self._j_val = [0.0] * _RING
         self._m_seq = [-2] * _RING  # motor angle / ratio per tick
         self._m_val = [0.0] * _RING
+        self._j_at = [0] * _RING  # update() call that stored the entry (a seq repeats every 256 ticks)
+        self._m_at = [0] * _RING
+        self._calls = 0
         self.reset()
 
     def reset(self) -> None:
@@ -146,13 +152,15 @@ class FrozenSensorCheck:
         """Advance the counters on the new frames of this cycle (``age == 0``); returns the active bits.
         ``motor_angle_rad`` NaN: no motor encoder (no cross-check)."""
         out = 0
-        # --- encoder cross-check: pair the two encoders' samples of one tick
+        # --- encoder cross-check: pair the two encoders' samples of one tick (stored <= _RING calls ago)
         pj = pm = math.nan
+        n = self._calls = self._calls + 1
         if age_encoder == 0 and seq_encoder >= 0:
             i = seq_encoder & _MASK
             self._j_seq[i] = seq_encoder
             self._j_val[i] = theta
-            if self._m_seq[i] == seq_encoder:
+            self._j_at[i] = n
+            if self._m_seq[i] == seq_encoder and n - self._m_at[i] < _RING:
                 pj = theta
                 pm = self._m_val[i]
         if age_current == 0 and seq_current >= 0 and motor_angle_rad == motor_angle_rad:
@@ -160,7 +168,8 @@ class FrozenSensorCheck:
             m = motor_angle_rad * self._inv_ratio
             self._m_seq[i] = seq_current
             self._m_val[i] = m
-            if self._j_seq[i] == seq_current:
+            self._m_at[i] = n
+            if self._j_seq[i] == seq_current and n - self._j_at[i] < _RING:
                 pj = self._j_val[i]
                 pm = m
         if pj == pj:

@@ -337,6 +337,8 @@ class Supervisor:
             act |= F.LC_GAP
 
         # --- frozen values with a live sequence counter (plausibility.py)
+        if inp.fw_reboots != self._reboots:
+            self.frozen.reanchor()  # a rebooted drive's motor count has a new origin
         act |= self.frozen.update(
             inp.age_encoder,
             theta,
@@ -388,7 +390,6 @@ class Supervisor:
         if reboots != self._reboots:
             act |= F.FW_REBOOT
             self._reboots = reboots
-            self.frozen.reanchor()  # a rebooted drive's motor count has a new origin
         if inp.fw_status_age > self._status_timeout:
             act |= F.FW_STATUS_LOST
 
