@@ -569,7 +569,7 @@ class Firmware:
                 else pk["ENCODER"](sens.encoder_counts(theta_f), seq)
             )
             cur = (
-                b"\xff\x7f" + bytes((en | fault_bit << 1 | estop << 2 | wd << 3, seq)) + mc.to_bytes(2, "little")
+                b"\xff\x7f" + bytes((en | fault_bit << 1 | estop << 2 | wd << 3, seq, mc & 0xFF, mc >> 8))
                 if current_f is None
                 else pk["MOTOR_CURRENT"](_clip(current_f, 20.0), en, fault_bit, estop, wd, seq, mc)
             )

@@ -273,8 +273,8 @@ def test_frozen_sensor_with_live_sequence(tmp_path, sensor):
         assert true_move > 2 * math.pi / 65536  # the joint really left the frozen count
         note = (
             f"{n} repeated counts with |tau_r + tau_lc| > {bound:.2f} N m; true angle off by "
-            f"{true_move:.3f} rad at detection; a slowly moving joint within the friction band is "
-            "not detected"
+            f"{true_move:.3f} rad at detection (torque-balance rule; a joint creeping within the "
+            "friction band: the motor-encoder cross-check, 0.0102 rad)"
         )
         k = measure(
             rig, "frozen sensor, live seq", inj, flag, k0, k_cond=k_ev + n - 1, max_latency=100, note=note

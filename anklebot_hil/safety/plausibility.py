@@ -38,7 +38,6 @@ from anklebot_hil.device.profile import Profile
 from anklebot_hil.safety import flags as F
 from anklebot_hil.safety.config import SafetyConfig
 
-
 _RING = 8  # ticks of skew between ENCODER and MOTOR_CURRENT that still pair (power of two)
 _MASK = _RING - 1
 
