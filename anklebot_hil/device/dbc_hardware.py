@@ -1,12 +1,12 @@
 """The ``dbc`` hardware: our firmware's own frames (``anklebot.dbc``) behind
 :class:`~anklebot_hil.device.hardware.Hardware`.
 
-Reads ENCODER, MOTOR_CURRENT (with the motor-side encoder count, unwrapped here), LOAD_CELL, FW_STATUS
-and FW_HEARTBEAT from the control bus (and the emulator's SIM_TRUTH_A/B from the sim bus, if there is
-one) into the :class:`~anklebot_hil.device.hardware.Sensors`; writes MOTOR_CMD every cycle,
-DAEMON_HEARTBEAT at 10 Hz and SIM_DISPLAY (docs/protocol.md). Unit conversion with :mod:`anklebot_hil.device.units`,
-sequence numbers and freshness with :mod:`anklebot_hil.device.frames`. Per cycle: no allocation besides
-the decoded signal dicts, no I/O besides the buses, never raises.
+Reads ENCODER, MOTOR_CURRENT (with the motor-side encoder count, unwrapped here), LOAD_CELL,
+FW_STATUS and FW_HEARTBEAT from the control bus (and the emulator's SIM_TRUTH_A/B from the sim bus,
+if there is one) into the :class:`~anklebot_hil.device.hardware.Sensors`; writes MOTOR_CMD every
+cycle, DAEMON_HEARTBEAT at 10 Hz and SIM_DISPLAY (docs/protocol.md). Unit conversion with
+:mod:`anklebot_hil.device.units`, sequence numbers and freshness with :mod:`anklebot_hil.device.frames`.
+Per cycle: no allocation besides the decoded signal dicts, no I/O besides the buses, never raises.
 """
 
 from __future__ import annotations
