@@ -263,11 +263,12 @@ def study(seeds: list[int]) -> None:
             r = run_emulated(profile, experiment=spec.experiment, user=spec.user, seed=spec.seed).records
             sessions += 1
             fl = r[:, COL["flags"]].astype(np.int64)
-            false_flags += int(((fl & XCHECK) != 0).any())
+            hit = int(((fl & XCHECK) != 0).any())
+            false_flags += hit
             for m, (big, dlc) in stick_evidence(r).items():
                 worst[m][0] = max(worst[m][0], big)
                 worst[m][1] = max(worst[m][1], dlc)
-            print(f"seed {seed} user {spec.user} exp {spec.experiment}: done", flush=True)
+            print(f"seed {seed} user {spec.user} exp {spec.experiment}: false flag {hit}", flush=True)
     cpu = time.process_time() - cpu0
     print(f"{sessions} sessions, {cpu:.0f} s CPU; sessions with ENC_FROZEN or ENC_MISMATCH: {false_flags}")
     for m in sorted(worst):
