@@ -42,6 +42,10 @@ ProfileOpt = Annotated[
         "--profile", help="device profile (TOML)", metavar="FILE", show_default=PROFILE_DEFAULT_HELP
     ),
 ]
+EmulatorProfileOpt = Annotated[
+    Path | None,
+    typer.Option(help="profile the emulator's true plant derives from (default: --profile)", metavar="FILE"),
+]
 PatientFormOpt = Annotated[str | None, typer.Option("--patient-form", help=CLI_HELP, metavar="NAME")]
 
 from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt  # noqa: E402
@@ -135,12 +139,7 @@ def demo(
             metavar="KIND",
         ),
     ] = None,
-    emulator_profile: Annotated[
-        Path | None,
-        typer.Option(
-            help="profile the emulator's true plant derives from (default: --profile)", metavar="FILE"
-        ),
-    ] = None,
+    emulator_profile: EmulatorProfileOpt = None,
     plant_seed: Annotated[
         int | None,
         typer.Option(
@@ -407,12 +406,7 @@ def study(
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
     rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)", metavar="HZ")] = 2000.0,
     profile: ProfileOpt = DEFAULT_PROFILE,
-    emulator_profile: Annotated[
-        Path | None,
-        typer.Option(
-            help="profile the emulator's true plant derives from (default: --profile)", metavar="FILE"
-        ),
-    ] = None,
+    emulator_profile: EmulatorProfileOpt = None,
     plant_seed: Annotated[
         int | None,
         typer.Option(
