@@ -28,6 +28,7 @@ from anklebot_hil.loop.driver import drive
 
 if TYPE_CHECKING:
     from anklebot_hil.app.emulator_process import EmulatorProcess
+    from firmware_sim.canopen_devices import CanopenEmulator
     from firmware_sim.firmware import Firmware
 
 
@@ -210,8 +211,11 @@ def run_emulated(
         raise ValueError(f"emulator {emulator!r}: expected 'process' or 'thread'")
     if plant_seed is not None and realtime and emulator == "process":
         raise ValueError("plant_seed is for in-process emulators (lockstep or emulator='thread')")
+    canopen = profile.can.protocol == "canopen"
+    if canopen and realtime:
+        raise ValueError("the CANopen profile runs lockstep only (the realtime demo emulates the dbc firmware)")
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
-    fw: Firmware | EmulatorProcess
+    fw: Firmware | EmulatorProcess | CanopenEmulator
     d_bus: can.BusABC
     d_sim: can.BusABC | None = None
     link: SimLink | None = None
@@ -233,17 +237,25 @@ def run_emulated(
         d_bus, f_bus, d_sim, f_sim, channel = make_bus_pair("virtual" if realtime else "inproc")
         buses = (d_bus, f_bus, d_sim, f_sim)
         plan = FaultPlan.parse(faults or [])
-        fw = Firmware(
-            emulator_profile or profile,
-            user,
-            f_bus,
-            sim_bus=f_sim if sim_channel else None,
-            seed=seed,
-            rate_hz=rate_hz,
-            faults=plan,
-            plant_seed=plant_seed,
-        )
-        if not sim_channel:  # the daemon calls the firmware object: the same data, three frames fewer
+        if canopen:
+            from firmware_sim.canopen_devices import CanopenEmulator
+
+            fw = CanopenEmulator(
+                emulator_profile or profile, profile.can.canopen, user, f_bus, seed=seed, rate_hz=rate_hz,
+                faults=plan, plant_seed=plant_seed,
+            )  # fmt: skip
+        else:
+            fw = Firmware(
+                emulator_profile or profile,
+                user,
+                f_bus,
+                sim_bus=f_sim if sim_channel else None,
+                seed=seed,
+                rate_hz=rate_hz,
+                faults=plan,
+                plant_seed=plant_seed,
+            )
+        if not sim_channel or canopen:  # the daemon calls the firmware object: the same data, three frames fewer
             d_sim, link = None, fw
     daemon = Daemon(
         profile,
@@ -263,6 +275,8 @@ def run_emulated(
     )
     # refuses (BusLoadError) above the profile's limit, as the service does
     daemon.bus_load = bus_load_dict(check_profile_bus_load(profile.can, rate_hz))
+    if canopen:  # NMT, SDO start-up, NMT start before the first cycle (one-line error on a mismatch)
+        daemon.hw.configure_lockstep(fw.poll)  # type: ignore[attr-defined,union-attr]
     # with every record kept the figures are computed from them at the end (the batch reference, and the
     # study reuses its estimator table); otherwise streamed, memory flat (#16)
     streamed = None if keep_records else StreamingSummary(daemon.ts)
@@ -285,7 +299,7 @@ def run_emulated(
                 if progress is not None:
                     progress(t, total)
 
-            assert isinstance(fw, Firmware)  # lockstep: always in-process
+            assert isinstance(fw, Firmware) or canopen  # lockstep: always in-process
             run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
         collector.stop()
@@ -295,7 +309,7 @@ def run_emulated(
         daemon.close()
         for b in buses:
             b.shutdown()
-        if not isinstance(fw, Firmware):
+        if not (isinstance(fw, Firmware) or canopen):
             fw.close()  # the emulator child (stopped in _run_realtime) and its shared memory
     summary = session_summary(
         figures,
@@ -307,13 +321,13 @@ def run_emulated(
         channel=channel,
         seed=seed,
     )
-    summary["firmware"] = fw.stats() if isinstance(fw, Firmware) else fw.stats
+    summary["firmware"] = fw.stats() if isinstance(fw, Firmware) or canopen else fw.stats
     return SessionResult(records, summary, {"daemon": daemon, "firmware": fw, "figures": figures})
 
 
 def run_lockstep(
     daemon: Daemon,
-    fw: Firmware,
+    fw: Firmware | CanopenEmulator,
     n_cycles: int,
     every_block: Callable[[float], None] | None = None,
     block: int = 1000,
@@ -322,11 +336,13 @@ def run_lockstep(
     """Deterministic simulated time: per period the firmware ticks once, then the daemon cycles once."""
     clock = LockstepClock(daemon.ts)
     stopped = (lambda _k: stop()) if stop is not None else None
+    # a CANopen emulator ticks on the daemon's SYNC (poll: one tick per SYNC waiting)
+    tick = getattr(fw, "poll", None) or fw.tick
     drive(
-        daemon, clock, n_cycles=n_cycles, tick=fw.tick, every=block, on_every=every_block, after_cycle=stopped
+        daemon, clock, n_cycles=n_cycles, tick=tick, every=block, on_every=every_block, after_cycle=stopped
     )
     if stop is not None and stop():
-        ramp_down(daemon, fw.tick, clock)
+        ramp_down(daemon, tick, clock)
     if every_block is not None:
         every_block(clock.now())
 

@@ -93,6 +93,7 @@ def load_canopen_profile(path: Path | str = DEFAULT_CANOPEN_PROFILE) -> tuple[Pr
     if not isinstance(can, dict) or can.get("protocol") != "canopen":
         raise ProfileError(f'{path}: can.protocol: expected "canopen" (got {can and can.get("protocol")!r})')
     co = {k: can.pop(k) for k in CANOPEN_KEYS if k in can}
+    can["protocol"] = "canopen"
     try:
         settings = CanopenProfile.model_validate({"can": co}).can
     except ValidationError as err:
@@ -124,6 +125,10 @@ def load_canopen_profile(path: Path | str = DEFAULT_CANOPEN_PROFILE) -> tuple[Pr
         raise ProfileError(
             f"{path}: can.force_sensor.node_id: {settings.force_sensor.node_id} is the drive's too"
         )
+    for key in ("drive", "force_sensor"):  # EDS paths resolved once: the daemon has no profile path
+        node = getattr(settings, key)
+        settings = settings.model_copy(update={key: node.model_copy(update={"eds": str(eds_file(node, path).resolve())})})
+    profile = profile.model_copy(update={"can": profile.can.model_copy(update={"canopen": settings})})
     return profile, settings
 
 

@@ -334,6 +334,9 @@ class Can(_Strict):
     max_bus_load: float = Field(default=0.80, gt=0, le=1.0)
     #: the hardware implementation (device/hardware.py): "dbc" = the anklebot firmware's frames
     protocol: str = "dbc"
+    #: ``protocol = "canopen"``: the validated CANopen settings (device/canopen_profile.py), set by
+    #: :func:`load_profile`; not part of the profile's dump
+    canopen: Any = Field(default=None, exclude=True)
 
     @field_validator("protocol")
     @classmethod
@@ -459,6 +462,11 @@ def load_toml(path: Path | str) -> dict:
 def load_profile(path: Path | str = DEFAULT_PROFILE) -> Profile:
     """Load and validate a profile; raise :class:`ProfileError` naming file, field and reason."""
     data = load_toml(path)
+    can_table = data.get("can")
+    if isinstance(can_table, dict) and can_table.get("protocol") == "canopen":
+        from anklebot_hil.device.canopen_profile import load_canopen_profile
+
+        return load_canopen_profile(path)[0]
     data["source"] = "file"
     try:
         return Profile.model_validate(data)
