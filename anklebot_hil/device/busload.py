@@ -236,9 +236,15 @@ def check_profile_bus_load(
 
     The one start-up check of ``demo``, ``run`` and the emulated sessions.
     """
+    schedule = None
+    if can_settings.canopen is not None:  # [can] protocol = "canopen": SYNC + PDOs + heartbeats
+        from anklebot_hil.device.canopen_profile import canopen_schedule
+
+        schedule = canopen_schedule(can_settings.canopen)
     return check_bus_load(
         rate_hz,
         bitrate or can_settings.bitrate,
+        schedule=schedule,
         fd=can_settings.fd if fd is None else fd,
         data_bitrate=can_settings.data_bitrate,
         limit=can_settings.max_bus_load,

@@ -1,0 +1,152 @@
+"""The daemon on the CANopen profile (device/canopen_hardware.py) against the emulated CiA 402 drive and
+force sensor (firmware_sim/canopen_devices.py), lockstep: one emulator tick per SYNC the daemon sends."""
+
+from __future__ import annotations
+
+import pytest
+
+from anklebot_hil.app.session import run_emulated
+from anklebot_hil.device.canopen_hardware import CanopenConfigError, CanopenHardware
+from anklebot_hil.device.inproc_bus import inproc_pair
+from anklebot_hil.device.profile import load_profile
+from anklebot_hil.loop.clock import LockstepClock
+from anklebot_hil.loop.daemon import Daemon
+from firmware_sim.canopen_devices import DS402, CanopenEmulator
+from firmware_sim.faults import FaultPlan
+
+CANOPEN = "device_profiles/anklebot_canopen.toml"
+DBC = "device_profiles/anklebot.toml"
+RATE = 2000.0
+
+
+class Rig:
+    """Emulator + daemon on an in-process link, started up, stepped cycle by cycle."""
+
+    def __init__(self, faults: list[str] | None = None, configure: bool = True) -> None:
+        prof = load_profile(CANOPEN)
+        self.d_bus, self.f_bus = inproc_pair("canopen-daemon-test")
+        self.emu = CanopenEmulator(
+            prof, prof.can.canopen, 1, self.f_bus, seed=0, rate_hz=RATE, faults=FaultPlan.parse(faults or [])
+        )
+        self.daemon = Daemon(prof, self.d_bus, rate_hz=RATE, sim_link=self.emu, duration_s=30.0)
+        self.hw = self.daemon.hw
+        assert isinstance(self.hw, CanopenHardware)
+        self.clock = LockstepClock(self.daemon.ts)
+        if configure:
+            self.hw.configure_lockstep(self.emu.poll)
+
+    def step(self) -> None:
+        self.emu.poll()
+        t, late = self.clock.wait_next()
+        self.daemon.cycle(t, late)
+
+    def close(self) -> None:
+        self.d_bus.shutdown()
+        self.f_bus.shutdown()
+
+
+@pytest.fixture
+def rigs():
+    made: list[Rig] = []
+    yield lambda *a, **k: made.append(Rig(*a, **k)) or made[-1]
+    for r in made:
+        r.close()
+
+
+def test_no_torque_before_operation_enabled(rigs) -> None:
+    r = rigs()
+    enabled_at = None
+    for k in range(400):
+        r.step()
+        if r.emu.drive.state == DS402.OPERATION_ENABLED and enabled_at is None:
+            enabled_at = k
+        if enabled_at is None:
+            assert r.hw.torque_pm == 0, f"cycle {k}: target torque {r.hw.torque_pm} before OPERATION ENABLED"
+            assert r.emu.drive.tau_cmd == 0.0
+    # shutdown -> switch on -> enable operation, one SYNC round trip each
+    assert enabled_at is not None and enabled_at < 10
+    sent = []
+    for _ in range(200):
+        r.step()
+        sent.append(r.hw.torque_pm)
+    assert sum(1 for pm in sent if pm != 0) > 150  # then the controller's torque goes out
+    assert r.emu.drive.counters["rx_rpdo"] == 600
+
+
+def _cycles_until_zero(r: Rig, observable: callable, limit: int = 2000) -> tuple[int, int]:
+    """Cycles stepped until ``observable()`` and then until the torque sent is 0 (counted after it)."""
+    for k in range(limit):
+        r.step()
+        if observable():
+            for j in range(limit):
+                if r.hw.torque_pm == 0 and r.daemon.tau_cmd == 0.0:
+                    return k, j
+                r.step()
+    raise AssertionError("never observable / never zero")
+
+
+@pytest.mark.parametrize(
+    ("fault", "flag"),
+    [
+        ("drivefault:overcurrent@0.5", "FW_FAULT"),
+        ("emcy:drive@0.5,code=0x3220", "FW_FAULT"),
+        ("hbstop:drive@0.5", "FW_STATUS_LOST"),
+        ("drop:drive_tpdo@0.5", "_MISSING"),
+        ("nmtreset:force@0.5", "FW_REBOOT"),
+    ],
+)
+def test_faults_zero_the_torque_within_two_cycles_and_latch(rigs, fault: str, flag: str) -> None:
+    r = rigs([fault])
+    for _ in range(900):  # 0.45 s: operation enabled, torque flowing
+        r.step()
+    assert r.emu.drive.state == DS402.OPERATION_ENABLED and r.hw.torque_pm != 0
+    sup = r.daemon.supervisor
+    _, after = _cycles_until_zero(r, lambda: bool(sup.latched))
+    assert after <= 2
+    names = sup.flag_names(sup.latched)
+    assert any(flag in n for n in names), names
+    for _ in range(200):  # latched: stays at zero
+        r.step()
+        assert r.hw.torque_pm == 0
+    assert bool(sup.latched)
+
+
+def test_emcy_code_is_kept_for_the_event_log(rigs) -> None:
+    r = rigs(["emcy:drive@0.2,code=0x8611"])
+    for _ in range(600):
+        r.step()
+    assert r.hw.last_emcy == (1, 0x8611)
+    assert r.hw.emcy_log[0][1:] == (1, 0x8611)
+    assert "FW_FAULT" in r.daemon.supervisor.flag_names(r.daemon.supervisor.latched)
+
+
+def test_mapping_mismatch_at_configure_is_one_line(rigs) -> None:
+    r = rigs(configure=False)
+    # a drive whose stored TPDO1 mapping has velocity actual 0x606C where the EDS has torque actual 0x6077
+    # (its power-on value: NMT reset communication does not restore the EDS's)
+    r.emu.drive.od[0x1A00][3].default = 0x606C0020
+    with pytest.raises(CanopenConfigError) as exc:
+        r.hw.configure_lockstep(r.emu.poll)
+    msg = str(exc.value)
+    assert "\n" not in msg
+    assert "node 1" in msg and "0x1A00 sub 3" in msg and "expected 0x60770010" in msg and "found 0x606C0020" in msg
+
+
+# measured (60 s, seed 0, 2 kHz): every figure within 2 % of the DBC profile's except the SAKF in the
+# passive segment (interaction 0.0729 vs 0.0685 = +6.5 %, active 0.3226 vs 0.3082 = +4.6 %)
+WIDER = {("passive", "SAKF", "interaction"): 0.08, ("passive", "SAKF", "active"): 0.06}
+
+
+def test_demo_tracks_like_the_dbc_profile() -> None:
+    co = run_emulated(load_profile(CANOPEN), duration_s=60.0, seed=0, keep_records=False).summary
+    dbc = run_emulated(load_profile(DBC), duration_s=60.0, seed=0, keep_records=False).summary
+    assert co["safety"]["flags_seen"] == [] and co["frames"]["seq_gaps"] == dict.fromkeys(co["frames"]["seq_gaps"], 0)
+    assert co["bus_load"]["frames"].keys() >= {"SYNC", "DRIVE_RPDO1", "DRIVE_TPDO1", "FORCE_TPDO1"}
+    assert co["tracking_rms_rad"].keys() == dbc["tracking_rms_rad"].keys() == {"passive", "resistive", "cooperative"}
+    for seg, v in dbc["tracking_rms_rad"].items():
+        assert co["tracking_rms_rad"][seg]["rms_error_rad"] == pytest.approx(v["rms_error_rad"], rel=0.03), seg
+    ref = {(e["mode"], e["estimator"], e["model"]): e["nrmse"] for e in dbc["estimators"]}
+    got = {(e["mode"], e["estimator"], e["model"]): e["nrmse"] for e in co["estimators"]}
+    assert got.keys() == ref.keys() and len(ref) == 24
+    for key, v in ref.items():
+        assert got[key] == pytest.approx(v, rel=WIDER.get(key, 0.03)), key
