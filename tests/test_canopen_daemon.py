@@ -129,7 +129,12 @@ def test_mapping_mismatch_at_configure_is_one_line(rigs) -> None:
         r.hw.configure_lockstep(r.emu.poll)
     msg = str(exc.value)
     assert "\n" not in msg
-    assert "node 1" in msg and "0x1A00 sub 3" in msg and "expected 0x60770010" in msg and "found 0x606C0020" in msg
+    assert (
+        "node 1" in msg
+        and "0x1A00 sub 3" in msg
+        and "expected 0x60770010" in msg
+        and "found 0x606C0020" in msg
+    )
 
 
 # measured (60 s, seed 0, 2 kHz): every figure within 2 % of the DBC profile's except the SAKF in the
@@ -140,11 +145,19 @@ WIDER = {("passive", "SAKF", "interaction"): 0.08, ("passive", "SAKF", "active")
 def test_demo_tracks_like_the_dbc_profile() -> None:
     co = run_emulated(load_profile(CANOPEN), duration_s=60.0, seed=0, keep_records=False).summary
     dbc = run_emulated(load_profile(DBC), duration_s=60.0, seed=0, keep_records=False).summary
-    assert co["safety"]["flags_seen"] == [] and co["frames"]["seq_gaps"] == dict.fromkeys(co["frames"]["seq_gaps"], 0)
+    assert co["safety"]["flags_seen"] == [] and co["frames"]["seq_gaps"] == dict.fromkeys(
+        co["frames"]["seq_gaps"], 0
+    )
     assert co["bus_load"]["frames"].keys() >= {"SYNC", "DRIVE_RPDO1", "DRIVE_TPDO1", "FORCE_TPDO1"}
-    assert co["tracking_rms_rad"].keys() == dbc["tracking_rms_rad"].keys() == {"passive", "resistive", "cooperative"}
+    assert (
+        co["tracking_rms_rad"].keys()
+        == dbc["tracking_rms_rad"].keys()
+        == {"passive", "resistive", "cooperative"}
+    )
     for seg, v in dbc["tracking_rms_rad"].items():
-        assert co["tracking_rms_rad"][seg]["rms_error_rad"] == pytest.approx(v["rms_error_rad"], rel=0.03), seg
+        assert co["tracking_rms_rad"][seg]["rms_error_rad"] == pytest.approx(v["rms_error_rad"], rel=0.03), (
+            seg
+        )
     ref = {(e["mode"], e["estimator"], e["model"]): e["nrmse"] for e in dbc["estimators"]}
     got = {(e["mode"], e["estimator"], e["model"]): e["nrmse"] for e in co["estimators"]}
     assert got.keys() == ref.keys() and len(ref) == 24

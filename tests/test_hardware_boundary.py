@@ -163,7 +163,7 @@ def test_an_unknown_protocol_is_a_one_line_error_naming_file_field_value_and_the
     path = profile_file(tmp_path, "canopn")
     with pytest.raises(ProfileError) as err:
         load_profile(path)
-    assert str(err.value) == f"{path}: can.protocol: no such hardware (known: dbc), got 'canopn'"
+    assert str(err.value) == f"{path}: can.protocol: no such hardware (known: canopen, dbc), got 'canopn'"
     assert load_profile().can.protocol == "dbc"
     data = load_toml(DEFAULT_PROFILE)
     del data["can"]["protocol"]

@@ -11,7 +11,7 @@ import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import can
 import numpy as np
@@ -213,7 +213,9 @@ def run_emulated(
         raise ValueError("plant_seed is for in-process emulators (lockstep or emulator='thread')")
     canopen = profile.can.protocol == "canopen"
     if canopen and realtime:
-        raise ValueError("the CANopen profile runs lockstep only (the realtime demo emulates the dbc firmware)")
+        raise ValueError(
+            "the CANopen profile runs lockstep only (the realtime demo emulates the dbc firmware)"
+        )
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     fw: Firmware | EmulatorProcess | CanopenEmulator
     d_bus: can.BusABC
@@ -255,7 +257,9 @@ def run_emulated(
                 faults=plan,
                 plant_seed=plant_seed,
             )
-        if not sim_channel or canopen:  # the daemon calls the firmware object: the same data, three frames fewer
+        if (
+            not sim_channel or canopen
+        ):  # the daemon calls the firmware object: the same data, three frames fewer
             d_sim, link = None, fw
     daemon = Daemon(
         profile,
@@ -289,7 +293,15 @@ def run_emulated(
     wall0 = time.perf_counter()
     try:
         if realtime:
-            _run_realtime(daemon, fw, collector, n_cycles, progress, rt_priority, stop)
+            _run_realtime(
+                daemon,
+                cast("Firmware | EmulatorProcess", fw),
+                collector,
+                n_cycles,
+                progress,
+                rt_priority,
+                stop,
+            )
         else:
 
             def every_block(t: float) -> None:
@@ -299,8 +311,8 @@ def run_emulated(
                 if progress is not None:
                     progress(t, total)
 
-            assert isinstance(fw, Firmware) or canopen  # lockstep: always in-process
-            run_lockstep(daemon, fw, n_cycles, every_block, stop=stop)
+            # lockstep: always in-process
+            run_lockstep(daemon, cast("Firmware | CanopenEmulator", fw), n_cycles, every_block, stop=stop)
         wall = time.perf_counter() - wall0
         collector.stop()
         records = collector.records()
@@ -310,7 +322,9 @@ def run_emulated(
         for b in buses:
             b.shutdown()
         if not (isinstance(fw, Firmware) or canopen):
-            fw.close()  # the emulator child (stopped in _run_realtime) and its shared memory
+            cast(
+                "EmulatorProcess", fw
+            ).close()  # the emulator child (stopped in _run_realtime) and its shared memory
     summary = session_summary(
         figures,
         daemon,
@@ -321,7 +335,8 @@ def run_emulated(
         channel=channel,
         seed=seed,
     )
-    summary["firmware"] = fw.stats() if isinstance(fw, Firmware) or canopen else fw.stats
+    in_process = isinstance(fw, Firmware) or canopen
+    summary["firmware"] = cast("Firmware", fw).stats() if in_process else cast("EmulatorProcess", fw).stats
     return SessionResult(records, summary, {"daemon": daemon, "firmware": fw, "figures": figures})
 
 
@@ -338,9 +353,7 @@ def run_lockstep(
     stopped = (lambda _k: stop()) if stop is not None else None
     # a CANopen emulator ticks on the daemon's SYNC (poll: one tick per SYNC waiting)
     tick = getattr(fw, "poll", None) or fw.tick
-    drive(
-        daemon, clock, n_cycles=n_cycles, tick=tick, every=block, on_every=every_block, after_cycle=stopped
-    )
+    drive(daemon, clock, n_cycles=n_cycles, tick=tick, every=block, on_every=every_block, after_cycle=stopped)
     if stop is not None and stop():
         ramp_down(daemon, tick, clock)
     if every_block is not None:

@@ -68,9 +68,12 @@ def ds402_state(sw: int) -> str:
         return "SWITCH_ON_DISABLED"
     if sw & 0x4F == 0x00:
         return "NOT_READY_TO_SWITCH_ON"
-    return {0x21: "READY_TO_SWITCH_ON", 0x23: "SWITCHED_ON", 0x27: "OPERATION_ENABLED", 0x07: "QUICK_STOP_ACTIVE"}.get(
-        sw & 0x6F, "UNKNOWN"
-    )
+    return {
+        0x21: "READY_TO_SWITCH_ON",
+        0x23: "SWITCHED_ON",
+        0x27: "OPERATION_ENABLED",
+        0x07: "QUICK_STOP_ACTIVE",
+    }.get(sw & 0x6F, "UNKNOWN")
 
 
 def _od_value(od: canopen.ObjectDictionary, index: int, sub: int) -> int:
@@ -89,7 +92,9 @@ def pdo_mapping(od: canopen.ObjectDictionary, map_index: int) -> tuple[int, ...]
     return tuple(_od_value(od, map_index, s) for s in range(1, _od_value(od, map_index, 0) + 1))
 
 
-def pdo_codec(od: canopen.ObjectDictionary, entries: tuple[int, ...]) -> tuple[struct.Struct, tuple[tuple[int, int], ...]]:
+def pdo_codec(
+    od: canopen.ObjectDictionary, entries: tuple[int, ...]
+) -> tuple[struct.Struct, tuple[tuple[int, int], ...]]:
     """``struct.Struct`` of a PDO payload and its ``(index, subindex)`` keys, from mapping entries."""
     fmt, keys = "<", []
     for e in entries:
@@ -113,7 +118,9 @@ class CanopenHardware:
         self.name = "canopen"
         co = getattr(setup.profile.can, "canopen", None)
         if not isinstance(co, CanopenSettings):
-            raise ValueError("the canopen hardware needs a profile with [can] protocol = \"canopen\" (load_profile)")
+            raise ValueError(
+                'the canopen hardware needs a profile with [can] protocol = "canopen" (load_profile)'
+            )
         if setup.bus is None:
             raise ValueError("the canopen hardware needs a CAN bus")
         self.settings = co
@@ -130,7 +137,9 @@ class CanopenHardware:
             self.drive_od = canopen.import_od(str(eds_file(d)), d.node_id)
             self.force_od = canopen.import_od(str(eds_file(f)), f.node_id)
         except (OSError, ValueError, KeyError) as exc:
-            raise CanopenConfigError(f"EDS: cannot read ({exc}); fix [can.drive]/[can.force_sensor] eds") from None
+            raise CanopenConfigError(
+                f"EDS: cannot read ({exc}); fix [can.drive]/[can.force_sensor] eds"
+            ) from None
         self.drive_tpdo_map = pdo_mapping(self.drive_od, 0x1A00)
         self.drive_rpdo_map = pdo_mapping(self.drive_od, 0x1600)
         self.force_tpdo_map = pdo_mapping(self.force_od, 0x1A00)
@@ -143,7 +152,9 @@ class CanopenHardware:
         self._i_fstat = keys.index((0x6150, 1)) if (0x6150, 1) in keys else -1
         self._rpdo, keys = pdo_codec(self.drive_od, self.drive_rpdo_map)
         if keys != ((0x6040, 0), (0x6071, 0)):
-            raise CanopenConfigError(f"drive RPDO1: mapped {keys}, expected controlword 0x6040 + target torque 0x6071")
+            raise CanopenConfigError(
+                f"drive RPDO1: mapped {keys}, expected controlword 0x6040 + target torque 0x6071"
+            )
         self.id_drive_tpdo = (_od_value(self.drive_od, 0x1800, 1) & 0x7FF) or 0x180 + self.drive_id
         self.id_force_tpdo = (_od_value(self.force_od, 0x1800, 1) & 0x7FF) or 0x180 + self.force_id
         self.id_rpdo = (_od_value(self.drive_od, 0x1400, 1) & 0x7FF) or 0x200 + self.drive_id
@@ -188,9 +199,12 @@ class CanopenHardware:
         hb = self.settings.heartbeat_ms
         steps: list[tuple[Any, ...]] = [("nmt", NMT_RESET_COMM), ("boot",)]
         steps += [("w", d, 0x1017, 0, hb, 2), ("w", f, 0x1017, 0, hb, 2), ("w", d, 0x6060, 0, MODE_CST, 1)]
-        for node, idx, entries in (
-            (d, 0x1A00, self.drive_tpdo_map), (d, 0x1600, self.drive_rpdo_map), (f, 0x1A00, self.force_tpdo_map)
-        ):  # fmt: skip
+        maps = (
+            (d, 0x1A00, self.drive_tpdo_map),
+            (d, 0x1600, self.drive_rpdo_map),
+            (f, 0x1A00, self.force_tpdo_map),
+        )
+        for node, idx, entries in maps:
             steps.append(("r", node, idx, 0, len(entries)))
             steps += [("r", node, idx, s + 1, e) for s, e in enumerate(entries)]
         if self.settings.force_sensor.tare_at_start:
@@ -236,7 +250,11 @@ class CanopenHardware:
             if not self._sent:
                 break
         if self._sent and self._waited > timeout_cycles:
-            what = "boot-up of both nodes" if kind == "boot" else f"SDO answer of node {step[1]} 0x{step[2]:04X} sub {step[3]}"
+            what = (
+                "boot-up of both nodes"
+                if kind == "boot"
+                else f"SDO answer of node {step[1]} 0x{step[2]:04X} sub {step[3]}"
+            )
             self._fail(f"timeout waiting for the {what}: check wiring, node ids and bitrate")
         return self.configured
 
@@ -272,7 +290,8 @@ class CanopenHardware:
             if found != step[4]:
                 obj = "mode of operation" if idx == 0x6060 else "PDO mapping"
                 self._fail(
-                    f"node {node} {obj} 0x{idx:04X} sub {sub}: expected 0x{step[4]:X} (EDS/profile), found 0x{found:X}"
+                    f"node {node} {obj} 0x{idx:04X} sub {sub}: expected 0x{step[4]:X} (EDS/profile), "
+                    f"found 0x{found:X}"
                 )
         self._advance()
 

@@ -127,7 +127,9 @@ def load_canopen_profile(path: Path | str = DEFAULT_CANOPEN_PROFILE) -> tuple[Pr
         )
     for key in ("drive", "force_sensor"):  # EDS paths resolved once: the daemon has no profile path
         node = getattr(settings, key)
-        settings = settings.model_copy(update={key: node.model_copy(update={"eds": str(eds_file(node, path).resolve())})})
+        settings = settings.model_copy(
+            update={key: node.model_copy(update={"eds": str(eds_file(node, path).resolve())})}
+        )
     profile = profile.model_copy(update={"can": profile.can.model_copy(update={"canopen": settings})})
     return profile, settings
 
