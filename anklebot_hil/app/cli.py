@@ -166,6 +166,8 @@ def demo(
         _fail("--plant-seed needs an in-process emulator: lockstep or --realtime --emulator thread")
     prof = _load_profile(profile, patient_form)
     cv.check_rate(prof, rate)  # before the I/O process and the emulator start
+    if realtime and prof.can.protocol == "canopen":
+        _fail(f"{profile}: can.protocol = canopen runs lockstep only (drop --realtime)")
     emu_prof = _load_profile(emulator_profile, patient_form) if emulator_profile else None
     try:
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)
@@ -174,27 +176,32 @@ def demo(
     _say_profile(prof, profile)
     if emu_prof is not None:
         _say_profile(emu_prof, emulator_profile or "", "emulated plant from")
-    summary = run_demo(
-        prof,
-        experiment=experiment,
-        user=user,
-        duration_s=duration,
-        realtime=realtime,
-        seed=seed,
-        output=output,
-        rate_hz=rate,
-        faults=fault or [],
-        log=log,
-        zenoh=zenoh,
-        zenoh_config=zenoh_config,
-        quiet=as_json,
-        profile_path=profile,
-        rt_priority=rt_priority,
-        emulator=emulator or "process",
-        emulator_profile=emu_prof,
-        emulator_profile_path=emulator_profile,
-        plant_seed=plant_seed,
-    )
+    from anklebot_hil.device.canopen_hardware import CanopenConfigError
+
+    try:
+        summary = run_demo(
+            prof,
+            experiment=experiment,
+            user=user,
+            duration_s=duration,
+            realtime=realtime,
+            seed=seed,
+            output=output,
+            rate_hz=rate,
+            faults=fault or [],
+            log=log,
+            zenoh=zenoh,
+            zenoh_config=zenoh_config,
+            quiet=as_json,
+            profile_path=profile,
+            rt_priority=rt_priority,
+            emulator=emulator or "process",
+            emulator_profile=emu_prof,
+            emulator_profile_path=emulator_profile,
+            plant_seed=plant_seed,
+        )
+    except CanopenConfigError as exc:  # the CANopen start-up: one line saying what to fix
+        _fail(str(exc))
     if as_json:
         sys.stdout.write(
             orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY).decode()
