@@ -163,3 +163,32 @@ def test_demo_tracks_like_the_dbc_profile() -> None:
     assert got.keys() == ref.keys() and len(ref) == 24
     for key, v in ref.items():
         assert got[key] == pytest.approx(v, rel=WIDER.get(key, 0.03)), key
+
+
+def test_configure_on_the_wall_clock_against_a_free_running_emulator() -> None:
+    """``configure`` (the service's start-up) against the emulator in its own thread on python-can's
+    ``virtual`` bus: NMT, SDO, tare and NMT start complete; a generous timeout, nothing timed tightly."""
+    import threading
+    import uuid
+
+    import can
+
+    prof = load_profile(CANOPEN)
+    ch = f"co-{uuid.uuid4().hex[:8]}"
+    d_bus, f_bus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    emu = CanopenEmulator(prof, prof.can.canopen, 1, f_bus, seed=0, rate_hz=RATE)
+    stop = threading.Event()
+    th = threading.Thread(target=emu.run, args=(stop,), kwargs={"sync_wait_s": 0.05, "idle_hz": 200.0})
+    th.start()
+    try:
+        daemon = Daemon(prof, d_bus, rate_hz=RATE, sim_link=emu, duration_s=1.0)
+        assert daemon.wait_for_firmware(timeout_s=30.0, poll_s=0.001)
+        assert daemon.hw.lifecycle.state.name == "ACTIVE"
+        assert emu.drive.nmt == 5 and emu.force.nmt == 5  # OPERATIONAL
+        assert emu.drive.value(0x6060) == 10
+        assert emu.force.counters.get("autozero") == 1
+    finally:
+        stop.set()
+        th.join(10.0)
+        d_bus.shutdown()
+        f_bus.shutdown()
