@@ -3,6 +3,8 @@ force sensor (firmware_sim/canopen_devices.py), lockstep: one emulator tick per 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pytest
 
 from anklebot_hil.app.session import run_emulated
@@ -73,7 +75,7 @@ def test_no_torque_before_operation_enabled(rigs) -> None:
     assert r.emu.drive.counters["rx_rpdo"] == 600
 
 
-def _cycles_until_zero(r: Rig, observable: callable, limit: int = 2000) -> tuple[int, int]:
+def _cycles_until_zero(r: Rig, observable: Callable[[], bool], limit: int = 2000) -> tuple[int, int]:
     """Cycles stepped until ``observable()`` and then until the torque sent is 0 (counted after it)."""
     for k in range(limit):
         r.step()
