@@ -22,29 +22,10 @@ from anklebot_hil.app.engine import Engine, TaskFailure
 from anklebot_hil.core.experiments import get_experiment
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Profile, load_profile, with_patient_form
-from anklebot_hil.evaluation.summary import DEFAULT_DROP_S, estimator_table
+from anklebot_hil.evaluation.observations import TRAJECTORY, figure_frame, observations_from_records
+from anklebot_hil.evaluation.summary import DEFAULT_DROP_S
 from anklebot_hil.safety import FLAGS, Severity
 
-#: Columns kept (decimated) for the time-response figures (Figs. 5, 7, 8), besides every estimate.
-FIGURE_BASE_COLUMNS = (
-    "t_s",
-    "theta_ref_rad",
-    "theta_rad",
-    "tau_r_nm",
-    "tau_lc_nm",
-    "mode",
-    "true_tau_a_nm",
-)
-
-
-def figure_columns() -> tuple[str, ...]:
-    """:data:`FIGURE_BASE_COLUMNS` and every estimate column of the observer bank."""
-    from anklebot_hil.observers import bank
-
-    return FIGURE_BASE_COLUMNS + bank.columns()
-
-
-TRAJECTORY = {1: "sine", 2: "gait", 3: "gait"}
 #: a session whose motor was stopped by the supervisor scores a robot that did not move: say so
 STOP_NAMES = frozenset(f.name for f in FLAGS if f.severity == Severity.STOP)
 
@@ -64,33 +45,6 @@ class SessionSpec:
         return f"user{self.user}_exp{self.experiment}{tail}"
 
 
-def observations_from_records(
-    records: np.ndarray,
-    ts: float,
-    user: int,
-    experiment: int,
-    drop_s: float = DEFAULT_DROP_S,
-    table: list[dict] | None = None,
-) -> list[dict]:
-    """Tidy NRMSE/lag rows (the report's input) for one session's records (``table``: their
-    :func:`estimator_table` with this ``drop_s``, if already computed)."""
-    rows = []
-    for r in table if table is not None else estimator_table(records, ts, drop_s):
-        rows.append(
-            {
-                "user": user,
-                "experiment": experiment,
-                "trajectory": TRAJECTORY[experiment],
-                "mode": r["mode"],
-                "estimator": r["estimator"],
-                "model": r["model"],
-                "nrmse": r["nrmse"],
-                "lag_s": r["lag_s"],
-            }
-        )
-    return rows
-
-
 def diagnostics_from_records(
     records: np.ndarray, profile: Profile, user: int, experiment: int, drop_s: float = DEFAULT_DROP_S
 ) -> list[dict]:
@@ -102,12 +56,6 @@ def diagnostics_from_records(
     delta = interaction_model(profile).friction.stiction_velocity_rad_s
     rows = stick_diagnostics(records, COL, estimators(), mode_segments(records, drop_s), delta)
     return [{"user": user, "experiment": experiment, "trajectory": TRAJECTORY[experiment], **r} for r in rows]
-
-
-def figure_frame(records: np.ndarray, stride: int = 10) -> pd.DataFrame:
-    """Decimated columns for plotting (every ``stride``-th cycle)."""
-    sl = records[::stride]
-    return pd.DataFrame({c: sl[:, COL[c]] for c in figure_columns()})
 
 
 def run_session(

@@ -2,7 +2,8 @@
 
 Each file is loaded with :func:`~anklebot_hil.io.mcap_recover.load_records` (killed files too); user
 and experiment come from the records, the period from the metadata. The observations are computed
-exactly as the study computes them (:func:`~anklebot_hil.app.study.observations_from_records`), and
+exactly as the study computes them
+(:func:`~anklebot_hil.evaluation.observations.observations_from_records`), and
 the report is :func:`~anklebot_hil.evaluation.report.write_report` with the same figures.
 """
 
@@ -99,7 +100,7 @@ def analyze_files(
     ``plot_users``: whose sessions get a time-response figure (default: every user present);
     ``progress(i, n, key)`` after each session loaded; ``notes`` gets what is damaged, ``profiles`` each
     distinct profile the logs were recorded with (:func:`~anklebot_hil.io.mcap_log.profile_of_log`)."""
-    from anklebot_hil.app.study import figure_frame, observations_from_records
+    from anklebot_hil.evaluation.observations import figure_frame, observations_from_records
     from anklebot_hil.evaluation.report import write_report
     from anklebot_hil.io.mcap_log import profile_of_log
 
