@@ -140,7 +140,7 @@ def test_run_refuses_a_negative_duration_before_starting(tmp_path: Path) -> None
 def test_rate_bounds_are_the_config_validators(tmp_path: Path) -> None:
     """--rate refuses what ``[loop].rate_hz`` refuses with the default [safety] and runs what it accepts:
     at 99 Hz the 100-cycle FW_STATUS timeout would stop after more than 1 s."""
-    from anklebot_hil.device.config import DaemonConfig
+    from anklebot_hil.app.config import DaemonConfig
 
     with pytest.raises(ValueError, match=r"100 is outside the allowed range \(0, 99\] cycles"):
         DaemonConfig.model_validate({"loop": {"rate_hz": 99.0}})

@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from anklebot_hil.device.config import load_config
+from anklebot_hil.app.config import load_config
 from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
 
 

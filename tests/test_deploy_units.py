@@ -142,7 +142,7 @@ def test_sysctl_receive_buffers_fit_daemon_request():
 
 
 def test_example_config_matches_schema():
-    from anklebot_hil.device.config import load_config
+    from anklebot_hil.app.config import load_config
 
     cfg = load_config(DEPLOY / "daemon.toml")
     assert (cfg.bus.interface, cfg.bus.channel, cfg.bus.bitrate) == ("socketcan", "can0", 1_000_000)

@@ -135,7 +135,7 @@ def test_paced_emulator_follows_a_stalling_daemon_without_tripping_its_watchdog(
 
 
 def test_firmware_clock_config_names_file_field_and_reason(tmp_path):
-    from anklebot_hil.device.config import load_config
+    from anklebot_hil.app.config import load_config
     from anklebot_hil.device.profile import ProfileError
 
     good = tmp_path / "good.toml"

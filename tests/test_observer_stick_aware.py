@@ -258,7 +258,7 @@ def test_cooperative_stick_phase_follows_the_reference_where_holding_does_not(pr
 def test_a_retired_parameter_is_refused_with_its_replacement_and_dropped_from_old_logs(profile, tmp_path):
     import orjson
 
-    from anklebot_hil.device.config import load_config
+    from anklebot_hil.app.config import load_config
     from anklebot_hil.device.profile import ProfileError
     from anklebot_hil.evaluation.replay import changes_from_log, setup_from_log
     from anklebot_hil.observers import bank

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from anklebot_hil.app.config import load_config
 from anklebot_hil.app.doctor import Host, Settings, check_device_files, run_doctor
 from anklebot_hil.device import resources
-from anklebot_hil.device.config import load_config
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.device.protocol import Protocol
 

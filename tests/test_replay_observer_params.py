@@ -11,9 +11,9 @@ import numpy as np
 import orjson
 import pytest
 
+from anklebot_hil.app.config import DaemonConfig
 from anklebot_hil.app.session import virtual_buses
 from anklebot_hil.core.record import COL, RecordRing
-from anklebot_hil.device.config import DaemonConfig
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.evaluation.replay import ReplaySetup, replay_file, replay_records
 from anklebot_hil.io.mcap_log import McapLogger, build_session_metadata

@@ -15,9 +15,9 @@ from pydantic import ValidationError
 from typer.testing import CliRunner
 
 from anklebot_hil.app.cli import app
+from anklebot_hil.app.config import load_config
 from anklebot_hil.app.doctor import run_doctor
 from anklebot_hil.app.preflight import check_dbc
-from anklebot_hil.device.config import load_config
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
 from anklebot_hil.safety import SafetyConfig
 

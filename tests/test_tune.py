@@ -9,10 +9,10 @@ import pytest
 from typer.testing import CliRunner
 
 from anklebot_hil.app.cli import app
+from anklebot_hil.app.config import load_config
 from anklebot_hil.app.study import SessionSpec, run_session
 from anklebot_hil.app.tune import run_tune
 from anklebot_hil.core.record import COL
-from anklebot_hil.device.config import load_config
 from anklebot_hil.device.profile import DEFAULT_PROFILE, load_profile
 from anklebot_hil.evaluation.replay import load_replay, replay_records
 from anklebot_hil.evaluation.summary import DEFAULT_DROP_S

@@ -216,9 +216,9 @@ def run(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary at exit")] = False,
 ) -> None:
     """The service entry point: bus, profile, Zenoh and logs from the config file."""
+    from anklebot_hil.app.config import load_config
     from anklebot_hil.app.preflight import preflight_config
     from anklebot_hil.app.service import run_service
-    from anklebot_hil.device.config import load_config
 
     try:
         cfg = load_config(config)

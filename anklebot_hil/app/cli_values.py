@@ -3,7 +3,7 @@
 A bad value ends the command before anything starts with one line naming the option, the value and the
 allowed range, exit 2 (docs/shutdown-and-errors.md): ``command line: --duration: -1: must be a
 finite number in (0, 86400] s``. The ranges are the project's own: the config
-validator's (``device/config.py``), the SCHED_FIFO priorities of this host, the emulator's fault-spec
+validator's (``app/config.py``), the SCHED_FIFO priorities of this host, the emulator's fault-spec
 parser, ``replay``'s ``--set`` parser; the bus-load limit of the profile's CAN bus is checked once the
 profile is loaded (:func:`check_rate`). Each factory returns a parser for one option; typer calls it on
 the given value and on the default.
@@ -83,7 +83,7 @@ def seconds(option: str, lo: float = 0.0, *, lo_open: bool = True, why: str = ""
     ``[experiment].duration_s``."""
 
     def parse(value: object) -> float:
-        from anklebot_hil.device.config import MAX_DURATION_S  # imported when used: cheap --help
+        from anklebot_hil.app.config import MAX_DURATION_S  # imported when used: cheap --help
 
         return number(option, lo, MAX_DURATION_S, lo_open=lo_open, unit="s", why=why)(value)  # type: ignore[return-value]
 
@@ -91,11 +91,11 @@ def seconds(option: str, lo: float = 0.0, *, lo_open: bool = True, why: str = ""
 
 
 def rate_hz(option: str = "--rate") -> Parser:
-    """A loop rate the daemon config allows with the default ``[safety]`` (``device.config.min_rate_hz``:
+    """A loop rate the daemon config allows with the default ``[safety]`` (``app.config.min_rate_hz``:
     100-5000 Hz); :func:`check_rate` then checks the bus load."""
 
     def parse(value: object) -> float:
-        from anklebot_hil.device.config import RATE_MAX_HZ, min_rate_hz
+        from anklebot_hil.app.config import RATE_MAX_HZ, min_rate_hz
         from anklebot_hil.safety.config import SafetyConfig
 
         lo, why = min_rate_hz(SafetyConfig())  # demo and study run the default [safety]

@@ -161,7 +161,7 @@ class Settings:
 
 
 def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
-    """Settings from the daemon config (validated by ``anklebot_hil.device.config`` when importable)."""
+    """Settings from the daemon config (validated by ``anklebot_hil.app.config`` when importable)."""
     if config_path is None:
         return Settings(), Check(
             "config",
@@ -171,7 +171,7 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
         )
     path = Path(config_path)
     try:
-        from anklebot_hil.device.config import load_config
+        from anklebot_hil.app.config import load_config
     except ImportError:  # pragma: no cover - the lead's module is part of the package
         load_config = None  # type: ignore[assignment]
     s = Settings(source=str(path))  # the file's settings once loaded: later checks use them even if
@@ -207,7 +207,7 @@ def load_settings(config_path: str | Path | None) -> tuple[Settings, Check]:
         from anklebot_hil.device.profile import ProfileError
 
         msg = str(exc) if isinstance(exc, ProfileError) else f"{path}: {exc}"  # as `run` prints it
-        return s, Check("config", "fail", msg, "fix the config file (schema: anklebot_hil/device/config.py)")
+        return s, Check("config", "fail", msg, "fix the config file (schema: anklebot_hil/app/config.py)")
     return s, Check("config", "ok", f"{path} loaded ({s.interface} {s.channel}, {s.rate_hz:g} Hz)")
 
 

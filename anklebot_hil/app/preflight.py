@@ -11,7 +11,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from anklebot_hil.device.config import DaemonConfig
+from anklebot_hil.app.config import DaemonConfig
 from anklebot_hil.device.profile import Profile, ProfileError
 from anklebot_hil.device.protocol import DEFAULT_DBC, ProtocolError, load_dbc
 

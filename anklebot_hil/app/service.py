@@ -20,9 +20,9 @@ import time
 import can
 import orjson
 
+from anklebot_hil.app.config import BusConfig, DaemonConfig
 from anklebot_hil.app.session import Collector
 from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
-from anklebot_hil.device.config import BusConfig, DaemonConfig
 from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.device.protocol import Protocol, ProtocolError

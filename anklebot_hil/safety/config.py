@@ -6,7 +6,7 @@ the profile (:mod:`anklebot_hil.device.profile`); this config may only tighten t
 Every field that can disable or blunt a check has a physical range (:class:`~anklebot_hil.device.bounds.
 Within`, docs/safety.md "Bounded settings"), lifted only for a profile with ``unsafe_for_testing = true``:
 stop counts fire within :data:`STOP_WITHIN_S` at the fastest loop rate (and at the configured rate:
-``device.config.DaemonConfig``), the fault-word stop mask keeps every latched firmware fault, the
+``app.config.DaemonConfig``), the fault-word stop mask keeps every latched firmware fault, the
 firmware's FAULT state always stops.
 """
 
