@@ -17,7 +17,7 @@ from anklebot_hil.app.cli import app
 from anklebot_hil.app.session import run_emulated
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import load_profile
-from anklebot_hil.io.catalogue import Catalogue, CatalogueLocked, default_path
+from anklebot_hil.evaluation.catalogue import Catalogue, CatalogueLocked, default_path
 from anklebot_hil.io.offline_log import write_records_mcap
 
 

@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 from anklebot_hil.app.cli import app
 from anklebot_hil.app.demo import run_demo
 from anklebot_hil.device.profile import load_profile
-from anklebot_hil.io.mcap_damage import MCAP_MAGIC, LogError, usable_note
-from anklebot_hil.io.mcap_recover import load_records, read_session_info
+from anklebot_hil.io.mcap_damage import MCAP_MAGIC, LogError
+from anklebot_hil.io.mcap_recover import load_records, read_session_info, usable_note
 
 
 @pytest.fixture(scope="module")

@@ -76,7 +76,7 @@ def test_doctor_warns_when_a_compiled_install_runs_frames_of_another_dbc_interpr
     assert [c.name for c in checks] == ["DBC", "DBC codecs", "device profile"]
     warn = checks[1]
     assert warn.status == "warn" and "1 of 10 frames" in warn.detail and "(MOTOR_CMD)" in warn.detail
-    assert "python -m anklebot_hil.device.codec" in warn.fix
+    assert "python -m anklebot_hil.device.codegen" in warn.fix
     assert [c.name for c in check_device_files(host, Settings())] == ["DBC", "device profile"]
     monkeypatch.setattr(hot_path, "build_kind", lambda: "python")
     assert [c.name for c in check_device_files(host, Settings(dbc=lab))] == ["DBC", "device profile"]

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from anklebot_hil.device import codec as codec_mod
-from anklebot_hil.device import dbc_codecs
+from anklebot_hil.device import codegen, dbc_codecs
 from anklebot_hil.device.codec import CodecRangeError
 from anklebot_hil.device.protocol import (
     EncodeFailed,
@@ -170,8 +170,8 @@ def test_out_of_range_rejected_exactly_as_before(name, data):
 
 def test_generated_module_is_current():
     """anklebot_hil/device/dbc_codecs.py is what the generator writes for the package DBC today."""
-    assert codec_mod.GENERATED.read_text() == codec_mod.module_source(PROTO.db.messages)
-    assert codec_mod.main(["--check"]) == 0
+    assert codegen.GENERATED.read_text() == codec_mod.module_source(PROTO.db.messages)
+    assert codegen.main(["--check"]) == 0
 
 
 def test_package_dbc_takes_the_prebuilt_functions():

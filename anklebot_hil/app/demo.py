@@ -140,7 +140,9 @@ def run_demo(
     written = write_summary(output, summary, console, closed.get("mcap"))
     if written is not None:
         summary["outputs"]["summary"] = written
-    from anklebot_hil.io.catalogue import register_session  # the session catalogue (io/catalogue.py)
+    from anklebot_hil.evaluation.catalogue import (
+        register_session,  # the session catalogue (evaluation/catalogue.py)
+    )
 
     if (why := register_session(closed.get("mcap"))) is not None:
         console.print(f"[yellow]{why}")

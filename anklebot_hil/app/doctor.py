@@ -766,7 +766,7 @@ def _check_codecs(proto: Protocol) -> list[Check]:
         return []
     detail = (f"{len(fresh)} of {len(proto.codecs)} frames differ from the package DBC ({', '.join(fresh)}): "
               "their codecs are generated at start-up and run interpreted, not compiled")  # fmt: skip
-    fix = "in a checkout: python -m anklebot_hil.device.codec, then rebuild the compiled install"
+    fix = "in a checkout: python -m anklebot_hil.device.codegen, then rebuild the compiled install"
     return [Check("DBC codecs", "warn", detail, fix)]
 
 

@@ -263,7 +263,9 @@ def run_session(
         daemon.close()
         res = outputs.close()
         run.mcap = res.get("mcap")
-        from anklebot_hil.io.catalogue import register_session  # the session catalogue, beside the logs
+        from anklebot_hil.evaluation.catalogue import (
+            register_session,  # the session catalogue, beside the logs
+        )
 
         if (why := register_session(run.mcap)) is not None:
             logging.getLogger("anklebot_hil").warning("%s", why)

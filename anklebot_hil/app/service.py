@@ -210,7 +210,9 @@ def run_service(
         notifier.stop()
         figures = collector.figures() if collector is not None else None
         closed = outputs.close()  # bounded: io_process.CLOSE_TIMEOUT_S
-        from anklebot_hil.io.catalogue import register_session  # the session catalogue, beside the logs
+        from anklebot_hil.evaluation.catalogue import (
+            register_session,  # the session catalogue, beside the logs
+        )
 
         if (why := register_session(closed.get("mcap"))) is not None:
             log.warning("%s", why)

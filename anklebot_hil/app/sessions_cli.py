@@ -1,4 +1,4 @@
-"""``anklebot-hil sessions``: list, query and rebuild the session catalogue (io/catalogue.py)."""
+"""``anklebot-hil sessions``: list, query and rebuild the session catalogue (evaluation/catalogue.py)."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def list_cmd(
     ] = None,
 ) -> None:
     """Sessions in the catalogue, newest first."""
-    from anklebot_hil.io.catalogue import Catalogue, CatalogueError
+    from anklebot_hil.evaluation.catalogue import Catalogue, CatalogueError
 
     try:
         rows = Catalogue(db).find(user=user, since=_since(since), flag=flag)
@@ -71,7 +71,7 @@ def query_cmd(
     """Run SQL on the catalogue (tables ``sessions``, ``estimates``; read-only).
 
     SQL: one query, e.g. "select path, duration_s from sessions where user = 3"."""
-    from anklebot_hil.io.catalogue import Catalogue, CatalogueError
+    from anklebot_hil.evaluation.catalogue import Catalogue, CatalogueError
 
     try:
         names, rows = Catalogue(db).query(sql)
@@ -91,7 +91,7 @@ def index_cmd(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from anklebot_hil.io.catalogue import Catalogue, CatalogueError, default_path
+    from anklebot_hil.evaluation.catalogue import Catalogue, CatalogueError, default_path
 
     if not directory.is_dir():
         _fail(f"sessions index: {directory}: not a directory")

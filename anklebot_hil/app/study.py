@@ -109,7 +109,9 @@ def run_session(
             path, res.records, profile, res.summary, profile_path=profile_path, observers_describe=describe
         )
         out["log"] = str(path)
-        from anklebot_hil.io.catalogue import register_session  # the session catalogue, beside the logs
+        from anklebot_hil.evaluation.catalogue import (
+            register_session,  # the session catalogue, beside the logs
+        )
 
         if (why := register_session(path)) is not None:
             out["catalogue_warning"] = why

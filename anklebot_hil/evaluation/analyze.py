@@ -18,8 +18,8 @@ import pandas as pd
 
 from anklebot_hil.core.record import COL
 from anklebot_hil.evaluation.summary import DEFAULT_DROP_S
-from anklebot_hil.io.mcap_damage import LogError, usable_note
-from anklebot_hil.io.mcap_recover import load_records, read_metadata
+from anklebot_hil.io.mcap_damage import LogError
+from anklebot_hil.io.mcap_recover import load_records, read_metadata, usable_note
 
 
 class AnalyzeError(ValueError):
@@ -35,7 +35,7 @@ class LoadedSession:
     ts: float
     records: np.ndarray
     metadata: dict[str, str]
-    note: str | None = None  # what is damaged and how much is used (mcap_damage.usable_note)
+    note: str | None = None  # what is damaged and how much is used (mcap_recover.usable_note)
 
 
 def expand_paths(paths: Iterable[str | Path]) -> list[Path]:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .report import _f, _med, _p, _table
+from .markdown import _f, _med, _p, _table
 from .stats import CONDITIONS, StudyStats, condition_label, paper_estimators
 
 #: (experiment, mode) -> NRMSE ratio to the best paper observer that the issue asks for

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from .report import _f, _table
+from .markdown import _f, _table
 from .stats import CONDITIONS, condition_label, extra_estimators, paper_estimators
 
 RATIO_GOAL = 0.7  # issue #41: the SAKF <= 0.7 x the best paper observer on every form

@@ -31,8 +31,8 @@ from pydantic import BaseModel, ValidationError
 from anklebot_hil.core.experiments import EXPERIMENTS
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode, Profile, load_profile
-from anklebot_hil.io.mcap_damage import LogError, usable_note
-from anklebot_hil.io.mcap_recover import load_records, read_session_info
+from anklebot_hil.io.mcap_damage import LogError
+from anklebot_hil.io.mcap_recover import load_records, read_session_info, usable_note
 from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import SetObserverParam
 from anklebot_hil.observers import (
@@ -285,7 +285,7 @@ class ReplayResult:
     setup: ReplaySetup
     metadata: dict[str, str]
     sets: list[str]
-    note: str | None = None  # what is damaged and how much is used (mcap_damage.usable_note)
+    note: str | None = None  # what is damaged and how much is used (mcap_recover.usable_note)
 
     @property
     def identical(self) -> dict[str, bool]:

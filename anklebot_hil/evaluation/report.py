@@ -20,7 +20,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from . import new_observers
 from . import paper_values as pv
+from .markdown import _cell, _f, _med, _p, _table
 from .stats import (
     ALPHA,
     CONDITIONS,
@@ -68,18 +70,6 @@ class Check:
 # ---------------------------------------------------------------------------------------------
 
 
-def _f(x: float | None, nd: int = 4) -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "–"
-    return f"{x:.{nd}f}"
-
-
-def _p(p: float | None) -> str:
-    if p is None or (isinstance(p, float) and math.isnan(p)):
-        return "–"
-    return "< 0.0001" if p < 1e-4 else f"{p:.4f}"
-
-
 def _F(x: float | None) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "–"
@@ -96,17 +86,6 @@ def _paper_F(s: pv.PaperStat | None) -> str:
 
 def _status(ok: bool | None) -> str:
     return UNTESTABLE if ok is None else (REPRODUCES if ok else DOES_NOT)
-
-
-def _esc(cell: str) -> str:
-    return str(cell).replace("|", "\\|")
-
-
-def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    """Markdown table; ``|`` inside cells is escaped."""
-    out = ["| " + " | ".join(_esc(h) for h in header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(_esc(c) for c in r) + " |" for r in rows]
-    return out
 
 
 def sessions_per_group(clean: pd.DataFrame) -> pd.Series:
@@ -160,20 +139,6 @@ def _peq(p: float | None) -> str:
     """``p = 0.0123`` or ``p < 0.0001``."""
     text = _p(p)
     return f"p {text}" if text.startswith("<") else f"p = {text}"
-
-
-def _cell(summary: pd.DataFrame, exp: int, mode: str, est: str) -> pd.Series | None:
-    sel = summary.loc[
-        (summary["experiment"] == exp) & (summary["mode"] == mode) & (summary["estimator"] == est)
-    ]
-    if sel.empty or int(sel.iloc[0]["n"]) == 0:
-        return None
-    return sel.iloc[0]
-
-
-def _med(summary: pd.DataFrame, exp: int, mode: str, est: str, col: str = "median") -> float:
-    c = _cell(summary, exp, mode, est)
-    return math.nan if c is None else float(c[col])
 
 
 def _all_true(flags: list[bool | None]) -> bool | None:
@@ -660,7 +625,7 @@ def write_report(
     ``executor`` (e.g. the study's worker pool): the figures are drawn there, beside the statistics and
     the text (the same files; half the report's time went to drawing them one after the other).
     """
-    from . import figures, new_observers
+    from . import figures
 
     drawing: list[Future] = []
 

@@ -30,21 +30,11 @@ import scipy.fft
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode
 from anklebot_hil.evaluation import summary
+from anklebot_hil.evaluation.summary import SummaryFigures
 
 #: (est-side signal, ref-side signal) of the six per-lag sums; signals 0 = weight, 1 = value, 2 = value^2
 _PAIRS = ((0, 0), (1, 1), (1, 0), (2, 0), (0, 1), (0, 2))  # m, sxy, se, see, sy, syy
 _M, _SXY, _SE, _SEE, _SY, _SYY = range(6)
-
-
-@dataclass(frozen=True, slots=True)
-class SummaryFigures:
-    """What :func:`~anklebot_hil.evaluation.summary.session_summary` needs from the records."""
-
-    cycles: int
-    flags_seen: int
-    tracking_rms_rad: dict[str, dict[str, float]]
-    estimators: list[dict]
-    drop_s: float = summary.DEFAULT_DROP_S
 
 
 @dataclass(slots=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -14,7 +15,6 @@ from anklebot_hil.observers import bank
 
 if TYPE_CHECKING:
     from anklebot_hil.device.busload import BusLoad
-    from anklebot_hil.evaluation.streaming_summary import SummaryFigures
     from anklebot_hil.loop.daemon import Daemon
 
 
@@ -34,6 +34,17 @@ def __getattr__(name: str) -> object:
 
 
 DEFAULT_DROP_S = 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class SummaryFigures:
+    """What :func:`session_summary` needs from the records."""
+
+    cycles: int
+    flags_seen: int
+    tracking_rms_rad: dict[str, dict[str, float]]
+    estimators: list[dict]
+    drop_s: float = DEFAULT_DROP_S
 
 
 def mode_segments(records: np.ndarray, drop_s: float = DEFAULT_DROP_S) -> list[tuple[Mode, np.ndarray]]:
@@ -134,7 +145,6 @@ def bus_load_dict(load: BusLoad) -> dict:
 
 def figures_from_records(records: np.ndarray, ts: float, drop_s: float = DEFAULT_DROP_S) -> SummaryFigures:
     """The summary figures from all records at once (the batch reference of the streaming path)."""
-    from anklebot_hil.evaluation.streaming_summary import SummaryFigures
 
     flags = int(np.bitwise_or.reduce(records[:, COL["flags"]].astype(np.int64))) if len(records) else 0
     return SummaryFigures(

@@ -37,20 +37,8 @@ def check_magic(path: str | Path) -> int:
     return size
 
 
-def usable_note(path: str | Path, n_cycles: int) -> str | None:
-    """One line on what is damaged and what is used, or None for an intact, finished log.
-
-    Raises :class:`LogError` when no cycle is usable.
-    """
-    from anklebot_hil.io.mcap_recover import read_session_info
-
-    # the cycles' channel: its damage is what counts
-    info = read_session_info(path, topics={"/state"}, expand=False)
-    return note_from_info(path, info, n_cycles)
-
-
 def note_from_info(path: str | Path, info: SessionInfo, n_cycles: int) -> str | None:
-    """:func:`usable_note` from an already read file (``info`` must hold ``/state``)."""
+    """:func:`~anklebot_hil.io.mcap_recover.usable_note` from an already read file (``info``: ``/state``)."""
     p = Path(path)
     parts = []
     if info.error is not None:

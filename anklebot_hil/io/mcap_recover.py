@@ -35,6 +35,7 @@ from anklebot_hil.io.mcap_columns import (
     decode_rows,
     schema_fields,
 )
+from anklebot_hil.io.mcap_damage import check_magic, note_from_info
 from anklebot_hil.io.mcap_log import CAN_TOPICS, pick_compression
 from anklebot_hil.io.mcap_packed_index import pack_chunk_indexes
 from anklebot_hil.io.streaming.fields import TRUTH_FIELDS, columns_json, mcap_row_topics, message_builder
@@ -68,7 +69,6 @@ def iter_raw(
     Raises :class:`~anklebot_hil.io.mcap_damage.LogError` at once for an empty or non-MCAP file.
     ``progress(bytes_read, size)`` is called every :data:`PROGRESS_EVERY` records and at the end.
     """
-    from anklebot_hil.io.mcap_damage import check_magic
 
     size = check_magic(path)
     with open(path, "rb") as fh:
@@ -179,6 +179,16 @@ def read_session_info(
         if expand:
             _expand_rows(info, row_topics if topics is None else row_topics & topics)
     return info
+
+
+def usable_note(path: str | Path, n_cycles: int) -> str | None:
+    """One line on what is damaged and what is used, or None for an intact, finished log.
+
+    Raises :class:`~anklebot_hil.io.mcap_damage.LogError` when no cycle is usable.
+    """
+    # the cycles' channel: its damage is what counts
+    info = read_session_info(path, topics={"/state"}, expand=False)
+    return note_from_info(path, info, n_cycles)
 
 
 def _undecodable(info: SessionInfo, topic: str, n_good: int, exc: Exception) -> None:
