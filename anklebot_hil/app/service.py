@@ -20,9 +20,9 @@ import time
 import can
 import orjson
 
+from anklebot_hil.app.config import BusConfig, DaemonConfig
 from anklebot_hil.app.session import Collector
 from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
-from anklebot_hil.device.config import BusConfig, DaemonConfig
 from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.device.protocol import Protocol, ProtocolError
@@ -210,7 +210,9 @@ def run_service(
         notifier.stop()
         figures = collector.figures() if collector is not None else None
         closed = outputs.close()  # bounded: io_process.CLOSE_TIMEOUT_S
-        from anklebot_hil.io.catalogue import register_session  # the session catalogue, beside the logs
+        from anklebot_hil.evaluation.catalogue import (
+            register_session,  # the session catalogue, beside the logs
+        )
 
         if (why := register_session(closed.get("mcap"))) is not None:
             log.warning("%s", why)

@@ -2,7 +2,8 @@
 
 Each file is loaded with :func:`~anklebot_hil.io.mcap_recover.load_records` (killed files too); user
 and experiment come from the records, the period from the metadata. The observations are computed
-exactly as the study computes them (:func:`~anklebot_hil.app.study.observations_from_records`), and
+exactly as the study computes them
+(:func:`~anklebot_hil.evaluation.observations.observations_from_records`), and
 the report is :func:`~anklebot_hil.evaluation.report.write_report` with the same figures.
 """
 
@@ -17,8 +18,8 @@ import pandas as pd
 
 from anklebot_hil.core.record import COL
 from anklebot_hil.evaluation.summary import DEFAULT_DROP_S
-from anklebot_hil.io.mcap_damage import LogError, usable_note
-from anklebot_hil.io.mcap_recover import load_records, read_metadata
+from anklebot_hil.io.mcap_damage import LogError
+from anklebot_hil.io.mcap_recover import load_records, read_metadata, usable_note
 
 
 class AnalyzeError(ValueError):
@@ -34,7 +35,7 @@ class LoadedSession:
     ts: float
     records: np.ndarray
     metadata: dict[str, str]
-    note: str | None = None  # what is damaged and how much is used (mcap_damage.usable_note)
+    note: str | None = None  # what is damaged and how much is used (mcap_recover.usable_note)
 
 
 def expand_paths(paths: Iterable[str | Path]) -> list[Path]:
@@ -99,7 +100,7 @@ def analyze_files(
     ``plot_users``: whose sessions get a time-response figure (default: every user present);
     ``progress(i, n, key)`` after each session loaded; ``notes`` gets what is damaged, ``profiles`` each
     distinct profile the logs were recorded with (:func:`~anklebot_hil.io.mcap_log.profile_of_log`)."""
-    from anklebot_hil.app.study import figure_frame, observations_from_records
+    from anklebot_hil.evaluation.observations import figure_frame, observations_from_records
     from anklebot_hil.evaluation.report import write_report
     from anklebot_hil.io.mcap_log import profile_of_log
 
