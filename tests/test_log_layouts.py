@@ -32,7 +32,8 @@ LAYOUTS = ("json", "columns")
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """The same 3 s lockstep session (deterministic) logged live by the daemon's I/O process, per layout;
+    """The same 10 s lockstep session (deterministic) logged live by the daemon's I/O process, per layout
+    (10 s: a 3 s file is a third metadata, schemas and index, which the per-hour figure does not have);
     ``json`` is the layout every log had before the columnar one."""
     d = tmp_path_factory.mktemp("layouts")
     profile = load_profile()
@@ -41,7 +42,7 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         md = build_session_metadata(profile, user=1, experiment=1, device_id="lay")
         outputs = Outputs(device_id="lay", log_dir=d / layout, metadata=md, log_layout=layout)
         try:
-            run_emulated(profile, experiment=1, duration_s=3, seed=1, outputs=outputs, keep_records=False)
+            run_emulated(profile, experiment=1, duration_s=10, seed=1, outputs=outputs, keep_records=False)
         finally:
             out[layout] = Path(outputs.close()["mcap"])
     return out
@@ -49,12 +50,12 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 def test_columnar_log_is_at_most_a_third_of_the_json_log(logs: dict[str, Path]) -> None:
     old, new = (logs[k].stat().st_size for k in LAYOUTS)
-    assert new <= old / 3, (old, new)  # measured 0.30 (3 s); benchmarks/log_size.py: per hour
+    assert new <= old / 3, (old, new)  # measured 0.30 (10 s); benchmarks/log_size.py: per hour
 
 
 def test_both_layouts_hold_the_same_rows_and_frames(logs: dict[str, Path]) -> None:
     old, new = (load_records(logs[k]) for k in LAYOUTS)
-    assert len(new) == 6000 and records_digest(old) == records_digest(new)  # all but wall-clock compute_s
+    assert len(new) == 20000 and records_digest(old) == records_digest(new)  # all but wall-clock compute_s
     old_info, new_info = (read_session_info(logs[k]) for k in LAYOUTS)
     assert new_info.columnar and not old_info.columnar
     for topic in ("/state", "/estimates", "/commands", "/timing", "/truth", "/safety"):

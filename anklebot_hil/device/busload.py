@@ -238,9 +238,7 @@ def check_profile_bus_load(
     """
     schedule = None
     if can_settings.canopen is not None:  # [can] protocol = "canopen": SYNC + PDOs + heartbeats
-        from anklebot_hil.device.canopen_profile import canopen_schedule
-
-        schedule = canopen_schedule(can_settings.canopen)
+        schedule = can_settings.canopen.bus_schedule()  # canopen_profile.CanopenSettings
     return check_bus_load(
         rate_hz,
         bitrate or can_settings.bitrate,

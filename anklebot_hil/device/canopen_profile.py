@@ -18,7 +18,13 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from anklebot_hil.device.busload import ScheduleEntry
-from anklebot_hil.device.profile import Profile, ProfileError, format_validation_error, load_toml
+from anklebot_hil.device.profile import (
+    Profile,
+    ProfileError,
+    format_validation_error,
+    load_toml,
+    register_loader,
+)
 from anklebot_hil.device.resources import data_path
 
 CANOPEN_KEYS = ("protocol", "default_rate_hz", "heartbeat_ms", "drive", "force_sensor")
@@ -68,6 +74,10 @@ class CanopenSettings(_Strict):
     heartbeat_ms: int = Field(default=100, ge=0, le=65535)
     drive: CanopenDrive
     force_sensor: CanopenForceSensor
+
+    def bus_schedule(self) -> tuple[ScheduleEntry, ...]:
+        """:func:`canopen_schedule` of these settings (what ``busload.check_profile_bus_load`` counts)."""
+        return canopen_schedule(self)
 
 
 class CanopenProfile(_Strict):
@@ -151,3 +161,6 @@ def canopen_schedule(settings: CanopenSettings) -> tuple[ScheduleEntry, ...]:
             ScheduleEntry("FORCE_HEARTBEAT", 0x700 + s, 1, False, hb),
         ]
     return tuple(out)
+
+
+register_loader("canopen", lambda path: load_canopen_profile(path)[0])

@@ -6,8 +6,10 @@ dotted field path and the reason (:class:`ProfileError`).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import tomllib
+from collections.abc import Callable
 from enum import IntEnum
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -459,14 +461,29 @@ def load_toml(path: Path | str) -> dict:
         raise ProfileError(f"{path}: not valid TOML: {exc}") from None
 
 
+#: ``[can] protocol`` -> the loader of a profile whose protocol has settings of its own beyond
+#: :class:`Profile` (registered by ``device/<name>_hardware.py`` or the module it imports, e.g.
+#: ``canopen_profile``): the hardware registry imports it by name, so no static edge points back here
+_LOADERS: dict[str, Callable[[Path | str], Profile]] = {}
+
+
+def register_loader(protocol: str, loader: Callable[[Path | str], Profile]) -> None:
+    """Let :func:`load_profile` hand a file whose ``[can] protocol`` is ``protocol`` to ``loader``."""
+    _LOADERS[protocol] = loader
+
+
 def load_profile(path: Path | str = DEFAULT_PROFILE) -> Profile:
     """Load and validate a profile; raise :class:`ProfileError` naming file, field and reason."""
     data = load_toml(path)
     can_table = data.get("can")
-    if isinstance(can_table, dict) and can_table.get("protocol") == "canopen":
-        from anklebot_hil.device.canopen_profile import load_canopen_profile
-
-        return load_canopen_profile(path)[0]
+    protocol = can_table.get("protocol") if isinstance(can_table, dict) else None
+    if isinstance(protocol, str) and protocol != "dbc":
+        # import its module, which may register a loader; an unknown name: the validation below says
+        # so, naming file and field
+        with contextlib.suppress(ValueError, ImportError):
+            hardware.factory(protocol)
+        if protocol in _LOADERS:
+            return _LOADERS[protocol](path)
     data["source"] = "file"
     try:
         return Profile.model_validate(data)
