@@ -3,6 +3,7 @@ force sensor (firmware_sim/canopen_devices.py), lockstep: one emulator tick per 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import pytest
@@ -186,6 +187,11 @@ def test_configure_on_the_wall_clock_against_a_free_running_emulator() -> None:
         daemon = Daemon(prof, d_bus, rate_hz=RATE, sim_link=emu, duration_s=1.0)
         assert daemon.wait_for_firmware(timeout_s=30.0, poll_s=0.001)
         assert daemon.hw.lifecycle.state.name == "ACTIVE"
+        # the daemon's NMT start is on the bus; the emulator's thread takes it when it next runs (later
+        # on a loaded host): wait for both nodes to be OPERATIONAL, generously
+        deadline = time.monotonic() + 30.0
+        while not (emu.drive.nmt == 5 and emu.force.nmt == 5) and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert emu.drive.nmt == 5 and emu.force.nmt == 5  # OPERATIONAL
         assert emu.drive.value(0x6060) == 10
         assert emu.force.counters.get("autozero") == 1

@@ -39,8 +39,11 @@ BASE_TAU = 2.0  # healthy steady request (constant, so no rate limiting)
 #: the frozen-sensor checks are stateful over many new frames of a noisy signal: the constant synthetic
 #: input below would *be* a frozen sensor, so they are off here (their largest allowed thresholds, one
 #: second of frames at the fastest loop rate: more than any test here runs) and tested with
-#: their own inputs and with the emulator (test_safety_plausibility.py, test_faults_lockstep.py)
-FROZEN = ("ENC_FROZEN", "CUR_FROZEN", "LC_FROZEN")
+#: their own inputs and with the emulator (test_safety_plausibility.py, test_faults_lockstep.py); the
+#: encoder cross-check (ENC_MISMATCH) pairs frames of two sensors by sequence number and is off here too
+#: (no motor angle in the synthetic input), tested in test_encoder_crosscheck.py and
+#: test_frozen_encoder_matrix.py
+FROZEN = ("ENC_FROZEN", "CUR_FROZEN", "LC_FROZEN", "ENC_MISMATCH")
 NO_FROZEN = {"frozen_identical_frames": MAX_STOP_CYCLES, "frozen_encoder_frames": MAX_STOP_CYCLES}
 GENERIC = [n for n in NAMES if n not in FROZEN]
 
