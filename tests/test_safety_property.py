@@ -37,6 +37,9 @@ FIELD_STRATEGIES = {
     "load_cell_saturated": boolean,
     "motor_current_a": near(-10.0, 10.0),
     "motor_enabled_fw": boolean,
+    "motor_angle_rad": st.one_of(st.just(float("nan")), near(-40.0, 40.0)),  # NaN: no motor encoder
+    "seq_encoder": st.one_of(st.just(-1), st.integers(0, 255), small_int),
+    "seq_current": st.one_of(st.just(-1), st.integers(0, 255), small_int),
     "age_encoder": small_int,
     "age_current": small_int,
     "age_load_cell": small_int,
