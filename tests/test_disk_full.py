@@ -44,7 +44,7 @@ def test_file_size_limit_stops_the_log_not_the_loop(tmp_path: Path) -> None:
     assert p.exitcode == 0
     assert stats["cycles"] == 4000  # the loop ran to the end
     assert stats["write_failed"] and stats["write_failed"].startswith("EFBIG"), stats
-    assert stats["rows_not_logged"] > 0  # the ring kept moving after the log stopped
+    assert stats["rows_not_logged"] > 0  # counted, not silently lost
     path = Path(stats["path"])
     assert path.stat().st_size <= LIMIT_BYTES
     info = read_session_info(path)
@@ -52,6 +52,7 @@ def test_file_size_limit_stops_the_log_not_the_loop(tmp_path: Path) -> None:
     rep = recover(path, tmp_path / "recovered.mcap")
     n = rep.rows
     assert 0 < n < 4000
+    assert n + stats["rows_not_logged"] + stats["dropped"] >= 4000  # every row on disk or counted
     got = read_session_info(tmp_path / "recovered.mcap")
     assert got.complete and [m["cycle"] for m in got.topics["/state"]] == list(range(n))
 

@@ -269,7 +269,7 @@ class McapLogger:
         self.last_error: str | None = None
         self.write_failed: str | None = None  # disk full / I/O error: the log stopped (issue #16)
         self.on_write_failed: Callable[[str], None] | None = None  # told once, from the logger thread
-        self.rows_not_logged = 0  # rows read from the ring after the log stopped
+        self.rows_not_logged = 0  # unflushed when the log stopped, plus every row read from the ring after
         self.closed = False
         self.final_status: dict = {}  # set by the I/O process before close: written as metadata
 
@@ -354,6 +354,8 @@ class McapLogger:
                     self._write_failed(exc)
                 except Exception as exc:
                     self._error(exc)
+            if self.write_failed is not None:  # what the thread had not read yet is not logged either
+                self.rows_not_logged += len(self.reader.read())
             if self._fh is not None:
                 with contextlib.suppress(OSError):  # what was flushed stays (recoverable)
                     self._fh.close()
@@ -406,6 +408,9 @@ class McapLogger:
         """Disk full, file too large, I/O error: stop logging (once, one warning), keep what is on disk."""
         self.errors += 1
         self.write_failed = os_error_text(exc)
+        # rows handed to the writer since its last flush are not known to be on disk (an upper bound:
+        # a chunk the writer closed on its own may be there; ``recover`` reports what is)
+        self.rows_not_logged += self.rows - self.rows_flushed
         name = self.write_failed.partition(":")[0]
         self.last_error = self.write_failed
         log.warning("mcap logger: cannot write %s (%s): logging stopped, the loop goes on", self.path, name)
