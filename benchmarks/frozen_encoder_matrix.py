@@ -32,8 +32,9 @@ import numpy as np
 
 from anklebot_hil.app.session import run_emulated
 from anklebot_hil.app.study import study_specs
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.safety import MASK
 
 RATE = 2000.0

@@ -20,7 +20,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from loopunit import loop_unit  # noqa: E402
 
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, load_profile  # noqa: E402
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import DEFAULT_PROFILE, load_profile  # noqa: E402
 from anklebot_hil.observers import ObserverParams, default_observers  # noqa: E402
 
 TS = 5e-4

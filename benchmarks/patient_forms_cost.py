@@ -17,8 +17,9 @@ import math
 import statistics
 import time
 
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.patient_forms import FORMS
-from anklebot_hil.device.profile import Mode, load_profile, with_patient_form
+from anklebot_hil.device.profile import load_profile, with_patient_form
 from firmware_sim.firmware import Robot, build_robot, physics_step
 
 DT = 5e-4

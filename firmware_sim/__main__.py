@@ -26,10 +26,11 @@ import can
 import typer
 
 from anklebot_hil.app import cli_values as cv
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.canopen_profile import DEFAULT_CANOPEN_PROFILE, load_canopen_profile
 from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.patient_forms import CLI_HELP
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile, with_patient_form
+from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile, with_patient_form
 from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
 from firmware_sim.canopen_devices import CanopenEmulator
 from firmware_sim.faults import PROTOCOLS, FaultPlan, FaultSpecError, check_protocol

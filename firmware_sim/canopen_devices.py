@@ -44,6 +44,7 @@ import canopen
 from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
 
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.canopen_profile import (
     CanopenDrive,
     CanopenForceSensor,
@@ -51,7 +52,7 @@ from anklebot_hil.device.canopen_profile import (
     eds_file,
     load_canopen_profile,
 )
-from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.device.profile import Profile
 from anklebot_hil.device.protocol import MessagePool, Protocol, to_message
 from firmware_sim.faults import ActiveFaults, Fault, FaultPlan, check_protocol
 from firmware_sim.firmware import SimLinkEnd, Truth, build_robot, physics_step

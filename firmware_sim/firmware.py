@@ -49,7 +49,8 @@ from typing import Protocol as TypingProtocol
 import can
 import numpy as np
 
-from anklebot_hil.device.profile import Mode, Profile, load_profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import Profile, load_profile
 from anklebot_hil.device.protocol import (
     DaemonState,
     EncodeFailed,

@@ -39,8 +39,9 @@ from typing import Any
 import numpy as np
 
 from anklebot_hil.core.frozen import reduce_by_constructor
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.patient_forms import PatientForm
-from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.device.profile import Profile
 from firmware_sim.noise import LowPassNoise
 from firmware_sim.patients import FormModel, make_form
 from firmware_sim.plant import PlantParams

@@ -48,7 +48,8 @@ from typing import Any
 import numpy as np
 
 from anklebot_hil.core.frozen import reduce_by_constructor
-from anklebot_hil.device.profile import Impedance, Mode, Profile, User
+from anklebot_hil.core.protocol_of_use import Impedance, Mode, User
+from anklebot_hil.device.profile import Profile
 
 
 def _sgn(x: float) -> float:

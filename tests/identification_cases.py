@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from anklebot_hil.app import identify as ident
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.identification import frf as F
 from anklebot_hil.loop.command_sources import RandomTorque
 

@@ -9,7 +9,7 @@ import jsonschema
 import orjson
 import pytest
 
-from anklebot_hil.device.profile import Mode
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.io.streaming.schema import load_schema, validator
 from anklebot_hil.loop.commands import (
     APPLIED,

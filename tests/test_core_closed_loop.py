@@ -8,9 +8,10 @@ import pytest
 
 from anklebot_hil.app.session import Collector, run_emulated, run_lockstep, virtual_buses
 from anklebot_hil.core.experiments import Experiment, Segment
+from anklebot_hil.core.protocol_of_use import Controller, Mode
 from anklebot_hil.core.record import COL
 from anklebot_hil.core.trajectory import SineComponent
-from anklebot_hil.device.profile import Controller, Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.loop.daemon import Daemon
 from firmware_sim.firmware import Firmware
 from firmware_sim.patient import PatientParams

@@ -3,7 +3,8 @@ from pathlib import Path
 import pytest
 
 from anklebot_hil.app.config import load_config
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, ProfileError, load_profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile
 
 
 def test_default_profile_loads_with_six_users():

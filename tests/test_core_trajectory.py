@@ -3,8 +3,8 @@ import math
 import pytest
 
 from anklebot_hil.core.experiments import EXPERIMENTS, get_experiment
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.trajectory import GAIT, SINE, Trajectory
-from anklebot_hil.device.profile import Mode
 
 
 def test_sine_matches_eq2_after_ramp():

@@ -11,7 +11,8 @@ import can
 import pytest
 from pydantic import ValidationError
 
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.device.protocol import FaultBit, FwState, MalformedFrame, MalformedKind, Protocol
 from firmware_sim.faults import FaultPlan
 from firmware_sim.firmware import Firmware

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from anklebot_hil.core.controller import ImpedanceController
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.trajectory import SINE, Trajectory
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from firmware_sim.patient import Patient, PatientParams
 from firmware_sim.plant import Plant, true_parameters
 

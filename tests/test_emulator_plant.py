@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import load_profile
 from firmware_sim.plant import Plant, PlantParams, true_parameters
 
 DT = 5e-4

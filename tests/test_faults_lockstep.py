@@ -24,9 +24,9 @@ import zenoh
 from faultlib import EXTRA_TABLE_PATHS, PROFILE, TABLE_PATH, TS, Measured, Rig, onset_cycle
 
 from anklebot_hil.core.experiments import Experiment, Segment
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
 from anklebot_hil.core.trajectory import SineComponent
-from anklebot_hil.device.profile import Mode
 from anklebot_hil.io.streaming import Keys, Publisher, client_config, load_config
 from anklebot_hil.io.streaming.session import free_loopback_port
 from anklebot_hil.loop.daemon import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from scipy import linalg, signal
 
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.identification import frf as F
 from anklebot_hil.identification.foot_iv import capture_impulses, fit_foot
 from anklebot_hil.loop.command_sources import RandomTorque

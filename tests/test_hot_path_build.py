@@ -20,8 +20,9 @@ import pytest
 from anklebot_hil import hot_path
 from anklebot_hil.app import doctor
 from anklebot_hil.core.model import active_model
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.trajectory import GAIT, SINE
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.device.units import Units
 from firmware_sim.patient import PatientParams
 from firmware_sim.plant import true_parameters

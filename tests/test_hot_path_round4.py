@@ -13,10 +13,11 @@ import pytest
 
 from anklebot_hil.app.session import run_emulated
 from anklebot_hil.core.experiments import get_experiment
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
 from anklebot_hil.device import protocol
 from anklebot_hil.device.inproc_bus import inproc_pair
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.evaluation.metrics import xcorr_lag, xcorr_lags
 from anklebot_hil.evaluation.summary import estimator_table, figures_from_records
 from anklebot_hil.io.mcap_recover import read_session_info

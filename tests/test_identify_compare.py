@@ -14,8 +14,9 @@ from anklebot_hil.app.identify_compare import (
     run_comparison,
     true_profile,
 )
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.inproc_bus import inproc_pair
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from firmware_sim.firmware import Firmware
 
 

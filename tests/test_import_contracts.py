@@ -79,3 +79,24 @@ def test_an_upward_import_and_a_file_cycle_are_caught(tmp_path: Path) -> None:
     assert _status(out, "evaluation never imports app") == "KEPT"
     assert "anklebot_hil.core.bad_up -> anklebot_hil.app.cli_values" in out
     assert "No cycles are allowed in anklebot_hil.io." in out
+
+
+def test_core_imports_only_core_with_no_listed_exception() -> None:
+    """The import graph itself (not the contracts, which could list exceptions): every module of
+    ``anklebot_hil.core`` imports, of the package, only ``anklebot_hil.core`` (type-only imports aside)."""
+    import grimp
+
+    graph = grimp.build_graph("anklebot_hil", exclude_type_checking_imports=True)
+    core = sorted(graph.find_descendants("anklebot_hil.core"))
+    assert {
+        "anklebot_hil.core.model",
+        "anklebot_hil.core.controller",
+        "anklebot_hil.core.experiments",
+    } <= set(core)
+    outside = sorted(
+        f"{m} -> {dep}"
+        for m in core
+        for dep in graph.find_modules_directly_imported_by(m)
+        if dep.startswith("anklebot_hil.") and not dep.startswith("anklebot_hil.core.")
+    )
+    assert outside == []

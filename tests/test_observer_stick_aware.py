@@ -15,7 +15,9 @@ import pytest
 
 from anklebot_hil.core.controller import ImpedanceController
 from anklebot_hil.core.model import active_model, interaction_model
-from anklebot_hil.device.profile import Friction, Mode, load_profile
+from anklebot_hil.core.model_params import Friction
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.observers import GMO, KFMomentum, KFSine
 from anklebot_hil.observers.base import ObserverParams
 from anklebot_hil.observers.stick_aware import StickAwareKF

@@ -11,8 +11,9 @@ from pydantic import ValidationError
 
 import anklebot_hil.observers.base as base
 from anklebot_hil.core.model import active_model, interaction_model
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import ESTIMATE_FIELDS, RECORD_FIELDS
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, load_profile
+from anklebot_hil.device.profile import DEFAULT_PROFILE, load_profile
 from anklebot_hil.observers import (
     ESTIMATE_COLUMNS,
     GMO,

@@ -9,7 +9,8 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 from anklebot_hil.core.model import NominalModel, active_model, interaction_model
-from anklebot_hil.device.profile import DEFAULT_PROFILE, Mode, load_profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import DEFAULT_PROFILE, load_profile
 from anklebot_hil.observers import GMO, KFMomentum, KFSine, ObserverParams
 
 TS = 5e-4

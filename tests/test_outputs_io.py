@@ -7,7 +7,8 @@ import orjson
 import zenoh
 
 from anklebot_hil.app.session import virtual_buses
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.session import client_config, free_loopback_port, write_loopback_config

@@ -11,14 +11,9 @@ import numpy as np
 import pytest
 from scipy.optimize import curve_fit
 
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.patient_forms import Bursts, Clonus, Fatigue, Spastic, Tremor
-from anklebot_hil.device.profile import (
-    DEFAULT_PROFILE,
-    Mode,
-    ProfileError,
-    load_profile,
-    with_patient_form,
-)
+from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile, with_patient_form
 from firmware_sim.firmware import build_robot, physics_step
 from firmware_sim.patient import Patient, PatientParams
 from firmware_sim.plant import true_parameters

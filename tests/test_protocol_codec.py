@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from anklebot_hil.device.profile import Mode
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.protocol import (
     DEFAULT_DBC,
     FRAMES,

@@ -8,8 +8,9 @@ import pytest
 
 from anklebot_hil.app.session import run_emulated
 from anklebot_hil.core.experiments import get_experiment
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.safety import MASK, STOP_MASK, SafetyConfig, Supervisor
 from anklebot_hil.safety.plausibility import repeat_probability
 

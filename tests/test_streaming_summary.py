@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from anklebot_hil.app.session import run_emulated
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL, n_fields
-from anklebot_hil.device.profile import Mode, load_profile
+from anklebot_hil.device.profile import load_profile
 from anklebot_hil.evaluation.metrics import xcorr_lag
 from anklebot_hil.evaluation.streaming_summary import StreamingSummary, SummaryFigures
 from anklebot_hil.evaluation.summary import estimators, figures_from_records

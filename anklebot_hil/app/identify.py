@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from anklebot_hil.core.experiments import Experiment, Segment
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
 from anklebot_hil.core.trajectory import SineComponent
-from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.device.profile import Profile
 from anklebot_hil.identification import foot_iv
 from anklebot_hil.identification import frf as frfmod
 from anklebot_hil.identification.foot_iv import fit_foot

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from anklebot_hil.device.profile import Mode, Profile, load_profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import Profile, load_profile
 
 CONDITION = ["trajectory", "mode"]
 

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from anklebot_hil.device.profile import Profile
+from anklebot_hil.core.model_params import PlantParams
 
 
 class ImpedanceController:
@@ -20,7 +20,7 @@ class ImpedanceController:
     sign so it cannot chatter at velocity reversals.
     """
 
-    def __init__(self, profile: Profile, sign_velocity_rad_s: float = 0.02) -> None:
+    def __init__(self, profile: PlantParams, sign_velocity_rad_s: float = 0.02) -> None:
         c = profile.controller
         f = profile.friction
         g = profile.gravity

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.trajectory import GAIT, SINE, SineComponent, Trajectory
-from anklebot_hil.device.profile import Mode
 
 
 @dataclass(frozen=True, slots=True)

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from anklebot_hil.core.frozen import reduce_by_constructor
-from anklebot_hil.device.profile import Friction, Mode, Profile
+from anklebot_hil.core.model_params import Friction, PlantParams
+from anklebot_hil.core.protocol_of_use import Mode
 
 ModelKind = Literal["interaction", "active"]
 
@@ -87,7 +88,7 @@ class NominalModel:
         )
 
 
-def interaction_model(profile: Profile) -> NominalModel:
+def interaction_model(profile: PlantParams) -> NominalModel:
     """Robot-only nominal model; its disturbance is the load-cell torque tau_int."""
     return NominalModel(
         kind="interaction",
@@ -99,7 +100,7 @@ def interaction_model(profile: Profile) -> NominalModel:
     )
 
 
-def active_model(profile: Profile, user_id: int | str, mode: Mode) -> NominalModel:
+def active_model(profile: PlantParams, user_id: int | str, mode: Mode) -> NominalModel:
     """Lumped Eq. 3 model of robot + the user's foot in ``mode``; its disturbance is tau_a.
 
     Gravity uses the profile's averaged nominal m and x_cm (paper Section 2.3), not the user's own.

@@ -1,4 +1,7 @@
-"""Device profiles: the robot, its sensors, the users' impedances and the emulator's settings.
+"""Device profiles: the robot, its CAN bus, its sensors and their scaling, and the emulator's settings.
+
+The profile's ``[users.N]`` and ``[controller]`` tables are the protocol of use, whose models live in
+:mod:`anklebot_hil.core.protocol_of_use` (core reads them; core imports nothing outside core).
 
 A profile is a TOML file validated by pydantic. A bad file fails at start with the file, the
 dotted field path and the reason (:class:`ProfileError`).
@@ -10,13 +13,10 @@ import contextlib
 import math
 import tomllib
 from collections.abc import Callable
-from enum import IntEnum
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import (
-    BaseModel,
-    ConfigDict,
     Field,
     ModelWrapValidatorHandler,
     ValidationError,
@@ -26,6 +26,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from anklebot_hil.core.model_params import Friction, Gravity, Robot
+from anklebot_hil.core.protocol_of_use import Controller, Strict, User
 from anklebot_hil.device import hardware
 from anklebot_hil.device.bounds import (
     ERROR_TYPE,
@@ -38,27 +40,11 @@ from anklebot_hil.device.bounds import (
 from anklebot_hil.device.patient_forms import FORMS, PatientForm, Tracking
 from anklebot_hil.device.resources import DEFAULT_PROFILE
 
-
-class Mode(IntEnum):
-    """Patient interaction mode (paper Section 2.2)."""
-
-    PASSIVE = 0
-    RESISTIVE = 1
-    COOPERATIVE = 2
-
-
-class _Strict(BaseModel):
-    """No unknown keys, no silent coercion ("65536" is not 65536, "off" is not False) and finite
-    numbers only: an ``inf`` limit would make its safety check unable to fire (issue #16)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
-
-
 #: the fastest a rate limit may let the torque go from 0 to the limit (below: no longer a rate limit)
 FULL_SCALE_MIN_S = 1e-3
 
 
-class Actuator(_Strict):
+class Actuator(Strict):
     """Motor + transmission: joint torque = torque_constant * transmission_ratio * current."""
 
     torque_constant_nm_per_a: float = Field(gt=0)
@@ -107,7 +93,7 @@ class Actuator(_Strict):
         return self
 
 
-class Encoder(_Strict):
+class Encoder(Strict):
     counts_per_rev: Annotated[
         int, Within(4096, 1 << 24, "counts", "coarser than 1.5 mrad per count blunts the angle checks")
     ] = Field(
@@ -141,7 +127,7 @@ class Encoder(_Strict):
 MOTOR_COUNT_HALF_WRAP = 1 << 15
 
 
-class MotorEncoder(_Strict):
+class MotorEncoder(Strict):
     """The drive's own (motor-side) encoder, reported in ``MOTOR_CURRENT.motor_counts`` (16 bits,
     wrapping): a second, independent measure of joint motion through the transmission, which the
     supervisor compares with the joint encoder (``safety/plausibility.py``, ENC_FROZEN / ENC_MISMATCH)."""
@@ -171,7 +157,7 @@ class MotorEncoder(_Strict):
     )
 
 
-class LoadCell(_Strict):
+class LoadCell(Strict):
     """AFO load cell: force (N) on a lever arm (m) gives the interaction torque."""
 
     range_n: Annotated[float, Within(10.0, 2000.0, "N", "AFO cells are rated 10 N to ~2.5 body weights")] = (
@@ -202,7 +188,7 @@ class LoadCell(_Strict):
         return v
 
 
-class RangeOfMotion(_Strict):
+class RangeOfMotion(Strict):
     """Joint range (ANGLE_SOFT / ANGLE_HARD) and speed (VELOCITY / OVERSPEED). The hard limits lie
     within the ankle's anatomical range (about 50 deg plantarflexion, 20-30 deg dorsiflexion)."""
 
@@ -236,74 +222,7 @@ class RangeOfMotion(_Strict):
         return self
 
 
-class Friction(_Strict):
-    """Eq. 4 parameters (paper Section 2.3)."""
-
-    static_nm: float = Field(default=3.88, ge=0)
-    coulomb_nm: float = Field(default=3.76, ge=0)
-    viscous_nms_per_rad: float = Field(default=0.61, ge=0)
-    stiction_velocity_rad_s: float = Field(default=0.05, gt=0)
-
-    @model_validator(mode="after")
-    def _static_ge_coulomb(self) -> Friction:
-        if self.static_nm < self.coulomb_nm:
-            raise ValueError("static_nm must be >= coulomb_nm")
-        return self
-
-
-class Gravity(_Strict):
-    """G(theta) = m g x_cm cos(theta). x_cm in metres (the paper's "0.05 cm" is a typo)."""
-
-    mass_kg: float = Field(default=1.507, ge=0)
-    com_m: float = Field(default=0.05, ge=0, le=0.3)
-    g_m_s2: float = Field(default=9.81, gt=0)
-
-
-class Robot(_Strict):
-    """Robot-side constants (not in the paper; design notes)."""
-
-    inertia_kgm2: float = Field(default=0.010, gt=0)
-    damping_nms_per_rad: float = Field(default=0.10, ge=0)
-
-
-class Impedance(_Strict):
-    damping_nms_per_rad: float = Field(ge=0)
-    stiffness_nm_per_rad: float = Field(ge=0)
-
-
-class User(_Strict):
-    """A (synthetic) user: foot inertia, impedance per mode, foot mass and centre of mass."""
-
-    foot_inertia_kgm2: float = Field(gt=0)
-    passive: Impedance
-    resistive: Impedance
-    cooperative: Impedance | None = Field(default=None, description="default: mean of passive and resistive")
-    mass_kg: float = Field(gt=0)
-    com_m: float = Field(gt=0, le=0.3)
-
-    def impedance(self, mode: Mode) -> Impedance:
-        if mode == Mode.PASSIVE:
-            return self.passive
-        if mode == Mode.RESISTIVE:
-            return self.resistive
-        if self.cooperative is not None:
-            return self.cooperative
-        return Impedance(
-            damping_nms_per_rad=0.5 * (self.passive.damping_nms_per_rad + self.resistive.damping_nms_per_rad),
-            stiffness_nm_per_rad=0.5
-            * (self.passive.stiffness_nm_per_rad + self.resistive.stiffness_nm_per_rad),
-        )
-
-
-class Controller(_Strict):
-    """Impedance controller options (Eq. 1 + optional model-based feed-forward, design notes)."""
-
-    friction_feedforward: bool = True
-    gravity_feedforward: bool = True
-    friction_feedforward_fraction: float = Field(default=0.9, ge=0, le=1.0)
-
-
-class Sensors(_Strict):
+class Sensors(Strict):
     """Sensor non-idealities used by the emulator (defaults from the design notes)."""
 
     current_noise_nm: float = Field(default=0.03, ge=0)
@@ -314,7 +233,7 @@ class Sensors(_Strict):
     motor_encoder_offset_counts: int = Field(default=0, ge=0, le=65535)
 
 
-class Emulator(_Strict):
+class Emulator(Strict):
     """Firmware emulator settings (ignored by the daemon)."""
 
     substeps: int = Field(default=4, ge=1, le=64)
@@ -329,7 +248,7 @@ class Emulator(_Strict):
     patient: PatientForm = Tracking()
 
 
-class Can(_Strict):
+class Can(Strict):
     bitrate: int = Field(default=1_000_000, gt=0, le=1_000_000)
     fd: bool = False
     data_bitrate: int = Field(default=5_000_000, gt=0, le=8_000_000)
@@ -356,7 +275,7 @@ class Can(_Strict):
 STATIC_FRICTION_MAX_FRACTION = 0.5
 
 
-class Profile(_Strict):
+class Profile(Strict):
     """A whole device profile (see ``device_profiles/anklebot.toml``).
 
     ``unsafe_for_testing = true`` lifts the physical bounds (:mod:`anklebot_hil.device.bounds`) of this

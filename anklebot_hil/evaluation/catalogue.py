@@ -99,7 +99,7 @@ def default_path(log_dir: str | Path) -> Path:
 
 
 def _segments(records: np.ndarray) -> list[dict]:
-    from anklebot_hil.device.profile import Mode
+    from anklebot_hil.core.protocol_of_use import Mode
 
     if not len(records):
         return []

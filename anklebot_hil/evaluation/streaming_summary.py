@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.fft
 
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
-from anklebot_hil.device.profile import Mode
 from anklebot_hil.evaluation import summary
 from anklebot_hil.evaluation.summary import SummaryFigures
 

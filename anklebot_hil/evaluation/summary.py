@@ -8,8 +8,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
-from anklebot_hil.device.profile import Mode
 from anklebot_hil.hot_path import build_kind
 from anklebot_hil.observers import bank
 

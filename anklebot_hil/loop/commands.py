@@ -29,7 +29,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from anklebot_hil.device.profile import Mode
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.observers import bank
 
 

@@ -23,6 +23,7 @@ import can
 
 from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.core.timing import LoopTiming
 from anklebot_hil.device.bounds import unsafe_for_testing
@@ -35,7 +36,7 @@ from anklebot_hil.device.frames import (  # re-exported (CAN_ERR_*: SocketCAN er
 )
 from anklebot_hil.device.hardware import Hardware, HardwareSetup, HwState, Sensors
 from anklebot_hil.device.hardware import build as build_hardware
-from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.device.profile import Profile
 from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import CommandInbox, reply
 from anklebot_hil.observers import ObserverParams, bank

@@ -10,7 +10,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from anklebot_hil.core.model import active_model
-from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import Profile
 from anklebot_hil.observers import bank
 from anklebot_hil.observers.bank import ObserverSet, all_active_models
 from anklebot_hil.observers.base import (

@@ -35,7 +35,8 @@ from pydantic import BaseModel, Field, create_model
 
 from anklebot_hil.core import record
 from anklebot_hil.core.model import NominalModel, active_model, interaction_model
-from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.core.protocol_of_use import Mode
+from anklebot_hil.device.profile import Profile
 from anklebot_hil.observers.base import Observer, ObserverParams, gravity_friction
 from anklebot_hil.observers.gmo import GMO
 from anklebot_hil.observers.kf_momentum import KFMomentum
