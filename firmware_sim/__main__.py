@@ -26,6 +26,7 @@ import can
 import typer
 
 from anklebot_hil.app import cli_values as cv
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.canopen_profile import DEFAULT_CANOPEN_PROFILE, load_canopen_profile
 from anklebot_hil.device.frame_sync import FrameSync
@@ -61,7 +62,8 @@ def main(
     ] = None,
     user: Annotated[int, typer.Option(min=1, help="user id in the profile")] = 1,
     rate: Annotated[
-        float | None, typer.Option(min=1.0, help="tick rate (Hz; default 2000, canopen: the profile's)")
+        float | None,
+        typer.Option(min=1.0, help=f"tick rate (Hz; default {DEFAULT_RATE_HZ:g}, canopen: the profile's)"),
     ] = None,
     seed: Annotated[
         int, typer.Option(parser=cv.seed(), help="seed of parameters, patient, sensors and faults")
@@ -153,7 +155,7 @@ def main(
             out["timing"] = ticks
             typer.echo(json.dumps(out, default=str), err=True)
             return
-        rate = 2000.0 if rate is None else rate
+        rate = DEFAULT_RATE_HZ if rate is None else rate
         try:
             fw = Firmware(
                 prof, user, bus, sim_bus, seed=seed, rate_hz=rate, faults=plan, mode=Mode(mode),

@@ -49,6 +49,7 @@ from typing import Protocol as TypingProtocol
 import can
 import numpy as np
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.device.profile import Profile, load_profile
 from anklebot_hil.device.protocol import (
@@ -179,11 +180,11 @@ def physics_step(
 class Firmware:
     """Emulated ankle-robot firmware node (see the module docstring for the behaviour).
 
-    ``Firmware(profile, user_id, bus, sim_bus=None, seed=0, rate_hz=2000.0, faults=None)``; ``tick()``
-    once per period (lockstep) or ``run_realtime(stop_event)``. ``truth`` gives the plant's ground truth.
-    ``seed`` draws the true plant (the seeded identification error), the patient's effort and the sensor
-    noise; ``plant_seed``, when given, draws the true plant instead, so that sessions with different
-    ``seed`` share one robot and user (a study on the robot ``identify --seed S`` measured).
+    ``Firmware(profile, user_id, bus, sim_bus=None, seed=0, rate_hz=DEFAULT_RATE_HZ, faults=None)``;
+    ``tick()`` once per period (lockstep) or ``run_realtime(stop_event)``. ``truth`` gives the plant's
+    ground truth. ``seed`` draws the true plant (the seeded identification error), the patient's effort
+    and the sensor noise; ``plant_seed``, when given, draws the true plant instead, so that sessions with
+    different ``seed`` share one robot and user (a study on the robot ``identify --seed S`` measured).
     """
 
     def __init__(
@@ -193,7 +194,7 @@ class Firmware:
         bus: can.BusABC,
         sim_bus: can.BusABC | None = None,
         seed: int | None = 0,
-        rate_hz: float = 2000.0,
+        rate_hz: float = DEFAULT_RATE_HZ,
         faults: FaultPlan | list[Fault] | None = None,
         *,
         mode: Mode = Mode.PASSIVE,

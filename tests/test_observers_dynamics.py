@@ -249,7 +249,11 @@ def test_zero_disturbance_gives_zero_estimates(profile, kind):
     model = interaction_model(profile) if kind == "interaction" else active_model(profile, 5, Mode.PASSIVE)
     n = int(6.0 / TS)
     th, dth, tr, _ = simulate(model, lambda t: 0.0, n)
-    obs = [GMO(model, ObserverParams(), TS), KFSine(model, ObserverParams(), TS, W_GAIT), KFMomentum(model)]
+    obs = [
+        GMO(model, ObserverParams(), TS),
+        KFSine(model, ObserverParams(), TS, W_GAIT),
+        KFMomentum(model, ObserverParams(), TS),
+    ]
     for o in obs:
         assert np.abs(run(o, th, dth, tr)).max() < 1e-9, o.name
     # with encoder/velocity noise (sigma 1e-4 rad, 2e-3 rad/s): small and zero-mean after 2 s
@@ -266,7 +270,7 @@ def test_kfm_is_a_slow_low_pass_of_about_one_second(profile):
     model = interaction_model(profile)
     n = int(6.0 / TS)
     th, dth, tr, _ = simulate(model, lambda t: 1.0, n)
-    e = run(KFMomentum(model), th, dth, tr)
+    e = run(KFMomentum(model, ObserverParams(), TS), th, dth, tr)
     t63 = np.argmax(e >= 0.632) * TS
     assert 0.5 < t63 < 1.5
     assert e[-1] == pytest.approx(1.0, abs=0.02)

@@ -13,6 +13,7 @@ import typer
 
 from anklebot_hil.app import cli_values as cv
 from anklebot_hil.app.cli_values import fail as _fail
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.device.patient_forms import CLI_HELP, FORMS
 from anklebot_hil.device.profile import (
     DEFAULT_PROFILE,
@@ -113,7 +114,9 @@ def demo(
     output: Annotated[Path, typer.Option("--output", "-o", help="output directory", metavar="DIR")] = Path(
         "runs"
     ),
-    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)", metavar="HZ")] = 2000.0,
+    rate: Annotated[
+        float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)", metavar="HZ")
+    ] = DEFAULT_RATE_HZ,
     profile: ProfileOpt = DEFAULT_PROFILE,
     fault: Annotated[
         list[str] | None,
@@ -411,7 +414,9 @@ def study(
     cluster: ClusterOpt = True,
     scheduler: SchedulerOpt = None,
     logs: Annotated[bool, typer.Option("--logs/--no-logs", help="write one MCAP per session")] = True,
-    rate: Annotated[float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)", metavar="HZ")] = 2000.0,
+    rate: Annotated[
+        float, typer.Option(parser=cv.rate_hz(), help="loop rate (Hz)", metavar="HZ")
+    ] = DEFAULT_RATE_HZ,
     profile: ProfileOpt = DEFAULT_PROFILE,
     emulator_profile: EmulatorProfileOpt = None,
     plant_seed: Annotated[

@@ -7,6 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.device.bounds import bounds_lifted, fmt, out_of_range
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, format_validation_error, load_toml
 from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
@@ -57,7 +58,7 @@ class SimBusConfig(BusConfig):
 
 
 class LoopConfig(_Strict):
-    rate_hz: float = Field(default=2000.0, ge=RATE_MIN_HZ, le=RATE_MAX_HZ)
+    rate_hz: float = Field(default=DEFAULT_RATE_HZ, ge=RATE_MIN_HZ, le=RATE_MAX_HZ)
     # realtime: wall-clock deadlines (the lab default); lockstep: simulated, as fast as possible;
     # firmware: one cycle per firmware tick, started by its `sync_frame` (loop.clock.FirmwareClock)
     clock: Literal["realtime", "lockstep", "firmware"] = "realtime"

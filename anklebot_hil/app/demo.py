@@ -11,6 +11,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from anklebot_hil.app.session import run_emulated
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.io.atomic import os_error_text, write_atomic
 from anklebot_hil.io.outputs import Outputs
@@ -26,7 +27,7 @@ def run_demo(
     realtime: bool = False,
     seed: int = 0,
     output: Path = Path("runs"),
-    rate_hz: float = 2000.0,
+    rate_hz: float = DEFAULT_RATE_HZ,
     faults: list[str] | None = None,
     log: bool = True,
     zenoh: bool = False,

@@ -32,6 +32,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import ValidationError
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
+
 if TYPE_CHECKING:
     from anklebot_hil.device.protocol import Protocol
 
@@ -148,7 +150,7 @@ class Settings:
     channel: str = "can0"
     bitrate: int | None = 1_000_000
     fd: bool = False
-    rate_hz: float = 2000.0
+    rate_hz: float = DEFAULT_RATE_HZ
     cpu: int | None = None
     sched_priority: int = 80
     lock_memory: bool = True
@@ -228,7 +230,7 @@ def _settings_from_toml(path: Path) -> Settings:
         channel=bus.get("channel", "can0"),
         bitrate=bus.get("bitrate"),
         fd=bool(bus.get("fd", False)),
-        rate_hz=float(loop.get("rate_hz", 2000)),
+        rate_hz=float(loop.get("rate_hz", DEFAULT_RATE_HZ)),
         cpu=loop.get("cpu"),
         sched_priority=int(loop.get("sched_priority", 80)),
         zenoh_enabled=bool(zen.get("enabled", True)),

@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.device.shm_bus import (
     DEFAULT_CAPACITY,
@@ -166,7 +167,7 @@ class EmulatorProcess:
         *,
         user: int = 1,
         seed: int = 0,
-        rate_hz: float = 2000.0,
+        rate_hz: float = DEFAULT_RATE_HZ,
         faults: list[str] | None = None,
         spin_s: float = DEFAULT_SPIN_S,
         rt_priority: int | None = None,

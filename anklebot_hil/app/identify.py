@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from anklebot_hil.core.experiments import Experiment, Segment
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL
 from anklebot_hil.core.trajectory import SineComponent
@@ -153,7 +154,7 @@ def run_session(
     foot_attached: bool = True,
     log_dir: Path | None = None,
     progress: Progress | None = None,
-    rate_hz: float = 2000.0,
+    rate_hz: float = DEFAULT_RATE_HZ,
     faults: list[str] | None = None,
 ) -> Run:
     """One identification run in lockstep; a stop-level safety flag aborts it (ramp to zero, log kept)."""
@@ -437,7 +438,7 @@ def identify_impedance(
         )
     fc = profile.friction.coulomb_nm if coulomb_nm is None else coulomb_nm
     fv = profile.friction.viscous_nms_per_rad if viscous_nms is None else viscous_nms
-    fs = 2000.0
+    fs = DEFAULT_RATE_HZ  # run_session's rate
     rate_limit = 0.5 * profile.actuator.torque_rate_limit_nm_per_s
     u = frfmod.random_perturbation(
         duration_s, fs, amplitude, BANDWIDTH, seed + 1000 * int(user) + int(m), rate_limit

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, cast
 import can
 import numpy as np
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.core.record import RecordRing, RingReader, n_fields
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
@@ -154,7 +155,7 @@ def run_emulated(
     experiment: int = 1,
     user: int = 1,
     duration_s: float | None = None,
-    rate_hz: float = 2000.0,
+    rate_hz: float = DEFAULT_RATE_HZ,
     realtime: bool = False,
     seed: int = 0,
     faults: list[str] | None = None,

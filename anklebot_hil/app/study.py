@@ -20,6 +20,7 @@ import pandas as pd
 
 from anklebot_hil.app.engine import Engine, TaskFailure
 from anklebot_hil.core.experiments import get_experiment
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ, LoopRate
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Profile, load_profile, with_patient_form
 from anklebot_hil.evaluation.observations import TRAJECTORY, figure_frame, observations_from_records
@@ -82,7 +83,7 @@ def run_session(
         seed=spec.seed,
         plant_seed=plant_seed,
     )
-    ts = 1.0 / rate_hz
+    ts = LoopRate(rate_hz).period_s
     figures = res.extras["figures"]  # computed from the records: its estimator table is the report's
     table = figures.estimators if figures.drop_s == drop_s else None
     observations = observations_from_records(res.records, ts, spec.user, spec.experiment, drop_s, table)
@@ -162,7 +163,7 @@ def run_study(
     experiments: Iterable[int] = (1, 2, 3),
     seed: int = 0,
     duration_s: float | None = None,
-    rate_hz: float = 2000.0,
+    rate_hz: float = DEFAULT_RATE_HZ,
     workers: int | None = None,
     drop_s: float = DEFAULT_DROP_S,
     write_logs: bool = True,

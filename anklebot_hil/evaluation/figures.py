@@ -22,6 +22,8 @@ import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ  # noqa: E402
+
 from .stats import MODES, clean_observations, estimators  # noqa: E402
 
 MAX_PLOT_POINTS = 4000
@@ -248,7 +250,7 @@ def plot_interaction(df: pd.DataFrame, model: str, path: str | Path, title: str 
 
 
 def synthetic_timeseries(
-    seed: int = 0, duration_s: float = 60.0, fs_hz: float = 2000.0, with_active: bool = True
+    seed: int = 0, duration_s: float = 60.0, fs_hz: float = DEFAULT_RATE_HZ, with_active: bool = True
 ) -> pd.DataFrame:
     """Seeded demo session (sine 0.1745 rad at 0.25 Hz, modes switching every 20 s) with the
     time-series columns the figures expect. For tests and demos only."""

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.identification.frf import FitFailed
 
 
@@ -178,7 +179,7 @@ def synthetic_ramp(
     viscous: float,
     inertia: float,
     theta_max: float,
-    fs: float = 2000.0,
+    fs: float = DEFAULT_RATE_HZ,
     counts_per_rev: int = 1 << 16,
     theta0: float = 0.0,
     substeps: int = 8,

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ, LoopRate
 from anklebot_hil.core.record import COL, RecordRing, n_fields
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.io.mcap_log import McapLogger, build_session_metadata
@@ -88,8 +89,8 @@ def write_records_mcap(
     records = np.asarray(records, dtype=np.float64)
     if records.ndim != 2 or records.shape[1] != n_fields():
         raise ValueError(f"records must have shape (n, {n_fields()}), got {records.shape}")
-    rate_hz = float(summary.get("rate_hz") or 2000.0)
-    ts = 1.0 / rate_hz
+    rate_hz = float(summary.get("rate_hz") or DEFAULT_RATE_HZ)
+    ts = LoopRate(rate_hz).period_s
     user = int(summary.get("user") or _first_int(records, "user", 1))
     experiment = int(summary.get("experiment") or _first_int(records, "experiment", 1))
     if observers_describe is None:

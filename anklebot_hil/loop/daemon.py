@@ -23,6 +23,7 @@ import can
 
 from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ, LoopRate
 from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.core.timing import LoopTiming
@@ -93,7 +94,7 @@ class Daemon:
         profile: Profile,
         bus: can.BusABC | None,
         *,
-        rate_hz: float = 2000.0,
+        rate_hz: float = DEFAULT_RATE_HZ,
         sim_bus: can.BusABC | None = None,
         experiment: int | Experiment = 1,
         user: int = 1,
@@ -117,7 +118,7 @@ class Daemon:
         self.sim_link = sim_link if sim_bus is None else None
         self.inbox = inbox
         self.rate_hz = rate_hz
-        self.ts = 1.0 / rate_hz
+        self.ts = LoopRate(rate_hz).period_s
         if hardware is None:
             opts = {"protocol": protocol} if protocol is not None else None
             hardware = build_hardware(HardwareSetup(profile, bus, rate_hz, sim_bus, can_log, opts))

@@ -202,8 +202,8 @@ class Observer(ABC):
     def __init__(
         self,
         model: NominalModel,
-        params: ObserverParams | None = None,
-        ts: float = 5e-4,
+        params: ObserverParams | None,
+        ts: float,
         models: Iterable[NominalModel] | Mapping[Any, NominalModel] = (),
     ) -> None:
         if not (ts > 0.0 and math.isfinite(ts)):

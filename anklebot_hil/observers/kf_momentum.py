@@ -73,8 +73,8 @@ class KFMomentum(LazyFilterpy, KnownTorqueObserver):
     def __init__(
         self,
         model: NominalModel,
-        params: ObserverParams | None = None,
-        ts: float = 5e-4,
+        params: ObserverParams | None,
+        ts: float,
         models: Iterable[NominalModel] | Mapping[Any, NominalModel] = (),
     ) -> None:
         self._kf_dims = (2, 1)

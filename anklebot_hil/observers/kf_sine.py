@@ -135,8 +135,8 @@ class KFSine(LazyFilterpy, KnownTorqueObserver):
     def __init__(
         self,
         model: NominalModel,
-        params: ObserverParams | None = None,
-        ts: float = 5e-4,
+        params: ObserverParams | None,
+        ts: float,
         omegas: Sequence[float] = (2.0 * math.pi * 0.25,),
         models: Iterable[NominalModel] | Mapping[Any, NominalModel] = (),
     ) -> None:

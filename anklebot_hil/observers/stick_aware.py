@@ -143,8 +143,8 @@ class StickAwareKF(Observer):
     def __init__(
         self,
         model: NominalModel,
-        params: ObserverParams | None = None,
-        ts: float = 5e-4,
+        params: ObserverParams | None,
+        ts: float,
         omegas: Sequence[float] = (2.0 * math.pi * 0.25,),
         models: Iterable[NominalModel] | Mapping[Any, NominalModel] = (),
         lumped: NominalModel | None = None,
