@@ -32,7 +32,7 @@ from anklebot_hil.device.canopen_profile import DEFAULT_CANOPEN_PROFILE, load_ca
 from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.patient_forms import CLI_HELP
 from anklebot_hil.device.profile import DEFAULT_PROFILE, ProfileError, load_profile, with_patient_form
-from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
+from anklebot_hil.process.signals import StopFlag, install_stop_handlers
 from firmware_sim.canopen_devices import CanopenEmulator
 from firmware_sim.faults import PROTOCOLS, FaultPlan, FaultSpecError, check_protocol
 from firmware_sim.firmware import Firmware

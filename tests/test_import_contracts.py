@@ -100,3 +100,19 @@ def test_core_imports_only_core_with_no_listed_exception() -> None:
         if dep.startswith("anklebot_hil.") and not dep.startswith("anklebot_hil.core.")
     )
     assert outside == []
+
+
+def test_the_emulator_leaves_device_core_and_process_only_for_its_seed_parser() -> None:
+    """firmware_sim imports, of anklebot_hil, only device, core and process (the stop signals); the one
+    listed exception is its command line's ``--seed`` parser (docs/architecture.md "Layers")."""
+    import grimp
+
+    graph = grimp.build_graph("anklebot_hil", "firmware_sim", exclude_type_checking_imports=True)
+    allowed = ("anklebot_hil.device", "anklebot_hil.core", "anklebot_hil.process")
+    outside = sorted(
+        f"{m} -> {dep}"
+        for m in graph.find_descendants("firmware_sim") | {"firmware_sim"}
+        for dep in graph.find_modules_directly_imported_by(m)
+        if dep.startswith("anklebot_hil") and not dep.startswith(allowed)
+    )
+    assert outside == ["firmware_sim.__main__ -> anklebot_hil.app.cli_values"]

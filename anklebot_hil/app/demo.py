@@ -15,7 +15,7 @@ from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.io.atomic import os_error_text, write_atomic
 from anklebot_hil.io.outputs import Outputs
-from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
+from anklebot_hil.process.signals import StopFlag, install_stop_handlers
 
 
 def run_demo(

@@ -38,7 +38,7 @@ from anklebot_hil.device.shm_bus import (
     create_link,
 )
 from anklebot_hil.device.shm_sim_link import ShmSimLinkSpec, attach_sim_link, create_sim_link
-from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
+from anklebot_hil.process.signals import ignore_stop_signals, stop_signals_blocked
 
 _CTX = mp.get_context("spawn")
 START_TIMEOUT_S = 60.0  # the child's imports (numpy, scipy, cantools) on a loaded host

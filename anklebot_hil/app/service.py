@@ -5,7 +5,7 @@ the profile's limit), buses, logger process, firmware handshake (every sensor fr
 Zenoh, then READY=1 to systemd, real-time scheduling for the loop thread, and the loop itself.
 SIGTERM/SIGINT ramp the torque to zero, disable the motor, finish the MCAP file and exit 0
 (before the loop runs: stop waiting, exit 0). The handler only sets a flag
-(:mod:`anklebot_hil.loop.signals`); if the I/O process does not report closing within
+(:mod:`anklebot_hil.process.signals`); if the I/O process does not report closing within
 ``io_process.CLOSE_TIMEOUT_S`` the daemon says so and exits :data:`EXIT_IO` (log recoverable).
 """
 
@@ -32,7 +32,7 @@ from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import FirmwareClock, LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon
 from anklebot_hil.loop.driver import drive
-from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
+from anklebot_hil.process.signals import StopFlag, install_stop_handlers
 
 log = logging.getLogger("anklebot_hil")
 

@@ -36,7 +36,7 @@ from typing import Any
 from anklebot_hil.io.heap import TRIM_PERIOD_S, fix_mmap_threshold, trim_heap
 from anklebot_hil.io.shm import SharedCanLog, SharedClaimTable, SharedRecordRing
 from anklebot_hil.loop.commands import CommandInbox
-from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
+from anklebot_hil.process.signals import ignore_stop_signals, stop_signals_blocked
 
 _CTX = mp.get_context("spawn")  # never fork a process that runs zenoh / python-can threads
 #: Bound on the wait for the child to finish the MCAP file at shutdown (s); systemd's
