@@ -1,1 +1,2 @@
-"""Pure core: the paper's model (Eqs. 3-4), controller (Eq. 1), trajectories (Eq. 2), the record."""
+"""Pure core: the paper's model (Eqs. 3-4) and its parameters, controller (Eq. 1), trajectories (Eq. 2),
+the protocol of use (modes, users, experiments), the loop's rate, the record. Imports nothing outside core."""

@@ -1,7 +1,8 @@
 """The protocol of use: interaction modes, the users' impedances, the controller's options.
 
 What a session does with the robot, as opposed to what the robot is (``device/profile.py``: actuator,
-encoders, load cell, range of motion, friction, CAN). The device profile's TOML carries both
+encoders, load cell, range of motion, CAN; ``core/model_params.py``: friction, gravity, inertia). The
+device profile's TOML carries both
 (``[users.N]``, ``[controller]``) and validates them with these models (core imports nothing outside
 core).
 """

@@ -156,7 +156,7 @@ class Hardware(Protocol):
 
     def write(self, t: float, tau_cmd: float, enable: bool, theta_ref: float, mode: int) -> None:
         """Send this cycle's torque command (N m) and drive enable; ``theta_ref`` (rad) and ``mode``
-        (:class:`~anklebot_hil.device.profile.Mode`) are what an emulated patient is shown. A device
+        (:class:`~anklebot_hil.core.protocol_of_use.Mode`) are what an emulated patient is shown. A device
         that needs a cycle trigger (a CANopen SYNC) sends it here, after the command."""
         ...
 

@@ -1,7 +1,9 @@
 """Device profiles: the robot, its CAN bus, its sensors and their scaling, and the emulator's settings.
 
 The profile's ``[users.N]`` and ``[controller]`` tables are the protocol of use, whose models live in
-:mod:`anklebot_hil.core.protocol_of_use` (core reads them; core imports nothing outside core).
+:mod:`anklebot_hil.core.protocol_of_use`; ``[friction]``, ``[gravity]`` and ``[robot]`` are the nominal
+models' parameters (:mod:`anklebot_hil.core.model_params`). Core reads those; it imports nothing outside
+core.
 
 A profile is a TOML file validated by pydantic. A bad file fails at start with the file, the
 dotted field path and the reason (:class:`ProfileError`).
