@@ -229,7 +229,12 @@ def test_estimates_equal_the_subscribers_for_the_same_cycle(rig: dict[str, Any])
     text = page.inner_text("#nrmse")
     for label in ("GMO (int)", "KF (int)", "KF-M (int)", "GMO (act)", "KF (act)", "KF-M (act)"):
         assert label in text
-    assert re.search(r"\d+\.\d %", text), text
+    assert re.search(r"\b\d\.\d{3}\b", text) and "%" not in text, text  # fractions, as the reports
+    # the header names the experiment the rows carry, and every loop-timing field is filled
+    assert page.inner_text("#experiment").startswith("1 sine"), page.inner_text("#experiment")
+    timing = dict(line.split("\t", 1) for line in page.inner_text("#timing").splitlines())
+    for field in ("lateness p99", "lateness max", "overruns", "stalls > 10 periods"):
+        assert timing[field] != "—", timing
 
 
 def test_estop_turns_its_flag_red_and_latched_within_1_s(rig: dict[str, Any]) -> None:

@@ -10,6 +10,15 @@ ones against the emulator's true active torque (``true_tau_a_nm``, design notes 
 real robot). Decimating 10:1 before Eq. 16 departs from the offline report (every cycle) to keep the
 dashboard cheap; on the 0.25-1 Hz signals of the protocol the difference is far below the estimator
 spread.
+
+The header and the loop-timing card are what the page shows, formatted here (:meth:`Window.view`):
+experiment, user and mode come from the same stream rows as θ_ref (the record's ``experiment``,
+``user``, ``mode`` columns), never only from ``status`` (a ``status`` reply that does not come on a
+busy host must not show "none" while the reference moves). Loop timing is the daemon's own
+``status.loop_timing`` (the whole session) while that ``status`` is current; without one, or when it
+is older than :data:`STATUS_STALE_S` of daemon time, it is computed from the stream's per-cycle
+``lateness_s`` / ``compute_s`` (every cycle, not only the decimated ones; the source is shown).
+NRMSE is a fraction (0.123), as in the summaries and reports.
 """
 
 from __future__ import annotations
@@ -22,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from anklebot_hil.core.experiments import EXPERIMENTS
+from anklebot_hil.device.profile import Mode
 from anklebot_hil.evaluation.metrics import nrmse
 from anklebot_hil.safety.flags import FLAGS, LATCH_MASK
 
@@ -30,6 +41,9 @@ _EST = re.compile(r"^est_(?P<obs>.+?)_(?P<model>[a-z]+)_nm$")
 PLOT_STATE = ("theta_rad", "theta_ref_rad", "tau_cmd_nm")
 PLOT_REFS = ("tau_lc_nm", "true_tau_a_nm")
 MODEL_REFERENCE = {"int": "tau_lc_nm", "act": "true_tau_a_nm"}
+#: a ``status`` whose daemon time is this much behind the stream's is stale (timing then from the stream)
+STATUS_STALE_S = 2.0
+DASH = "—"
 
 
 @dataclass(frozen=True)
@@ -65,6 +79,67 @@ class FlagState:
     on: bool = False
     latched: bool = False
     last_event_t: float | None = None  # daemon time of the last on/off transition seen
+
+
+def _int(v: Any) -> int | None:
+    return int(v) if isinstance(v, int | float) and math.isfinite(v) else None
+
+
+def _num(v: Any, digits: int, unit: str = "") -> str:
+    if not isinstance(v, int | float) or not math.isfinite(v):
+        return DASH
+    return f"{v:.{digits}f}{unit}"
+
+
+class StreamTiming:
+    """Loop timing from the stream's per-cycle ``lateness_s`` / ``compute_s`` (every row of every
+    ``state`` batch): lateness p99 and max over the last ``window_s``, overruns (lateness + compute
+    > one period) and stalls (lateness > 10 periods) counted since the dashboard first saw the stream.
+    The period is the rows' ``t_s`` step. A lockstep run (lateness 0 on every row) has no deadlines,
+    as :class:`~anklebot_hil.core.timing.LoopTiming` says: no overruns counted."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self.blocks: deque[tuple[float, np.ndarray]] = deque()  # (last t_s, lateness of its rows)
+        self.cycles = 0
+        self.overruns = 0
+        self.stalls = 0
+        self.period_s: float | None = None
+
+    def feed(self, cols: dict[str, list]) -> None:
+        lat_c, comp_c, t_c = cols.get("lateness_s"), cols.get("compute_s"), cols.get("t_s")
+        if not lat_c or not t_c:
+            return
+        lat = np.array([np.nan if v is None else v for v in lat_c], dtype=float)
+        t = np.array([np.nan if v is None else v for v in t_c], dtype=float)
+        if len(t) > 1:
+            steps = np.diff(t)
+            steps = steps[np.isfinite(steps) & (steps > 0)]
+            if len(steps):
+                self.period_s = float(np.median(steps))
+        t_last = t[-1]
+        if not math.isfinite(t_last):
+            return
+        while self.blocks and (t_last < self.blocks[-1][0] or t_last - self.blocks[0][0] > self.window_s):
+            self.blocks.popleft()  # older than the window, or the daemon restarted (time went back)
+        self.blocks.append((float(t_last), lat))
+        self.cycles += len(lat)
+        if self.period_s is not None and np.nanmax(np.abs(lat), initial=0.0) > 0.0:  # realtime
+            comp = np.array([np.nan if v is None else v for v in comp_c or []], dtype=float)
+            busy = lat + comp if len(comp) == len(lat) else lat
+            self.overruns += int(np.count_nonzero(busy > self.period_s))
+            self.stalls += int(np.count_nonzero(lat > 10 * self.period_s))
+
+    def summary(self) -> dict[str, float | int | None]:
+        lat = np.concatenate([b for _, b in self.blocks]) if self.blocks else np.empty(0)
+        lat = lat[np.isfinite(lat)]
+        return {
+            "lateness_p99_us": float(np.percentile(lat, 99)) * 1e6 if len(lat) else None,
+            "lateness_max_us": float(lat.max()) * 1e6 if len(lat) else None,
+            "overruns": self.overruns if self.cycles else None,
+            "stalls": self.stalls if self.cycles else None,
+            "cycles": self.cycles,
+        }
 
 
 @dataclass
@@ -113,9 +188,12 @@ class Window:
         self._severity = 0
         self.mode: int | None = None
         self.experiment: int | None = None
+        self.user: int | None = None
+        self.stream_timing = StreamTiming(self.window_s)
         self.segment_start_t: float | None = None
         self.segments = 0
         self.last_t: float | None = None
+        self.stream_t: float | None = None  # daemon time of the newest state row
 
     # -- ingest ----------------------------------------------------------------------------------
     def feed(self, kind: str, msg: dict) -> None:
@@ -131,6 +209,10 @@ class Window:
         if kind == "state":
             self._feed_safety(first, cols)
             self._feed_segments(cols)
+            self.stream_timing.feed(cols)
+            t_col = cols.get("t_s")
+            if t_col and isinstance(t_col[-1], int | float):
+                self.stream_t = float(t_col[-1])
         elif not self.estimators:
             self.estimators = estimators_of(list(cols))
         wanted = PLOT_STATE + PLOT_REFS if kind == "state" else tuple(e.column for e in self.estimators)
@@ -197,6 +279,9 @@ class Window:
 
     def _feed_segments(self, cols: dict[str, list]) -> None:
         modes, exps, t = cols.get("mode"), cols.get("experiment"), cols.get("t_s")
+        users = cols.get("user")
+        if users:
+            self.user = _int(users[-1])
         if modes is None or t is None:
             return
         for i, m in enumerate(modes):
@@ -262,30 +347,95 @@ class Window:
             out[e.column] = None if not math.isfinite(v) else v
         return out
 
-    def panel(self, alive: bool) -> dict[str, Any]:
+    def _status_current(self) -> bool:
         st = self.status
-        timing = st.get("loop_timing") or {}
-        lat = timing.get("lateness") or {}
-        latched_any = any(f.latched for f in self.flags.values())
-        return {
-            "type": "panel",
-            "alive": alive,
-            "t_s": self.last_t,
-            "mode": st.get("mode"),
-            "running": st.get("running"),
-            "experiment": st.get("experiment"),
-            "experiment_name": st.get("experiment_name"),
-            "experiment_t_s": st.get("experiment_t_s"),
-            "user": st.get("user"),
-            "motor_enabled": st.get("motor_enabled"),
-            "segment": {"index": self.segments, "start_t_s": self.segment_start_t, "mode_code": self.mode},
-            "nrmse": self.nrmse(),
-            "timing": {
+        t_st, t = st.get("t_s"), self.stream_t
+        if not st or not isinstance(t_st, int | float):
+            return False
+        return t is None or t - t_st <= STATUS_STALE_S
+
+    def timing(self) -> dict[str, Any]:
+        """Loop timing: the daemon's ``status`` (whole session) while current, else the stream's."""
+        if self._status_current() and self.status.get("loop_timing"):
+            timing = self.status["loop_timing"]
+            lat = timing.get("lateness") or {}
+            return {
+                "source": "status",
                 "lateness_p99_us": lat.get("p99_us"),
                 "lateness_max_us": lat.get("max_us"),
                 "overruns": timing.get("overruns"),
                 "stalls": timing.get("stalls_over_10_periods"),
-            },
+            }
+        out = self.stream_timing.summary()
+        return {"source": "stream" if out.pop("cycles") else None, **out}
+
+    def header(self) -> dict[str, Any]:
+        """Experiment, user and mode of the latest stream row (θ_ref's row); name, running and
+        experiment time from ``status`` when it is current and names the same experiment."""
+        st = self.status if self._status_current() else {}
+        exp = self.experiment if self.experiment is not None else st.get("experiment")
+        exp = _int(exp)
+        same = exp is not None and _int(st.get("experiment")) == exp
+        known = EXPERIMENTS.get(exp) if exp else None
+        mode = self.mode
+        return {
+            "experiment": exp or None,  # the record's 0: none selected
+            "experiment_name": st.get("experiment_name") if same else (known.name if known else None),
+            "running": st.get("running") if same else None,
+            "experiment_t_s": st.get("experiment_t_s") if same else None,
+            "user": self.user if self.user is not None else st.get("user"),
+            "mode": Mode(mode).name.lower() if mode in Mode._value2member_map_ else st.get("mode"),
+        }
+
+    def view(self, alive: bool) -> dict[str, Any]:
+        """The strings the page puts on screen (header, live NRMSE, loop timing)."""
+        h, tm, st = self.header(), self.timing(), self.status if self._status_current() else {}
+        if h["experiment"]:
+            state = "" if h["running"] is None else ("" if h["running"] else " (stopped)")
+            experiment = f"{h['experiment']} {h['experiment_name'] or ''} · user {h['user'] if h['user'] is not None else DASH}{state}"
+        else:
+            experiment = "none"
+        seg = DASH
+        if self.segment_start_t is not None:
+            seg = f"#{self.segments} {h['mode'] or ''} since {self.segment_start_t:.1f} s"
+            if isinstance(h["experiment_t_s"], int | float):
+                seg += f" (exp t {h['experiment_t_s']:.1f} s)"
+        bus = st.get("bus_load")
+        bus_frac = bus.get("fraction") if isinstance(bus, dict) else None
+        src = {"status": "daemon status (session)", "stream": f"stream (last {self.window_s:g} s)"}
+        return {
+            "mode": h["mode"] or DASH,
+            "experiment": experiment,
+            "segment": seg,
+            "nrmse": {k: _num(v, 3) for k, v in self.nrmse().items()},
+            "timing": [
+                ["lateness p99", _num(tm["lateness_p99_us"], 0, " µs")],
+                ["lateness max", _num(tm["lateness_max_us"], 0, " µs")],
+                ["overruns", _num(tm["overruns"], 0)],
+                ["stalls > 10 periods", _num(tm["stalls"], 0)],
+                ["CAN bus load", _num(100 * bus_frac if isinstance(bus_frac, int | float) else None, 0, " %")],
+                ["source", src.get(tm["source"] or "", DASH)],
+            ],
+        }
+
+    def panel(self, alive: bool) -> dict[str, Any]:
+        st = self.status
+        latched_any = any(f.latched for f in self.flags.values())
+        h = self.header()
+        return {
+            "type": "panel",
+            "alive": alive,
+            "t_s": self.last_t,
+            "mode": h["mode"],
+            "running": h["running"],
+            "experiment": h["experiment"],
+            "experiment_name": h["experiment_name"],
+            "experiment_t_s": h["experiment_t_s"],
+            "user": h["user"],
+            "motor_enabled": st.get("motor_enabled"),
+            "segment": {"index": self.segments, "start_t_s": self.segment_start_t, "mode_code": self.mode},
+            "nrmse": self.nrmse(),
+            "timing": self.timing(),
             "frames": st.get("frames") or {},
             "bus_load": st.get("bus_load"),
             "stream": {
@@ -301,6 +451,7 @@ class Window:
                  "last_event_t": f.last_event_t}
                 for b, f in sorted(self.flags.items())
             ],
+            "view": self.view(alive),
         }  # fmt: skip
 
     def hello(self) -> dict[str, Any]:

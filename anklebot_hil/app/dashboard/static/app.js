@@ -100,17 +100,14 @@
     st.lastPanel = m;
     if (document.hidden) { st.alive = !!m.alive; st.pendingPanel = m; return; } // no DOM work for a tab nobody sees
     setAlive(m.alive);
-    $("mode").textContent = m.mode || "—";
-    $("experiment").textContent = m.experiment ? `${m.experiment} ${m.experiment_name || ""} · user ${m.user ?? "—"}${m.running ? "" : " (stopped)"}` : "none";
-    const seg = m.segment || {};
-    $("segment").textContent = seg.start_t_s === null || seg.start_t_s === undefined ? "—" :
-      `#${seg.index} since ${fmt(seg.start_t_s, 1)} s` + (m.experiment_t_s !== null && m.experiment_t_s !== undefined ? ` (exp t ${fmt(m.experiment_t_s, 1)} s)` : "");
+    const v = m.view || {}; // formatted by the dashboard (window.py Window.view): what is shown
+    $("mode").textContent = v.mode || "—";
+    $("experiment").textContent = v.experiment || "—";
+    $("segment").textContent = v.segment || "—";
     $("motor").textContent = m.motor_enabled === true ? "enabled" : m.motor_enabled === false ? "disabled" : "—";
     table($("nrmse"), st.estimators.map((e) => [`${e.label} <small>vs ${e.reference === "tau_lc_nm" ? "load cell" : "true τa"}</small>`,
-      m.nrmse[e.column] === null || m.nrmse[e.column] === undefined ? "—" : (100 * m.nrmse[e.column]).toFixed(1) + " %"]));
-    const tm = m.timing || {};
-    table($("timing"), [["lateness p99", fmt(tm.lateness_p99_us, 0) + " µs"], ["lateness max", fmt(tm.lateness_max_us, 0) + " µs"],
-      ["overruns", tm.overruns ?? "—"], ["stalls > 10 periods", tm.stalls ?? "—"], ["CAN bus load", m.bus_load && typeof m.bus_load.fraction === "number" ? (100 * m.bus_load.fraction).toFixed(0) + " %" : "—"]]);
+      (v.nrmse || {})[e.column] || "—"]));
+    table($("timing"), v.timing || []);
     const fr = [];
     for (const [k, v] of Object.entries(m.frames || {})) {
       if (v !== null && typeof v === "object") { const sum = Object.values(v).reduce((a, b) => a + (typeof b === "number" ? b : 0), 0); fr.push(["CAN " + k.replace(/_/g, " "), sum]); }
