@@ -101,3 +101,40 @@ def test_codec_is_bit_exact_and_refuses_damage() -> None:
         decode_can(encode_can(frames)[:-2])
     with pytest.raises(ColumnsError, match="codec"):
         schema_fields(b'{"kind": "records", "fields": ["cycle"], "codec": "something else"}')
+
+
+def test_columnar_log_has_a_foxglove_decodable_preview_equal_to_the_records(logs: dict[str, Path]) -> None:
+    """``/preview``: every 100th cycle as JSON with a jsonschema schema (what Foxglove decodes and
+    plots), read with the plain ``mcap`` reader; each message equals its row of ``/records``."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from anklebot_hil.io.streaming.fields import PREVIEW_TOPIC, preview_fields
+    from anklebot_hil.io.streaming.schema import validator
+
+    rec = load_records(logs["columns"])
+    by_cycle = {int(c): i for i, c in enumerate(rec[:, COL["cycle"]])}
+    with open(logs["columns"], "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        (ch,) = (c for c in summary.channels.values() if c.topic == PREVIEW_TOPIC)
+        schema = summary.schemas[ch.schema_id]
+        assert (ch.message_encoding, schema.encoding, schema.name) == (
+            "json", "jsonschema", "anklebot_hil.mcap_preview")  # fmt: skip
+        assert json.loads(schema.data)["required"] == list(preview_fields())
+        msgs = [(m.log_time, json.loads(m.data)) for _, _, m in reader.iter_messages(topics=[PREVIEW_TOPIC])]
+    assert [m["cycle"] for _, m in msgs] == list(range(0, 20000, 100))  # 20 Hz of the 2 kHz session
+    check = validator("mcap_preview.json")
+    for log_time, m in msgs:
+        check.validate(m)
+        row = rec[by_cycle[m["cycle"]]]
+        assert log_time == round(m["t_s"] * 1e9)
+        for k, v in m.items():
+            want = row[COL[k]]
+            assert (v is None and np.isnan(want)) or v == want, (m["cycle"], k, v, want)
+    # the project's readers take the rows from /records and leave /preview as the JSON it is
+    info = read_session_info(logs["columns"])
+    assert len(info.topics["/state"]) == 20000 and len(info.topics[PREVIEW_TOPIC]) == 200
+    assert not any(PREVIEW_TOPIC in t for t in read_session_info(logs["json"]).topics)  # JSON layout: none

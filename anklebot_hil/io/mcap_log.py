@@ -7,6 +7,9 @@ One file per session, ``<logdir>/<device_id>_<YYYYmmddTHHMMSSZ>.mcap`` (UTC at s
   message, lossless binary columns (read back with :func:`anklebot_hil.io.mcap_recover.load_records`);
 - ``/can/rx``, ``/can/tx``: raw frames queued by the loop via :meth:`CanFrameLog.log_can_frame`, one
   binary block per drain;
+- ``/preview``: every ``preview_every``-th cycle (default 100: 20 Hz at 2 kHz) as one JSON message
+  with a ``jsonschema`` schema (θ, θ_ref, τ_lc, τ_cmd, every estimate, true τ_a, mode, flags): the
+  one per-cycle topic Foxglove can decode and plot in a columnar log; the readers use ``/records``;
 - ``/safety``: one JSON message per change of (flags, severity);
 - ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`);
 - ``/command_audit``: every command the daemon's gate saw, with identity and outcome (io/command_gate.py;
@@ -53,11 +56,13 @@ from anklebot_hil.io.mcap_fast_add import AddMessage, fast_add_message
 from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
 from anklebot_hil.io.ports import AuditSource, FrameSource
 from anklebot_hil.io.streaming.fields import (
+    PREVIEW_TOPIC,
     TRUTH_FIELDS,
     columns_json,
     flag_names_of,
     mcap_row_topics,
     message_builder,
+    preview_fields,
     severity_name,
 )
 from anklebot_hil.io.streaming.schema import build_schemas
@@ -223,10 +228,15 @@ class McapLogger:
         fsync: bool = False,
         start_time: datetime | None = None,
         layout: str = "columns",
+        preview_every: int = 100,
     ) -> None:
         if layout not in ("columns", "json"):
             raise ValueError(f"layout must be 'columns' or 'json', got {layout!r}")
+        if preview_every < 0:
+            raise ValueError(f"preview_every must be >= 0 (0: no /preview), got {preview_every}")
         self.layout = layout
+        # the JSON layout's /state etc. are per-cycle JSON already: a preview only in the columnar one
+        self.preview_every = preview_every if layout == "columns" else 0
         missing = [k for k in REQUIRED_METADATA if k not in metadata]
         if missing:
             raise ValueError(f"session metadata lacks {missing} (use build_session_metadata)")
@@ -316,6 +326,10 @@ class McapLogger:
                 channel(topic, f"mcap_{topic.strip('/')}.json")
         else:
             columns_channel(RECORDS_TOPIC, "records", record_fields())
+        if self.preview_every:
+            channel(PREVIEW_TOPIC, "mcap_preview.json")
+            self._preview_fields = preview_fields()
+            self._builders[PREVIEW_TOPIC] = message_builder(self._preview_fields)
         channel("/safety", "safety.json")
         for topic in CAN_TOPICS.values():
             if self.layout == "json":
@@ -462,6 +476,8 @@ class McapLogger:
         cycles = np.nan_to_num(rows[:, _C_CYCLE]).astype(np.int64)
         if self.layout == "columns":
             self._write_blocks(rows, all_ns, cycles)
+            if self.preview_every:
+                self._write_preview(rows, all_ns, cycles)
         else:
             self._write_json_rows(rows, all_ns, cycles)
         self._write_safety(rows, cycles, t)
@@ -483,6 +499,23 @@ class McapLogger:
             )
             self.counts[RECORDS_TOPIC] += 1
             time.sleep(0)
+
+    def _write_preview(self, rows: np.ndarray, all_ns: np.ndarray, cycles: np.ndarray) -> None:
+        """``/preview``: the rows whose cycle is a multiple of ``preview_every``, one JSON message each."""
+        pick = np.flatnonzero(cycles % self.preview_every == 0)
+        if not len(pick):
+            return
+        cid, build, add = self._ch[PREVIEW_TOPIC], self._builders[PREVIEW_TOPIC], self._add_message
+        assert add is not None
+        sub = rows[pick]
+        for lt, c, vals in zip(
+            all_ns[pick].tolist(),
+            cycles[pick].tolist(),
+            zip(*columns_json(sub, self._preview_fields), strict=True),
+            strict=True,
+        ):
+            add(cid, lt, orjson.dumps(build(*vals)), lt, c & 0xFFFFFFFF)
+        self.counts[PREVIEW_TOPIC] += len(pick)
 
     def _write_json_rows(self, rows: np.ndarray, all_ns: np.ndarray, cycles: np.ndarray) -> None:
         """Legacy layout: one JSON message per cycle and row topic."""

@@ -53,6 +53,19 @@ def mcap_row_topics() -> dict[str, tuple[str, ...]]:
     return {"/state": (*_KEY, *(f for f in fields if f not in assigned)), **topics}
 
 
+#: The low-rate JSON preview of a columnar log, the one per-cycle topic Foxglove decodes there.
+PREVIEW_TOPIC = "/preview"
+
+
+def preview_fields() -> tuple[str, ...]:
+    """Fields of a ``/preview`` message: what a plot of the session needs (θ, θ_ref, the load cell,
+    the command, every estimate, the true active torque, mode, flags)."""
+    return (
+        *_KEY, "experiment", "user", "mode", "theta_rad", "theta_ref_rad", "tau_lc_nm", "tau_cmd_nm",
+        *estimate_fields(), "true_tau_a_nm", "flags", "severity",
+    )  # fmt: skip
+
+
 def message_builder(fields: tuple[str, ...]) -> Callable[..., dict[str, Any]]:
     """``build(v0, v1, ...) -> {fields[0]: v0, ...}`` (field order kept): one MCAP message per cycle
     and channel. A dict display generated once per channel, with the names as constants, costs a

@@ -19,7 +19,9 @@ from anklebot_hil.io.streaming.fields import (
     INT_FIELDS,
     SEVERITY_NAMES,
     estimates_batch_fields,
+    PREVIEW_TOPIC,
     mcap_row_topics,
+    preview_fields,
     state_batch_fields,
 )
 from anklebot_hil.loop.commands import reply_schema, request_schema
@@ -219,6 +221,12 @@ def build_schemas() -> dict[str, dict]:
     }
     for topic, fields in mcap_row_topics().items():
         out[f"mcap_{topic.strip('/')}.json"] = _mcap_row(topic, fields)
+    preview = _mcap_row(PREVIEW_TOPIC, preview_fields())
+    preview["title"] = (
+        f"anklebot-hil MCAP {PREVIEW_TOPIC} (every n-th cycle of a columnar log, for Foxglove's plots; "
+        "log_time = t_s in ns)"
+    )
+    out["mcap_preview.json"] = preview
     return out
 
 
