@@ -10,7 +10,7 @@ In a fresh directory, with every default a new user would get:
 4. ``export SESSION --format parquet`` and ``--format mat``; both read back equal to the MCAP
    (``load_records``: every record column bit for bit, NaN where missing).
 
-Prints each step's wall time and the host's load average before and after. Exit 1 if a step fails or
+Prints each step's wall and CPU time and the host's load average before and after. Exit 1 if a step fails or
 the identification takes 180 s or more. Run: ``python benchmarks/newcomer_run.py [--seed 9] [--keep DIR]``.
 """
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -37,11 +38,19 @@ BUDGET_S = 180.0
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 
 
+def _children_cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def step(name: str, args: list[str], cwd: Path) -> tuple[float, str]:
-    t0 = time.monotonic()
+    """Run one command; print its wall time and its CPU time (user + system, a figure the host's
+    load does not inflate the way it does the wall time)."""
+    t0, c0 = time.monotonic(), _children_cpu_s()
     res = subprocess.run([CLI, *args], cwd=cwd, capture_output=True, text=True)
-    dt = time.monotonic() - t0
-    print(f"{name}: {dt:.1f} s (exit {res.returncode}): anklebot-hil {' '.join(args)}", flush=True)
+    dt, cpu = time.monotonic() - t0, _children_cpu_s() - c0
+    print(f"{name}: {dt:.1f} s wall, {cpu:.1f} s CPU (exit {res.returncode}): anklebot-hil {' '.join(args)}",
+          flush=True)  # fmt: skip
     if res.returncode != 0:
         sys.exit(f"{name} failed:\n{res.stdout[-2000:]}\n{res.stderr[-2000:]}")
     return dt, res.stdout

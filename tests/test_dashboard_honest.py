@@ -93,7 +93,8 @@ def test_the_experiment_shown_follows_the_rows_not_a_status_that_says_none() -> 
     w.feed_status({"t_s": 0.99, "experiment": None, "running": False, "user": 1})
     panel = w.panel(alive=True)
     assert panel["experiment"] == 2 and panel["user"] == 5 and panel["mode"] == "resistive"
-    assert panel["view"]["experiment"].startswith("2 gait") and panel["view"]["experiment"].endswith("· user 5")
+    shown = panel["view"]["experiment"]
+    assert shown.startswith("2 gait") and shown.endswith("· user 5"), shown
     for b in range(2000, 2400, 100):
         w.feed("state", state_batch(b, 100, experiment=0))
     assert w.panel(alive=True)["view"]["experiment"] == "none"

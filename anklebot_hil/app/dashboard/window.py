@@ -91,6 +91,13 @@ def _num(v: Any, digits: int, unit: str = "") -> str:
     return f"{v:.{digits}f}{unit}"
 
 
+def _mode_name(code: int | None) -> str | None:
+    try:
+        return Mode(code).name.lower() if code is not None else None
+    except ValueError:
+        return None
+
+
 class StreamTiming:
     """Loop timing from the stream's per-cycle ``lateness_s`` / ``compute_s`` (every row of every
     ``state`` batch): lateness p99 and max over the last ``window_s``, overruns (lateness + compute
@@ -384,7 +391,7 @@ class Window:
             "running": st.get("running") if same else None,
             "experiment_t_s": st.get("experiment_t_s") if same else None,
             "user": self.user if self.user is not None else st.get("user"),
-            "mode": Mode(mode).name.lower() if mode in Mode._value2member_map_ else st.get("mode"),
+            "mode": _mode_name(mode) or st.get("mode"),
         }
 
     def view(self, alive: bool) -> dict[str, Any]:
@@ -392,7 +399,8 @@ class Window:
         h, tm, st = self.header(), self.timing(), self.status if self._status_current() else {}
         if h["experiment"]:
             state = "" if h["running"] is None else ("" if h["running"] else " (stopped)")
-            experiment = f"{h['experiment']} {h['experiment_name'] or ''} · user {h['user'] if h['user'] is not None else DASH}{state}"
+            user = h["user"] if h["user"] is not None else DASH
+            experiment = f"{h['experiment']} {h['experiment_name'] or ''} · user {user}{state}"
         else:
             experiment = "none"
         seg = DASH
@@ -402,6 +410,7 @@ class Window:
                 seg += f" (exp t {h['experiment_t_s']:.1f} s)"
         bus = st.get("bus_load")
         bus_frac = bus.get("fraction") if isinstance(bus, dict) else None
+        bus_pct = 100 * bus_frac if isinstance(bus_frac, int | float) else None
         src = {"status": "daemon status (session)", "stream": f"stream (last {self.window_s:g} s)"}
         return {
             "mode": h["mode"] or DASH,
@@ -413,7 +422,7 @@ class Window:
                 ["lateness max", _num(tm["lateness_max_us"], 0, " µs")],
                 ["overruns", _num(tm["overruns"], 0)],
                 ["stalls > 10 periods", _num(tm["stalls"], 0)],
-                ["CAN bus load", _num(100 * bus_frac if isinstance(bus_frac, int | float) else None, 0, " %")],
+                ["CAN bus load", _num(bus_pct, 0, " %")],
                 ["source", src.get(tm["source"] or "", DASH)],
             ],
         }

@@ -17,9 +17,9 @@ import jsonschema
 from anklebot_hil.device.resources import SCHEMA_DIR
 from anklebot_hil.io.streaming.fields import (
     INT_FIELDS,
+    PREVIEW_TOPIC,
     SEVERITY_NAMES,
     estimates_batch_fields,
-    PREVIEW_TOPIC,
     mcap_row_topics,
     preview_fields,
     state_batch_fields,
