@@ -154,6 +154,8 @@ def test_closed_file_is_indexed_typed_and_complete(tmp_path: Path, layout: str) 
     }
     assert topics["/operator"][0]["verb"] == "set_mode"
     info = read_session_info(path)  # the per-cycle messages, whatever the layout, with their schemas
+    if layout == "columns":  # plus its Foxglove preview: every 100th cycle (0, 100, ..., 2900)
+        expected["/preview"] = n // 100
     assert {t: len(m) for t, m in info.topics.items() if m} == expected
     for topic in expected:
         v = jsonschema.Draft202012Validator(info.schemas[topic])
@@ -163,7 +165,8 @@ def test_closed_file_is_indexed_typed_and_complete(tmp_path: Path, layout: str) 
 
 def check_columnar(reader: SeekingReader, counts: dict[str, int], n: int, n_truth: int) -> None:
     """A block of at most ROWS_PER_SLICE cycles per /records message, one CAN block per drain."""
-    assert set(counts) == {"/records", "/can/rx", "/can/tx", "/operator", "/safety"}
+    assert set(counts) == {"/records", "/preview", "/can/rx", "/can/tx", "/operator", "/safety"}
+    assert counts["/preview"] == n // 100
     assert n / ROWS_PER_SLICE <= counts["/records"] < n / 10
     assert counts["/can/rx"] < n / 10
     rows = 0
