@@ -3,8 +3,10 @@
 The column batches are split back into one message per cycle on ``/state``, ``/estimates``,
 ``/commands``, ``/timing`` and ``/truth`` (fields and JSON schemas exactly as
 :mod:`anklebot_hil.io.mcap_log` writes them), and the ``safety`` messages go to ``/safety``, so a
-Foxglove layout made for a recorded session works live. Every ``every``-th cycle is sent (default
-10: 200 Hz per topic at 2 kHz; ``--foxglove-every 1`` for all), the decimation the page uses too.
+Foxglove layout made for a recorded session works live. Every ``every``-th cycle the loop runs is sent
+(default 10: 200 Hz per topic while the loop holds 2 kHz, less when a loaded host makes it skip
+deadlines; ``--foxglove-every 1`` for all), the decimation the page uses too
+(``benchmarks/foxglove_rate.py`` measures it; docs/dashboard.md).
 Log time = the cycle's controller time, as in the MCAP.
 """
 
