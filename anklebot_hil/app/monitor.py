@@ -27,6 +27,7 @@ import orjson
 import zenoh
 
 from anklebot_hil.core.record import estimate_fields
+from anklebot_hil.observers.catalog import SUFFIX_REFERENCE
 from anklebot_hil.io.security.credentials import OBSERVER_USER, credentials_dir, role_zenoh_config
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.session import client_config, endpoint_listening, load_config
@@ -99,7 +100,8 @@ def open_session(login: Login) -> zenoh.Session:
 
 
 def _ref_of(est: str) -> str:
-    return "tau_lc_nm" if est.endswith("_int_nm") else "true_tau_a_nm"
+    """The reference column of an estimate column (``est_gmo_int_nm`` -> ``tau_lc_nm``)."""
+    return SUFFIX_REFERENCE.get(est.removesuffix("_nm").rsplit("_", 1)[-1], "tau_lc_nm")
 
 
 def _f(v: Any) -> float:

@@ -17,6 +17,7 @@ import can
 import numpy as np
 
 from anklebot_hil.core.record import RecordRing, RingReader, n_fields
+from anklebot_hil.observers.catalog import Catalog, use
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.evaluation.streaming_summary import StreamingSummary, SummaryFigures
@@ -171,8 +172,12 @@ def run_emulated(
     keep_records: bool = True,
     plant_seed: int | None = None,
     split_cpus: bool = True,
+    catalog: Catalog | None = None,
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
+
+    ``catalog``: the observer catalog the daemon runs (default: the one in force; with ``outputs``,
+    pass the same one to them); put in force before the ring is sized.
 
     With ``keep_records=False`` (demo) the summary's figures come from a :class:`StreamingSummary` fed
     as the records are read, no record is held and memory stays flat whatever the session length
@@ -216,6 +221,8 @@ def run_emulated(
         raise ValueError(
             "the CANopen profile runs lockstep only (the realtime demo emulates the dbc firmware)"
         )
+    if catalog is not None:
+        use(catalog)
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     fw: Firmware | EmulatorProcess | CanopenEmulator
     d_bus: can.BusABC

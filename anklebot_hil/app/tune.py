@@ -60,7 +60,7 @@ def tunable() -> dict[str, dict[str, str]]:
     """Instance -> operator parameter -> field, for the instances scored against the load cell."""
     from anklebot_hil.observers import bank
 
-    return {i.name: dict(i.algorithm.params) for i in bank.instances() if i.reference == "tau_lc_nm"}
+    return {i.name: dict(i.spec.params) for i in bank.instances() if i.reference == "tau_lc_nm"}
 
 
 def parse_params(names: Sequence[str]) -> list[Param]:
@@ -76,7 +76,7 @@ def parse_params(names: Sequence[str]) -> list[Param]:
             known = ", ".join(f"{i}.{p}" for i, ps in table.items() for p in ps)
             raise TuneError(f"--param {name!r}: not a tunable parameter (tunable: {known})")
         fld = table[inst][param]
-        lo, hi = bank.field_bounds(bank.instance(inst).algorithm.params_model, fld)
+        lo, hi = bank.field_bounds(bank.instance(inst).spec.params_model, fld)
         out.append(Param(inst, param, fld, lo, hi))
     return out
 

@@ -13,11 +13,8 @@ import threading
 
 import numpy as np
 
-#: Column names (units in the names). Order is the on-the-wire / on-disk order; append only.
-#: The ``est_*`` columns are the observer bank's built-in instances
-#: (:mod:`anklebot_hil.observers.bank`, which checks them at import); observers registered later
-#: get their columns appended at the end (:func:`append_fields`), so no existing column moves.
-BASE_FIELDS: tuple[str, ...] = (
+#: The columns that are not observer estimates, before the paper's estimates (units in the names).
+HEAD_FIELDS: tuple[str, ...] = (
     "cycle",
     "t_s",  # controller time since start (simulated in lockstep, monotonic in realtime)
     "experiment",
@@ -34,12 +31,9 @@ BASE_FIELDS: tuple[str, ...] = (
     "motor_enabled",
     "kv_nm_per_rad",
     "bv_nms_per_rad",
-    "est_gmo_int_nm",
-    "est_kf_int_nm",
-    "est_kfm_int_nm",
-    "est_gmo_act_nm",
-    "est_kf_act_nm",
-    "est_kfm_act_nm",
+)
+#: The columns between the paper's estimates and the other observers' ones.
+MIDDLE_FIELDS: tuple[str, ...] = (
     "true_theta_rad",  # emulator ground truth (NaN on a real robot)
     "true_dtheta_rad_s",
     "true_tau_int_nm",
@@ -52,58 +46,58 @@ BASE_FIELDS: tuple[str, ...] = (
     "seq_cmd",
     "lateness_s",
     "compute_s",
-    # the stick-aware KF (observer bank built-in, not in the paper), appended after the paper's six
-    "est_sakf_int_nm",
-    "est_sakf_act_nm",
 )
-#: Columns appended after :data:`BASE_FIELDS` (registered observers' estimates), in order.
-_extra: list[str] = []
-#: Column name -> index. Updated in place by :func:`append_fields` (existing indices never change).
+
+
+def layout(paper: tuple[str, ...] | list[str], others: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """A record layout: on-the-wire / on-disk column order, with the paper's estimate columns in the
+    middle and the other observers' after ``compute_s`` (the observer catalog's
+    :meth:`~anklebot_hil.observers.catalog.Catalog.record_fields`)."""
+    return (*HEAD_FIELDS, *paper, *MIDDLE_FIELDS, *others)
+
+
+#: The default observer catalog's layout (``observers.catalog.DEFAULT.record_fields()``, which a
+#: test holds equal), in force until a catalog is put in force (:func:`adopt_fields`).
+BASE_FIELDS: tuple[str, ...] = layout(
+    ("est_gmo_int_nm", "est_kf_int_nm", "est_kfm_int_nm", "est_gmo_act_nm", "est_kf_act_nm", "est_kfm_act_nm"),
+    ("est_sakf_int_nm", "est_sakf_act_nm"),
+)
+#: The layout in force in this process.
+_fields: list[tuple[str, ...]] = [BASE_FIELDS]
+#: Column name -> index in the layout in force. Updated in place by :func:`adopt_fields`, so that a
+#: module's ``from record import COL`` sees it; the non-estimate columns never move.
 COL: dict[str, int] = {name: i for i, name in enumerate(BASE_FIELDS)}
 
 
 def record_fields() -> tuple[str, ...]:
-    """All columns in force, in record order (:data:`BASE_FIELDS` + appended ones)."""
-    return BASE_FIELDS + tuple(_extra)
+    """All columns in force, in record order."""
+    return _fields[0]
 
 
 def n_fields() -> int:
     """Width of a record row."""
-    return len(BASE_FIELDS) + len(_extra)
+    return len(_fields[0])
 
 
 def estimate_fields() -> tuple[str, ...]:
-    """The ``est_*`` columns in record order (the observer bank's instances)."""
+    """The ``est_*`` columns in record order (the observer catalog's instances)."""
     return tuple(f for f in record_fields() if f.startswith("est_"))
 
 
-def append_fields(names: tuple[str, ...] | list[str]) -> None:
-    """Append columns at the end of the record (observer registration). Build rings afterwards."""
-    for name in names:
-        if name in COL:
-            raise ValueError(f"record column {name!r} exists already")
-    for name in names:
-        COL[name] = n_fields()
-        _extra.append(name)
-
-
-def remove_fields(names: tuple[str, ...] | list[str]) -> None:
-    """Undo :func:`append_fields` for the last appended ``names`` (tests that register temporarily)."""
-    if list(names) != _extra[len(_extra) - len(names) :]:
-        raise ValueError(f"only the last appended columns can be removed, not {list(names)}")
-    for name in names:
-        _extra.remove(name)
-        del COL[name]
-
-
 def adopt_fields(fields: tuple[str, ...] | list[str]) -> None:
-    """Make this process's layout equal ``fields`` (the I/O child process adopts its parent's)."""
+    """Put the layout ``fields`` in force (the observer catalog's, or the I/O child's parent's).
+
+    Build rings and loggers afterwards. Refused if a non-estimate column would move (modules index
+    those once) or a column repeats."""
     fields = tuple(fields)
-    if fields[: len(BASE_FIELDS)] != BASE_FIELDS:
-        raise ValueError("record layout does not start with BASE_FIELDS")
-    if fields != record_fields():
-        remove_fields(list(_extra))
-        append_fields(fields[len(BASE_FIELDS) :])
+    if len(set(fields)) != len(fields):
+        raise ValueError(f"record layout repeats a column: {fields}")
+    moved = [f for f in BASE_FIELDS if not f.startswith("est_") and (f not in fields or fields.index(f) != COL[f])]
+    if moved:
+        raise ValueError(f"record layout moves the columns {', '.join(moved)} (estimates only may change)")
+    _fields[0] = fields
+    COL.clear()
+    COL.update({name: i for i, name in enumerate(fields)})
 
 
 def records_digest(records: np.ndarray) -> str:

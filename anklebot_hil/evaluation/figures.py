@@ -26,16 +26,12 @@ from .stats import MODES, clean_observations, estimators  # noqa: E402
 
 MAX_PLOT_POINTS = 4000
 DPI = 110
-#: Paper colours: KF red, GMO green, KF-M purple (Fig. 5 caption); registered observers cycle these.
-EST_COLORS = {"KF": "tab:red", "GMO": "tab:green", "KF-M": "tab:purple"}
-_MORE_COLORS = ("tab:blue", "tab:orange", "tab:brown", "tab:pink", "tab:olive")
-
-
 def est_color(display: str) -> str:
-    if display in EST_COLORS:
-        return EST_COLORS[display]
-    extra = [d for d in estimators() if d not in EST_COLORS]
-    return _MORE_COLORS[extra.index(display) % len(_MORE_COLORS)] if display in extra else "tab:gray"
+    """The observer's colour, declared in the observer catalog (the paper's Fig. 5: KF red, GMO
+    green, KF-M purple); grey for a name the catalog does not know."""
+    from anklebot_hil.observers.catalog import current
+
+    return current().colours().get(display, "tab:gray")
 
 
 def est_columns() -> dict[str, str]:

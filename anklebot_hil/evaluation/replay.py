@@ -44,6 +44,7 @@ from anklebot_hil.observers import (
     bank,
 )
 from anklebot_hil.observers.base import RETIRED_PARAMS
+from anklebot_hil.observers.catalog import Catalog, use
 
 
 class ReplayError(ValueError):
@@ -335,9 +336,13 @@ def load_replay(
     sets: Iterable[str] = (),
     profile: Profile | None = None,
     on_read: Callable[[int, int], None] | None = None,
+    catalog: Catalog | None = None,
 ) -> tuple[np.ndarray, ReplaySetup, dict[str, str], str | None]:
     """A session's records (damaged ids repaired), its :class:`ReplaySetup` (``sets`` applied, the
-    logged changes), metadata and damage note; :class:`ReplayError` naming ``path`` if unusable."""
+    logged changes), metadata and damage note; :class:`ReplayError` naming ``path`` if unusable.
+    ``catalog``: the observer catalog the session ran (default: the one in force), put in force."""
+    if catalog is not None:
+        use(catalog)
     path = Path(path)
     try:  # a damaged or foreign file: one line naming it and what is wrong (issue #16)
         info = read_session_info(path, topics={"/operator"})
@@ -374,12 +379,14 @@ def replay_file(
     sets: Iterable[str] = (),
     profile: Profile | None = None,
     progress: Callable[[str, float], None] | None = None,
+    catalog: Catalog | None = None,
 ) -> ReplayResult:
     """Load ``path``, re-run the observers (with ``sets`` overrides), return records before/after.
-    ``progress(stage, fraction)``: stage ``read`` (bytes of the file) then ``replay`` (cycles)."""
+    ``progress(stage, fraction)``: stage ``read`` (bytes of the file) then ``replay`` (cycles);
+    ``catalog`` as :func:`load_replay`."""
     sets = list(sets)
     on_read = None if progress is None else (lambda done, size: progress("read", done / max(size, 1)))
-    records, setup, md, note = load_replay(path, sets, profile, on_read)
+    records, setup, md, note = load_replay(path, sets, profile, on_read, catalog)
     cols = [COL[c] for c in bank.columns()]
     recorded = records[:, cols].copy()
     on_step = None if progress is None else (lambda f: progress("replay", f))

@@ -35,31 +35,33 @@ def estimators() -> tuple[str, ...]:
     return bank.display_names()
 
 
-#: The paper's three observers: its claims (rankings, RM-ANOVA, Kruskal-Wallis on three groups) are
-#: tested among these; other bank observers (the SAKF) get their own comparison with all groups.
-PAPER_ESTIMATORS: tuple[str, ...] = ("KF", "GMO", "KF-M")
-
-
 def paper_estimators() -> tuple[str, ...]:
-    """The paper's estimators among :func:`estimators`, in report order."""
-    return tuple(e for e in estimators() if e in PAPER_ESTIMATORS)
+    """The paper's estimators (the observer catalog's ``paper`` ones), in report order: its claims
+    (rankings, RM-ANOVA, Kruskal-Wallis on three groups) are tested among these; the others get
+    their own comparison with all groups."""
+    from anklebot_hil.observers.catalog import current
+
+    return current().paper_displays()
 
 
 def extra_estimators() -> tuple[str, ...]:
     """The bank's estimators that are not in the paper (``("SAKF",)``), in report order."""
-    return tuple(e for e in estimators() if e not in PAPER_ESTIMATORS)
+    return tuple(e for e in estimators() if e not in paper_estimators())
 
 
 def _tested(sub: pd.DataFrame) -> tuple[str, ...]:
     """The estimators to test: the paper's always (its claims name them), the others if in ``sub``."""
     have = set(sub["estimator"])
-    return tuple(e for e in estimators() if e in PAPER_ESTIMATORS or e in have)
+    return tuple(e for e in estimators() if e in paper_estimators() or e in have)
 
 
 def __getattr__(name: str) -> object:
-    """``ESTIMATORS``: :func:`estimators` at the time of the lookup."""
+    """``ESTIMATORS``, ``PAPER_ESTIMATORS``: :func:`estimators`, :func:`paper_estimators` at the time
+    of the lookup."""
     if name == "ESTIMATORS":
         return estimators()
+    if name == "PAPER_ESTIMATORS":
+        return paper_estimators()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
@@ -342,7 +344,7 @@ def rm_anova_mode(df: pd.DataFrame, model: str) -> RMAnovaResult:
     statsmodels ``AnovaRM(depvar="nrmse", subject="user", within=["mode", "estimator"])``; the
     paper reports the mode main effect (F = 20.135) and the mode × estimator interaction
     (F = 2.3032). Duplicate cells are averaged; users without the full 3 × 3 design are dropped.
-    The paper's three estimators only (:data:`PAPER_ESTIMATORS`), as its design.
+    The paper's three estimators only (:func:`paper_estimators`), as its design.
     """
     from statsmodels.stats.anova import AnovaRM
 

@@ -37,17 +37,12 @@ from anklebot_hil.io.heap import TRIM_PERIOD_S, fix_mmap_threshold, trim_heap
 from anklebot_hil.io.shm import SharedCanLog, SharedClaimTable, SharedRecordRing
 from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
+from anklebot_hil.observers.catalog import Catalog, current, use
 
 _CTX = mp.get_context("spawn")  # never fork a process that runs zenoh / python-can threads
 #: Bound on the wait for the child to finish the MCAP file at shutdown (s); systemd's
 #: TimeoutStopSec=10s covers the shutdown ramp (0.5 s) plus this.
 CLOSE_TIMEOUT_S = 8.0
-
-
-def _registered_observers() -> list:
-    from anklebot_hil.observers import bank
-
-    return bank.export()
 
 
 class _AuditSink:
@@ -79,10 +74,10 @@ def _child(
     claims_name: str = "",
     claims_slots: int = 0,
 ) -> None:
-    if observers:  # observers registered in the parent: the same record layout, names and bounds
-        from anklebot_hil.observers import bank
+    if observers is not None:  # the parent's observer catalog: the same record layout, names and bounds
+        from anklebot_hil.observers.catalog import Catalog, use
 
-        bank.adopt(observers)
+        use(Catalog.from_export(observers))
     # SIGTERM/SIGINT to the process group (systemd, Ctrl-C, `timeout`) reach us too: ignored, the
     # parent stops us in order through ``stop`` once its loop has ramped down. Never set a
     # multiprocessing primitive from a signal handler (issue #16: it deadlocked on the Event's lock).
@@ -236,9 +231,13 @@ class IOProcess:
         flag_names: dict[int, str] | None = None,
         ring_capacity: int = 1 << 16,
         can_capacity: int = 1 << 18,
+        catalog: Catalog | None = None,
     ) -> None:
         """``log``: {dir, device_id, metadata}; ``zenoh``: {device_id, config, batch_s}; either may be
-        None."""
+        None. ``catalog``: the observer catalog of the daemon (default: the one in force), put in
+        force here before the ring is sized and passed to the child as plain data."""
+        if catalog is not None:
+            use(catalog)
         self.ring = SharedRecordRing(ring_capacity)
         self.can = SharedCanLog(can_capacity) if log is not None else None
         self._stop = _CTX.Event()
@@ -279,7 +278,7 @@ class IOProcess:
                 self._status,
                 self._cmd,
                 self._cmd_reply,
-                _registered_observers(),
+                current().export(),
                 self._cmd_stop,
                 self.log_health,
                 self.claims.name if self.claims is not None else "",

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from anklebot_hil.core.record import RecordRing
 from anklebot_hil.loop.commands import CommandInbox
+from anklebot_hil.observers.catalog import Catalog
 from anklebot_hil.safety import MASK_NAMES
 
 
@@ -30,8 +31,10 @@ class Outputs:
         ring_capacity: int = 1 << 16,
         startup_grace_s: float = 1.5,
         log_layout: str = "columns",
+        catalog: Catalog | None = None,
     ) -> None:
-        """``log_layout``: the MCAP layout (``"columns"``; ``"json"``: the older per-cycle layout)."""
+        """``log_layout``: the MCAP layout (``"columns"``; ``"json"``: the older per-cycle layout);
+        ``catalog``: the daemon's observer catalog (default: the one in force)."""
         self.device_id = device_id
         self.inbox: CommandInbox | None = CommandInbox() if zenoh else None
         self.io = None
@@ -56,6 +59,7 @@ class Outputs:
                 else None,
                 flag_names=MASK_NAMES,
                 ring_capacity=ring_capacity,
+                catalog=catalog,
             )
             self.io.start()  # the child imports and opens Zenoh while the daemon is being built
             self.ring: RecordRing = self.io.ring

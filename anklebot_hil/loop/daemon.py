@@ -39,6 +39,7 @@ from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import CommandInbox, reply
 from anklebot_hil.observers import ObserverParams, bank
+from anklebot_hil.observers.catalog import Catalog, current, use
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor
 
 __all__ = ["CAN_ERR_BUSOFF", "CAN_ERR_RESTARTED", "SENSORS", "UPTIME_WRAP_S", "Daemon", "FrameCounters"]
@@ -109,8 +110,12 @@ class Daemon:
         inbox: CommandInbox | None = None,
         command_source: CommandSource | None = None,
         hardware: Hardware | None = None,
+        catalog: Catalog | None = None,
     ) -> None:
         self.profile = profile
+        # the observer catalog: which observers run, the record layout (in force before the ring)
+        self.catalog = catalog or current()
+        use(self.catalog)
         self.command_source = command_source
         self.bus = bus
         self.sim_link = sim_link if sim_bus is None else None
@@ -157,7 +162,7 @@ class Daemon:
         self._staging_failed = 0  # failures since the last cycle (SafetyInput.staging_failures)
         self.log_health: Any = None  # Outputs.attach: shared int, 1 = the MCAP log cannot be written
         self.staging_last_error: str | None = None
-        self._row = record_row(self.ring.buf.shape[1])
+        self._row = record_row(self.ring.buf.shape[1], self.catalog)
         # experiment
         self.experiment: Experiment | None = None
         self.user = user
@@ -196,7 +201,9 @@ class Daemon:
         def build() -> Callable[[], None]:
             trajectory = exp.make_trajectory(self._ramp_s)
             mode0 = exp.segments[0].mode
-            observers = bank.build(self.profile, user, mode0, trajectory.omegas, self.ts, self.obs_params)
+            observers = bank.build(
+                self.profile, user, mode0, trajectory.omegas, self.ts, self.obs_params, self.catalog
+            )
 
             def apply() -> None:
                 self.experiment = exp
@@ -253,8 +260,8 @@ class Daemon:
     def set_observer_param(self, observer: str, param: str, value: float) -> tuple[bool, str]:
         """Change one observer's parameter; gains are recomputed off the loop, then swapped in."""
         try:
-            idx = bank.names().index(observer)
-            field_name = bank.param_field(observer, param)
+            idx = self.catalog.names().index(observer)
+            field_name = self.catalog.param_field(observer, param)
         except (ValueError, KeyError):
             return False, f"unknown observer parameter {observer}.{param}"
         if self._staged is not None:
@@ -519,13 +526,13 @@ class Daemon:
             self.sim_link.display(theta_ref, int(mode))
 
 
-def record_row(width: int) -> struct.Struct:
+def record_row(width: int, catalog: Catalog) -> struct.Struct:
     """The packer of one record row (float64 x ``width``), after checking the layout it assumes: the
-    bank's estimates are the paper's six in RECORD_FIELDS' middle, then every column after
-    ``compute_s`` (the SAKF's and any registered observer's, in bank order)."""
-    cols = [COL[c] for c in bank.columns()]
+    catalog's estimates are the paper's in RECORD_FIELDS' middle (six: three observers on two
+    models), then every column after ``compute_s`` (the other observers', in catalog order)."""
+    cols = [COL[c] for c in catalog.columns()]
     head = COL["compute_s"] + 1
-    paper = list(range(COL["est_gmo_int_nm"], COL["est_kfm_act_nm"] + 1))
-    if cols[:6] != paper or cols[6:] != list(range(head, width)):
+    paper = list(range(COL["bv_nms_per_rad"] + 1, COL["true_theta_rad"]))
+    if len(paper) != 6 or cols[:6] != paper or cols[6:] != list(range(head, width)):
         raise RuntimeError(f"record layout {cols} (width {width}) is not the one Daemon.cycle packs")
     return struct.Struct(f"={width}d")

@@ -2,7 +2,9 @@
 
 Pure: fed decoded Zenoh messages (state / estimates column batches, ``status`` replies), it knows
 nothing of Zenoh or HTTP. Estimator columns are discovered from the batch field names
-(``est_<observer>_<model>_nm``), so observers added later show up without code changes.
+(``est_<observer>_<model>_nm``), so observers added later show up without code changes; their labels
+come from the observer catalog in force (``"KF-M (int)"``; a column it does not know is labelled
+from its name).
 
 NRMSE is Eq. 16 (:func:`anklebot_hil.evaluation.metrics.nrmse`) over the last ``window_s`` of the
 decimated samples: interaction-model estimates against the load cell (``tau_lc_nm``), active-model
@@ -23,13 +25,13 @@ from typing import Any
 import numpy as np
 
 from anklebot_hil.evaluation.metrics import nrmse
+from anklebot_hil.observers.catalog import SUFFIX_REFERENCE, current
 from anklebot_hil.safety.flags import FLAGS, LATCH_MASK
 
 _EST = re.compile(r"^est_(?P<obs>.+?)_(?P<model>[a-z]+)_nm$")
 #: State columns plotted (besides the estimates and their references).
 PLOT_STATE = ("theta_rad", "theta_ref_rad", "tau_cmd_nm")
 PLOT_REFS = ("tau_lc_nm", "true_tau_a_nm")
-MODEL_REFERENCE = {"int": "tau_lc_nm", "act": "true_tau_a_nm"}
 
 
 @dataclass(frozen=True)
@@ -37,23 +39,21 @@ class Estimator:
     column: str  # est_gmo_int_nm
     observer: str  # gmo
     model: str  # int | act | ...
-
-    @property
-    def label(self) -> str:
-        return f"{self.observer.upper().replace('KFM', 'KF-M')} ({self.model})"
+    label: str  # "GMO (int)"
 
     @property
     def reference(self) -> str:
-        return MODEL_REFERENCE.get(self.model, "tau_lc_nm")
+        return SUFFIX_REFERENCE.get(self.model, "tau_lc_nm")
 
 
 def estimators_of(fields: list[str] | tuple[str, ...]) -> list[Estimator]:
     """Estimator columns among ``fields``, in their order (``est_<observer>_<model>_nm``)."""
+    labels = current().labels()
     out = []
     for f in fields:
         m = _EST.match(f)
         if m:
-            out.append(Estimator(f, m["obs"], m["model"]))
+            out.append(Estimator(f, m["obs"], m["model"], labels.get(f, f"{m['obs'].upper()} ({m['model']})")))
     return out
 
 
