@@ -86,7 +86,12 @@ def test_default_catalog_is_the_paper_three_and_the_sakf() -> None:
     assert DEFAULT.display_names() == ("KF", "GMO", "KF-M", "SAKF")
     assert DEFAULT.paper_displays() == ("KF", "GMO", "KF-M") == stats.paper_estimators()
     assert DEFAULT.record_fields() == BASE_FIELDS == record_fields()  # the default layout, unchanged
-    assert DEFAULT.colours() == {"GMO": "tab:green", "KF": "tab:red", "KF-M": "tab:purple", "SAKF": "tab:blue"}
+    assert DEFAULT.colours() == {
+        "GMO": "tab:green",
+        "KF": "tab:red",
+        "KF-M": "tab:purple",
+        "SAKF": "tab:blue",
+    }
     assert DEFAULT.labels()["est_kfm_act_nm"] == "KF-M (act)"
     # the fifth observer's catalog: its columns after the SAKF's, nothing before them moved
     assert CATALOG.record_fields() == (*BASE_FIELDS, *COLS)

@@ -27,11 +27,11 @@ import orjson
 import zenoh
 
 from anklebot_hil.core.record import estimate_fields
-from anklebot_hil.observers.catalog import SUFFIX_REFERENCE
 from anklebot_hil.io.security.credentials import OBSERVER_USER, credentials_dir, role_zenoh_config
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.session import client_config, endpoint_listening, load_config
 from anklebot_hil.loop.signals import StopFlag, install_stop_handlers
+from anklebot_hil.observers.catalog import SUFFIX_REFERENCE
 
 WINDOW_S = 1.0
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"

@@ -17,7 +17,6 @@ import can
 import numpy as np
 
 from anklebot_hil.core.record import RecordRing, RingReader, n_fields
-from anklebot_hil.observers.catalog import Catalog, use
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.evaluation.streaming_summary import StreamingSummary, SummaryFigures
@@ -26,6 +25,7 @@ from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon, SimLink
 from anklebot_hil.loop.driver import drive
+from anklebot_hil.observers.catalog import Catalog, use
 
 if TYPE_CHECKING:
     from anklebot_hil.app.emulator_process import EmulatorProcess

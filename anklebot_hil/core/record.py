@@ -59,7 +59,14 @@ def layout(paper: tuple[str, ...] | list[str], others: tuple[str, ...] | list[st
 #: The default observer catalog's layout (``observers.catalog.DEFAULT.record_fields()``, which a
 #: test holds equal), in force until a catalog is put in force (:func:`adopt_fields`).
 BASE_FIELDS: tuple[str, ...] = layout(
-    ("est_gmo_int_nm", "est_kf_int_nm", "est_kfm_int_nm", "est_gmo_act_nm", "est_kf_act_nm", "est_kfm_act_nm"),
+    (
+        "est_gmo_int_nm",
+        "est_kf_int_nm",
+        "est_kfm_int_nm",
+        "est_gmo_act_nm",
+        "est_kf_act_nm",
+        "est_kfm_act_nm",
+    ),
     ("est_sakf_int_nm", "est_sakf_act_nm"),
 )
 #: The layout in force in this process.
@@ -92,7 +99,9 @@ def adopt_fields(fields: tuple[str, ...] | list[str]) -> None:
     fields = tuple(fields)
     if len(set(fields)) != len(fields):
         raise ValueError(f"record layout repeats a column: {fields}")
-    moved = [f for f in BASE_FIELDS if not f.startswith("est_") and (f not in fields or fields.index(f) != COL[f])]
+    moved = [
+        f for f in BASE_FIELDS if not f.startswith("est_") and (f not in fields or fields.index(f) != COL[f])
+    ]
     if moved:
         raise ValueError(f"record layout moves the columns {', '.join(moved)} (estimates only may change)")
     _fields[0] = fields

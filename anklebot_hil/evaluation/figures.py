@@ -26,6 +26,8 @@ from .stats import MODES, clean_observations, estimators  # noqa: E402
 
 MAX_PLOT_POINTS = 4000
 DPI = 110
+
+
 def est_color(display: str) -> str:
     """The observer's colour, declared in the observer catalog (the paper's Fig. 5: KF red, GMO
     green, KF-M purple); grey for a name the catalog does not know."""

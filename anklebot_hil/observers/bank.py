@@ -191,7 +191,10 @@ def build(
         else:
             o = spec.factory(m_act, p, ts, omegas, extra)
         if o.reads_reference != spec.reads_reference:
-            raise ValueError(f"{inst.name}: reads_reference is {o.reads_reference}, its catalog entry {spec.reads_reference}")
+            raise ValueError(
+                f"{inst.name}: reads_reference is {o.reads_reference}, its catalog entry says "
+                f"{spec.reads_reference}"
+            )
         obs.append(o)
     out = ObserverSet(obs, active)
     out.set_mode(Mode(mode))  # the user-following interaction instances take the user's model

@@ -256,14 +256,23 @@ class Catalog:
                 raise RuntimeError(f"observer {_n!r} came from another process and cannot be built here")
 
             fields: dict[str, Any] = {
-                d["params"][p]: (float, Field(default=lo, ge=lo, le=hi)) for p, (lo, hi) in d["bounds"].items()
+                d["params"][p]: (float, Field(default=lo, ge=lo, le=hi))
+                for p, (lo, hi) in d["bounds"].items()
             }
             specs.append(
                 ObserverSpec(
-                    d["name"], d["display"], unbuildable, d["params"], create_model(f"{d['name']}_params", **fields),
-                    tuple(d["kinds"]), d["paper"], d["reads_reference"], d["colour"], d["rank"],
+                    name=d["name"],
+                    display=d["display"],
+                    factory=unbuildable,
+                    params=d["params"],
+                    params_model=create_model(f"{d['name']}_params", **fields),
+                    kinds=tuple(d["kinds"]),
+                    paper=d["paper"],
+                    reads_reference=d["reads_reference"],
+                    colour=d["colour"],
+                    rank=d["rank"],
                 )
-            )  # fmt: skip
+            )
         return cls(tuple(specs))
 
 
@@ -289,25 +298,49 @@ def _sakf_factory(
 
 #: the paper's three (colours of its Fig. 5 caption: KF red, GMO green, KF-M purple)
 GMO_SPEC = ObserverSpec(
-    "gmo", "GMO", class_factory(GMO), {"K_I": "gmo_k_i"}, paper=True, colour="tab:green", rank=1
+    name="gmo",
+    display="GMO",
+    factory=class_factory(GMO),
+    params={"K_I": "gmo_k_i"},
+    paper=True,
+    colour="tab:green",
+    rank=1,
 )
 KF_SPEC = ObserverSpec(
-    "kf", "KF", _kf_factory, {"q": "kf_q", "r": "kf_r"}, paper=True, colour="tab:red", rank=0
+    name="kf",
+    display="KF",
+    factory=_kf_factory,
+    params={"q": "kf_q", "r": "kf_r"},
+    paper=True,
+    colour="tab:red",
+    rank=0,
 )
 KFM_SPEC = ObserverSpec(
-    "kfm", "KF-M", class_factory(KFMomentum), {"q": "kfm_q", "r": "kfm_r"}, paper=True, colour="tab:purple", rank=2
+    name="kfm",
+    display="KF-M",
+    factory=class_factory(KFMomentum),
+    params={"q": "kfm_q", "r": "kfm_r"},
+    paper=True,
+    colour="tab:purple",
+    rank=2,
 )
 #: the stick-aware KF (issue #14, not in the paper; ``set_observer_param sakf_int q 1e-3``)
 SAKF_SPEC = ObserverSpec(
-    "sakf",
-    "SAKF",
-    _sakf_factory,
-    {"q": "sakf_q", "r": "sakf_r", "hold_s": "sakf_hold_s", "friction_s": "sakf_friction_s", "follow_s": "sakf_follow_s"},
+    name="sakf",
+    display="SAKF",
+    factory=_sakf_factory,
+    params={
+        "q": "sakf_q",
+        "r": "sakf_r",
+        "hold_s": "sakf_hold_s",
+        "friction_s": "sakf_friction_s",
+        "follow_s": "sakf_follow_s",
+    },
     reads_reference=True,
     colour="tab:blue",
     rank=3,
     user_models=True,
-)  # fmt: skip
+)
 
 #: The built-in catalog: the paper's GMO, KF, KF-M and the SAKF.
 DEFAULT = Catalog((GMO_SPEC, KF_SPEC, KFM_SPEC, SAKF_SPEC))

@@ -53,7 +53,9 @@ def estimators_of(fields: list[str] | tuple[str, ...]) -> list[Estimator]:
     for f in fields:
         m = _EST.match(f)
         if m:
-            out.append(Estimator(f, m["obs"], m["model"], labels.get(f, f"{m['obs'].upper()} ({m['model']})")))
+            out.append(
+                Estimator(f, m["obs"], m["model"], labels.get(f, f"{m['obs'].upper()} ({m['model']})"))
+            )
     return out
 
 
