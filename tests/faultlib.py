@@ -60,11 +60,12 @@ _OBS_CACHE: dict[tuple, list] = {}
 _BUILD = bank.build
 
 
-def _cached_observers(profile, user_id, mode, omegas, ts, params=None):  # noqa: ANN001, ANN202
+def _cached_observers(profile, user_id, mode, omegas, ts, params=None, catalog=None):  # noqa: ANN001, ANN202
     """Memoised :func:`bank.build` (the DAREs cost ~0.2-1 s per daemon): a deep copy per daemon."""
-    key = (id(profile), user_id, int(mode), tuple(omegas), ts, params.model_dump_json() if params else "")
+    p = params.model_dump_json() if params else ""
+    key = (id(profile), user_id, int(mode), tuple(omegas), ts, p, id(catalog))
     if key not in _OBS_CACHE:
-        _OBS_CACHE[key] = _BUILD(profile, user_id, mode, omegas, ts, params)
+        _OBS_CACHE[key] = _BUILD(profile, user_id, mode, omegas, ts, params, catalog)
     return copy.deepcopy(_OBS_CACHE[key])
 
 

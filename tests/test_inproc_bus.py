@@ -111,12 +111,11 @@ def test_the_packed_record_row_holds_every_column_where_record_fields_says():
         assert np.isfinite(rec[:, COL[c]]).all() and np.ptp(rec[:, COL[c]]) > 0, c
 
 
-def test_record_row_refuses_a_layout_it_does_not_pack(monkeypatch):
+def test_record_row_refuses_a_layout_it_does_not_pack():
     from anklebot_hil.core.record import RECORD_FIELDS
     from anklebot_hil.loop.daemon import record_row
-    from anklebot_hil.observers import bank
+    from anklebot_hil.observers.catalog import DEFAULT, Catalog
 
-    cols = bank.columns()
-    monkeypatch.setattr(bank, "columns", lambda: (cols[1], cols[0], *cols[2:]))
-    with pytest.raises(RuntimeError, match="layout"):
-        record_row(len(RECORD_FIELDS))
+    gmo, kf, *rest = DEFAULT.specs
+    with pytest.raises(RuntimeError, match="layout"):  # GMO and KF swapped: not the layout in force
+        record_row(len(RECORD_FIELDS), Catalog((kf, gmo, *rest)))

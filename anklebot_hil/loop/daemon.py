@@ -526,11 +526,11 @@ class Daemon:
             self.sim_link.display(theta_ref, int(mode))
 
 
-def record_row(width: int, catalog: Catalog) -> struct.Struct:
+def record_row(width: int, catalog: Catalog | None = None) -> struct.Struct:
     """The packer of one record row (float64 x ``width``), after checking the layout it assumes: the
     catalog's estimates are the paper's in RECORD_FIELDS' middle (six: three observers on two
     models), then every column after ``compute_s`` (the other observers', in catalog order)."""
-    cols = [COL[c] for c in catalog.columns()]
+    cols = [COL[c] for c in (catalog or current()).columns()]
     head = COL["compute_s"] + 1
     paper = list(range(COL["bv_nms_per_rad"] + 1, COL["true_theta_rad"]))
     if len(paper) != 6 or cols[:6] != paper or cols[6:] != list(range(head, width)):
