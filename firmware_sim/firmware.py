@@ -312,7 +312,7 @@ class Firmware:
 
     def truth_sample(self) -> tuple[float, float, float, float]:
         """``(theta, dtheta, tau_int, tau_a)`` of :attr:`truth` without building it (the daemon's
-        in-process :class:`~anklebot_hil.loop.daemon.SimLink`, every cycle)."""
+        in-process :class:`~anklebot_hil.loop.ports.SimLink`, every cycle)."""
         s = self.plant.state
         return s.theta, s.dtheta, s.tau_int, s.tau_a
 

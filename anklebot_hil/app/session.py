@@ -196,7 +196,7 @@ def run_emulated(
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
-    :class:`~anklebot_hil.loop.daemon.SimLink`, which saves three frames per cycle (the same data).
+    :class:`~anklebot_hil.loop.ports.SimLink`, which saves three frames per cycle (the same data).
     ``stop()`` (e.g. a :class:`~anklebot_hil.loop.signals.StopFlag` set by SIGTERM) ends the run
     early: the torque is ramped to zero and the motor disabled first.
 

@@ -266,7 +266,7 @@ def run_study(
 
 
 def tuning_seeds() -> dict[str, list[int]]:
-    """Study seeds each observer not in the paper was developed and tuned on (the report says so)."""
-    from anklebot_hil.observers.stick_aware import TUNED_ON_STUDY_SEEDS
+    """Study seeds each observer was developed and tuned on (its catalog entry; the report says so)."""
+    from anklebot_hil.observers.catalog import current
 
-    return {"SAKF": list(TUNED_ON_STUDY_SEEDS)}
+    return {s.display: list(s.tuned_on_seeds) for s in current().specs if s.tuned_on_seeds}

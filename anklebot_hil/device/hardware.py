@@ -168,7 +168,7 @@ class Hardware(Protocol):
 
 class HardwareSetup:
     """What the daemon hands an implementation's factory. ``sim_bus``: the emulator's truth and display
-    channel, if it has one; ``can_log``: where raw frames go (``loop.daemon.CanLog``), for
+    channel, if it has one; ``can_log``: where raw frames go (``loop.ports.CanLog``), for
     implementations that have frames; ``options``: implementation-specific (the ``dbc`` one takes
     ``protocol``, a loaded :class:`~anklebot_hil.device.protocol.Protocol`). A plain class, not a
     dataclass: compiled, a dataclass would need ``Profile`` at run time (imported for types only)."""

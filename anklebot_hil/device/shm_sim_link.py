@@ -3,7 +3,7 @@
 The realtime demo's emulator process (:mod:`anklebot_hil.app.emulator_process`) and the daemon need
 what no real robot sends: the plant's ground truth for the records (never read for control) and the
 reference the simulated patient sees. In one process the daemon calls the firmware object (the
-:class:`~anklebot_hil.loop.daemon.SimLink` protocol). Across processes they crossed as SIM_TRUTH_A/B
+:class:`~anklebot_hil.loop.ports.SimLink` protocol). Across processes they crossed as SIM_TRUTH_A/B
 and SIM_DISPLAY frames on a second shared-memory CAN link; those frames were about a quarter of the
 realtime cycle (``benchmarks/cycle_phases.py``, docs/hot-path.md "The pieces"). Here they are values in
 one small named block instead. A lab's emulator on SocketCAN (``python -m firmware_sim`` and the
@@ -56,7 +56,7 @@ class ShmSimLinkSpec:
 
 
 class ShmSimLink:
-    """One end of the sim link. The daemon's end is a :class:`~anklebot_hil.loop.daemon.SimLink`
+    """One end of the sim link. The daemon's end is a :class:`~anklebot_hil.loop.ports.SimLink`
     (:meth:`truth_sample`, :meth:`display`); the firmware's end writes the truth
     (:meth:`write_truth`) and reads the display (:meth:`read_display`)."""
 

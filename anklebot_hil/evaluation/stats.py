@@ -29,7 +29,7 @@ import pandas as pd
 
 def estimators() -> tuple[str, ...]:
     """Estimator display names in report order, from the observer bank (``("KF", "GMO", "KF-M")``
-    plus any registered observer)."""
+    plus the catalog's others)."""
     from anklebot_hil.observers import bank
 
     return bank.display_names()

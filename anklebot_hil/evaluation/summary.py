@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 def estimators() -> dict[str, tuple[str, str, str]]:
     """Estimate column -> (display name, nominal model, reference column), from the observer bank:
-    interaction-model instances first, each group in report order (KF, GMO, KF-M, registered ones)."""
+    interaction-model instances first, each group in report order (KF, GMO, KF-M, the others)."""
     rank = {a.name: n for n, a in enumerate(bank.algorithms())}
     insts = sorted(bank.instances(), key=lambda i: (i.kind != "interaction", rank[i.spec.name]))
     return {i.column: (i.spec.display, i.kind, i.reference) for i in insts}

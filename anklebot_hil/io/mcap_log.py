@@ -309,7 +309,7 @@ class McapLogger:
             self._ch[topic] = w.register_channel(topic=topic, message_encoding=ENCODING, schema_id=sid)
             self.counts[topic] = 0
 
-        self._topics = mcap_row_topics()  # the record layout at open (incl. registered observers)
+        self._topics = mcap_row_topics()  # the record layout at open (the catalog in force)
         self._builders = {topic: message_builder(fields) for topic, fields in self._topics.items()}
         if self.layout == "json":
             for topic in self._topics:

@@ -1,4 +1,4 @@
-"""Command sources for the daemon's identification hook (:class:`~anklebot_hil.loop.daemon.CommandSource`).
+"""Command sources for the daemon's identification hook (:class:`~anklebot_hil.loop.ports.CommandSource`).
 
 Hot-loop code: floats only, arrays preallocated at construction, no I/O. Both sources' requests pass the
 shutdown ramp and the safety supervisor like the controller's.

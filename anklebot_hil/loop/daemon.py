@@ -2,9 +2,10 @@
 send, record.
 
 Imperative shell around the pure core (controller, observer bank, supervisor). The robot is a
-:class:`~anklebot_hil.device.hardware.Hardware` (``read`` / ``write`` / a lifecycle), the
-implementation the profile's ``[can] protocol`` names: the cycle never sees a frame. The observers are
-in :mod:`anklebot_hil.observers.bank`. The hot path allocates nothing heavy, does no I/O besides the
+:class:`~anklebot_hil.device.hardware.Hardware` (``read`` / ``write`` / a lifecycle), the implementation
+the profile's ``[can] protocol`` names: the cycle never sees a frame; the other ports are in
+:mod:`~anklebot_hil.loop.ports`. The observers are those of the daemon's catalog
+(:mod:`anklebot_hil.observers.catalog`). The hot path allocates nothing heavy, does no I/O besides the
 hardware's, no logging and no JSON: each cycle's record goes into a preallocated
 :class:`~anklebot_hil.core.record.RecordRing` that the I/O process (MCAP logger, Zenoh publisher)
 reads through shared memory.
@@ -17,7 +18,6 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
-from typing import Protocol as TypingProtocol
 
 import can
 
@@ -38,46 +38,12 @@ from anklebot_hil.device.hardware import build as build_hardware
 from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.loop import param_log
 from anklebot_hil.loop.commands import CommandInbox, reply
+from anklebot_hil.loop.ports import CanLog, CommandSource, SimLink
 from anklebot_hil.observers import ObserverParams, bank
 from anklebot_hil.observers.catalog import Catalog, current, use
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor
 
 __all__ = ["CAN_ERR_BUSOFF", "CAN_ERR_RESTARTED", "SENSORS", "UPTIME_WRAP_S", "Daemon", "FrameCounters"]
-
-
-class CanLog(TypingProtocol):
-    """Where raw frames go for the log (``mcap_log.CanFrameLog`` or ``shm.SharedCanLog``), for the
-    hardware implementations that have frames (:class:`~anklebot_hil.device.hardware.HardwareSetup`)."""
-
-    def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None: ...
-
-    def log_tx(self, t: float, arb_id: int, data: bytes) -> None: ...
-
-
-class SimLink(TypingProtocol):
-    """In-process stand-in for the emulator's sim channel (ground truth in, display out).
-
-    Never read for control: the truth only goes into the record for evaluation.
-    """
-
-    def truth_sample(self) -> tuple[float, float, float, float]:
-        """``(theta, dtheta, tau_int, tau_a)`` of the plant now (what the sim bus would carry)."""
-        ...
-
-    def display(self, theta_ref: float, mode: int) -> None: ...
-
-
-class CommandSource(TypingProtocol):
-    """Optional hook the cycle consults after the impedance controller (identification, app/identify.py).
-
-    ``command(te, theta, dtheta, tau_req, tau_ff) -> (tau_req, tau_ff)``: replace the controller's request
-    (open-loop torque mode) or add to it (perturbation); float-only, no allocation. The result still goes
-    through the shutdown ramp and the safety supervisor like any request.
-    """
-
-    def command(
-        self, te: float, theta: float, dtheta: float, tau_req: float, tau_ff: float
-    ) -> tuple[float, float]: ...
 
 
 class Daemon:
@@ -347,8 +313,7 @@ class Daemon:
 
     def status(self) -> dict:
         """Snapshot for the ``status`` queryable (called from other threads; reads only)."""
-        exp = self.experiment
-        sup = self.supervisor
+        exp, sup, sen = self.experiment, self.supervisor, self.sensors
         dec = sup.decision
         return {
             "device_profile": self.profile.name,
@@ -366,11 +331,7 @@ class Daemon:
             "rate_hz": self.rate_hz,
             "motor_enable_requested": self.enable_requested,
             "motor_enabled": bool(dec.motor_enable and self.enable_requested and self.running),
-            "firmware": {
-                "state": self.sensors.state,
-                "fault_word": self.sensors.fault_word,
-                "reboots": self.sensors.reboots,
-            },
+            "firmware": {"state": sen.state, "fault_word": sen.fault_word, "reboots": sen.reboots},
             "hardware": {"protocol": self.hw.name, "state": self.hw.lifecycle.state.name.lower()},
             "safety": {
                 "flags": sup.flag_names(dec.flags),

@@ -1,8 +1,9 @@
 """Disturbance observers (paper Section 2.4): GMO, KF (sinusoidal model), KF-M, and the SAKF (ours).
 
-Which observers run, on which nominal model, in which order, with which tunable parameters: the
-observer bank (:mod:`anklebot_hil.observers.bank`, where a new observer is registered in one call).
-:func:`default_observers` is the bank's full set.
+Which observers exist, on which nominal models, in which order, with which tunable parameters: the
+observer catalog (:mod:`anklebot_hil.observers.catalog`, one declaration per observer); the bank
+(:mod:`anklebot_hil.observers.bank`) builds and steps them. :func:`default_observers` is the full set
+of the catalog in force.
 """
 
 from __future__ import annotations
@@ -64,8 +65,8 @@ def default_observers(
     ts: float,
     params: ObserverParams | None = None,
 ) -> ObserverSet:
-    """Every observer of the bank (:func:`bank.build`): GMO, KF, KF-M on the interaction model,
-    then on the active model of ``user_id`` in ``mode``, then the SAKF on both, then any registered."""
+    """Every observer of the catalog in force (:func:`bank.build`): by default GMO, KF, KF-M on the
+    interaction model, then on the active model of ``user_id`` in ``mode``, then the SAKF on both."""
     return bank.build(profile, user_id, mode, omegas, ts, params)
 
 

@@ -3,7 +3,8 @@
 An observer is an instance of (algorithm, :class:`~anklebot_hil.core.model.NominalModel`, parameters).
 Pure code: no CAN, Zenoh, files or logging.
 
-Hot path contract (called 6 times per cycle at 2 kHz): :meth:`Observer.update` takes exactly
+Hot path contract (called once per catalog instance per cycle at 2 kHz: 8 times for the default
+catalog): :meth:`Observer.update` takes exactly
 ``(theta, dtheta, tau_r)`` as floats and returns the disturbance estimate ``d_hat`` in N m, signed
 "positive = torque acting on the robot in +theta". It allocates nothing on the default (fast) path
 and is deterministic: the same inputs, the same model in force at each cycle, the same parameters

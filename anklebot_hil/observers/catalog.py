@@ -38,7 +38,7 @@ from anklebot_hil.observers.base import Observer, ObserverParams
 from anklebot_hil.observers.gmo import GMO
 from anklebot_hil.observers.kf_momentum import KFMomentum
 from anklebot_hil.observers.kf_sine import KFSine
-from anklebot_hil.observers.stick_aware import StickAwareKF
+from anklebot_hil.observers.stick_aware import TUNED_ON_STUDY_SEEDS, StickAwareKF
 
 
 @dataclass(frozen=True)
@@ -103,6 +103,7 @@ class ObserverSpec:
     colour: str = "tab:gray"  # matplotlib colour in figures
     rank: int = 100  # position in report tables (paper order: KF, GMO, KF-M)
     user_models: bool = False  # its interaction instance also needs every user's active model
+    tuned_on_seeds: tuple[int, ...] = ()  # study seeds it was developed and tuned on (the report says so)
 
     def __post_init__(self) -> None:
         if not self.name or not self.name.isidentifier():
@@ -239,6 +240,7 @@ class Catalog:
                 "reads_reference": s.reads_reference,
                 "colour": s.colour,
                 "rank": s.rank,
+                "tuned_on_seeds": list(s.tuned_on_seeds),
                 "params": dict(s.params),
                 "bounds": {p: list(b) for p, b in s.bounds().items()},
             }
@@ -271,6 +273,7 @@ class Catalog:
                     reads_reference=d["reads_reference"],
                     colour=d["colour"],
                     rank=d["rank"],
+                    tuned_on_seeds=tuple(d["tuned_on_seeds"]),
                 )
             )
         return cls(tuple(specs))
@@ -340,6 +343,7 @@ SAKF_SPEC = ObserverSpec(
     colour="tab:blue",
     rank=3,
     user_models=True,
+    tuned_on_seeds=TUNED_ON_STUDY_SEEDS,
 )
 
 #: The built-in catalog: the paper's GMO, KF, KF-M and the SAKF.

@@ -102,7 +102,7 @@ class Publisher:
         else:
             self._latched = latched or (lambda: None)
         self._stop = threading.Event()
-        self._state_fields = state_batch_fields()  # the record layout now (incl. registered observers)
+        self._state_fields = state_batch_fields()  # the record layout now (the catalog in force)
         self._est_fields = estimates_batch_fields()
         self._thread: threading.Thread | None = None
         self._servers: list[QueryServer] = []
