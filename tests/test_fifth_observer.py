@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from anklebot_hil.app.dashboard.window import Window
 from anklebot_hil.app.session import run_emulated, virtual_buses
+from anklebot_hil.app.study import tuning_seeds
 from anklebot_hil.core.model import NominalModel
 from anklebot_hil.core.record import BASE_FIELDS, COL, record_fields
 from anklebot_hil.device.profile import load_profile
@@ -96,6 +97,10 @@ def test_default_catalog_is_the_paper_three_and_the_sakf() -> None:
     # the fifth observer's catalog: its columns after the SAKF's, nothing before them moved
     assert CATALOG.record_fields() == (*BASE_FIELDS, *COLS)
     assert CATALOG.param_bounds()["zero"] == {"offset": (-1.0, 1.0)}
+    # what the I/O process gets: the same layout, names and bounds, as plain data
+    again = Catalog.from_export(CATALOG.export())
+    assert again.record_fields() == CATALOG.record_fields() and again.param_bounds() == CATALOG.param_bounds()
+    assert tuning_seeds() == {"SAKF": [0, 7]}  # the study's note on the observers tuned on its seeds
 
 
 def test_a_catalog_refuses_a_duplicate_or_a_wrong_parameter() -> None:
