@@ -26,6 +26,7 @@ from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon, SimLink
 from anklebot_hil.loop.driver import drive
+from anklebot_hil.observers.catalog import Catalog, use
 
 if TYPE_CHECKING:
     from anklebot_hil.app.emulator_process import EmulatorProcess
@@ -172,8 +173,12 @@ def run_emulated(
     keep_records: bool = True,
     plant_seed: int | None = None,
     split_cpus: bool = True,
+    catalog: Catalog | None = None,
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
+
+    ``catalog``: the observer catalog the daemon runs (default: the one in force; with ``outputs``,
+    pass the same one to them); put in force before the ring is sized.
 
     With ``keep_records=False`` (demo) the summary's figures come from a :class:`StreamingSummary` fed
     as the records are read, no record is held and memory stays flat whatever the session length
@@ -192,7 +197,7 @@ def run_emulated(
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
-    :class:`~anklebot_hil.loop.daemon.SimLink`, which saves three frames per cycle (the same data).
+    :class:`~anklebot_hil.loop.ports.SimLink`, which saves three frames per cycle (the same data).
     ``stop()`` (e.g. a :class:`~anklebot_hil.process.signals.StopFlag` set by SIGTERM) ends the run
     early: the torque is ramped to zero and the motor disabled first.
 
@@ -217,6 +222,8 @@ def run_emulated(
         raise ValueError(
             "the CANopen profile runs lockstep only (the realtime demo emulates the dbc firmware)"
         )
+    if catalog is not None:
+        use(catalog)
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     fw: Firmware | EmulatorProcess | CanopenEmulator
     d_bus: can.BusABC
