@@ -8,8 +8,8 @@ from typing import Annotated
 import typer
 
 from anklebot_hil.app import cli_values as cv
+from anklebot_hil.app.cli_common import PatientFormOpt, ProfileOpt
 from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt
-from anklebot_hil.device.patient_forms import CLI_HELP
 from anklebot_hil.device.profile import (
     DEFAULT_PROFILE,
     Profile,
@@ -21,12 +21,7 @@ from anklebot_hil.device.profile import (
 identify_app = typer.Typer(
     help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True, rich_markup_mode=None
 )
-ProfileOpt = Annotated[
-    Path,
-    typer.Option("--profile", help="device profile (TOML)", metavar="FILE", show_default="packaged anklebot"),
-]
 OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory", metavar="DIR")]
-PatientFormOpt = Annotated[str | None, typer.Option("--patient-form", help=CLI_HELP, metavar="NAME")]
 SeedOpt = Annotated[
     int, typer.Option(parser=cv.seed(), help="emulator seed (the plant identified)", metavar="N")
 ]
