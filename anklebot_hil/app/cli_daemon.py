@@ -177,11 +177,19 @@ def doctor(
     config: Annotated[
         Path | None, typer.Option("--config", "-c", help="daemon config (TOML)", metavar="FILE")
     ] = None,
+    profile: Annotated[
+        Path | None,
+        typer.Option(
+            "--profile",
+            help="device profile to check (default: the config's); CANopen: scaling and PDO mapping",
+            metavar="FILE",
+        ),
+    ] = None,
 ) -> None:
     """Check this host for running the service and say what to fix (non-zero exit if it cannot run)."""
     from anklebot_hil.app.doctor import run_doctor
 
-    code, lines = run_doctor(config)
+    code, lines = run_doctor(config, profile=profile)
     for line in lines:
         typer.echo(line)
     raise typer.Exit(code)

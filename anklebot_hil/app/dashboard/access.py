@@ -41,6 +41,16 @@ def cookie_name(port: int) -> str:
     return f"anklebot_dashboard_{port}"
 
 
+def is_loopback(host: str) -> bool:
+    """``localhost`` or a loopback address (127.0.0.0/8, ::1); a name is not resolved."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def host_literal(host: str) -> str:
     """``::1`` -> ``[::1]`` (how an IPv6 address appears in Host, Origin and URLs); names lower-cased."""
     try:

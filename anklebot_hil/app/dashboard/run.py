@@ -10,9 +10,9 @@ from pathlib import Path
 
 from aiohttp import web
 
-from anklebot_hil.app.dashboard.access import Access, host_literal, new_token
+from anklebot_hil.app.dashboard.access import Access, host_literal, is_loopback, new_token
 from anklebot_hil.app.dashboard.feed import ZenohFeed, dashboard_config
-from anklebot_hil.app.dashboard.server import Dashboard, is_loopback, parse_listen
+from anklebot_hil.app.dashboard.server import Dashboard, parse_listen
 from anklebot_hil.io.security.credentials import OBSERVER_USER, OPERATOR_USER
 
 #: why ``--allow-remote --foxglove`` is refused (foxglove-sdk 0.30: its WebSocket server takes a TLS
