@@ -101,7 +101,7 @@ def test_impedance_recovers_the_emulators_truth_within_5_percent(profile, seed, 
 def test_report_and_figures_of_one_short_run(profile, tmp_path):
     """report.md tabulates the run (CI n/a for a short record), Fig. 4 is drawn, and no identified.toml
     is written for an incomplete protocol, saying what is missing."""
-    from anklebot_hil.app.identify_report import write_outputs
+    from anklebot_hil.identification.report import write_outputs
 
     r = ident.identify_impedance(profile, 1, "passive", duration_s=10.0, seed=3, log_dir=tmp_path / "logs")
     assert not r.error and r.foot_frf is not None

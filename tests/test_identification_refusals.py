@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 from anklebot_hil.app import identify as ident
 from anklebot_hil.app.cli import app
 from anklebot_hil.device.profile import load_profile
+from anklebot_hil.identification.plan import SOFT_MARGIN
 from anklebot_hil.identification.profile_writer import IncompleteIdentification, identified_profile, to_toml
 
 
@@ -41,7 +42,7 @@ def test_theta_max_outside_hard_range_refused(profile, theta_max):
 
 def test_theta_max_clipped_to_soft_range_with_margin_and_said(profile):
     th, note = ident.theta_max_for(profile)
-    assert th == pytest.approx(0.45 - ident.SOFT_MARGIN)
+    assert th == pytest.approx(0.45 - SOFT_MARGIN)
     assert "soft range" in note and "supervisor stays on" in note
 
 

@@ -11,9 +11,9 @@ from typer.testing import CliRunner
 from anklebot_hil.app.cli import app
 from anklebot_hil.app.identify import Protocol, friction_wanted
 from anklebot_hil.app.identify_cli import _written
-from anklebot_hil.app.identify_report import write_outputs
 from anklebot_hil.device.profile import DEFAULT_PROFILE, load_profile
 from anklebot_hil.identification.profile_writer import identified_profile
+from anklebot_hil.identification.report import write_outputs
 
 
 def test_identify_user_3_only_keeps_the_other_users_of_the_input(tmp_path: Path):

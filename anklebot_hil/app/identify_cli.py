@@ -104,7 +104,7 @@ def friction(
 ) -> None:
     """Eq. 5 torque ramps in open-loop torque mode, both directions, each slope."""
     from anklebot_hil.app.identify import IdentifyError, Protocol, identify_friction
-    from anklebot_hil.app.identify_report import write_outputs
+    from anklebot_hil.identification.report import write_outputs
 
     prof = _profile(profile)
     with _bar() as bar:
@@ -149,7 +149,7 @@ def impedance(
 ) -> None:
     """Random-torque perturbation at theta_ref = 0 and the Eq. 6 fit (uses the profile's friction)."""
     from anklebot_hil.app.identify import IdentifyError, Protocol, identify_impedance
-    from anklebot_hil.app.identify_report import write_outputs
+    from anklebot_hil.identification.report import write_outputs
 
     prof = _profile(profile)
     emulated = _emulated(prof, patient_form)
@@ -218,7 +218,7 @@ def all_(
     """Friction, then each user named (default: all) x passive, resistive; writes identified.toml (the
     users not named kept from the input profile) + report.md."""
     from anklebot_hil.app.identify import IdentifyError, identify_all
-    from anklebot_hil.app.identify_report import write_outputs
+    from anklebot_hil.identification.report import write_outputs
 
     prof = _profile(profile)
     tasks: dict[str, int] = {}

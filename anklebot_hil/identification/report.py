@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from anklebot_hil.app.identify import FrictionResult, ImpedanceResult, Protocol
+from anklebot_hil.identification.plan import FrictionResult, ImpedanceResult, Protocol
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.identification.profile_writer import IncompleteIdentification, identified_profile, to_toml
 
