@@ -38,5 +38,6 @@ def test_help_at_80_columns(path: tuple[str, ...]):
     assert not re.search(r"<(list\[|int|float|str|bool)", text), text  # metavars (N, S, FILE), not types
     for default in re.findall(r"\[default: ([^\]]*)\]", text, flags=re.S):
         assert len(" ".join(default.split())) < 30, default  # short: the profile by name, not its path
-    if "--profile" in text and "(default: the one in the log)" not in text:
+    own_default = ("(default: the one in the log)", "(default: the config's)")  # replay, doctor
+    if "--profile" in text and not any(d in " ".join(text.split()) for d in own_default):
         assert "[default: (packaged anklebot)]" in " ".join(text.split())

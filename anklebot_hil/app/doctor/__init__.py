@@ -15,7 +15,7 @@ from pathlib import Path
 
 from anklebot_hil.app.dashboard.access import is_loopback
 from anklebot_hil.app.doctor.base import Check, Host, Status, measure_sleep_overshoot_us
-from anklebot_hil.app.doctor.can import check_interface, check_rcvbuf, check_socketcan
+from anklebot_hil.app.doctor.can import RCVBUF_WANTED, check_interface, check_rcvbuf, check_socketcan
 from anklebot_hil.app.doctor.canopen import check_canopen
 from anklebot_hil.app.doctor.files import check_device_files, check_hot_path, check_log_dir, check_python_can
 from anklebot_hil.app.doctor.realtime import (
@@ -29,6 +29,7 @@ from anklebot_hil.app.doctor.settings import Settings, load_settings
 from anklebot_hil.app.doctor.zenoh import check_zenoh, zenoh_endpoints
 
 __all__ = [
+    "RCVBUF_WANTED",
     "Check",
     "Host",
     "Settings",
@@ -41,6 +42,7 @@ __all__ = [
     "run_doctor",
     "zenoh_endpoints",
     "check_device_files",
+    "check_hot_path",
 ]
 
 
