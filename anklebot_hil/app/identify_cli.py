@@ -29,7 +29,7 @@ SeedOpt = Annotated[
 
 def _frf_duration(value: object) -> float:
     """``--duration``: finite, at least what the FRF fit needs (``identify.MIN_FRF_DURATION_S``)."""
-    from anklebot_hil.app.identify import MIN_FRF_DURATION_S
+    from anklebot_hil.identification.plan import MIN_FRF_DURATION_S
 
     parse = cv.seconds("--duration", MIN_FRF_DURATION_S, lo_open=False, why="the FRF fit's shortest record")
     return parse(value)  # type: ignore[return-value]
