@@ -8,8 +8,8 @@ from typing import Annotated
 import typer
 
 from anklebot_hil.app import cli_values as cv
+from anklebot_hil.app.cli_common import PatientFormOpt, ProfileOpt
 from anklebot_hil.app.engine import ClusterOpt, SchedulerOpt
-from anklebot_hil.device.patient_forms import CLI_HELP
 from anklebot_hil.device.profile import (
     DEFAULT_PROFILE,
     Profile,
@@ -21,12 +21,7 @@ from anklebot_hil.device.profile import (
 identify_app = typer.Typer(
     help="System identification (paper Sections 2.3, 2.3.1).", no_args_is_help=True, rich_markup_mode=None
 )
-ProfileOpt = Annotated[
-    Path,
-    typer.Option("--profile", help="device profile (TOML)", metavar="FILE", show_default="packaged anklebot"),
-]
 OutOpt = Annotated[Path, typer.Option("-o", "--output", help="output directory", metavar="DIR")]
-PatientFormOpt = Annotated[str | None, typer.Option("--patient-form", help=CLI_HELP, metavar="NAME")]
 SeedOpt = Annotated[
     int, typer.Option(parser=cv.seed(), help="emulator seed (the plant identified)", metavar="N")
 ]
@@ -34,7 +29,7 @@ SeedOpt = Annotated[
 
 def _frf_duration(value: object) -> float:
     """``--duration``: finite, at least what the FRF fit needs (``identify.MIN_FRF_DURATION_S``)."""
-    from anklebot_hil.app.identify import MIN_FRF_DURATION_S
+    from anklebot_hil.identification.plan import MIN_FRF_DURATION_S
 
     parse = cv.seconds("--duration", MIN_FRF_DURATION_S, lo_open=False, why="the FRF fit's shortest record")
     return parse(value)  # type: ignore[return-value]
@@ -109,7 +104,7 @@ def friction(
 ) -> None:
     """Eq. 5 torque ramps in open-loop torque mode, both directions, each slope."""
     from anklebot_hil.app.identify import IdentifyError, Protocol, identify_friction
-    from anklebot_hil.app.identify_report import write_outputs
+    from anklebot_hil.identification.report import write_outputs
 
     prof = _profile(profile)
     with _bar() as bar:
@@ -154,7 +149,7 @@ def impedance(
 ) -> None:
     """Random-torque perturbation at theta_ref = 0 and the Eq. 6 fit (uses the profile's friction)."""
     from anklebot_hil.app.identify import IdentifyError, Protocol, identify_impedance
-    from anklebot_hil.app.identify_report import write_outputs
+    from anklebot_hil.identification.report import write_outputs
 
     prof = _profile(profile)
     emulated = _emulated(prof, patient_form)
@@ -223,7 +218,7 @@ def all_(
     """Friction, then each user named (default: all) x passive, resistive; writes identified.toml (the
     users not named kept from the input profile) + report.md."""
     from anklebot_hil.app.identify import IdentifyError, identify_all
-    from anklebot_hil.app.identify_report import write_outputs
+    from anklebot_hil.identification.report import write_outputs
 
     prof = _profile(profile)
     tasks: dict[str, int] = {}
