@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pandas as pd
 
-from anklebot_hil.evaluation import figures, paper_values, report, stats
+from anklebot_hil.evaluation import figures, paper_values, report, study_stats, synthetic
 
 
 def _sessions(n: int = 2, duration_s: float = 8.0) -> dict[str, pd.DataFrame]:
@@ -18,7 +18,7 @@ def _sessions(n: int = 2, duration_s: float = 8.0) -> dict[str, pd.DataFrame]:
 
 
 def test_write_report_contents_and_files(tmp_path):
-    df = stats.synthetic_observations(seed=3)
+    df = synthetic.synthetic_observations(seed=3)
     path = report.write_report(tmp_path / "rep", df, _sessions(), {"drop_initial_s": 2.0, "seed": 3})
     assert path == tmp_path / "rep" / "report.md"
     text = path.read_text()
@@ -61,19 +61,19 @@ def test_write_report_contents_and_files(tmp_path):
 
 
 def test_checks_are_computed_from_data():
-    good = stats.synthetic_observations(seed=3, models=("interaction",))
-    st = stats.analyze(good, "interaction")
+    good = synthetic.synthetic_observations(seed=3, models=("interaction",))
+    st = study_stats.analyze(good, "interaction")
     checks = {c.claim: c for c in report.reproduction_checks(st, good)}
     dunn = [c for k, c in checks.items() if k.startswith("Dunn:")]
     assert len(dunn) == 3 and all(c.status == report.REPRODUCES for c in dunn)
     lag = next(c for k, c in checks.items() if k.startswith("KF-M lag ≈ 1 s"))
     assert lag.status == report.REPRODUCES
     # now make all estimators equal and remove the KF-M lag: those claims must fail
-    flat = {k: {"KF": 0.3, "GMO": 0.3, "KF-M": 0.3} for k in stats.SYNTHETIC_BASE}
-    bad = stats.synthetic_observations(
+    flat = {k: {"KF": 0.3, "GMO": 0.3, "KF-M": 0.3} for k in synthetic.SYNTHETIC_BASE}
+    bad = synthetic.synthetic_observations(
         seed=3, base=flat, lag_s={"KF": 0.0, "GMO": 0.0, "KF-M": 0.1}, models=("interaction",)
     )
-    st2 = stats.analyze(bad, "interaction")
+    st2 = study_stats.analyze(bad, "interaction")
     checks2 = {c.claim: c for c in report.reproduction_checks(st2, bad)}
     assert checks2["Kruskal–Wallis: estimators differ (p < 0.05)"].status == report.DOES_NOT
     assert checks2["Dunn: KF and KF-M differ"].status == report.DOES_NOT
@@ -93,13 +93,13 @@ def test_paper_values_are_data():
 
 
 def test_degenerate_report_does_not_crash(tmp_path):
-    df = stats.synthetic_observations(seed=0)
+    df = synthetic.synthetic_observations(seed=0)
     df["nrmse"] = 0.5
     df["lag_s"] = np.nan
     text = report.write_report(tmp_path, df, {}, {}).read_text()
     assert "not testable" in text
     assert "meta did not state" in text
-    small = stats.synthetic_observations(n_users=1, models=("interaction",))
+    small = synthetic.synthetic_observations(n_users=1, models=("interaction",))
     text = report.write_report(tmp_path / "small", small, None, {"drop_initial_s": 1}).read_text()
     assert "Too few sessions for the statistics" in text and "does not reproduce" not in text
     assert not (tmp_path / "small" / "figures" / "nrmse_exp1_interaction.png").exists()  # no N = 1 boxes
@@ -117,7 +117,7 @@ def test_figures_drawn_in_a_worker_pool_are_the_same_files(tmp_path):
     """The study draws the figures in its worker pool (issue #11): the same PNGs and text."""
     from concurrent.futures import ProcessPoolExecutor
 
-    df = stats.synthetic_observations(seed=4)
+    df = synthetic.synthetic_observations(seed=4)
     meta = {"drop_initial_s": 2.0, "seed": 4}
     alone = report.write_report(tmp_path / "alone", df, _sessions(), meta)
     with ProcessPoolExecutor(max_workers=2) as pool:

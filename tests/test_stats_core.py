@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from scipy import stats as ss
 
-from anklebot_hil.evaluation import stats
+from anklebot_hil.evaluation import inference, stats, study_stats, synthetic
 
 
 def _frame(values: dict[tuple[int, str, str], list[float]], model: str = "interaction") -> pd.DataFrame:
@@ -59,25 +59,25 @@ def test_median_iqr_exact_on_hand_made_frame():
 
 
 def test_ranking_by_median():
-    df = stats.synthetic_observations(seed=2)
+    df = synthetic.synthetic_observations(seed=2)
     s = stats.summarize_nrmse(df, "interaction")
     assert stats.ranking_by_median(s, "interaction", 3, "resistive")[-1] == "KF-M"
     assert set(stats.ranking_by_median(s, "interaction", 1, "passive")) == {"KF", "GMO", "KF-M"}
 
 
 def _kfm_worse(seed: int = 0, gap: float = 0.3) -> pd.DataFrame:
-    base = {k: {"KF": 0.2, "GMO": 0.2, "KF-M": 0.2 + gap} for k in stats.SYNTHETIC_BASE}
-    return stats.synthetic_observations(
+    base = {k: {"KF": 0.2, "GMO": 0.2, "KF-M": 0.2 + gap} for k in synthetic.SYNTHETIC_BASE}
+    return synthetic.synthetic_observations(
         seed=seed, base=base, noise_sd=0.03, user_sd=0.0, models=("interaction",)
     )
 
 
 def test_kruskal_and_dunn_flag_only_kfm_pairs():
     df = _kfm_worse()
-    kw = stats.kruskal_estimators(df, "interaction")
+    kw = inference.kruskal_estimators(df, "interaction")
     assert kw.n_total == 90 and kw.n_per_group == {"KF": 30, "GMO": 30, "KF-M": 30} and kw.dof == 2
     assert kw.p < 1e-8 and kw.significant
-    dn = stats.dunn_estimators(df, "interaction")
+    dn = inference.dunn_estimators(df, "interaction")
     assert dn.p_adjust == "bonferroni"
     assert dn.significant_pairs == {frozenset({"KF", "KF-M"}), frozenset({"GMO", "KF-M"})}
     assert dn.pair("KF", "GMO").p_adj > 0.05
@@ -91,7 +91,7 @@ def test_kruskal_matches_eq17_without_ties():
     rng = np.random.default_rng(5)
     vals = {e: rng.normal(i * 0.05, 0.1, 30) for i, e in enumerate(stats.ESTIMATORS)}
     df = _frame({(1, "passive", e): list(v) for e, v in vals.items()})
-    kw = stats.kruskal_estimators(df, "interaction")
+    kw = inference.kruskal_estimators(df, "interaction")
     allv = np.concatenate(list(vals.values()))
     ranks = ss.rankdata(allv)
     N = allv.size
@@ -106,7 +106,7 @@ def test_dunn_z_and_bonferroni_match_hand_computation():
     rng = np.random.default_rng(9)
     vals = {e: rng.normal(i * 0.1, 0.1, 30) for i, e in enumerate(stats.ESTIMATORS)}
     df = _frame({(1, "passive", e): list(v) for e, v in vals.items()})
-    dn = stats.dunn_estimators(df, "interaction", p_adjust="bonferroni")
+    dn = inference.dunn_estimators(df, "interaction", p_adjust="bonferroni")
     allv = np.concatenate(list(vals.values()))
     ranks = ss.rankdata(allv)
     N = allv.size
@@ -118,7 +118,7 @@ def test_dunn_z_and_bonferroni_match_hand_computation():
         assert p.p_raw == pytest.approx(2 * ss.norm.sf(z), rel=1e-9)
         n_pairs = math.comb(len(stats.ESTIMATORS), 2)  # every pair of the bank's estimators
         assert p.p_adj == pytest.approx(min(1.0, n_pairs * p.p_raw), rel=1e-9)
-    holm = stats.dunn_estimators(df, "interaction", p_adjust="holm")
+    holm = inference.dunn_estimators(df, "interaction", p_adjust="holm")
     assert holm.p_adjust == "holm"
     assert all(h.p_adj <= b.p_adj + 1e-15 for h, b in zip(holm.pairs, dn.pairs, strict=True))
 
@@ -149,7 +149,7 @@ def _two_way_frame(seed: int, mode_eff: float, traj_eff: float, inter: float = 0
 
 def test_two_way_anova_recovers_planted_main_effect():
     df = _two_way_frame(seed=11, mode_eff=0.1, traj_eff=0.0)
-    r = stats.two_way_anova(df, "interaction", "KF")
+    r = inference.two_way_anova(df, "interaction", "KF")
     assert r.n == 24
     assert r.mode.p < 1e-10 and r.mode.significant
     assert r.trajectory.p > 0.05 and r.interaction.p > 0.05
@@ -164,7 +164,7 @@ def test_two_way_anova_recovers_planted_main_effect():
     )
     assert pytest.approx(ss_mode / mse, rel=1e-9) == r.mode.F
     # a planted interaction is found too
-    r2 = stats.two_way_anova(
+    r2 = inference.two_way_anova(
         _two_way_frame(seed=12, mode_eff=0.0, traj_eff=0.05, inter=0.1), "interaction", "KF"
     )
     assert r2.interaction.p < 1e-6 and r2.trajectory.p < 1e-6
@@ -193,7 +193,7 @@ def test_rm_anova_matches_hand_computation():
             )
         )
     df = pd.DataFrame(rows)
-    r = stats.rm_anova_mode(df, "interaction")
+    r = inference.rm_anova_mode(df, "interaction")
     assert r.n_subjects == 6 and not r.notes
     assert (r.mode.df_num, r.mode.df_den) == (2.0, 10.0)
     assert (r.interaction.df_num, r.interaction.df_den) == (4.0, 20.0)
@@ -208,8 +208,8 @@ def test_rm_anova_matches_hand_computation():
 
 
 def test_shapiro_per_group_matches_scipy():
-    df = stats.synthetic_observations(seed=4)
-    res = stats.shapiro_by_group(df, "active")
+    df = synthetic.synthetic_observations(seed=4)
+    res = inference.shapiro_by_group(df, "active")
     assert len(res) == 15 and all(r.n == 6 for r in res)  # the SAKF: absent from these data, not tested
     sub = df[(df.model == "active") & (df.experiment == 3) & (df.estimator == "GMO")]["nrmse"]
     r = next(x for x in res if x.experiment == 3 and x.estimator == "GMO")
@@ -218,8 +218,8 @@ def test_shapiro_per_group_matches_scipy():
 
 
 def test_analyze_all_orders_models_and_counts():
-    df = stats.synthetic_observations(seed=1)
-    out = stats.analyze_all(df.iloc[::-1])
+    df = synthetic.synthetic_observations(seed=1)
+    out = study_stats.analyze_all(df.iloc[::-1])
     assert list(out) == ["interaction", "active"]
     assert all(s.n_observations == 90 for s in out.values())
     assert set(out["interaction"].two_way) == set(stats.PAPER_ESTIMATORS)  # the SAKF: no data here

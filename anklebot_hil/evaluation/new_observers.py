@@ -21,7 +21,8 @@ import numpy as np
 import pandas as pd
 
 from .markdown import _f, _med, _p, _table
-from .stats import CONDITIONS, StudyStats, condition_label, paper_estimators
+from .stats import CONDITIONS, condition_label, paper_estimators
+from .study_stats import StudyStats
 
 #: (experiment, mode) -> NRMSE ratio to the best paper observer that the issue asks for
 RATIO_TARGET: dict[tuple[int, str], float] = {(1, "passive"): 0.5, (1, "resistive"): 0.5}

@@ -26,8 +26,6 @@ from .markdown import _cell, _f, _med, _p, _table
 from .stats import (
     ALPHA,
     CONDITIONS,
-    StudyStats,
-    analyze_all,
     clean_observations,
     condition_label,
     estimators,
@@ -35,6 +33,7 @@ from .stats import (
     paper_estimators,
     ranking_by_median,
 )
+from .study_stats import StudyStats, analyze_all
 
 REPRODUCES = "reproduces"
 DOES_NOT = "does not reproduce"
