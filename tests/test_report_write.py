@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pandas as pd
 
-from anklebot_hil.evaluation import figures, paper_values, report, study_stats, synthetic
+from anklebot_hil.evaluation import claims, figures, paper_values, report, study_stats, synthetic
 
 
 def _sessions(n: int = 2, duration_s: float = 8.0) -> dict[str, pd.DataFrame]:
@@ -65,9 +65,9 @@ def test_checks_are_computed_from_data():
     st = study_stats.analyze(good, "interaction")
     checks = {c.claim: c for c in report.reproduction_checks(st, good)}
     dunn = [c for k, c in checks.items() if k.startswith("Dunn:")]
-    assert len(dunn) == 3 and all(c.status == report.REPRODUCES for c in dunn)
+    assert len(dunn) == 3 and all(c.status == claims.REPRODUCES for c in dunn)
     lag = next(c for k, c in checks.items() if k.startswith("KF-M lag ≈ 1 s"))
-    assert lag.status == report.REPRODUCES
+    assert lag.status == claims.REPRODUCES
     # now make all estimators equal and remove the KF-M lag: those claims must fail
     flat = {k: {"KF": 0.3, "GMO": 0.3, "KF-M": 0.3} for k in synthetic.SYNTHETIC_BASE}
     bad = synthetic.synthetic_observations(
@@ -75,20 +75,20 @@ def test_checks_are_computed_from_data():
     )
     st2 = study_stats.analyze(bad, "interaction")
     checks2 = {c.claim: c for c in report.reproduction_checks(st2, bad)}
-    assert checks2["Kruskal–Wallis: estimators differ (p < 0.05)"].status == report.DOES_NOT
-    assert checks2["Dunn: KF and KF-M differ"].status == report.DOES_NOT
-    assert checks2["Dunn: KF and GMO do not differ"].status == report.REPRODUCES
+    assert checks2["Kruskal–Wallis: estimators differ (p < 0.05)"].status == claims.DOES_NOT
+    assert checks2["Dunn: KF and KF-M differ"].status == claims.DOES_NOT
+    assert checks2["Dunn: KF and GMO do not differ"].status == claims.REPRODUCES
     lag2 = next(c for k, c in checks2.items() if k.startswith("KF-M lag ≈ 1 s"))
-    assert lag2.status == report.DOES_NOT
+    assert lag2.status == claims.DOES_NOT
     kf = next(c for k, c in checks2.items() if k.startswith("KF median NRMSE sine passive"))
-    assert kf.status == report.DOES_NOT  # 0.3 is not within 25 % of 0.1792
+    assert kf.status == claims.DOES_NOT  # 0.3 is not within 25 % of 0.1792
 
 
 def test_paper_values_are_data():
     assert paper_values.KF_MEDIAN_NRMSE[("sine", "passive")].value == 0.1792
     assert paper_values.RM_ANOVA["mode"].p_upper == 0.0001
     assert paper_values.KRUSKAL_WALLIS.stat == 12.13 and paper_values.KRUSKAL_N == 90
-    assert paper_values.DUNN_SIGNIFICANT[frozenset(("KF", "GMO"))] is False
+    assert claims.dunn_expected(claims.load())[frozenset(("KF", "GMO"))] is False
     assert paper_values.TWO_WAY_ANOVA[("KF-M", "mode:trajectory")].p == 0.8981
 
 

@@ -115,13 +115,17 @@ class RMAnovaResult:
     effects: dict[str, EffectTest]
     notes: list[str] = field(default_factory=list)
 
+    def effect(self, name: str) -> EffectTest:
+        """The term ``name`` ("mode", "estimator", "mode:estimator"); NaN when not estimated."""
+        return self.effects.get(name, _nan_effect(name))
+
     @property
     def mode(self) -> EffectTest:
-        return self.effects.get("mode", _nan_effect("mode"))
+        return self.effect("mode")
 
     @property
     def interaction(self) -> EffectTest:
-        return self.effects.get("mode:estimator", _nan_effect("mode:estimator"))
+        return self.effect("mode:estimator")
 
 
 def rm_anova_mode(df: pd.DataFrame, model: str) -> RMAnovaResult:
@@ -197,17 +201,21 @@ class TwoWayAnovaResult:
     residual_shapiro_p: float = math.nan
     notes: list[str] = field(default_factory=list)
 
+    def effect(self, name: str) -> EffectTest:
+        """The term ``name`` ("mode", "trajectory", "mode:trajectory"); NaN when not estimated."""
+        return self.effects.get(name, _nan_effect(name))
+
     @property
     def mode(self) -> EffectTest:
-        return self.effects.get("mode", _nan_effect("mode"))
+        return self.effect("mode")
 
     @property
     def trajectory(self) -> EffectTest:
-        return self.effects.get("trajectory", _nan_effect("trajectory"))
+        return self.effect("trajectory")
 
     @property
     def interaction(self) -> EffectTest:
-        return self.effects.get("mode:trajectory", _nan_effect("mode:trajectory"))
+        return self.effect("mode:trajectory")
 
 
 def two_way_anova(df: pd.DataFrame, model: str, estimator: str) -> TwoWayAnovaResult:

@@ -20,6 +20,19 @@ def _p(p: float | None) -> str:
     return "< 0.0001" if p < 1e-4 else f"{p:.4f}"
 
 
+def _F(x: float | None) -> str:
+    """A test statistic to four significant digits, "–" when missing."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "–"
+    return f"{x:.4g}"
+
+
+def _peq(p: float | None) -> str:
+    """``p = 0.0123`` or ``p < 0.0001``."""
+    text = _p(p)
+    return f"p {text}" if text.startswith("<") else f"p = {text}"
+
+
 def _esc(cell: str) -> str:
     return str(cell).replace("|", "\\|")
 

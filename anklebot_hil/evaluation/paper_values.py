@@ -1,4 +1,5 @@
-"""The paper's reported numbers and findings, as data (for comparison only, never for tuning).
+"""The paper's reported numbers, as data (for comparison only, never for tuning); its claims, which
+the report tests, are in ``paper_claims.toml`` (:mod:`.claims`).
 
 Source: /work/shared/paper/ankle-torque-dob-paper.txt. Section numbers refer to that text. The
 paper's Table 3 (two-way ANOVA) and Table 4 (Dunn) survive only partly in the text: values not
@@ -62,56 +63,10 @@ TWO_WAY_ANOVA: dict[tuple[str, str], PaperStat] = {
     ("GMO", "mode:trajectory"): PaperStat(1.34, 0.2611, "0.2611", "Table 3"),
     ("KF-M", "mode:trajectory"): PaperStat(0.02, 0.8981, "0.8981", "Table 3"),
 }
-#: Significance the paper claims for each two-way term (True = p < 0.05), including unprinted F.
-TWO_WAY_SIGNIFICANT: dict[tuple[str, str], bool | None] = {
-    ("KF", "mode"): True,
-    ("GMO", "mode"): True,
-    ("KF-M", "mode"): True,
-    ("KF", "trajectory"): True,
-    ("GMO", "trajectory"): True,
-    ("KF-M", "trajectory"): None,  # not stated
-    ("KF", "mode:trajectory"): False,
-    ("GMO", "mode:trajectory"): False,
-    ("KF-M", "mode:trajectory"): False,
-}
 
 # --- Kruskal–Wallis and Dunn (Sec. 3.3.2, Eq. 17, Table 4) --------------------------------------
 KRUSKAL_WALLIS = PaperStat(12.13, 0.0023, "0.0023", "Sec. 3.3.2", "N = 90, k = 3")
 KRUSKAL_N = 90
-#: Dunn pairs: True = significant difference reported (Sec. 3.3.2; Table 4 values not in the text).
-DUNN_SIGNIFICANT: dict[frozenset[str], bool] = {
-    frozenset(("KF", "KF-M")): True,
-    frozenset(("GMO", "KF-M")): True,
-    frozenset(("KF", "GMO")): False,
-}
-
-# --- Qualitative findings per condition ----------------------------------------------------------
-#: Best (lowest median NRMSE) estimator per (experiment, mode) as stated by the paper.
-EXPECTED_BEST: dict[tuple[int, str], tuple[str, str]] = {
-    (1, "passive"): ("KF", "Sec. 4: KF lowest median in passive, 'surpassing GMO and KF-M'"),
-    (1, "resistive"): ("GMO", "Sec. 4: GMO median 'minimally lower than KF' (Fig. 6b)"),
-    (2, "passive"): ("KF", "Sec. 3.2 / Sec. 4: KF lowest median (Fig. 9a)"),
-    (3, "resistive"): ("GMO", "Sec. 3.2 / Sec. 4: GMO lowest median and variability (Fig. 9b)"),
-}
-#: Worst (highest median) estimator per (experiment, mode) where the paper says so explicitly.
-EXPECTED_WORST: dict[tuple[int, str], tuple[str, str]] = {
-    (2, "passive"): ("KF-M", "Sec. 3.2: KF-M 'highest variability and median NRMSE'"),
-    (3, "resistive"): ("KF-M", "Sec. 3.2: 'both KF and GMO displayed better performance than KF-M'"),
-}
-KFM_WORST_SOURCE = "Sec. 4: 'KF-M showed higher medians ... in almost all experiments'"
 
 #: KF-M lag against the load cell in the pure sine tests (Sec. 4): "nearly 1 s" (90° at 0.25 Hz).
 KFM_LAG_S = PaperNumber(1.0, "Sec. 4", "cross-correlation, 'consistent ... across most users' in Exp 1")
-#: Tolerance we use to call a lag "≈ 1 s" (our choice, not the paper's).
-KFM_LAG_TOLERANCE_S = 0.25
-
-QUALITATIVE_FINDINGS: tuple[tuple[str, str], ...] = (
-    ("KF best (lowest median, tightest spread) in passive mode, sine and gait", "Sec. 4"),
-    ("GMO best in resistive mode, sine and gait", "Sec. 4"),
-    ("KF-M worst (higher medians and variability) in almost all experiments", "Sec. 4"),
-    ("KF-M lags the reference by nearly 1 s in the sine tests (90° at 0.25 Hz)", "Sec. 4"),
-    ("Cooperative mode: medians like passive, less variability (smaller IQR)", "Sec. 3.1, Sec. 4"),
-    ("Passive and cooperative errors lower than resistive", "Sec. 4"),
-    ("Sine trajectory gives lower errors than gait for all approaches", "Sec. 4"),
-    ("Shapiro–Wilk: data considered normal (after outlier removal)", "Sec. 3.3.1"),
-)

@@ -12,7 +12,7 @@ import math
 import re
 from collections.abc import Mapping
 from concurrent.futures import Executor, Future
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -20,27 +20,20 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import new_observers
-from . import paper_values as pv
-from .markdown import _cell, _f, _med, _p, _table
-from .stats import (
-    ALPHA,
-    CONDITIONS,
-    clean_observations,
-    condition_label,
-    estimators,
-    extra_estimators,
-    paper_estimators,
-    ranking_by_median,
+from . import claims, new_observers
+from .claims import Check
+from .markdown import _f, _table
+from .report_sections import (
+    checks_table,
+    kw_dunn_section,
+    lag_section,
+    nrmse_section,
+    rm_section,
+    shapiro_section,
+    two_way_section,
 )
+from .stats import clean_observations, extra_estimators
 from .study_stats import StudyStats, analyze_all
-
-REPRODUCES = "reproduces"
-DOES_NOT = "does not reproduce"
-UNTESTABLE = "not testable"
-#: Our tolerance for calling a median NRMSE "the paper's value" (relative; our choice).
-NUMERIC_REL_TOL = 0.25
-
 
 #: Sessions (users) per group (one model x experiment x mode x estimator) each statistic needs.
 STAT_MIN_N: tuple[tuple[str, int], ...] = (
@@ -54,37 +47,9 @@ STAT_MIN_N: tuple[tuple[str, int], ...] = (
 REPORT_MIN_N = 3
 
 
-@dataclass(frozen=True)
-class Check:
-    """One paper claim tested against our data."""
-
-    claim: str
-    source: str
-    ours: str
-    status: str
-
-
 # ---------------------------------------------------------------------------------------------
-# Formatting helpers
+# Sessions per group (too few: per-session metrics instead of statistics)
 # ---------------------------------------------------------------------------------------------
-
-
-def _F(x: float | None) -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "–"
-    return f"{x:.4g}"
-
-
-def _paper_p(s: pv.PaperStat | None) -> str:
-    return "n/a" if s is None else s.p_text
-
-
-def _paper_F(s: pv.PaperStat | None) -> str:
-    return "n/a" if s is None or s.stat is None else f"{s.stat:g}"
-
-
-def _status(ok: bool | None) -> str:
-    return UNTESTABLE if ok is None else (REPRODUCES if ok else DOES_NOT)
 
 
 def sessions_per_group(clean: pd.DataFrame) -> pd.Series:
@@ -134,441 +99,15 @@ def too_few_sessions(clean: pd.DataFrame) -> list[str] | None:
     return lines + ["", "### Per-session metrics (NRMSE, Eq. 16; lag)", "", *per_session_table(clean)]
 
 
-def _peq(p: float | None) -> str:
-    """``p = 0.0123`` or ``p < 0.0001``."""
-    text = _p(p)
-    return f"p {text}" if text.startswith("<") else f"p = {text}"
-
-
-def _all_true(flags: list[bool | None]) -> bool | None:
-    if not flags or any(f is None for f in flags):
-        return None
-    return all(flags)
-
-
-def _lt(a: float, b: float) -> bool | None:
-    return None if (math.isnan(a) or math.isnan(b)) else a < b
-
-
 # ---------------------------------------------------------------------------------------------
 # What reproduces (computed)
 # ---------------------------------------------------------------------------------------------
 
 
-def _kfm_lag_check(df: pd.DataFrame, model: str) -> list[Check]:
-    sub = df.loc[(df["model"] == model) & (df["experiment"] == 1)]
-    lag = {
-        e: np.abs(sub.loc[sub["estimator"] == e, "lag_s"].to_numpy(dtype=float)) for e in paper_estimators()
-    }
-    lag = {e: v[np.isfinite(v)] for e, v in lag.items()}
-    kfm = lag["KF-M"]
-    tol = pv.KFM_LAG_TOLERANCE_S
-    checks = []
-    if kfm.size == 0:
-        checks.append(
-            Check("KF-M lag ≈ 1 s in the sine tests", pv.KFM_LAG_S.source, "no lag data", UNTESTABLE)
-        )
-    else:
-        med = float(np.median(kfm))
-        signed = sub.loc[sub["estimator"] == "KF-M", "lag_s"].to_numpy(dtype=float)
-        signed = signed[np.isfinite(signed)]
-        within = float(np.mean(np.abs(kfm - pv.KFM_LAG_S.value) <= tol))
-        ok = abs(med - pv.KFM_LAG_S.value) <= tol and within > 0.5
-        sign = "estimate lags" if np.median(signed) > 0 else "estimate leads"
-        checks.append(
-            Check(
-                f"KF-M lag ≈ 1 s in Exp 1 (criterion: median |lag| within ±{tol:g} s of 1 s and "
-                "more than half of the observations within it)",
-                pv.KFM_LAG_S.source,
-                f"median |lag| {med:.3f} s ({sign}); {within:.0%} of {kfm.size} within ±{tol:g} s",
-                _status(ok),
-            )
-        )
-    others = [float(np.median(lag[e])) for e in ("KF", "GMO") if lag[e].size]
-    if kfm.size and others:
-        ratio = float(np.median(kfm)) / max(max(others), 1e-9)
-        checks.append(
-            Check(
-                "KF-M lag much larger than KF and GMO lags (criterion: median |lag| > 2 × the larger)",
-                "Sec. 4",
-                f"KF-M {np.median(kfm):.3f} s vs max(KF, GMO) {max(others):.3f} s (× {ratio:.1f})",
-                _status(ratio > 2.0),
-            )
-        )
-    return checks
-
-
 def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Check]:
-    """Test each of the paper's claims on one model's statistics; criteria are in the claim text."""
-    s = st.summary
-    checks: list[Check] = []
-    # numeric medians
-    for (traj, mode), ref in pv.KF_MEDIAN_NRMSE.items():
-        exp = next(e for e, t, m in CONDITIONS if t == traj and m == mode)
-        med = _med(s, exp, mode, "KF")
-        ok = None if math.isnan(med) else abs(med - ref.value) <= NUMERIC_REL_TOL * ref.value
-        checks.append(
-            Check(
-                f"KF median NRMSE {traj} {mode} = {ref.value:g} (criterion: within ±{NUMERIC_REL_TOL:.0%})",
-                ref.source,
-                f"{_f(med)} (ratio {_f(med / ref.value, 2)})",
-                _status(ok),
-            )
-        )
-    # rankings
-    for (exp, mode), (best, src) in pv.EXPECTED_BEST.items():
-        r = ranking_by_median(s, st.model, exp, mode, paper_estimators())
-        ok = None if len(r) < 2 else r[0] == best
-        label = condition_label(exp, next(t for e, t, m in CONDITIONS if e == exp and m == mode), mode)
-        checks.append(
-            Check(f"{best} best (lowest median) in {label}", src, " < ".join(r) or "–", _status(ok))
-        )
-    for (exp, mode), (worst, src) in pv.EXPECTED_WORST.items():
-        r = ranking_by_median(s, st.model, exp, mode, paper_estimators())
-        ok = None if len(r) < 2 else r[-1] == worst
-        label = condition_label(exp, next(t for e, t, m in CONDITIONS if e == exp and m == mode), mode)
-        checks.append(
-            Check(f"{worst} worst (highest median) in {label}", src, " < ".join(r) or "–", _status(ok))
-        )
-    worst_count, testable = 0, 0
-    for exp, _traj, mode in CONDITIONS:
-        r = ranking_by_median(s, st.model, exp, mode, paper_estimators())
-        if len(r) == len(paper_estimators()):
-            testable += 1
-            worst_count += r[-1] == "KF-M"
-    checks.append(
-        Check(
-            "KF-M worst in almost all conditions (criterion: worst in all but at most one)",
-            pv.KFM_WORST_SOURCE,
-            f"KF-M worst in {worst_count} of {testable} conditions",
-            _status(None if testable == 0 else worst_count >= testable - 1),
-        )
-    )
-    checks += _kfm_lag_check(observations, st.model)
-    # variability and mode / trajectory ordering
-    iqr = {
-        (e, m): _med(s, 1, m, e, "iqr")
-        for e in paper_estimators()
-        for m in ("passive", "resistive", "cooperative")
-    }
-    coop = [
-        _all_true(
-            [
-                _lt(iqr[(e, "cooperative")], iqr[(e, "passive")]),
-                _lt(iqr[(e, "cooperative")], iqr[(e, "resistive")]),
-            ]
-        )
-        for e in paper_estimators()
-    ]
-    checks.append(
-        Check(
-            "Cooperative less variable: IQR cooperative < passive and < resistive, every estimator",
-            "Sec. 3.1, Sec. 4",
-            "IQR coop vs passive/resistive: "
-            + ", ".join(
-                f"{e} {_f(iqr[(e, 'cooperative')], 3)} vs "
-                f"{_f(iqr[(e, 'passive')], 3)}/{_f(iqr[(e, 'resistive')], 3)}"
-                for e in paper_estimators()
-            ),
-            _status(_all_true(coop)),
-        )
-    )
-    res_gt_pas = [_lt(_med(s, 1, "passive", e), _med(s, 1, "resistive", e)) for e in paper_estimators()] + [
-        _lt(_med(s, 2, "passive", e), _med(s, 3, "resistive", e)) for e in paper_estimators()
-    ]
-    checks.append(
-        Check(
-            "Resistive degrades every estimator: median resistive > passive (sine and gait)",
-            "Sec. 4",
-            f"{sum(bool(x) for x in res_gt_pas)} of {len(res_gt_pas)} estimator × trajectory pairs",
-            _status(_all_true(res_gt_pas)),
-        )
-    )
-    coop_lt_res = [_lt(_med(s, 1, "cooperative", e), _med(s, 1, "resistive", e)) for e in paper_estimators()]
-    checks.append(
-        Check(
-            "Cooperative errors lower than resistive (Exp 1 medians, every estimator)",
-            "Sec. 4",
-            f"{sum(bool(x) for x in coop_lt_res)} of {len(coop_lt_res)} estimators",
-            _status(_all_true(coop_lt_res)),
-        )
-    )
-    sine_lt_gait = [_lt(_med(s, 1, "passive", e), _med(s, 2, "passive", e)) for e in paper_estimators()] + [
-        _lt(_med(s, 1, "resistive", e), _med(s, 3, "resistive", e)) for e in paper_estimators()
-    ]
-    checks.append(
-        Check(
-            "Sine lower than gait for all approaches (medians, passive and resistive)",
-            "Sec. 4",
-            f"{sum(bool(x) for x in sine_lt_gait)} of {len(sine_lt_gait)} estimator × mode pairs",
-            _status(_all_true(sine_lt_gait)),
-        )
-    )
-    # normality
-    testable_sw = [r for r in st.shapiro if not math.isnan(r.p)]
-    if testable_sw:
-        thr = ALPHA / len(testable_sw)
-        rejected = [r for r in testable_sw if r.p < thr]
-        raw = sum(r.p < ALPHA for r in testable_sw)
-        checks.append(
-            Check(
-                "Groups normally distributed (criterion: no Shapiro–Wilk rejection at 0.05 / #groups)",
-                "Sec. 3.3.1",
-                f"{len(rejected)} of {len(testable_sw)} rejected (Bonferroni), {raw} at p < 0.05",
-                _status(not rejected),
-            )
-        )
-    else:
-        checks.append(Check("Groups normally distributed", "Sec. 3.3.1", "no testable group", UNTESTABLE))
-    # RM-ANOVA
-    rm = st.rm_anova
-    checks.append(
-        Check(
-            "RM-ANOVA (Exp 1): mode effect significant",
-            "Sec. 3.3.1",
-            f"F = {_F(rm.mode.F)}, {_peq(rm.mode.p)}",
-            _status(rm.mode.significant),
-        )
-    )
-    sig = rm.interaction.significant
-    checks.append(
-        Check(
-            "RM-ANOVA (Exp 1): mode × estimator interaction not significant",
-            "Sec. 3.3.1",
-            f"F = {_F(rm.interaction.F)}, {_peq(rm.interaction.p)}",
-            _status(None if sig is None else not sig),
-        )
-    )
-    # two-way ANOVA
-    tw = st.two_way
-    modes = [None if math.isnan(tw[e].mode.p) else tw[e].mode.p < 0.01 for e in paper_estimators()]
-    checks.append(
-        Check(
-            "Two-way ANOVA: mode significant (p < 0.01) for every estimator",
-            "Sec. 3.3.1",
-            ", ".join(f"{e}: {_peq(tw[e].mode.p)}" for e in paper_estimators()),
-            _status(_all_true(modes)),
-        )
-    )
-    trajs = [tw[e].trajectory.significant for e in ("KF", "GMO")]
-    checks.append(
-        Check(
-            "Two-way ANOVA: trajectory significant for KF and GMO",
-            "Sec. 3.3.1",
-            ", ".join(f"{e}: {_peq(tw[e].trajectory.p)}" for e in ("KF", "GMO")),
-            _status(_all_true(trajs)),
-        )
-    )
-    inter = [
-        None if tw[e].interaction.significant is None else not tw[e].interaction.significant
-        for e in paper_estimators()
-    ]
-    checks.append(
-        Check(
-            "Two-way ANOVA: mode × trajectory interaction not significant for any estimator",
-            "Sec. 3.3.1, Table 3",
-            ", ".join(f"{e}: {_peq(tw[e].interaction.p)}" for e in paper_estimators()),
-            _status(_all_true(inter)),
-        )
-    )
-    # Kruskal–Wallis and Dunn
-    kw = st.kruskal
-    checks.append(
-        Check(
-            "Kruskal–Wallis: estimators differ (p < 0.05)",
-            pv.KRUSKAL_WALLIS.source,
-            f"H = {_F(kw.H)}, {_peq(kw.p)}, N = {kw.n_total}",
-            _status(kw.significant),
-        )
-    )
-    for pair, expected in pv.DUNN_SIGNIFICANT.items():
-        a, b = sorted(pair, key=paper_estimators().index)
-        dp = st.dunn.pair(a, b)
-        verb = "differ" if expected else "do not differ"
-        if dp is None or dp.significant is None:
-            checks.append(Check(f"Dunn: {a} and {b} {verb}", "Sec. 3.3.2, Table 4", "–", UNTESTABLE))
-            continue
-        checks.append(
-            Check(
-                f"Dunn: {a} and {b} {verb}",
-                "Sec. 3.3.2, Table 4",
-                f"z = {dp.z:.3f}, adjusted ({st.dunn.p_adjust}) {_peq(dp.p_adj)}",
-                _status(dp.significant == expected),
-            )
-        )
-    return checks
-
-
-# ---------------------------------------------------------------------------------------------
-# Markdown sections
-# ---------------------------------------------------------------------------------------------
-
-
-def _nrmse_section(st: StudyStats) -> list[str]:
-    lines = [
-        "| condition | estimator | n | median | [Q1, Q3] | IQR | paper median |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for exp, traj, mode in CONDITIONS:
-        for est in estimators():
-            c = _cell(st.summary, exp, mode, est)
-            ref = pv.KF_MEDIAN_NRMSE.get((traj, mode)) if est == "KF" else None
-            paper = f"{ref.value:g} ({ref.source})" if ref else ""
-            if c is None:
-                lines.append(f"| {condition_label(exp, traj, mode)} | {est} | 0 | – | – | – | {paper} |")
-                continue
-            lines.append(
-                f"| {condition_label(exp, traj, mode)} | {est} | {int(c['n'])} | {_f(c['median'])} | "
-                f"[{_f(c['q1'])}, {_f(c['q3'])}] | {_f(c['iqr'])} | {paper} |"
-            )
-    lines += ["", "Ranking of the paper's three by median NRMSE (best first) and the paper's statement:", ""]
-    rows = []
-    for exp, traj, mode in CONDITIONS:
-        r = ranking_by_median(st.summary, st.model, exp, mode, paper_estimators())
-        exp_best = pv.EXPECTED_BEST.get((exp, mode))
-        exp_worst = pv.EXPECTED_WORST.get((exp, mode))
-        said = []
-        if exp_best:
-            said.append(f"best {exp_best[0]}")
-        if exp_worst:
-            said.append(f"worst {exp_worst[0]}")
-        rows.append([condition_label(exp, traj, mode), " < ".join(r) or "–", ", ".join(said) or "not stated"])
-    lines += _table(["condition", "ours", "paper"], rows)
-    return lines
-
-
-def _lag_section(st: StudyStats) -> list[str]:
-    rows = []
-    for exp, traj, mode in CONDITIONS:
-        for est in estimators():
-            c = _cell(st.lags, exp, mode, est)
-            paper = (
-                f"≈ {pv.KFM_LAG_S.value:g} s ({pv.KFM_LAG_S.source})" if est == "KF-M" and exp == 1 else ""
-            )
-            if c is None:
-                rows.append([condition_label(exp, traj, mode), est, "0", "–", "–", paper])
-            else:
-                rows.append(
-                    [
-                        condition_label(exp, traj, mode),
-                        est,
-                        str(int(c["n"])),
-                        _f(c["median"], 3),
-                        f"[{_f(c['q1'], 3)}, {_f(c['q3'], 3)}]",
-                        paper,
-                    ]
-                )
-    return _table(["condition", "estimator", "n", "median lag (s)", "[Q1, Q3] (s)", "paper"], rows)
-
-
-def _shapiro_section(st: StudyStats) -> list[str]:
-    rows = []
-    for r in st.shapiro:
-        verdict = "–" if r.normal is None else ("not rejected" if r.normal else "rejected")
-        rows.append(
-            [
-                condition_label(r.experiment, r.trajectory, r.mode),
-                r.estimator,
-                str(r.n),
-                _f(r.W),
-                _p(r.p),
-                verdict + (f" ({r.note})" if r.note else ""),
-            ]
-        )
-    return _table(["condition", "estimator", "n", "W", "p", "normality at 0.05"], rows)
-
-
-def _rm_section(st: StudyStats) -> list[str]:
-    rm = st.rm_anova
-    rows = []
-    for name, label in (("mode", "mode"), ("estimator", "estimator"), ("mode:estimator", "mode × estimator")):
-        e = rm.effects.get(name)
-        ref = pv.RM_ANOVA.get(name)
-        if e is None:
-            continue
-        dof = "–" if math.isnan(e.df_num) else f"({e.df_num:g}, {e.df_den:g})"
-        rows.append([label, _F(e.F), dof, _p(e.p), _paper_F(ref), _paper_p(ref)])
-    out = [f"Subjects: {rm.n_subjects}; within factors: mode (3 levels) × estimator (3 levels).", ""]
-    out += _table(["effect", "F", "df", "p", "paper F", "paper p"], rows)
-    out += [f"- note: {n}" for n in rm.notes]
-    return out
-
-
-def _two_way_section(st: StudyStats) -> list[str]:
-    rows = []
-    for est in st.two_way:
-        r = st.two_way[est]
-        for name, label in (
-            ("mode", "mode"),
-            ("trajectory", "trajectory"),
-            ("mode:trajectory", "mode × trajectory"),
-        ):
-            e = r.effects[name]
-            ref = pv.TWO_WAY_ANOVA.get((est, name))
-            dof = "–" if math.isnan(e.df_num) else f"({e.df_num:g}, {e.df_den:g})"
-            rows.append([est, label, _F(e.F), dof, _p(e.p), _paper_F(ref), _paper_p(ref)])
-    out = _table(["estimator", "effect", "F", "df", "p", "paper F", "paper p"], rows)
-    out.append("")
-    out.append(
-        "Residual Shapiro–Wilk p: "
-        + ", ".join(f"{e} {_p(st.two_way[e].residual_shapiro_p)}" for e in st.two_way)
-        + ". n per estimator: "
-        + ", ".join(f"{e} {st.two_way[e].n}" for e in st.two_way)
-        + "."
-    )
-    for est in st.two_way:
-        out += [f"- note ({est}): {n}" for n in st.two_way[est].notes]
-    return out
-
-
-def _kw_dunn_section(st: StudyStats) -> list[str]:
-    kw, dn = st.kruskal, st.dunn
-    ref = pv.KRUSKAL_WALLIS
-    out = _table(
-        ["", "H", "df", "p", "N"],
-        [
-            ["ours", _F(kw.H), str(kw.dof), _p(kw.p), str(kw.n_total)],
-            ["paper", f"{ref.stat:g}", "2", ref.p_text, str(pv.KRUSKAL_N)],
-        ],
-    )
-    out += [f"- note: {n}" for n in kw.notes]
-    out += ["", f"Dunn's test, tie-corrected, p adjusted by **{dn.p_adjust}**, α = {dn.alpha:g}:", ""]
-    out += _table(
-        ["group", "n", "rank sum", "mean rank"],
-        [[g, str(dn.n[g]), _f(dn.rank_sums.get(g), 1), _f(dn.mean_ranks.get(g), 2)] for g in dn.n],
-    )
-    out.append("")
-    rows = []
-    for p in dn.pairs:
-        exp = pv.DUNN_SIGNIFICANT.get(frozenset((p.a, p.b)))
-        sig = "–" if p.significant is None else ("yes" if p.significant else "no")
-        rows.append(
-            [
-                f"{p.a} vs {p.b}",
-                _f(p.mean_rank_diff, 2),
-                _f(p.z, 3),
-                _p(p.p_raw),
-                _p(p.p_adj),
-                sig,
-                "n/a" if exp is None else ("yes" if exp else "no"),
-            ]
-        )
-    out += _table(
-        ["pair", "Δ mean rank", "z (Q)", "p raw", "p adj", "significant", "paper significant"], rows
-    )
-    out += [f"- note: {n}" for n in dn.notes]
-    return out
-
-
-def _checks_table(checks: list[Check]) -> list[str]:
-    icon = {REPRODUCES: "✅ reproduces", DOES_NOT: "❌ does not reproduce", UNTESTABLE: "– not testable"}
-    rows = [[str(i + 1), c.claim, c.source, c.ours, icon[c.status]] for i, c in enumerate(checks)]
-    tally = {s: sum(c.status == s for c in checks) for s in (REPRODUCES, DOES_NOT, UNTESTABLE)}
-    out = [
-        f"**{tally[REPRODUCES]} reproduce, {tally[DOES_NOT]} do not, {tally[UNTESTABLE]} not testable.**",
-        "",
-    ]
-    return out + _table(["#", "paper claim (criterion)", "source", "ours", "status"], rows)
+    """Test each of the paper's claims (``paper_claims.toml``) on one model's statistics; criteria
+    are in the claim text."""
+    return claims.evaluate(claims.load(), st, observations)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -756,7 +295,7 @@ def write_report(
         checks = reproduction_checks(st, clean)
         all_checks[model] = checks
         lines += [f"### {_MODEL_TITLES.get(model, model)}", ""]
-        lines += _checks_table(checks)
+        lines += checks_table(checks)
         lines.append("")
     if few is None:
         lines += new_observers.section(all_stats, clean, extra_estimators(), meta, diagnostics)
@@ -765,17 +304,17 @@ def write_report(
         lines += [f"## {_MODEL_TITLES.get(model, model)}", ""]
         lines += [f"- note: {n}" for n in st.notes]
         lines += ["### NRMSE per estimator × condition (Figs. 6, 9)", ""]
-        lines += _nrmse_section(st)
+        lines += nrmse_section(st)
         lines += ["", "### Cross-correlation lag (Sec. 4)", ""]
-        lines += _lag_section(st)
+        lines += lag_section(st)
         lines += ["", "### Normality: Shapiro–Wilk per group (Sec. 3.3.1)", ""]
-        lines += _shapiro_section(st)
+        lines += shapiro_section(st)
         lines += ["", "### Repeated-measures ANOVA, Experiment 1 (Sec. 3.3.1)", ""]
-        lines += _rm_section(st)
+        lines += rm_section(st)
         lines += ["", "### Two-way ANOVA mode × trajectory, cooperative excluded (Sec. 3.3.1, Table 3)", ""]
-        lines += _two_way_section(st)
+        lines += two_way_section(st)
         lines += ["", "### Kruskal–Wallis and Dunn across estimators (Sec. 3.3.2, Table 4)", ""]
-        lines += _kw_dunn_section(st)
+        lines += kw_dunn_section(st)
         lines += ["", "### Figures", ""]
         for caption, path in fig_paths[model]:
             lines += [
