@@ -22,7 +22,8 @@ from anklebot_hil.safety.flags import (
     severity_of,
 )
 from anklebot_hil.safety.ramp import ShutdownRamp, ramp_factor
-from anklebot_hil.safety.supervisor import FW_LATCHED_MASK, Decision, SafetyInput, Supervisor
+from anklebot_hil.safety.cycle import Decision, SafetyInput
+from anklebot_hil.safety.supervisor import FW_LATCHED_MASK, Supervisor
 
 __all__ = [
     "FLAGS",
