@@ -106,22 +106,28 @@ def _nan_effect(name: str) -> EffectTest:
     return EffectTest(name, math.nan, math.nan, math.nan, math.nan)
 
 
+class _Effects:
+    """An ANOVA result's terms by name (the dataclasses below hold ``effects``)."""
+
+    effects: dict[str, EffectTest]
+
+    def effect(self, name: str) -> EffectTest:
+        """The term ``name`` (e.g. "mode", "mode:estimator"); NaN when not estimated."""
+        return self.effects.get(name, _nan_effect(name))
+
+    @property
+    def mode(self) -> EffectTest:
+        return self.effect("mode")
+
+
 @dataclass
-class RMAnovaResult:
+class RMAnovaResult(_Effects):
     """Repeated-measures ANOVA on Experiment 1: subject = user, within = [mode, estimator]."""
 
     model: str
     n_subjects: int
     effects: dict[str, EffectTest]
     notes: list[str] = field(default_factory=list)
-
-    def effect(self, name: str) -> EffectTest:
-        """The term ``name`` ("mode", "estimator", "mode:estimator"); NaN when not estimated."""
-        return self.effects.get(name, _nan_effect(name))
-
-    @property
-    def mode(self) -> EffectTest:
-        return self.effect("mode")
 
     @property
     def interaction(self) -> EffectTest:
@@ -191,7 +197,7 @@ def rm_anova_mode(df: pd.DataFrame, model: str) -> RMAnovaResult:
 
 
 @dataclass
-class TwoWayAnovaResult:
+class TwoWayAnovaResult(_Effects):
     """Two-way ANOVA mode × trajectory (no cooperative) for one estimator (Table 3)."""
 
     model: str
@@ -200,14 +206,6 @@ class TwoWayAnovaResult:
     effects: dict[str, EffectTest]
     residual_shapiro_p: float = math.nan
     notes: list[str] = field(default_factory=list)
-
-    def effect(self, name: str) -> EffectTest:
-        """The term ``name`` ("mode", "trajectory", "mode:trajectory"); NaN when not estimated."""
-        return self.effects.get(name, _nan_effect(name))
-
-    @property
-    def mode(self) -> EffectTest:
-        return self.effect("mode")
 
     @property
     def trajectory(self) -> EffectTest:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import Executor, Future
 from dataclasses import asdict
 from datetime import UTC, datetime
@@ -113,6 +113,16 @@ def reproduction_checks(st: StudyStats, observations: pd.DataFrame) -> list[Chec
 # ---------------------------------------------------------------------------------------------
 # Entry point
 # ---------------------------------------------------------------------------------------------
+
+#: The statistics sections of each model, in report order.
+_SECTIONS: tuple[tuple[str, Callable[[StudyStats], list[str]]], ...] = (
+    ("NRMSE per estimator × condition (Figs. 6, 9)", nrmse_section),
+    ("Cross-correlation lag (Sec. 4)", lag_section),
+    ("Normality: Shapiro–Wilk per group (Sec. 3.3.1)", shapiro_section),
+    ("Repeated-measures ANOVA, Experiment 1 (Sec. 3.3.1)", rm_section),
+    ("Two-way ANOVA mode × trajectory, cooperative excluded (Sec. 3.3.1, Table 3)", two_way_section),
+    ("Kruskal–Wallis and Dunn across estimators (Sec. 3.3.2, Table 4)", kw_dunn_section),
+)
 
 _MODEL_TITLES = {
     "interaction": "Interaction model (reference = load cell τ_lc)",
@@ -303,18 +313,8 @@ def write_report(
     for model, st in all_stats.items():
         lines += [f"## {_MODEL_TITLES.get(model, model)}", ""]
         lines += [f"- note: {n}" for n in st.notes]
-        lines += ["### NRMSE per estimator × condition (Figs. 6, 9)", ""]
-        lines += nrmse_section(st)
-        lines += ["", "### Cross-correlation lag (Sec. 4)", ""]
-        lines += lag_section(st)
-        lines += ["", "### Normality: Shapiro–Wilk per group (Sec. 3.3.1)", ""]
-        lines += shapiro_section(st)
-        lines += ["", "### Repeated-measures ANOVA, Experiment 1 (Sec. 3.3.1)", ""]
-        lines += rm_section(st)
-        lines += ["", "### Two-way ANOVA mode × trajectory, cooperative excluded (Sec. 3.3.1, Table 3)", ""]
-        lines += two_way_section(st)
-        lines += ["", "### Kruskal–Wallis and Dunn across estimators (Sec. 3.3.2, Table 4)", ""]
-        lines += kw_dunn_section(st)
+        for i, (heading, section) in enumerate(_SECTIONS):
+            lines += [*([""] if i else []), f"### {heading}", "", *section(st)]
         lines += ["", "### Figures", ""]
         for caption, path in fig_paths[model]:
             lines += [

@@ -6,6 +6,7 @@ See docs/safety.md for the flag table, the reset semantics and the shutdown ramp
 from __future__ import annotations
 
 from anklebot_hil.safety.config import SafetyConfig
+from anklebot_hil.safety.cycle import Decision, SafetyInput
 from anklebot_hil.safety.flags import (
     FLAGS,
     LATCH_MASK,
@@ -22,7 +23,6 @@ from anklebot_hil.safety.flags import (
     severity_of,
 )
 from anklebot_hil.safety.ramp import ShutdownRamp, ramp_factor
-from anklebot_hil.safety.cycle import Decision, SafetyInput
 from anklebot_hil.safety.supervisor import FW_LATCHED_MASK, Supervisor
 
 __all__ = [

@@ -186,19 +186,13 @@ class FrozenSensorCheck:
         lc_ok = not saturated and -self._lc_range < force_n < self._lc_range
         # --- load cell: bit-identical repeats
         if age_load_cell == 0:
-            if lc_ok and force_n == self._lc_last:
-                self._lc_n += 1
-            else:
-                self._lc_n = 0
+            self._lc_n = self._lc_n + 1 if lc_ok and force_n == self._lc_last else 0
             self._lc_last = force_n
         if self._lc_n >= self.n_identical - 1:
             out |= F.LC_FROZEN
         # --- motor current: bit-identical repeats while the drive is enabled
         if age_current == 0:
-            if motor_enabled_fw and current_a == self._cur_last:
-                self._cur_n += 1
-            else:
-                self._cur_n = 0
+            self._cur_n = self._cur_n + 1 if motor_enabled_fw and current_a == self._cur_last else 0
             self._cur_last = current_a
         if self._cur_n >= self.n_identical - 1:
             out |= F.CUR_FROZEN
