@@ -40,6 +40,7 @@ COMPILED_MODULES: tuple[str, ...] = (
     "anklebot_hil.loop.clock",
     "anklebot_hil.loop.daemon",
     "anklebot_hil.loop.driver",
+    "anklebot_hil.safety.cycle",
     "anklebot_hil.safety.plausibility",
     "anklebot_hil.safety.supervisor",
 )
