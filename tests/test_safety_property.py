@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from hypothesis import given, settings
@@ -62,7 +63,7 @@ FIELD_STRATEGIES = {
     "overrun_streak": small_int,
     "dt": near(-1e-3, 2e-2),
 }
-assert set(FIELD_STRATEGIES) == set(SafetyInput.__slots__)
+assert set(FIELD_STRATEGIES) == {f.name for f in dataclasses.fields(SafetyInput)}
 
 inputs = st.fixed_dictionaries(FIELD_STRATEGIES)
 steps = st.lists(st.tuples(inputs, st.booleans()), min_size=1, max_size=25)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import pytest
 
@@ -66,7 +66,7 @@ def make(**cfg) -> tuple[Supervisor, SafetyInput]:
 def healthy(inp: SafetyInput) -> None:
     """Healthy values everywhere (the cumulative reboot counter keeps its value)."""
     fresh = SafetyInput(dt=TS, tau_requested=BASE_TAU, tau_previous=BASE_TAU, fw_reboots=inp.fw_reboots)
-    for name in SafetyInput.__slots__:
+    for name in (f.name for f in fields(SafetyInput)):  # a mypyc-compiled class has no __slots__
         setattr(inp, name, getattr(fresh, name))
 
 
