@@ -23,7 +23,7 @@ from anklebot_hil.app.study import tuning_seeds
 from anklebot_hil.core.model import NominalModel
 from anklebot_hil.core.record import BASE_FIELDS, COL, record_fields
 from anklebot_hil.device.profile import load_profile
-from anklebot_hil.evaluation import figures, report, stats
+from anklebot_hil.evaluation import figures, report, stats, synthetic
 from anklebot_hil.evaluation.observations import observations_from_records
 from anklebot_hil.evaluation.replay import ReplayError, parse_set, replay_file
 from anklebot_hil.io.mcap_log import build_session_metadata
@@ -189,8 +189,8 @@ def test_a_fifth_observer_is_everywhere(catalog: Catalog, tmp_path: Path) -> Non
     # the study report: Zero is an observer outside the paper, compared with all groups, in its colour
     obs = observations_from_records(rec, 5e-4, user=1, experiment=2)
     assert {(o["estimator"], o["model"]) for o in obs} >= {("Zero", "interaction"), ("Zero", "active")}
-    base = {k: {**v, "Zero": 0.9} for k, v in stats.SYNTHETIC_BASE.items()}
-    df = stats.synthetic_observations(seed=3, base=base)
+    base = {k: {**v, "Zero": 0.9} for k, v in synthetic.SYNTHETIC_BASE.items()}
+    df = synthetic.synthetic_observations(seed=3, base=base)
     assert stats.extra_estimators() == ("SAKF", "Zero") and stats.paper_estimators() == ("KF", "GMO", "KF-M")
     assert figures.est_color("Zero") == "tab:olive"
     text = report.write_report(tmp_path / "rep", df, None, {"drop_initial_s": 2.0}).read_text()
