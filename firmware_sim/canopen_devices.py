@@ -587,6 +587,7 @@ class CanopenEmulator:
         patient_params: PatientParams | None = None,
         plant_seed: int | None = None,
         sim_link: SimLinkEnd | None = None,
+        foot_attached: bool = True,
     ) -> None:
         rate = settings.default_rate_hz if rate_hz is None else float(rate_hz)
         if not (rate > 0 and math.isfinite(rate)):
@@ -605,7 +606,7 @@ class CanopenEmulator:
         self.faults = plan
         self.params, self.plant, self.patient, self.sensors = build_robot(
             profile, user_id, seed, self.dt, mode=mode, identification_error=identification_error,
-            theta0=theta0, patient_params=patient_params, plant_seed=plant_seed,
+            theta0=theta0, patient_params=patient_params, plant_seed=plant_seed, foot_attached=foot_attached,
         )  # fmt: skip
         self.theta_ref = 0.0
         self.instructed_mode = int(mode)

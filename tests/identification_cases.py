@@ -62,8 +62,8 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         metafunc.parametrize("mode", ["passive", "resistive"])
 
 
-def test_friction_ramps_recover_true_friction_within_10_percent(profile, seed):
-    fr = _friction(seed)
+def check_friction(profile, fr: ident.FrictionResult) -> None:
+    """Both friction estimates within 10 % of the emulator's true friction, the joint in its soft range."""
     assert not fr.error and not fr.run.stopped
     assert fr.paper is not None and fr.direct is not None
     br = profile.robot.damping_nms_per_rad
@@ -75,11 +75,8 @@ def test_friction_ramps_recover_true_friction_within_10_percent(profile, seed):
     assert np.max(np.abs(fr.run.records[:, COL["theta_rad"]])) < profile.range_of_motion.soft_max_rad
 
 
-def test_impedance_recovers_the_emulators_truth_within_5_percent(profile, seed, mode):
-    """Passive: the plant's I_hr, B_hr, K_hr (robot + foot). Resistive: the effective impedance (foot +
-    the patient's delayed resistance, linearised), as the issue defines it. 15 % seeded parameter
-    error and sensor noise on, friction compensated with the identified Coulomb level."""
-    fr = _friction(seed)
+def check_impedance(profile, fr: ident.FrictionResult, seed: int, mode: str) -> None:
+    """60 s perturbation: I_hr, B_hr, K_hr within 5 % of the emulator's (see the test below)."""
     assert fr.paper is not None
     r = ident.identify_impedance(
         profile,
@@ -96,6 +93,17 @@ def test_impedance_recovers_the_emulators_truth_within_5_percent(profile, seed, 
     for key in ("I_hr", "B_hr", "K_hr"):
         assert r.values[key] == pytest.approx(ref[key], rel=0.05), key
     assert r.foot_fit is not None and r.foot_fit.captures > 20 * 60  # the joint stuck and slipped
+
+
+def test_friction_ramps_recover_true_friction_within_10_percent(profile, seed):
+    check_friction(profile, _friction(seed))
+
+
+def test_impedance_recovers_the_emulators_truth_within_5_percent(profile, seed, mode):
+    """Passive: the plant's I_hr, B_hr, K_hr (robot + foot). Resistive: the effective impedance (foot +
+    the patient's delayed resistance, linearised), as the issue defines it. 15 % seeded parameter
+    error and sensor noise on, friction compensated with the identified Coulomb level."""
+    check_impedance(profile, _friction(seed), seed, mode)
 
 
 def test_report_and_figures_of_one_short_run(profile, tmp_path):

@@ -200,3 +200,57 @@ def test_configure_on_the_wall_clock_against_a_free_running_emulator() -> None:
         th.join(10.0)
         d_bus.shutdown()
         f_bus.shutdown()
+
+
+@pytest.fixture(scope="module")
+def emcy_session(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """3 s lockstep session on the CANopen profile, logged live by the I/O process, an over-current EMCY
+    (0x2310) from the drive at 1.5 s."""
+    from anklebot_hil.io.mcap_log import build_session_metadata
+    from anklebot_hil.io.outputs import Outputs
+
+    d = tmp_path_factory.mktemp("canopen-log")
+    prof = load_profile(CANOPEN)
+    md = build_session_metadata(prof, user=1, experiment=1, device_id="co")
+    outputs = Outputs(device_id="co", log_dir=d, metadata=md)
+    try:
+        res = run_emulated(
+            prof, experiment=1, duration_s=3.0, seed=2, outputs=outputs, faults=["emcy:drive@1.5,code=0x2310"]
+        )
+    finally:
+        path = outputs.close()["mcap"]
+    return {"records": res.records, "path": path}
+
+
+def test_emcy_code_and_node_reach_the_mcap_safety_log(emcy_session: dict) -> None:
+    from anklebot_hil.core.record import COL
+    from anklebot_hil.io.mcap_recover import read_session_info
+
+    info = read_session_info(emcy_session["path"], topics={"/safety"})
+    events = info.topics["/safety"]
+    with_emcy = [m for m in events if "emcy" in m]
+    assert with_emcy, events
+    first = with_emcy[0]
+    assert first["emcy"] == {"code": 0x2310, "code_hex": "0x2310", "node": 1}
+    assert "FW_FAULT" in first["active"] and first["severity_name"] == "stop"
+    assert 1.5 <= first["t_s"] <= 1.51  # the EMCY's own cycle, not a later summary
+    assert not any("emcy" in m for m in events if m["t_s"] < 1.5)
+    rec = emcy_session["records"]  # the record columns it travelled through
+    hit = rec[:, COL["emcy_code"]] == 0x2310
+    assert hit.any() and (rec[hit, COL["emcy_node"]] == 1).all()
+    assert rec[rec[:, COL["t_s"]] < 1.5, COL["emcy_code"]].max() == 0
+
+
+def test_a_canopen_session_replays_bit_exact(emcy_session: dict) -> None:
+    import numpy as np
+
+    from anklebot_hil.core.record import COL
+    from anklebot_hil.evaluation.replay import replay_file
+    from anklebot_hil.observers import ESTIMATE_COLUMNS
+
+    res = replay_file(emcy_session["path"])
+    rec = emcy_session["records"]
+    assert len(res.records) == len(rec) == 6000
+    for j, c in enumerate(ESTIMATE_COLUMNS):
+        assert np.array_equal(res.replayed[:, j], rec[:, COL[c]]), c
+    assert all(res.identical.values())

@@ -40,7 +40,8 @@ def fill(ring: RecordRing, k: int, truth: bool) -> np.ndarray:
     row[:] = np.cos(np.arange(N_FIELDS) * 0.3 + k * 0.001)
     row[COL["cycle"]] = k
     row[COL["t_s"]] = k * DT
-    for f, v in (("experiment", 2), ("user", 4), ("mode", 1), ("motor_enabled", 1), ("severity", 0)):
+    ints = (("experiment", 2), ("user", 4), ("mode", 1), ("motor_enabled", 1), ("severity", 0))
+    for f, v in (*ints, ("emcy_code", 0), ("emcy_node", 0)):
         row[COL[f]] = v
     for f in ("seq_enc", "seq_cur", "seq_lc", "seq_cmd"):
         row[COL[f]] = k % 256

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,6 +33,10 @@ from anklebot_hil.identification.robot_side import RobotSide, robot_side_ls
 from anklebot_hil.loop.clock import LockstepClock
 from anklebot_hil.loop.command_sources import RandomTorque, TorqueRamps
 from anklebot_hil.loop.daemon import Daemon
+
+if TYPE_CHECKING:
+    from firmware_sim.canopen_devices import CanopenEmulator
+    from firmware_sim.firmware import Firmware
 
 PAPER_THETA_MAX = 0.5236  # rad (30 deg), paper Section 2.3
 SOFT_MARGIN = 0.05  # rad inside the soft range when that is smaller
@@ -185,16 +190,16 @@ def run_session(
     d_bus, f_bus, d_sim, f_sim, _ = virtual_buses()
     buses = (d_bus, f_bus, d_sim, f_sim)
     try:
-        fw = Firmware(
-            profile,
-            user,
-            f_bus,
-            seed=seed,
-            rate_hz=rate_hz,
-            mode=mode,
-            foot_attached=foot_attached,
-            faults=FaultPlan.parse(faults or []),
-        )
+        fw: Firmware | CanopenEmulator
+        kw: dict[str, Any] = {"seed": seed, "rate_hz": rate_hz, "mode": mode, "foot_attached": foot_attached}
+        if profile.can.protocol == "canopen":  # the same robot behind a CiA 402 drive + force sensor
+            from firmware_sim.canopen_devices import CanopenEmulator
+
+            fw = CanopenEmulator(
+                profile, profile.can.canopen, user, f_bus, faults=FaultPlan.parse(faults or []), **kw
+            )
+        else:
+            fw = Firmware(profile, user, f_bus, faults=FaultPlan.parse(faults or []), **kw)
         daemon = Daemon(
             profile,
             d_bus,
@@ -219,6 +224,16 @@ def run_session(
         for b in buses:
             b.shutdown()
         raise
+    tick = getattr(fw, "poll", None) or fw.tick  # a CANopen emulator ticks on the daemon's SYNC
+    if profile.can.protocol == "canopen":  # NMT, SDO start-up, NMT start before the first cycle
+        try:
+            daemon.hw.configure_lockstep(tick)  # type: ignore[attr-defined]
+        except BaseException:
+            daemon.close()
+            outputs.close()
+            for b in buses:
+                b.shutdown()
+            raise
     outputs.attach(daemon)
     collector = Collector(outputs.ring)
     clock = LockstepClock(daemon.ts)
@@ -228,7 +243,7 @@ def run_session(
     ramp_left = -1
     try:
         for k in range(n + int(2 * rate_hz)):
-            fw.tick()
+            tick()
             t, late = clock.wait_next()
             daemon.cycle(t, late)
             if k % 1000 == 999:
@@ -251,7 +266,7 @@ def run_session(
         if run.stopped:  # torque is held at zero by the finished ramp; try to clear, as an operator would
             ok, _ = daemon.reset_faults()
             for _ in range(int(0.5 * rate_hz)):  # firmware-latched flags clear once the firmware has reset
-                fw.tick()
+                tick()
                 t, late = clock.wait_next()
                 daemon.cycle(t, late)
             run.cleared = ok and not daemon.supervisor.latched

@@ -55,6 +55,10 @@ BASE_FIELDS: tuple[str, ...] = (
     # the stick-aware KF (observer bank built-in, not in the paper), appended after the paper's six
     "est_sakf_int_nm",
     "est_sakf_act_nm",
+    # the device's last emergency (CANopen EMCY: error code and node id; 0 = none since the device's
+    # error reset), for the /safety event log; always 0 on the dbc hardware
+    "emcy_code",
+    "emcy_node",
 )
 #: Columns appended after :data:`BASE_FIELDS` (registered observers' estimates), in order.
 _extra: list[str] = []

@@ -397,11 +397,14 @@ class CanopenHardware:
                     code = data[0] | (data[1] << 8)
                     if code:
                         self._on_emcy(t, cid - 0x80, code)
+                    elif s.emcy_node == cid - 0x80:  # "error reset / no error" of that node
+                        s.emcy_code = s.emcy_node = 0
             else:
                 counters.unknown += 1
 
     def _on_emcy(self, t: float, node: int, code: int) -> None:
         s = self.sensors
+        s.emcy_code, s.emcy_node = code, node  # recorded: the /safety event log
         self.last_emcy = (node, code)
         if len(self.emcy_log) < 1000:
             self.emcy_log.append((t, node, code))

@@ -61,7 +61,7 @@ class Sensors:
         "theta", "motor_angle_rad", "current_a", "tau_motor_nm", "force_n", "tau_lc_nm", "force_saturated",
         "drive_enabled", "estop", "watchdog", "fault_word", "state", "status_age", "reboots",
         "counters", "freshness", "slots", "cmd_seq", "truth",
-        "error_frames", "send_failures", "tx_queue_full", "malformed", "bus_off",
+        "error_frames", "send_failures", "tx_queue_full", "malformed", "bus_off", "emcy_code", "emcy_node",
     )  # fmt: skip
 
     def __init__(self, counters: FrameCounters | None = None) -> None:
@@ -91,6 +91,8 @@ class Sensors:
         self.tx_queue_full = 0  # ... of which because the transmit queue was full (delta)
         self.malformed = 0  # received frames that could not be used (delta)
         self.bus_off = False  # the controller is bus-off (state)
+        self.emcy_code = 0  # error code of the device's last emergency (CANopen EMCY; 0 = none)
+        self.emcy_node = 0  # ... and the node that sent it (recorded: the /safety event log's source)
 
 
 class Lifecycle:

@@ -7,7 +7,8 @@ One file per session, ``<logdir>/<device_id>_<YYYYmmddTHHMMSSZ>.mcap`` (UTC at s
   message, lossless binary columns (read back with :func:`anklebot_hil.io.mcap_recover.load_records`);
 - ``/can/rx``, ``/can/tx``: raw frames queued by the loop via :meth:`CanFrameLog.log_can_frame`, one
   binary block per drain;
-- ``/safety``: one JSON message per change of (flags, severity);
+- ``/safety``: one JSON message per change of (flags, severity, the device's last EMCY), with the EMCY's
+  error code and node (``emcy``) while one stands (the record's ``emcy_code``/``emcy_node`` columns);
 - ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`);
 - ``/command_audit``: every command the daemon's gate saw, with identity and outcome (io/command_gate.py;
   not ``/commands``, which is the per-cycle torque command).
@@ -69,6 +70,7 @@ log = logging.getLogger(__name__)
 REQUIRED_METADATA = ("friction_feedforward", "gravity_feedforward")
 CAN_TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
 _C_CYCLE, _C_T, _C_FLAGS, _C_SEV = COL["cycle"], COL["t_s"], COL["flags"], COL["severity"]
+_C_EMCY = [COL["emcy_code"], COL["emcy_node"]]
 _TRUTH_IDX = [COL[f] for f in TRUTH_FIELDS]
 
 
@@ -259,7 +261,7 @@ class McapLogger:
         self._lock = threading.Lock()  # serialises drain() between the thread and close()
         self._last_flush = 0.0
         self._last_log_ns = 0
-        self._last_safety: tuple[int, int] | None = None
+        self._last_safety: tuple[int, int, int] | None = None
         self._observers_md = False
         self.counts: dict[str, int] = {}
         self.rows = 0
@@ -510,10 +512,12 @@ class McapLogger:
     def _write_safety(self, rows: np.ndarray, cycles: np.ndarray, t: np.ndarray) -> None:
         flags = np.nan_to_num(rows[:, _C_FLAGS]).astype(np.int64)
         sev = np.nan_to_num(rows[:, _C_SEV]).astype(np.int64)
+        emcy = np.nan_to_num(rows[:, _C_EMCY]).astype(np.int64)  # (code, node): 0 = none
+        key = emcy[:, 0] * 256 + emcy[:, 1]
         changed = np.empty(len(rows), dtype=bool)
         last = self._last_safety
-        changed[0] = last is None or flags[0] != last[0] or sev[0] != last[1]
-        changed[1:] = (flags[1:] != flags[:-1]) | (sev[1:] != sev[:-1])
+        changed[0] = last is None or (int(flags[0]), int(sev[0]), int(key[0])) != last
+        changed[1:] = (flags[1:] != flags[:-1]) | (sev[1:] != sev[:-1]) | (key[1:] != key[:-1])
         for i in np.flatnonzero(changed).tolist():
             f, s = int(flags[i]), int(sev[i])
             t_s = float(t[i])
@@ -529,8 +533,10 @@ class McapLogger:
                 "severity_name": severity_name(s),
                 "latched": None,
             }
+            if code := int(emcy[i, 0]):
+                msg["emcy"] = {"code": code, "code_hex": f"0x{code:04X}", "node": int(emcy[i, 1])}
             self._add("/safety", _ns(t_s), orjson.dumps(msg), msg["seq"])
-        self._last_safety = (int(flags[-1]), int(sev[-1]))
+        self._last_safety = (int(flags[-1]), int(sev[-1]), int(key[-1]))
 
     def _write_can(self, frames: list[tuple[str, float, int, bytes]]) -> None:
         if self.layout == "json":

@@ -410,7 +410,7 @@ class Daemon:
         self.tau_cmd = tau_cmd
         self._transmit(t, tau_cmd, enable, theta_ref, mode)  # hardware out: command (and display)
         # record: the whole row in one struct.pack_into (RECORD_FIELDS order: the paper's six estimates
-        # in the middle, the others after compute_s)
+        # in the middle, the SAKF's two after compute_s, then the device's last EMCY, then registered ones)
         e = ests
         tr = self.sensors.truth
         slots = self._slots
@@ -422,7 +422,7 @@ class Daemon:
             1.0 if enable else 0.0, kv, bv, e[0], e[1], e[2], e[3], e[4], e[5],
             tr[0], tr[1], tr[2], tr[3], dec.flags, dec.severity,
             slots["encoder"].seq, slots["current"].seq, slots["load_cell"].seq, self.sensors.cmd_seq,
-            lateness, compute, *e[6:],
+            lateness, compute, e[6], e[7], self.sensors.emcy_code, self.sensors.emcy_node, *e[8:],
         )  # fmt: skip
         self.ring.commit()
         self.cycle_no += 1
@@ -521,11 +521,17 @@ class Daemon:
 
 def record_row(width: int) -> struct.Struct:
     """The packer of one record row (float64 x ``width``), after checking the layout it assumes: the
-    bank's estimates are the paper's six in RECORD_FIELDS' middle, then every column after
-    ``compute_s`` (the SAKF's and any registered observer's, in bank order)."""
+    bank's estimates are the paper's six in RECORD_FIELDS' middle, the SAKF's two after ``compute_s``,
+    then ``emcy_code``, ``emcy_node``, then every registered observer's (in bank order)."""
     cols = [COL[c] for c in bank.columns()]
     head = COL["compute_s"] + 1
     paper = list(range(COL["est_gmo_int_nm"], COL["est_kfm_act_nm"] + 1))
-    if cols[:6] != paper or cols[6:] != list(range(head, width)):
+    emcy = [COL["emcy_code"], COL["emcy_node"]]
+    if (
+        cols[:6] != paper
+        or cols[6:8] != [head, head + 1]
+        or emcy != [head + 2, head + 3]
+        or (cols[8:] != list(range(head + 4, width)))
+    ):
         raise RuntimeError(f"record layout {cols} (width {width}) is not the one Daemon.cycle packs")
     return struct.Struct(f"={width}d")

@@ -17,7 +17,7 @@ from anklebot_hil.core.record import BASE_FIELDS, COL, estimate_fields, record_f
 
 #: Integer-valued columns (sent as JSON integers when finite).
 INT_FIELDS: frozenset[str] = frozenset(
-    {"cycle", "experiment", "user", "mode", "motor_enabled", "flags", "severity"}
+    {"cycle", "experiment", "user", "mode", "motor_enabled", "flags", "severity", "emcy_code", "emcy_node"}
     | {f for f in BASE_FIELDS if f.startswith("seq_")}
 )
 

@@ -107,6 +107,17 @@ def _safety() -> dict:
                 "type": ["boolean", "null"],
                 "description": "fault latched until reset_faults; null = unknown",
             },
+            "emcy": {
+                "type": "object",
+                "description": "the device's last emergency (CANopen EMCY), present while one stands",
+                "required": ["code", "code_hex", "node"],
+                "additionalProperties": False,
+                "properties": {
+                    "code": {"type": "integer", "minimum": 1, "maximum": 65535, "description": "error code"},
+                    "code_hex": {"type": "string", "description": "error code, 0xHHHH (CiA 301 table)"},
+                    "node": {"type": "integer", "minimum": 0, "maximum": 127, "description": "node id"},
+                },
+            },
         },
     }
 
