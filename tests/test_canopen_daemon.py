@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 
@@ -25,8 +26,10 @@ RATE = 2000.0
 class Rig:
     """Emulator + daemon on an in-process link, started up, stepped cycle by cycle."""
 
-    def __init__(self, faults: list[str] | None = None, configure: bool = True) -> None:
-        prof = load_profile(CANOPEN)
+    def __init__(
+        self, faults: list[str] | None = None, configure: bool = True, profile: str = CANOPEN
+    ) -> None:
+        prof = load_profile(profile)
         self.d_bus, self.f_bus = inproc_pair("canopen-daemon-test")
         self.emu = CanopenEmulator(
             prof, prof.can.canopen, 1, self.f_bus, seed=0, rate_hz=RATE, faults=FaultPlan.parse(faults or [])
@@ -254,3 +257,60 @@ def test_a_canopen_session_replays_bit_exact(emcy_session: dict) -> None:
     for j, c in enumerate(ESTIMATE_COLUMNS):
         assert np.array_equal(res.replayed[:, j], rec[:, COL[c]]), c
     assert all(res.identical.values())
+
+
+def _with_consumer_ms(tmp_path, ms: int) -> str:
+    """The CANopen profile with another ``heartbeat_consumer_ms`` (the EDS files from the package)."""
+    text = Path(CANOPEN).read_text()
+    assert "heartbeat_consumer_ms = 150" in text
+    p = tmp_path / f"co_{ms}.toml"
+    p.write_text(text.replace("heartbeat_consumer_ms = 150", f"heartbeat_consumer_ms = {ms}"))
+    return str(p)
+
+
+def _tap(r: Rig) -> tuple[list, list]:
+    """Every frame the daemon sends / receives, with the daemon's cycle number at the time."""
+    sent: list[tuple[int, int, bytes]] = []
+    got: list[tuple[int, int, bytes]] = []
+    send, recv = r.d_bus.send, r.d_bus.recv
+
+    def tap_send(msg, timeout=None):  # noqa: ANN001, ANN202
+        sent.append((r.daemon.cycle_no, msg.arbitration_id, bytes(msg.data)))
+        return send(msg, timeout)
+
+    def tap_recv(timeout=None):  # noqa: ANN001, ANN202
+        msg = recv(timeout)
+        if msg is not None:
+            got.append((r.daemon.cycle_no, msg.arbitration_id, bytes(msg.data)))
+        return msg
+
+    r.d_bus.send, r.d_bus.recv = tap_send, tap_recv  # type: ignore[method-assign]
+    return sent, got
+
+
+@pytest.mark.parametrize("consumer_ms", [150, 250])
+def test_heartbeat_consumer_set_up_at_start_and_loss_latches_at_the_consumer_time(
+    rigs, tmp_path, consumer_ms: int
+) -> None:
+    r = rigs(["hbstop:drive@0.5"], configure=False, profile=_with_consumer_ms(tmp_path, consumer_ms))
+    sent, got = _tap(r)
+    r.hw.configure_lockstep(r.emu.poll)
+    # on the wire: SDO expedited download of 0x1017 = 100 ms to both nodes, each confirmed
+    for node in (1, 2):
+        assert (0x600 + node, bytes.fromhex("2b17100064000000")) in [(i, d) for _, i, d in sent]
+        assert any(i == 0x580 + node and d[:4] == bytes.fromhex("60171000") for _, i, d in got)
+        assert (r.emu.drive if node == 1 else r.emu.force).value(0x1017) == 100
+    assert r.hw.hb_timeout == consumer_ms * 2  # cycles at 2 kHz
+    sup = r.daemon.supervisor
+    latched_at = None
+    for _ in range(2400):
+        r.step()
+        if "FW_STATUS_LOST" in sup.flag_names(sup.latched):
+            latched_at = r.daemon.cycle_no - 1
+            break
+    assert latched_at is not None
+    beats = [c for c, i, _ in got if i == 0x701]
+    assert beats[-1] < 1000 <= latched_at  # the last heartbeat before the stop at 0.5 s
+    assert latched_at - beats[-1] == consumer_ms * 2  # exactly the configured consumer time
+    assert sup.flag_names(sup.latched) == ["FW_STATUS_LOST"]  # nothing else on the way
+    assert r.hw.torque_pm == 0 or r.daemon.tau_cmd == 0.0

@@ -3,9 +3,18 @@
 
 The daemon is NMT master and SYNC producer at the loop rate. Start-up (:meth:`CanopenHardware.configure`,
 or :meth:`~CanopenHardware.configure_lockstep` beside a lockstep emulator) is a short sequence of frames:
-NMT reset communication, both boot-ups, SDO: heartbeat 0x1017, mode of operation 0x6060 = 10, the
-drive's and sensor's PDO mapping read back and compared with the EDS (``canopen.import_od``), the sensor
-tared (0x6125 sub 1 = "zero"), NMT start. Per cycle nothing goes through the ``canopen`` package: the
+NMT reset communication, both boot-ups, SDO: producer heartbeat time 0x1017 = ``[can] heartbeat_ms`` on
+both nodes, mode of operation 0x6060 = 10, the drive's and sensor's PDO mapping read back and compared
+with the EDS (``canopen.import_od``), the sensor tared (0x6125 sub 1 = "zero"), NMT start. The daemon is
+the heartbeat consumer of both nodes with ``[can] heartbeat_consumer_ms`` (its own 0x1016 entry: it
+has no object dictionary of its own, the time is the profile's): a node whose last heartbeat is older
+than that is lost, from the cycle it becomes so.
+
+The start-up SDO transfers are this module's own expedited frames, not ``canopen``'s ``SdoClient``: the
+client waits for each answer on the ``Network``'s notifier thread with a wall-clock timeout, which a
+lockstep run cannot give (the emulator answers only when the loop ticks it, in simulated time); one
+step per call (:meth:`~CanopenHardware.bring_up_step`) runs the same sequence both ways.
+Per cycle nothing goes through the ``canopen`` package: the
 RPDO (controlword 0x6040 + target torque 0x6071) and the TPDOs (statusword 0x6041, position 0x6064,
 torque actual 0x6077; force 0x6130 sub 1 + status 0x6150 sub 1) use :class:`struct.Struct` codecs
 compiled from the EDS mapping, packed into preallocated messages.
@@ -164,8 +173,8 @@ class CanopenHardware:
         self.newton_per_count = f.newton_per_count
         self.lc_nm_per_n = self.units.lc_nm_per_n
         self.nm_per_a = self.units.nm_per_a
-        hb_cycles = co.heartbeat_ms * 1e-3 * setup.rate_hz
-        self.hb_timeout = int(math.ceil(1.5 * hb_cycles)) + 2 if co.heartbeat_ms else 0
+        # the consumer heartbeat time in cycles (0: none): lost when a node's last heartbeat is this old
+        self.hb_timeout = int(math.ceil(co.consumer_ms * 1e-3 * setup.rate_hz - 1e-9))
         # preallocated frames, rewritten in place (a zero-copy peer drains every cycle)
         self._sync = can.Message(arbitration_id=SYNC_ID, data=bytearray(), is_extended_id=False)
         self._rpdo_msgs = [

@@ -2,7 +2,8 @@
 
 The ordinary loader (:func:`anklebot_hil.device.profile.load_profile`) forbids unknown keys, so
 :func:`load_canopen_profile` takes the CANopen keys out of ``[can]`` (``protocol``, ``default_rate_hz``,
-``heartbeat_ms``, ``[can.drive]``, ``[can.force_sensor]``), validates them here and the rest there. The
+``heartbeat_ms``, ``heartbeat_consumer_ms``, ``[can.drive]``, ``[can.force_sensor]``), validates them
+here and the rest there. The
 scalings the profile owns (CiA 402: position in drive increments, torque in per mille of the motor's rated
 torque; CiA 404: force in counts of ``newton_per_count``) are :class:`CanopenDrive` /
 :class:`CanopenForceSensor` properties, one rule for the emulator and the daemon.
@@ -27,7 +28,14 @@ from anklebot_hil.device.profile import (
 )
 from anklebot_hil.device.resources import data_path
 
-CANOPEN_KEYS = ("protocol", "default_rate_hz", "heartbeat_ms", "drive", "force_sensor")
+CANOPEN_KEYS = (
+    "protocol",
+    "default_rate_hz",
+    "heartbeat_ms",
+    "heartbeat_consumer_ms",
+    "drive",
+    "force_sensor",
+)
 DEFAULT_CANOPEN_PROFILE = data_path("anklebot_canopen.toml")
 
 
@@ -71,9 +79,19 @@ class CanopenForceSensor(CanopenNode):
 class CanopenSettings(_Strict):
     protocol: Literal["canopen"]
     default_rate_hz: float = Field(gt=0)
-    heartbeat_ms: int = Field(default=100, ge=0, le=65535)
+    heartbeat_ms: int = Field(default=100, ge=0, le=65535)  # 0x1017 the daemon writes on both nodes
+    # the daemon's consumer heartbeat time (CiA 301 0x1016 of a consumer): a node whose heartbeat is
+    # older than this is lost (FW_STATUS_LOST); default 1.5 x heartbeat_ms, above heartbeat_ms
+    heartbeat_consumer_ms: int | None = Field(default=None, ge=1, le=65535)
     drive: CanopenDrive
     force_sensor: CanopenForceSensor
+
+    @property
+    def consumer_ms(self) -> int:
+        """The heartbeat consumer time in force (ms; 0 = no heartbeat monitoring)."""
+        if not self.heartbeat_ms:
+            return 0
+        return self.heartbeat_consumer_ms or math.ceil(1.5 * self.heartbeat_ms)
 
     def bus_schedule(self) -> tuple[ScheduleEntry, ...]:
         """:func:`canopen_schedule` of these settings (what ``busload.check_profile_bus_load`` counts)."""
@@ -130,6 +148,12 @@ def load_canopen_profile(path: Path | str = DEFAULT_CANOPEN_PROFILE) -> tuple[Pr
         raise ProfileError(
             f"{path}: can.drive.max_torque_per_mille: {d.max_torque_per_mille} = {top:g} N m at the joint, "
             f"above actuator.torque_limit_nm {profile.actuator.torque_limit_nm:g}"
+        )
+    hc = settings.heartbeat_consumer_ms
+    if hc is not None and settings.heartbeat_ms and hc <= settings.heartbeat_ms:
+        raise ProfileError(
+            f"{path}: can.heartbeat_consumer_ms: {hc} must exceed can.heartbeat_ms {settings.heartbeat_ms} "
+            "(a node's heartbeat would be overdue at every period)"
         )
     if settings.drive.node_id == settings.force_sensor.node_id:
         raise ProfileError(
