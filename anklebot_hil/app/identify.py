@@ -216,24 +216,17 @@ def run_session(
         for b in buses:
             b.shutdown()
         raise
+    tick = getattr(fw, "poll", None) or fw.tick  # a CANopen emulator ticks on the daemon's SYNC
     try:
         refuse_if_latched(daemon.supervisor.flag_names(daemon.supervisor.latched))
-    except IdentifyError:
+        if profile.can.protocol == "canopen":  # NMT, SDO start-up, NMT start before the first cycle
+            daemon.hw.configure_lockstep(tick)  # type: ignore[attr-defined]
+    except BaseException:  # a latched flag, or a CANopen start-up error (one line): nothing is left open
         daemon.close()
         outputs.close()
         for b in buses:
             b.shutdown()
         raise
-    tick = getattr(fw, "poll", None) or fw.tick  # a CANopen emulator ticks on the daemon's SYNC
-    if profile.can.protocol == "canopen":  # NMT, SDO start-up, NMT start before the first cycle
-        try:
-            daemon.hw.configure_lockstep(tick)  # type: ignore[attr-defined]
-        except BaseException:
-            daemon.close()
-            outputs.close()
-            for b in buses:
-                b.shutdown()
-            raise
     outputs.attach(daemon)
     collector = Collector(outputs.ring)
     clock = LockstepClock(daemon.ts)
