@@ -13,6 +13,7 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -57,6 +58,10 @@ from anklebot_hil.identification.robot_side import robot_side_ls
 from anklebot_hil.loop.clock import LockstepClock
 from anklebot_hil.loop.command_sources import RandomTorque, TorqueRamps
 from anklebot_hil.loop.daemon import Daemon
+
+if TYPE_CHECKING:
+    from firmware_sim.canopen_devices import CanopenEmulator
+    from firmware_sim.firmware import Firmware
 
 
 def run_session(
@@ -105,16 +110,16 @@ def run_session(
     d_bus, f_bus, d_sim, f_sim, _ = virtual_buses()
     buses = (d_bus, f_bus, d_sim, f_sim)
     try:
-        fw = Firmware(
-            profile,
-            user,
-            f_bus,
-            seed=seed,
-            rate_hz=rate_hz,
-            mode=mode,
-            foot_attached=foot_attached,
-            faults=FaultPlan.parse(faults or []),
-        )
+        fw: Firmware | CanopenEmulator
+        kw: dict[str, Any] = {"seed": seed, "rate_hz": rate_hz, "mode": mode, "foot_attached": foot_attached}
+        if profile.can.protocol == "canopen":  # the same robot behind a CiA 402 drive + force sensor
+            from firmware_sim.canopen_devices import CanopenEmulator
+
+            fw = CanopenEmulator(
+                profile, profile.can.canopen, user, f_bus, faults=FaultPlan.parse(faults or []), **kw
+            )
+        else:
+            fw = Firmware(profile, user, f_bus, faults=FaultPlan.parse(faults or []), **kw)
         daemon = Daemon(
             profile,
             d_bus,
@@ -131,9 +136,12 @@ def run_session(
         for b in buses:
             b.shutdown()
         raise
+    tick = getattr(fw, "poll", None) or fw.tick  # a CANopen emulator ticks on the daemon's SYNC
     try:
         refuse_if_latched(daemon.supervisor.flag_names(daemon.supervisor.latched))
-    except IdentifyError:
+        if profile.can.protocol == "canopen":  # NMT, SDO start-up, NMT start before the first cycle
+            daemon.hw.configure_lockstep(tick)  # type: ignore[attr-defined]
+    except BaseException:  # a latched flag, or a CANopen start-up error (one line): nothing is left open
         daemon.close()
         outputs.close()
         for b in buses:
@@ -148,7 +156,7 @@ def run_session(
     ramp_left = -1
     try:
         for k in range(n + int(2 * rate_hz)):
-            fw.tick()
+            tick()
             t, late = clock.wait_next()
             daemon.cycle(t, late)
             if k % 1000 == 999:
@@ -171,7 +179,7 @@ def run_session(
         if run.stopped:  # torque is held at zero by the finished ramp; try to clear, as an operator would
             ok, _ = daemon.reset_faults()
             for _ in range(int(0.5 * rate_hz)):  # firmware-latched flags clear once the firmware has reset
-                fw.tick()
+                tick()
                 t, late = clock.wait_next()
                 daemon.cycle(t, late)
             run.cleared = ok and not daemon.supervisor.latched

@@ -46,6 +46,10 @@ MIDDLE_FIELDS: tuple[str, ...] = (
     "seq_cmd",
     "lateness_s",
     "compute_s",
+    # the device's last emergency (CANopen EMCY: error code and node id; 0 = none since the device's
+    # error reset), for the /safety event log; always 0 on the dbc hardware
+    "emcy_code",
+    "emcy_node",
 )
 
 
