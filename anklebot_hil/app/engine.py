@@ -4,13 +4,18 @@ A job's units (a study session, one session's replay in a tuning trial) are ``da
 tasks: on a :class:`~distributed.LocalCluster` of this machine (one single-threaded worker process
 per core, the default) or on an existing cluster (``--scheduler tcp://HOST:8786``; its workers need
 this package installed). Each task is a pure function of its arguments (seeded), so where it ran
-does not change a number. A task that raises is run once more (``retries=1``); a worker that dies
+does not change a number. The LocalCluster's processes are forked where the platform can (Linux):
+a spawned worker imports numpy, scipy and this package anew (measured 25 s to start two workers and
+4.5 s to close them on the 2-core host at load 18, against 1.3 s and 0.6 s forked), which is the whole
+difference to a process pool on a short study. ``DASK_DISTRIBUTED__WORKER__MULTIPROCESSING_METHOD``
+overrides it. A task that raises is run once more (``retries=1``); a worker that dies
 (killed, out of memory) has its tasks rescheduled by the scheduler. A task that still fails is
 returned as a :class:`TaskFailure` naming it, for the job's report: nothing is silently dropped.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -38,6 +43,8 @@ SchedulerOpt = Annotated[
 ]
 #: a task is tried this many times in all (Dask's ``retries`` is the number of extra tries)
 TRIES = 2
+#: the environment variable through which Dask's own config picks the workers' start method
+_METHOD_ENV = "DASK_DISTRIBUTED__WORKER__MULTIPROCESSING_METHOD"
 #: how long to wait for an existing scheduler to answer before saying it is unreachable
 CONNECT_TIMEOUT_S = 10.0
 
@@ -72,6 +79,8 @@ class Engine:
         dask.config.set(
             {"distributed.scheduler.allowed-failures": TRIES - 1, "distributed.worker.profile.enabled": False}
         )
+        if "fork" in multiprocessing.get_all_start_methods() and not os.environ.get(_METHOD_ENV):
+            dask.config.set({"distributed.worker.multiprocessing-method": "fork"})
         if self.scheduler is not None:
             try:
                 self.client = Client(self.scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
