@@ -42,6 +42,7 @@ class InprocBus(can.BusABC):
         self.rx_capacity = rx_capacity
         self._peer_rx: deque[can.Message] | None = None
         self._open = True
+        self._filtering = False  # set by _apply_filters (python-can's set_filters hook)
         super().__init__(channel, can_filters=can_filters, **kwargs)
 
     def connect(self, peer: InprocBus) -> None:
@@ -57,29 +58,31 @@ class InprocBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info}: peer receive queue full")
         rx.append(msg)
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """Non-blocking for ``timeout=0`` (the loop's case); otherwise polls until ``timeout``."""
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """``set_filters``' hook: the filters are matched in software, in :meth:`_recv_internal`."""
+        self._filtering = bool(filters)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        """Non-blocking for ``timeout=0`` (the loop's case); otherwise polls until ``timeout``.
+        Frames not passing the filters are consumed and dropped here (so ``recv(0)`` returns the
+        first matching frame waiting, not None after the first non-matching one)."""
         rx = self.rx
-        filters = self._filters
-        if not filters and self._open:  # the hot path: one popleft, no lock, no copy
+        if self._open and not self._filtering:  # the hot path: one popleft, no lock, no copy
             if rx:
-                return rx.popleft()
+                return rx.popleft(), True
             if timeout == 0.0:  # the drain's last call: nothing waiting
-                return None
+                return None, True
         if not self._open:
             raise can.CanOperationError(f"{self.channel_info}: bus closed")
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             while rx:
                 msg = rx.popleft()
-                if not filters or self._matches_filters(msg):
-                    return msg
+                if not self._filtering or self._matches_filters(msg):
+                    return msg, True
             if deadline is not None and time.monotonic() >= deadline:
-                return None
+                return None, True
             time.sleep(0.0002)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self.recv(timeout), True
 
     def shutdown(self) -> None:
         self._open = False

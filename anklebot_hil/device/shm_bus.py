@@ -24,7 +24,8 @@ and the head store are no barrier on weakly ordered CPUs (ARM), where this trans
 - ``send`` never blocks: a full ring (the peer stopped reading) raises :class:`can.CanOperationError`
   and counts ``tx_full`` (the daemon and the firmware count it as a lost frame);
 - ``recv(0)`` is non-blocking (the loop's case); ``recv(timeout > 0)`` sleep-polls every 0.2 ms;
-  ``can_filters`` behave as in python-can (non-matching frames are consumed and dropped);
+  python-can's ``BusABC.recv`` calls :meth:`ShmBus._recv_internal`, which also applies
+  ``can_filters`` / ``set_filters`` (non-matching frames are consumed and dropped);
 - the timestamp is stamped with ``time.time()`` at send (as python-can's ``virtual`` does);
 - per frame, ``send`` allocates nothing (one ``struct.pack_into``), ``recv`` only the returned
   :class:`can.Message` and its data; with ``rx_pool=N`` it rewrites one of N preallocated messages
@@ -138,6 +139,7 @@ class ShmBus(can.BusABC):
         ]
         self._rx_next = 0
         self._open = True
+        self._filtering = False  # set by _apply_filters (python-can's set_filters hook)
         super().__init__(channel, can_filters=can_filters, **kwargs)
 
     # ------------------------------------------------------------------------------------------ tx
@@ -213,28 +215,24 @@ class ShmBus(can.BusABC):
             error_state_indicator=bool(flags & _ESI),
         )
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """Next frame (passing the filters) or None; ``timeout=0`` never waits."""
-        if self._open and self._rx_idx[_HEAD] == self._rx_tail and timeout == 0:
-            return None  # the loop's most frequent call: the ring is drained
-        if not self._open:
-            raise can.CanOperationError(f"{self.channel_info}: bus closed")
-        filters = self._filters
-        while (msg := self._pop()) is not None:
-            if filters is None or self._matches_filters(msg):
-                return msg
-        if timeout is not None and timeout <= 0:
-            return None
-        return super().recv(timeout)  # sleep-polls through _recv_internal, filters applied there
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """``set_filters``' hook: the filters are matched in software, in :meth:`_recv_internal`."""
+        self._filtering = bool(filters)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        """Next frame passing the filters (the others are consumed and dropped) or None;
+        ``timeout=0`` never waits, a longer one sleep-polls every 0.2 ms."""
+        if self._open and self._rx_idx[_HEAD] == self._rx_tail and timeout == 0:
+            return None, True  # the loop's most frequent call: the ring is drained
+        if not self._open:
+            raise can.CanOperationError(f"{self.channel_info}: bus closed")
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            msg = self._pop()
-            if msg is not None:
-                return msg, False
+            while (msg := self._pop()) is not None:
+                if not self._filtering or self._matches_filters(msg):
+                    return msg, True
             if deadline is not None and time.monotonic() >= deadline:
-                return None, False
+                return None, True
             time.sleep(0.0002)
 
     def pending(self) -> int:
