@@ -8,7 +8,7 @@ RSS and Python's allocated-block count each simulated minute, the chunk count, a
 slope of RSS after the first minute, in MB per 10 simulated minutes (the issue's limit: 1).
 
 - ``old``: chunk indexes as mcap's objects, glibc's dynamic mmap threshold (the code before);
-- ``packed``: chunk indexes packed and spilled to a file (io/mcap_packed_index.py), dynamic threshold;
+- ``packed``: chunk indexes packed and spilled to a file (io/mcap_writer_patch.py), dynamic threshold;
 - ``new``: packed and the threshold fixed (io/heap.py): what the I/O process does now.
 
 Run: ``python benchmarks/mcap_writer_memory.py [--minutes 6]`` (about 12 s of wall per simulated

@@ -13,9 +13,8 @@ from test_mcap_logger import DT, fill, metadata
 
 from anklebot_hil.core.record import RecordRing
 from anklebot_hil.io.mcap_columns import RECORDS_TOPIC, decode_rows
-from anklebot_hil.io.mcap_fast_add import fast_add_message
 from anklebot_hil.io.mcap_log import ROWS_PER_SLICE, McapLogger
-from anklebot_hil.io.mcap_packed_index import pack_chunk_indexes
+from anklebot_hil.io.mcap_writer_patch import fast_add_message, pack_chunk_indexes
 
 
 def _write(fast: bool, chunk_size: int, compression: CompressionType) -> bytes:

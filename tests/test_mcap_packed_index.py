@@ -18,7 +18,7 @@ from test_mcap_logger import DT, fill, metadata
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.io.mcap_columns import RECORDS_TOPIC, decode_rows
 from anklebot_hil.io.mcap_log import McapLogger
-from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
+from anklebot_hil.io.mcap_writer_patch import PackedChunkIndexes, pack_chunk_indexes
 
 
 def _write(packed: bool, n: int = 3000, spill_dir: Path | None = None) -> bytes:

@@ -49,8 +49,12 @@ from anklebot_hil.core.record import COL, RecordRing, record_fields
 from anklebot_hil.io.atomic import os_error_text
 from anklebot_hil.io.mcap_columns import ENCODING, RECORDS_TOPIC, SCHEMA_ENCODING, encode_can, encode_rows
 from anklebot_hil.io.mcap_columns import schema_data as columns_schema
-from anklebot_hil.io.mcap_fast_add import AddMessage, fast_add_message
-from anklebot_hil.io.mcap_packed_index import PackedChunkIndexes, pack_chunk_indexes
+from anklebot_hil.io.mcap_writer_patch import (
+    AddMessage,
+    PackedChunkIndexes,
+    fast_add_message,
+    pack_chunk_indexes,
+)
 from anklebot_hil.io.ports import AuditSource, FrameSource
 from anklebot_hil.io.streaming.fields import (
     TRUTH_FIELDS,
@@ -288,9 +292,9 @@ class McapLogger:
         self._fh = open(path, "wb")  # noqa: SIM115 - closed in close()
         w = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
         # ~150 B per chunk, spilled to a hidden temporary file in the log dir, not ~1 kB in RAM
-        self._index = pack_chunk_indexes(w, spill_dir=self.logdir)  # (io/mcap_packed_index.py)
+        self._index = pack_chunk_indexes(w, spill_dir=self.logdir)  # (io/mcap_writer_patch.py)
         w.start(profile="", library=f"anklebot-hil/{_pkg_version('anklebot-hil')}")
-        self._add_message = fast_add_message(w)  # same bytes, ~1/3 the cost (io/mcap_fast_add.py)
+        self._add_message = fast_add_message(w)  # same bytes, ~1/3 the cost (io/mcap_writer_patch.py)
         schemas = build_schemas()
 
         def channel(topic: str, schema_file: str) -> None:

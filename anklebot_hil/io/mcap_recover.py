@@ -37,7 +37,7 @@ from anklebot_hil.io.mcap_columns import (
 )
 from anklebot_hil.io.mcap_damage import check_magic, note_from_info
 from anklebot_hil.io.mcap_log import CAN_TOPICS, pick_compression
-from anklebot_hil.io.mcap_packed_index import pack_chunk_indexes
+from anklebot_hil.io.mcap_writer_patch import pack_chunk_indexes
 from anklebot_hil.io.streaming.fields import TRUTH_FIELDS, columns_json, mcap_row_topics, message_builder
 
 
