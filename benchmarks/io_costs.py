@@ -13,8 +13,8 @@ import time
 
 from loopunit import loop_unit
 
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.io.mcap_log import CanFrameLog
-from anklebot_hil.loop.commands import CommandInbox
 
 
 class _Control:

@@ -10,10 +10,10 @@ cycles, a flush every 0.5 simulated s, as the logger thread at real time) and cl
 - ``patched``: what the logger does (io/mcap_writer_patch.py: fast add, packed chunk indexes);
 - ``public``: mcap's own ``Writer.add_message`` and chunk-index list (both patches off).
 
-Printed per run: CPU seconds of the logging (drains, flushes and close), the peak RSS growth over the
-process's state before the logger started (RSS sampled after every drain), the Python heap's peak during logging
-(``tracemalloc`` off: its overhead would be measured too, so blocks via ``sys.getallocatedblocks``),
-the file size and its SHA-256 (the two configurations write the same bytes). Not a test.
+Printed per run: CPU seconds of the logging (drains, flushes and close), the peak RSS growth over
+the process's state before the logger started (RSS sampled after every drain), the peak growth of
+Python's allocated blocks (``sys.getallocatedblocks``; no ``tracemalloc``, whose cost
+would count), the file size and its SHA-256 (the two configurations write the same bytes). Not a test.
 """
 
 from __future__ import annotations

@@ -18,10 +18,10 @@ from aiohttp.test_utils import TestServer
 
 from anklebot_hil.app.dashboard.feed import ZenohFeed, dashboard_config
 from anklebot_hil.app.dashboard.server import Dashboard
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.io.streaming import Publisher, load_config
 from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
-from anklebot_hil.loop.commands import CommandInbox
 
 DT = 5e-4
 DEVICE = "bench1"

@@ -9,17 +9,10 @@ from __future__ import annotations
 import pytest
 from test_commands_inbox import FakeControl
 
-from anklebot_hil.io.command_gate import CommandGate, Identity
+from anklebot_hil.commands.gate import CommandGate
+from anklebot_hil.commands.identity import Identity, identify
+from anklebot_hil.commands.inbox import APPLIED, CLAIMED, DROPPED, REFUSED, UNCLAIMED, CommandInbox
 from anklebot_hil.io.shm import SharedClaimTable
-from anklebot_hil.io.streaming.command_server import identify
-from anklebot_hil.loop.commands import (
-    APPLIED,
-    CLAIMED,
-    DROPPED,
-    REFUSED,
-    UNCLAIMED,
-    CommandInbox,
-)
 
 ME = Identity(user="operator", zid="z1", verified=True)
 PAYLOAD = {"set_mode": b'{"mode": "resistive"}', "disable_motor": b"{}"}

@@ -9,22 +9,18 @@ import jsonschema
 import orjson
 import pytest
 
-from anklebot_hil.device.profile import Mode
-from anklebot_hil.io.streaming.schema import load_schema, validator
-from anklebot_hil.loop.commands import (
-    APPLIED,
-    CLAIMED,
-    DROPPED,
+from anklebot_hil.commands.inbox import APPLIED, CLAIMED, DROPPED, REFUSED, CommandInbox
+from anklebot_hil.commands.parsing import (
     OBSERVERS,
     PARAM_BOUNDS,
-    REFUSED,
     VERBS,
-    CommandInbox,
     DaemonControl,
     observer_algorithm,
     parse_command,
-    request_schema,
 )
+from anklebot_hil.commands.replies import request_schema
+from anklebot_hil.device.profile import Mode
+from anklebot_hil.io.streaming.schema import load_schema, validator
 
 
 class FakeControl:

@@ -6,9 +6,9 @@ from __future__ import annotations
 import pytest
 
 from anklebot_hil.app.session import virtual_buses
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import load_profile
-from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.loop.daemon import Daemon
 from anklebot_hil.observers import bank
 from anklebot_hil.safety.flags import MASK

@@ -25,12 +25,12 @@ from dashlib import DEVICE, next_msg, open_stack, serve, until
 from anklebot_hil.app.dashboard.access import Access
 from anklebot_hil.app.dashboard.feed import ZenohFeed, dashboard_config
 from anklebot_hil.app.dashboard.server import Dashboard
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.core.record import RecordRing
 from anklebot_hil.device.resources import DEFAULT_ZENOH_CONFIG
 from anklebot_hil.io.security.credentials import init_credentials, secure_daemon_config
 from anklebot_hil.io.streaming import Publisher, load_config
 from anklebot_hil.io.streaming.session import free_loopback_port, write_peer_config
-from anklebot_hil.loop.commands import CommandInbox
 
 CLI = str(Path(sys.executable).with_name("anklebot-hil"))
 TOKEN = "per-start-token-0123456789"

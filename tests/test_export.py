@@ -42,7 +42,7 @@ OPERATOR = [  # (t_s, verb, args, reply) as the loop's CommandInbox.audit holds 
     (0.05, "set_mode", {"mode": "resistive"}, {"ok": True, "verb": "set_mode", "result": {"args": {}}}),
     (None, "reset_faults", {}, {"ok": False, "verb": "reset_faults", "error": "fault persists"}),
 ]
-AUDIT = [  # the command gate's records (io/command_gate.py)
+AUDIT = [  # the command gate's records (commands/gate.py)
     {
         "t_unix_s": 1766664000.123456,
         "latency_s": 0.00042,

@@ -17,6 +17,7 @@ import orjson
 import pytest
 from mcap.reader import SeekingReader, make_reader
 
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.core.record import COL, N_FIELDS, RECORD_FIELDS, RecordRing
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.io.mcap_columns import ENCODING, SCHEMA_ENCODING, decode_rows
@@ -29,7 +30,6 @@ from anklebot_hil.io.mcap_log import (
 )
 from anklebot_hil.io.mcap_recover import load_records, read_session, read_session_info, recover
 from anklebot_hil.io.streaming.fields import MCAP_ROW_TOPICS
-from anklebot_hil.loop.commands import CommandInbox
 
 DT = 5e-4
 REPO = Path(__file__).resolve().parents[1]

@@ -15,6 +15,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from anklebot_hil.app.session import run_emulated, virtual_buses
+from anklebot_hil.commands.parsing import CommandError, parse_command
 from anklebot_hil.core.model import NominalModel
 from anklebot_hil.core.record import BASE_FIELDS, COL, record_fields
 from anklebot_hil.device.profile import load_profile
@@ -25,7 +26,6 @@ from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.io.streaming.keys import Keys
 from anklebot_hil.io.streaming.schema import build_schemas
 from anklebot_hil.io.streaming.session import client_config, free_loopback_port, write_loopback_config
-from anklebot_hil.loop.commands import CommandError, parse_command
 from anklebot_hil.loop.daemon import Daemon
 from anklebot_hil.observers import Observer, bank
 from firmware_sim.firmware import Firmware

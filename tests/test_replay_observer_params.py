@@ -13,12 +13,12 @@ import pytest
 
 from anklebot_hil.app.config import DaemonConfig
 from anklebot_hil.app.session import virtual_buses
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.device.profile import load_profile
 from anklebot_hil.evaluation.replay import ReplaySetup, replay_file, replay_records
 from anklebot_hil.io.mcap_log import McapLogger, build_session_metadata
 from anklebot_hil.io.mcap_recover import read_session_info
-from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.loop.daemon import Daemon
 from anklebot_hil.observers import ESTIMATE_COLUMNS, ObserverParams
 from firmware_sim.firmware import Firmware

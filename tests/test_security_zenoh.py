@@ -23,13 +23,14 @@ import zenoh
 from faultlib import DEVICE, PROFILE, Rig
 from mcap.reader import make_reader
 
+from anklebot_hil.commands.inbox import CommandInbox
+from anklebot_hil.commands.parsing import STOP_VERBS, VERBS
 from anklebot_hil.io.io_process import IOProcess
 from anklebot_hil.io.mcap_log import build_session_metadata
 from anklebot_hil.io.security.certs import create_ca, create_lab_pki, issue
 from anklebot_hil.io.security.credentials import operator_zenoh_config
 from anklebot_hil.io.streaming.command_server import send_command
 from anklebot_hil.io.streaming.session import free_loopback_port
-from anklebot_hil.loop.commands import STOP_VERBS, VERBS, CommandInbox
 
 ROOT = Path(__file__).resolve().parents[1]
 PEER = Path(__file__).with_name("cmdpeer.py")

@@ -18,12 +18,12 @@ import pytest
 import zenoh
 
 from anklebot_hil.app.monitor import MonitorState, run_monitor
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.core.record import COL, N_FIELDS, RecordRing
 from anklebot_hil.io.streaming import Keys, Publisher, client_config, load_config, load_schema
 from anklebot_hil.io.streaming.fields import ESTIMATES_BATCH_FIELDS, STATE_BATCH_FIELDS
 from anklebot_hil.io.streaming.schema import build_schemas, validator
 from anklebot_hil.io.streaming.session import free_loopback_port, write_loopback_config
-from anklebot_hil.loop.commands import CommandInbox
 
 DT = 5e-4  # 2 kHz
 

@@ -28,13 +28,13 @@ import numpy as np
 import orjson
 from pydantic import BaseModel, ValidationError
 
+from anklebot_hil.commands.parsing import SetObserverParam
 from anklebot_hil.core.experiments import EXPERIMENTS
 from anklebot_hil.core.record import COL
 from anklebot_hil.device.profile import Mode, Profile, load_profile
 from anklebot_hil.io.mcap_damage import LogError
 from anklebot_hil.io.mcap_recover import load_records, read_session_info, usable_note
 from anklebot_hil.loop import param_log
-from anklebot_hil.loop.commands import SetObserverParam
 from anklebot_hil.observers import (
     INPUT_FIELDS,
     TRAJECTORY_FIELDS,

@@ -8,9 +8,9 @@ processes stalled the loop (priority inversion; the GIL has no priority inherita
 
 What crosses the process boundary besides the rings:
 - status: the parent sends a snapshot twice a second; the ``status`` queryable serves the latest;
-- commands: the :class:`~anklebot_hil.io.command_gate.CommandGate` in the child validates, rate-limits
+- commands: the :class:`~anklebot_hil.commands.gate.CommandGate` in the child validates, rate-limits
   and audits them and gives each a deadline; valid ones go (stop-class verbs on their own queue) to the
-  parent's :class:`~anklebot_hil.loop.commands.CommandInbox`, which the loop polls and which never
+  parent's :class:`~anklebot_hil.commands.inbox.CommandInbox`, which the loop polls and which never
   applies a command after its deadline; the loop's reply comes back (a rejected command changes nothing);
 - the command claim table (:class:`~anklebot_hil.io.shm.SharedClaimTable`, created here with the
   command queues): the loop marks each gate command claimed / applied / refused / dropped in it, so
@@ -33,9 +33,9 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.io.heap import TRIM_PERIOD_S, fix_mmap_threshold, trim_heap
 from anklebot_hil.io.shm import SharedCanLog, SharedClaimTable, SharedRecordRing
-from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.loop.signals import ignore_stop_signals, stop_signals_blocked
 
 _CTX = mp.get_context("spawn")  # never fork a process that runs zenoh / python-can threads
@@ -146,7 +146,7 @@ def _child(
     cmd_server = None
     claims = SharedClaimTable(claims_slots, name=claims_name) if claims_name else None
     if zen is not None:
-        from anklebot_hil.io.command_gate import CommandGate, journal
+        from anklebot_hil.commands.gate import CommandGate, journal
         from anklebot_hil.io.streaming.command_server import CommandServer
         from anklebot_hil.io.streaming.keys import Keys
         from anklebot_hil.io.streaming.publisher import Publisher
@@ -248,7 +248,7 @@ class IOProcess:
         self._cmd = _CTX.Queue()
         self._cmd_reply = _CTX.Queue()
         self._cmd_stop = _CTX.Queue()  # stop-class commands: their own queue and relay thread
-        # what the loop did with each gate command (io/command_gate.py): the loop writes, the gate reads
+        # what the loop did with each gate command (commands/gate.py): the loop writes, the gate reads
         self.claims = SharedClaimTable() if zenoh is not None else None
         # 1 once the child's logger cannot write (disk full / I/O error): a shared int, no lock (one
         # writer; the loop reads it every cycle for LOG_WRITE_FAILED)
@@ -320,7 +320,7 @@ class IOProcess:
             put = self._cmd_reply.put
             claims = self.claims
             while (item := q.get()) is not None:
-                k, verb, payload, apply_by = item  # apply_by: the gate's deadline (io/command_gate.py)
+                k, verb, payload, apply_by = item  # apply_by: the gate's deadline (commands/gate.py)
 
                 def answer(rep: dict, k: Any = k) -> None:
                     put((k, rep))

@@ -9,7 +9,7 @@ One file per session, ``<logdir>/<device_id>_<YYYYmmddTHHMMSSZ>.mcap`` (UTC at s
   binary block per drain;
 - ``/safety``: one JSON message per change of (flags, severity);
 - ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`);
-- ``/command_audit``: every command the daemon's gate saw, with identity and outcome (io/command_gate.py;
+- ``/command_audit``: every command the daemon's gate saw, with identity and outcome (commands/gate.py;
   not ``/commands``, which is the per-cycle torque command).
 
 Log time = publish time = the cycle's controller time ``t_s`` in ns (simulated time in lockstep).
@@ -574,7 +574,7 @@ class McapLogger:
                 self._writer.add_metadata("observers", obs_md)
 
     def _write_command_audit(self) -> None:
-        """The command gate's records (io/command_gate.py), stamped with the last logged cycle's time."""
+        """The command gate's records (commands/gate.py), stamped with the last logged cycle's time."""
         assert self.inbox is not None
         audit = self.inbox.command_audit
         while audit:

@@ -12,8 +12,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.core.record import RecordRing
-from anklebot_hil.loop.commands import CommandInbox
 from anklebot_hil.safety import MASK_NAMES
 
 

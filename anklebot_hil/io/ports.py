@@ -22,7 +22,7 @@ class AuditSource(Protocol):
     """Holds the applied/refused operator commands the MCAP logger drains into ``/operator``."""
 
     audit: deque[Any]
-    command_audit: deque[Any]  # the command gate's records (io/command_gate.py)
+    command_audit: deque[Any]  # the command gate's records (commands/gate.py)
 
 
 class FrameSource(Protocol):

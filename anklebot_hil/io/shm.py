@@ -188,7 +188,7 @@ class SharedCanLog:
 
 class SharedClaimTable:
     """What the loop did with each gate command, in shared memory: ``slots`` int64 words, command
-    ``k`` in word ``k % slots`` as ``(k << 2) | state`` (states in :mod:`anklebot_hil.loop.commands`:
+    ``k`` in word ``k % slots`` as ``(k << 2) | state`` (states in :mod:`anklebot_hil.commands.inbox`:
     CLAIMED, APPLIED, REFUSED, DROPPED; -1 = never written).
 
     One writer (the loop thread, :meth:`mark`: one aligned 8-byte store, no lock, per command only),

@@ -21,6 +21,8 @@ from typing import Protocol as TypingProtocol
 
 import can
 
+from anklebot_hil.commands.inbox import CommandInbox
+from anklebot_hil.commands.replies import reply
 from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
 from anklebot_hil.core.record import COL, RecordRing
@@ -37,7 +39,6 @@ from anklebot_hil.device.hardware import Hardware, HardwareSetup, HwState, Senso
 from anklebot_hil.device.hardware import build as build_hardware
 from anklebot_hil.device.profile import Mode, Profile
 from anklebot_hil.loop import param_log
-from anklebot_hil.loop.commands import CommandInbox, reply
 from anklebot_hil.observers import ObserverParams, bank
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor
 

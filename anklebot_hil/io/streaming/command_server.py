@@ -1,4 +1,4 @@
-"""Zenoh side of the :class:`~anklebot_hil.io.command_gate.CommandGate`: queryables, identity, replies.
+"""Zenoh side of the :class:`~anklebot_hil.commands.gate.CommandGate`: queryables, identity, replies.
 
 ``cmd/**`` has one queryable and thread; every stop-class verb has its own (``cmd/<verb>/**``; the
 ``cmd/**`` thread lets those queries go without a reply), so a stop never waits behind other
@@ -29,10 +29,11 @@ from typing import Any
 import orjson
 import zenoh
 
-from anklebot_hil.io.command_gate import CommandGate, Identity
+from anklebot_hil.commands.gate import CommandGate, sender_budget
+from anklebot_hil.commands.identity import identify
+from anklebot_hil.commands.parsing import STOP_VERBS
 from anklebot_hil.io.streaming.keys import DEFAULT_OPERATOR, Keys
 from anklebot_hil.io.streaming.queryables import dumps
-from anklebot_hil.loop.commands import STOP_VERBS
 
 log = logging.getLogger(__name__)
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -54,39 +55,6 @@ class _Links:
             return zid in self._ids, self._ids.get(zid)
 
 
-def identify(
-    key_user: str | None,
-    zid: str | None,
-    users: Iterable[str] | None,
-    link: Any,
-) -> Identity:
-    """Who sent a command whose key names ``key_user`` and whose attachment names ``zid``.
-
-    ``users``: the command identities the daemon's ACL binds to their keys (None: no access control,
-    the anonymous identity); ``link(zid) -> (connected, auth_identifier)``."""
-    if users is None:
-        return Identity(user=None, zid=zid, verified=False, claimed=key_user)
-    known = key_user is not None and key_user in set(users)
-    refusal = None
-    if key_user is None:
-        refusal = "the key names no sender: send to cmd/<verb>/<your user name> (send_command does)"
-    elif not known:
-        refusal = f"{key_user!r} is not a command identity of the daemon's access control"
-    elif zid is not None:  # no zid claimed: the user alone (e.g. a plain ``get``), audited zid null
-        connected, auth = link(zid)
-        if not connected:
-            refusal = f"zid {zid} is not a peer connected to the daemon"
-        elif auth is not None and auth != key_user:
-            refusal = f"zid {zid} is connected over a link authenticated as {auth!r}, not {key_user!r}"
-    return Identity(
-        user=key_user if known else None,
-        zid=zid,
-        verified=refusal is None,
-        claimed=key_user,
-        refusal=refusal,
-    )
-
-
 def _attachment(query: zenoh.Query) -> dict:
     att = query.attachment
     if att is None:
@@ -96,20 +64,6 @@ def _attachment(query: zenoh.Query) -> dict:
         if isinstance(data, dict):
             return data
     return {}
-
-
-def _sender_budget(att: dict) -> float | None:
-    """Seconds the sender still waits: its ``timeout_s`` and, tighter when its query waited in Zenoh's
-    queues, its ``deadline_unix_s`` (same host, or NTP-synchronised lab clocks)."""
-    out: float | None = None
-    t = att.get("timeout_s")
-    if isinstance(t, int | float) and not isinstance(t, bool) and t > 0:
-        out = float(t)
-    d = att.get("deadline_unix_s")
-    if isinstance(d, int | float) and not isinstance(d, bool):
-        left = float(d) - time.time()
-        out = left if out is None else min(out, left)
-    return out
 
 
 class CommandServer:
@@ -158,7 +112,7 @@ class CommandServer:
         att = _attachment(query)
         zid = str(att["zid"]) if "zid" in att else None
         identity = identify(self.keys.sender_of(str(query.key_expr)), zid, self.users, self._links.lookup)
-        sender_timeout = _sender_budget(att)
+        sender_timeout = sender_budget(att)
         p = query.payload
         payload = p.to_bytes() if p is not None else b""
 

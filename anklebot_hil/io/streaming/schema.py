@@ -14,6 +14,7 @@ from typing import Any
 
 import jsonschema
 
+from anklebot_hil.commands.replies import reply_schema, request_schema
 from anklebot_hil.device.resources import SCHEMA_DIR
 from anklebot_hil.io.streaming.fields import (
     INT_FIELDS,
@@ -22,7 +23,6 @@ from anklebot_hil.io.streaming.fields import (
     mcap_row_topics,
     state_batch_fields,
 )
-from anklebot_hil.loop.commands import reply_schema, request_schema
 
 DRAFT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -193,7 +193,7 @@ def _mcap_operator() -> dict:
 
 
 def _mcap_command_audit() -> dict:
-    from anklebot_hil.io.command_gate import audit_schema  # io -> loop.commands only; no cycle
+    from anklebot_hil.commands.replies import audit_schema  # io -> commands only; no cycle
 
     return audit_schema()
 

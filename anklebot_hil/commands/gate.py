@@ -1,7 +1,7 @@
 """The daemon's command gate (I/O process): identity, rate limit, deadlines, stop lane, audit.
 
 Zenoh's access control already decides *who* may reach ``cmd/**`` (docs/security.md); this is the
-second layer, in front of :class:`~anklebot_hil.loop.commands.CommandInbox`:
+second layer, in front of :class:`~anklebot_hil.commands.inbox.CommandInbox`:
 
 - **non-blocking**: a query is validated and forwarded in microseconds; its reply is sent later, by
   whichever comes first of the loop's answer and the deadline. Nothing waits in line behind a
@@ -30,10 +30,11 @@ second layer, in front of :class:`~anklebot_hil.loop.commands.CommandInbox`:
   said "applied" from a CLAIMED slot: only a loop stuck ~0.5 budget inside one apply call).
   A slot is reused ``slots`` commands later; the gate answers "busy" rather than reuse a slot whose
   command still waits.
-- **identity**: who sent a command is what Zenoh authenticated (``streaming.command_server.identify``:
-  the user / certificate CN the ACL bound to the command's key), never a value the sender writes. A
-  command whose identity cannot be verified is refused with the reason (outcome ``refused``, counted
-  ``unverified``). Without access control every sender is one anonymous identity.
+- **identity**: who sent a command is what Zenoh authenticated
+  (:func:`anklebot_hil.commands.identity.identify`: the user / certificate CN the ACL bound to the
+  command's key), never a value the sender writes. A command whose identity cannot be verified is
+  refused with the reason (outcome ``refused``, counted ``unverified``). Without access control
+  every sender is one anonymous identity.
 - **stop lane**: stop-class verbs (:data:`STOP_VERBS`) have their own queryable and thread here, their
   own queue to the loop process and a priority lane in the inbox; they are exempt from the rate
   limit and the fair queue (a stop only removes energy): forwarded at once.
@@ -65,38 +66,16 @@ from typing import Any, Protocol
 
 import orjson
 
-from anklebot_hil.loop.commands import (
-    APPLIED,
-    CLAIMED,
-    REFUSED,
-    STOP_VERBS,
-    UNCLAIMED,
-    CommandError,
-    parse_command,
-    reply,
-)
+from anklebot_hil.commands.identity import Identity
+from anklebot_hil.commands.inbox import APPLIED, CLAIMED, REFUSED, UNCLAIMED
+from anklebot_hil.commands.parsing import STOP_VERBS, CommandError, parse_command
+from anklebot_hil.commands.replies import OUTCOMES, outcome_of, reply
 
 log = logging.getLogger("anklebot_hil.commands")
 
 APPLY_FRACTION = 0.5
 REPLY_FRACTION = 0.9
 FINAL_FRACTION = 0.97  # a claimed command's answer: 3 % of the budget left for the reply's way back
-OUTCOMES = ("applied", "refused", "rejected", "expired")
-
-
-@dataclass(frozen=True, slots=True)
-class Identity:
-    """Who sent a command (``streaming.command_server.identify``): ``user`` as Zenoh authenticated it,
-    the sender's Zenoh id, ``verified`` (both checked), or the ``refusal`` reason."""
-
-    user: str | None  # authenticated (the ACL admitted the command's key only from this identity)
-    zid: str | None  # the sender's session, from its attachment (checked: a connected peer)
-    verified: bool
-    claimed: str | None = None  # the user the command's key names (what the sender wrote)
-    refusal: str | None = None  # why the identity is not verified: the command is refused
-
-    def as_dict(self) -> dict:
-        return {"user": self.user, "zid": self.zid, "verified": self.verified, "claimed": self.claimed}
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,6 +90,20 @@ def deadlines(t0: float, budget_s: float, sender_timeout_s: float | None = None)
     """Deadlines of a command handed over at ``t0`` (monotonic, system-wide on Linux)."""
     b = budget_s if sender_timeout_s is None else max(0.0, min(budget_s, sender_timeout_s))
     return Deadlines(t0, t0 + APPLY_FRACTION * b, t0 + REPLY_FRACTION * b, t0 + FINAL_FRACTION * b)
+
+
+def sender_budget(att: dict) -> float | None:
+    """Seconds the sender still waits: its ``timeout_s`` and, tighter when its query waited in Zenoh's
+    queues, its ``deadline_unix_s`` (same host, or NTP-synchronised lab clocks)."""
+    out: float | None = None
+    t = att.get("timeout_s")
+    if isinstance(t, int | float) and not isinstance(t, bool) and t > 0:
+        out = float(t)
+    d = att.get("deadline_unix_s")
+    if isinstance(d, int | float) and not isinstance(d, bool):
+        left = float(d) - time.time()
+        out = left if out is None else min(out, left)
+    return out
 
 
 class ClaimView(Protocol):
@@ -155,18 +148,6 @@ def journal(mcap: Any = None) -> Callable[[dict], None]:
             mcap.append(rec)
 
     return record
-
-
-def outcome_of(rep: dict) -> str:
-    """``applied`` / ``refused`` / ``rejected`` / ``expired`` of a loop reply."""
-    if rep.get("ok"):
-        return "applied"
-    err = str(rep.get("error", ""))
-    if err.startswith(("expired", "timeout")):
-        return "expired"
-    if err.startswith("busy"):
-        return "rejected"
-    return "refused"
 
 
 #: the rate bucket and queue of every sender when the session has no access control
@@ -474,38 +455,3 @@ def _raw_args(payload: bytes) -> Any:
     except orjson.JSONDecodeError:
         return {"raw": payload[:256].decode("utf-8", "replace")}
     return data if isinstance(data, dict) else {"raw": data}
-
-
-def audit_schema() -> dict:
-    """JSON Schema of one MCAP ``/command_audit`` message (a :class:`CommandGate` audit record)."""
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": "anklebot-hil MCAP /command_audit (every command the daemon's gate saw, any outcome)",
-        "type": "object",
-        "required": ["t_unix_s", "latency_s", "identity", "verb", "args", "outcome", "reply"],
-        "additionalProperties": False,
-        "properties": {
-            "t_unix_s": {"type": "number", "description": "when the reply went out (wall clock)"},
-            "latency_s": {"type": "number", "description": "hand-over by Zenoh -> reply"},
-            "identity": {
-                "type": "object",
-                "required": ["user", "zid", "verified", "claimed"],
-                "properties": {
-                    "user": {
-                        "type": ["string", "null"],
-                        "description": "usrpwd user / cert CN the ACL admitted the command's key from",
-                    },
-                    "zid": {"type": ["string", "null"], "description": "sender's Zenoh id (attachment)"},
-                    "verified": {
-                        "type": "boolean",
-                        "description": "user authenticated and zid a peer connected to the daemon",
-                    },
-                    "claimed": {"type": ["string", "null"], "description": "user the command's key names"},
-                },
-            },
-            "verb": {"type": "string"},
-            "args": {"type": "object"},
-            "outcome": {"enum": list(OUTCOMES)},
-            "reply": {"type": "object"},
-        },
-    }
