@@ -1,5 +1,5 @@
 """What the I/O consumers need from their sources (typing.Protocol), so the daemon's in-process objects
-(``CommandInbox``, ``CanFrameLog``) and the I/O child's stand-ins (``_RemoteInbox``, ``_AuditSink``,
+(``CommandInbox``, ``CanFrameLog``) and the I/O child's stand-ins (``_RemoteInbox``, ``AuditSink``,
 ``shm.SharedCanLog``) are interchangeable by declaration, not only by duck typing."""
 
 from __future__ import annotations
