@@ -20,7 +20,8 @@ What crosses the process boundary besides the rings:
 The child (:class:`~anklebot_hil.io.io_child.IOChild`, built from one
 :class:`~anklebot_hil.io.io_child.ChildConfig`) finishes the MCAP file (summary + index) and
 undeclares its liveliness token when asked, on SIGTERM, or when its parent dies (even by SIGKILL:
-rows already in shared memory are still written). Chunks are flushed at least every 0.5 s, so killing both processes loses at most ~1 s.
+rows already in shared memory are still written). Chunks are flushed at least every 0.5 s, so killing
+both processes loses at most ~1 s.
 """
 
 from __future__ import annotations
