@@ -14,7 +14,7 @@ import time
 from loopunit import loop_unit
 
 from anklebot_hil.commands.inbox import CommandInbox
-from anklebot_hil.io.mcap_log import CanFrameLog
+from anklebot_hil.io.ports import CanFrameLog
 
 
 class _Control:

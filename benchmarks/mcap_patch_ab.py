@@ -51,6 +51,7 @@ def child(config: str, session: str, logdir: str) -> dict:
     from anklebot_hil.device.profile import load_profile
     from anklebot_hil.io.heap import fix_mmap_threshold
     from anklebot_hil.io.mcap_recover import load_records
+    from anklebot_hil.io.ports import CanFrameLog
 
     fix_mmap_threshold()  # as the I/O process does
     if config == "public":
@@ -60,7 +61,7 @@ def child(config: str, session: str, logdir: str) -> dict:
     frames = _frames(session)
     t_col = COL["t_s"]
     ring = RecordRing(1 << 15)
-    can = mcap_log.CanFrameLog(1 << 18)
+    can = CanFrameLog(1 << 18)
     md = mcap_log.build_session_metadata(load_profile(), user=1, experiment=1, device_id="ab", config={})
     when = datetime(2026, 1, 1, tzinfo=UTC)
     logger = mcap_log.McapLogger(ring, logdir, "ab", md, can=can, start_time=when)

@@ -36,13 +36,14 @@ def child(minutes: float, pack: bool, fix_threshold: bool, logdir: str) -> dict:
     from anklebot_hil.core.record import COL, RecordRing, n_fields
     from anklebot_hil.device.profile import load_profile
     from anklebot_hil.io.heap import fix_mmap_threshold
+    from anklebot_hil.io.ports import CanFrameLog
 
     if fix_threshold:
         fix_mmap_threshold()
     if not pack:
         mcap_log.pack_chunk_indexes = lambda _w, **_kw: None  # type: ignore[assignment]
     ring = RecordRing(1 << 15)
-    can = mcap_log.CanFrameLog()
+    can = CanFrameLog()
     md = mcap_log.build_session_metadata(load_profile(), user=1, experiment=1, device_id="mem", config={})
     logger = mcap_log.McapLogger(ring, logdir, "mem", md, can=can)
     logger.start()

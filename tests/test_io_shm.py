@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anklebot_hil.io.mcap_log import CanFrameLog
+from anklebot_hil.io.ports import CanFrameLog
 from anklebot_hil.io.shm import SharedCanLog, SharedRecordRing
 
 

@@ -5,7 +5,7 @@ One file per session, ``<logdir>/<device_id>_<YYYYmmddTHHMMSSZ>.mcap`` (UTC at s
 
 - ``/records``: every column of ``RECORD_FIELDS``, a block of up to ``ROWS_PER_SLICE`` cycles per
   message, lossless binary columns (read back with :func:`anklebot_hil.io.mcap_recover.load_records`);
-- ``/can/rx``, ``/can/tx``: raw frames queued by the loop via :meth:`CanFrameLog.log_can_frame`, one
+- ``/can/rx``, ``/can/tx``: raw frames queued by the loop (a ``FrameSource``: io/ports.py), one
   binary block per drain;
 - ``/safety``: one JSON message per change of (flags, severity);
 - ``/operator``: operator commands the loop applied or refused (from :attr:`CommandInbox.audit`);
@@ -13,8 +13,8 @@ One file per session, ``<logdir>/<device_id>_<YYYYmmddTHHMMSSZ>.mcap`` (UTC at s
   not ``/commands``, which is the per-cycle torque command).
 
 Log time = publish time = the cycle's controller time ``t_s`` in ns (simulated time in lockstep).
-One metadata record ``session`` (profile, user, experiment, configuration, software version,
-feed-forward on/off: the design notes require the latter in every log).
+One metadata record ``session`` (:mod:`anklebot_hil.io.mcap_session`: profile, user, experiment,
+configuration, software version, feed-forward on/off).
 
 Crash safety: chunks are compressed (zstd when ``zstandard`` is installed, else lz4) and the current
 chunk is closed and written every ``flush_period_s`` (default 0.5 s wall clock), so a SIGKILL loses
@@ -31,24 +31,30 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import platform
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping
-from datetime import UTC, datetime
-from importlib.metadata import PackageNotFoundError, version
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import orjson
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 
 from anklebot_hil.core.record import COL, RecordRing, record_fields
 from anklebot_hil.io.atomic import os_error_text
 from anklebot_hil.io.mcap_columns import ENCODING, RECORDS_TOPIC, SCHEMA_ENCODING, encode_can, encode_rows
 from anklebot_hil.io.mcap_columns import schema_data as columns_schema
+from anklebot_hil.io.mcap_session import (
+    REQUIRED_METADATA,
+    metadata_value,
+    pick_compression,
+    pkg_version,
+    session_filename,
+)
+from anklebot_hil.io.mcap_session import build_session_metadata as build_session_metadata  # re-exported
+from anklebot_hil.io.mcap_session import profile_of_log as profile_of_log  # re-exported
 from anklebot_hil.io.mcap_writer_patch import (
     AddMessage,
     PackedChunkIndexes,
@@ -70,137 +76,9 @@ from anklebot_hil.loop.param_log import IN_FORCE
 ROWS_PER_SLICE = 200  # rows written topic by topic: a torn file's topics differ by < this many cycles
 log = logging.getLogger(__name__)
 
-REQUIRED_METADATA = ("friction_feedforward", "gravity_feedforward")
 CAN_TOPICS = {"rx": "/can/rx", "tx": "/can/tx"}
 _C_CYCLE, _C_T, _C_FLAGS, _C_SEV = COL["cycle"], COL["t_s"], COL["flags"], COL["severity"]
 _TRUTH_IDX = [COL[f] for f in TRUTH_FIELDS]
-
-
-def _pkg_version(name: str) -> str:
-    try:
-        return version(name)
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def pick_compression(name: str = "auto") -> CompressionType:
-    """``auto``: zstd if the ``zstandard`` package is importable, else lz4 (``lz4``), else none."""
-    name = name.lower()
-    if name == "auto":
-        try:
-            import zstandard  # noqa: F401
-
-            return CompressionType.ZSTD
-        except ImportError:
-            pass
-        try:
-            import lz4.frame  # noqa: F401
-
-            return CompressionType.LZ4
-        except ImportError:
-            return CompressionType.NONE
-    return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[name]
-
-
-def session_filename(device_id: str, when: datetime | None = None) -> str:
-    when = (when or datetime.now(UTC)).astimezone(UTC)
-    return f"{device_id}_{when.strftime('%Y%m%dT%H%M%SZ')}.mcap"
-
-
-def _to_str(v: Any) -> str:
-    if isinstance(v, str):
-        return v
-    if hasattr(v, "model_dump"):
-        return orjson.dumps(v.model_dump(mode="json")).decode()
-    return orjson.dumps(v, default=str).decode()
-
-
-def build_session_metadata(
-    profile: Any = None,
-    *,
-    user: int | str | None = None,
-    experiment: int | None = None,
-    config: Any = None,
-    device_id: str | None = None,
-    friction_feedforward: bool | None = None,
-    gravity_feedforward: bool | None = None,
-    extra: Mapping[str, Any] | None = None,
-) -> dict[str, str]:
-    """The ``session`` metadata record (all values strings; JSON for structures).
-
-    Feed-forward flags default to the profile's ``controller`` section; pass them explicitly if
-    the daemon's configuration overrides the profile.
-    """
-    ctrl = getattr(profile, "controller", None)
-    ff = (
-        friction_feedforward
-        if friction_feedforward is not None
-        else getattr(ctrl, "friction_feedforward", None)
-    )
-    gf = (
-        gravity_feedforward if gravity_feedforward is not None else getattr(ctrl, "gravity_feedforward", None)
-    )
-    md: dict[str, Any] = {
-        "device_id": device_id or "",
-        "profile_name": getattr(profile, "name", "") or "",
-        "profile": profile if profile is not None else "",
-        "user": "" if user is None else user,
-        "experiment": "" if experiment is None else experiment,
-        "configuration": config if config is not None else "",
-        "friction_feedforward": "unknown" if ff is None else str(bool(ff)).lower(),
-        "gravity_feedforward": "unknown" if gf is None else str(bool(gf)).lower(),
-        "friction_feedforward_fraction": getattr(ctrl, "friction_feedforward_fraction", ""),
-        "software_version": _pkg_version("anklebot-hil"),
-        "python": platform.python_version(),
-        "mcap_version": _pkg_version("mcap"),
-        "zenoh_version": _pkg_version("eclipse-zenoh"),
-        "host": platform.node(),
-        "record_fields": ",".join(record_fields()),
-        "start_utc": datetime.now(UTC).isoformat(),
-        "time_base": "log_time = controller time t_s in ns (simulated time in lockstep)",
-    }
-    if extra:
-        md.update(extra)
-    return {k: _to_str(v) for k, v in md.items()}
-
-
-class CanFrameLog:
-    """Queue of raw CAN frames from the loop to the logger (unbounded deque, capped by a length check).
-
-    Loop cost: one ``len`` + one tuple + ``deque.append`` (+ ``bytes()`` copy when ``data`` is a
-    bytearray): about 0.3 µs per frame in CPython 3.11. When full, frames are counted in
-    ``dropped`` and never block. Single consumer (the logger thread).
-    """
-
-    __slots__ = ("capacity", "dropped", "_q")
-
-    def __init__(self, capacity: int = 1 << 16) -> None:
-        self.capacity = capacity
-        self.dropped = 0
-        self._q: deque[tuple[str, float, int, bytes]] = deque()
-
-    def log_can_frame(self, direction: str, t: float, arb_id: int, data: bytes | bytearray) -> None:
-        """Queue one frame; ``direction`` is ``"rx"`` or ``"tx"``; ``t`` in controller seconds."""
-        if len(self._q) < self.capacity:
-            self._q.append((direction, t, arb_id, bytes(data)))
-        else:
-            self.dropped += 1
-
-    def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
-        self.log_can_frame("rx", t, arb_id, data)
-
-    def log_tx(self, t: float, arb_id: int, data: bytes | bytearray) -> None:
-        self.log_can_frame("tx", t, arb_id, data)
-
-    def drain(self, max_frames: int = 1 << 20) -> list[tuple[str, float, int, bytes]]:
-        q = self._q
-        out: list[tuple[str, float, int, bytes]] = []
-        while q and len(out) < max_frames:
-            out.append(q.popleft())
-        return out
-
-    def __len__(self) -> int:
-        return len(self._q)
 
 
 def _ns(t_s: float) -> int:
@@ -239,7 +117,7 @@ class McapLogger:
         self.reader = ring.reader()
         self.device_id = device_id
         self.logdir = Path(logdir)
-        self.metadata = {k: _to_str(v) for k, v in metadata.items()}
+        self.metadata = {k: metadata_value(v) for k, v in metadata.items()}
         self.metadata.setdefault("device_id", device_id)
         self.can = can
         self.inbox = inbox
@@ -293,7 +171,7 @@ class McapLogger:
         w = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
         # ~150 B per chunk, spilled to a hidden temporary file in the log dir, not ~1 kB in RAM
         self._index = pack_chunk_indexes(w, spill_dir=self.logdir)  # (io/mcap_writer_patch.py)
-        w.start(profile="", library=f"anklebot-hil/{_pkg_version('anklebot-hil')}")
+        w.start(profile="", library=f"anklebot-hil/{pkg_version('anklebot-hil')}")
         self._add_message = fast_add_message(w)  # same bytes, ~1/3 the cost (io/mcap_writer_patch.py)
         schemas = build_schemas()
 
@@ -570,7 +448,7 @@ class McapLogger:
             if verb == IN_FORCE and not self._observers_md:  # the observers' describe() (loop/param_log.py)
                 assert self._writer is not None  # _add above wrote to it
                 self._observers_md = True
-                obs_md = {"cycle": str(args.get("cycle")), "observers": _to_str(args.get("observers"))}
+                obs_md = {"cycle": str(args.get("cycle")), "observers": metadata_value(args.get("observers"))}
                 self._writer.add_metadata("observers", obs_md)
 
     def _write_command_audit(self) -> None:
@@ -581,16 +459,3 @@ class McapLogger:
             rec = audit.popleft()
             data = orjson.dumps(rec, default=str)
             self._add("/command_audit", self._last_log_ns, data, self.counts["/command_audit"])
-
-
-def profile_of_log(md: Mapping[str, str]) -> str:
-    """``NAME (embedded in the log; written from PATH)``: the profile a session log was recorded with."""
-    path = md.get("profile_path") or ""
-    if not path:
-        try:
-            cfg = orjson.loads(md.get("configuration") or "{}")
-        except orjson.JSONDecodeError:
-            cfg = {}
-        path = (cfg.get("profile_path") or "") if isinstance(cfg, dict) else ""
-    name = md.get("profile_name") or "?"
-    return f"{name} (embedded in the log" + (f"; written from {path})" if path else ")")
