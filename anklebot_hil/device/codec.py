@@ -38,7 +38,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from cantools.database.can import Message as DbcMessage
-from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
+from cantools.database.conversion import (
+    BaseConversion,
+    IdentityConversion,
+    LinearConversion,
+    LinearIntegerConversion,
+    NamedSignalConversion,
+)
 
 
 class CodecRangeError(ValueError):
@@ -60,9 +66,14 @@ class CompiledCodec:
 
 
 def _conversion(sig: Any) -> Any:
-    """The numeric conversion cantools applies with ``decode_choices=False`` (VAL_ tables unwrapped)."""
+    """The numeric conversion cantools applies with ``decode_choices=False`` (VAL_ tables unwrapped:
+    the one cantools' public factory builds from the same scale, offset and float flag)."""
     conv = sig.conversion
-    return getattr(conv, "_conversion", conv)
+    if isinstance(conv, NamedSignalConversion):
+        return BaseConversion.factory(
+            scale=conv.scale, offset=conv.offset, choices=None, is_float=conv.is_float
+        )
+    return conv
 
 
 def _raw_range(sig: Any) -> tuple[int, int]:
