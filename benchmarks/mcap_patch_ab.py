@@ -8,12 +8,13 @@ feeds them to a :class:`~anklebot_hil.io.mcap_log.McapLogger` in simulated time 
 cycles, a flush every 0.5 simulated s, as the logger thread at real time) and closes it:
 
 - ``patched``: what the logger does (io/mcap_writer_patch.py: fast add, packed chunk indexes);
-- ``public``: mcap's own ``Writer.add_message`` and chunk-index list (both patches off).
+- ``public``: mcap's own ``Writer.add_message`` and chunk-index list (both patches off);
+- ``packed_only``: mcap's own ``add_message``, the chunk indexes packed (the fast add alone off).
 
 Printed per run: CPU seconds of the logging (drains, flushes and close), the peak RSS growth over
 the process's state before the logger started (RSS sampled after every drain), the peak growth of
 Python's allocated blocks (``sys.getallocatedblocks``; no ``tracemalloc``, whose cost
-would count), the file size and its SHA-256 (the two configurations write the same bytes). Not a test.
+would count), the file size and its SHA-256 (the configurations write the same bytes). Not a test.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from pathlib import Path
 import numpy as np
 from summary_memory import rss_mb  # this script's directory is on sys.path
 
-CONFIGS = ("patched", "public")
+CONFIGS = ("patched", "public", "packed_only")
 
 
 def _frames(path: str) -> list[tuple[float, int, bytes, str]]:
@@ -56,13 +57,16 @@ def child(config: str, session: str, logdir: str) -> dict:
     fix_mmap_threshold()  # as the I/O process does
     if config == "public":
         mcap_log.pack_chunk_indexes = lambda _w, **_kw: None  # type: ignore[assignment]
+    if config in ("public", "packed_only"):
         mcap_log.fast_add_message = lambda w: w.add_message  # type: ignore[assignment]
     rows = load_records(session)
     frames = _frames(session)
     t_col = COL["t_s"]
     ring = RecordRing(1 << 15)
     can = CanFrameLog(1 << 18)
-    md = mcap_log.build_session_metadata(load_profile(), user=1, experiment=1, device_id="ab", config={})
+    md = mcap_log.build_session_metadata(
+        load_profile(), user=1, experiment=1, device_id="ab", config={}, extra={"start_utc": "fixed"}
+    )
     when = datetime(2026, 1, 1, tzinfo=UTC)
     logger = mcap_log.McapLogger(ring, logdir, "ab", md, can=can, start_time=when)
     rss0 = peak_rss = rss_mb()
