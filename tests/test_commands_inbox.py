@@ -19,7 +19,7 @@ from anklebot_hil.commands.parsing import (
     parse_command,
 )
 from anklebot_hil.commands.replies import request_schema
-from anklebot_hil.device.profile import Mode
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.io.streaming.schema import load_schema, validator
 
 

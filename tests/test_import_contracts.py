@@ -79,3 +79,40 @@ def test_an_upward_import_and_a_file_cycle_are_caught(tmp_path: Path) -> None:
     assert _status(out, "evaluation never imports app") == "KEPT"
     assert "anklebot_hil.core.bad_up -> anklebot_hil.app.cli_values" in out
     assert "No cycles are allowed in anklebot_hil.io." in out
+
+
+def test_core_imports_only_core_with_no_listed_exception() -> None:
+    """The import graph itself (not the contracts, which could list exceptions): every module of
+    ``anklebot_hil.core`` imports, of the package, only ``anklebot_hil.core`` (type-only imports aside)."""
+    import grimp
+
+    graph = grimp.build_graph("anklebot_hil", exclude_type_checking_imports=True)
+    core = sorted(graph.find_descendants("anklebot_hil.core"))
+    assert {
+        "anklebot_hil.core.model",
+        "anklebot_hil.core.controller",
+        "anklebot_hil.core.experiments",
+    } <= set(core)
+    outside = sorted(
+        f"{m} -> {dep}"
+        for m in core
+        for dep in graph.find_modules_directly_imported_by(m)
+        if dep.startswith("anklebot_hil.") and not dep.startswith("anklebot_hil.core.")
+    )
+    assert outside == []
+
+
+def test_the_emulator_leaves_device_core_and_process_only_for_its_seed_parser() -> None:
+    """firmware_sim imports, of anklebot_hil, only device, core and process (the stop signals); the one
+    listed exception is its command line's ``--seed`` parser (docs/architecture.md "Layers")."""
+    import grimp
+
+    graph = grimp.build_graph("anklebot_hil", "firmware_sim", exclude_type_checking_imports=True)
+    allowed = ("anklebot_hil.device", "anklebot_hil.core", "anklebot_hil.process")
+    outside = sorted(
+        f"{m} -> {dep}"
+        for m in graph.find_descendants("firmware_sim") | {"firmware_sim"}
+        for dep in graph.find_modules_directly_imported_by(m)
+        if dep.startswith("anklebot_hil") and not dep.startswith(allowed)
+    )
+    assert outside == ["firmware_sim.__main__ -> anklebot_hil.app.cli_values"]

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, cast
 import can
 import numpy as np
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ
 from anklebot_hil.core.record import RecordRing, RingReader, n_fields
 from anklebot_hil.device.busload import check_profile_bus_load
 from anklebot_hil.device.profile import Profile
@@ -25,6 +26,7 @@ from anklebot_hil.io.outputs import Outputs
 from anklebot_hil.loop.clock import LockstepClock, RealtimeClock
 from anklebot_hil.loop.daemon import Daemon, SimLink
 from anklebot_hil.loop.driver import drive
+from anklebot_hil.observers.catalog import Catalog, use
 
 if TYPE_CHECKING:
     from anklebot_hil.app.emulator_process import EmulatorProcess
@@ -154,7 +156,7 @@ def run_emulated(
     experiment: int = 1,
     user: int = 1,
     duration_s: float | None = None,
-    rate_hz: float = 2000.0,
+    rate_hz: float = DEFAULT_RATE_HZ,
     realtime: bool = False,
     seed: int = 0,
     faults: list[str] | None = None,
@@ -171,8 +173,12 @@ def run_emulated(
     keep_records: bool = True,
     plant_seed: int | None = None,
     split_cpus: bool = True,
+    catalog: Catalog | None = None,
 ) -> SessionResult:
     """Emulator + daemon on in-process buses; returns all records and the summary.
+
+    ``catalog``: the observer catalog the daemon runs (default: the one in force; with ``outputs``,
+    pass the same one to them); put in force before the ring is sized.
 
     With ``keep_records=False`` (demo) the summary's figures come from a :class:`StreamingSummary` fed
     as the records are read, no record is held and memory stays flat whatever the session length
@@ -191,8 +197,8 @@ def run_emulated(
 
     The control bus always carries the real protocol. The emulator's sim channel (truth and display)
     is a second virtual bus with ``sim_channel=True``; by default it is the in-process
-    :class:`~anklebot_hil.loop.daemon.SimLink`, which saves three frames per cycle (the same data).
-    ``stop()`` (e.g. a :class:`~anklebot_hil.loop.signals.StopFlag` set by SIGTERM) ends the run
+    :class:`~anklebot_hil.loop.ports.SimLink`, which saves three frames per cycle (the same data).
+    ``stop()`` (e.g. a :class:`~anklebot_hil.process.signals.StopFlag` set by SIGTERM) ends the run
     early: the torque is ramped to zero and the motor disabled first.
 
     ``emulator`` (realtime only): ``"process"`` runs the firmware in a spawned child on a shared-memory
@@ -216,6 +222,8 @@ def run_emulated(
         raise ValueError(
             "the CANopen profile runs lockstep only (the realtime demo emulates the dbc firmware)"
         )
+    if catalog is not None:
+        use(catalog)
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
     fw: Firmware | EmulatorProcess | CanopenEmulator
     d_bus: can.BusABC

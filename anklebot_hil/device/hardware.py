@@ -156,7 +156,7 @@ class Hardware(Protocol):
 
     def write(self, t: float, tau_cmd: float, enable: bool, theta_ref: float, mode: int) -> None:
         """Send this cycle's torque command (N m) and drive enable; ``theta_ref`` (rad) and ``mode``
-        (:class:`~anklebot_hil.device.profile.Mode`) are what an emulated patient is shown. A device
+        (:class:`~anklebot_hil.core.protocol_of_use.Mode`) are what an emulated patient is shown. A device
         that needs a cycle trigger (a CANopen SYNC) sends it here, after the command."""
         ...
 
@@ -168,7 +168,7 @@ class Hardware(Protocol):
 
 class HardwareSetup:
     """What the daemon hands an implementation's factory. ``sim_bus``: the emulator's truth and display
-    channel, if it has one; ``can_log``: where raw frames go (``loop.daemon.CanLog``), for
+    channel, if it has one; ``can_log``: where raw frames go (``loop.ports.CanLog``), for
     implementations that have frames; ``options``: implementation-specific (the ``dbc`` one takes
     ``protocol``, a loaded :class:`~anklebot_hil.device.protocol.Protocol`). A plain class, not a
     dataclass: compiled, a dataclass would need ``Profile`` at run time (imported for types only)."""

@@ -22,20 +22,20 @@ import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ  # noqa: E402
+
 from .stats import MODES, clean_observations, estimators  # noqa: E402
 
 MAX_PLOT_POINTS = 4000
 DPI = 110
-#: Paper colours: KF red, GMO green, KF-M purple (Fig. 5 caption); registered observers cycle these.
-EST_COLORS = {"KF": "tab:red", "GMO": "tab:green", "KF-M": "tab:purple"}
-_MORE_COLORS = ("tab:blue", "tab:orange", "tab:brown", "tab:pink", "tab:olive")
 
 
 def est_color(display: str) -> str:
-    if display in EST_COLORS:
-        return EST_COLORS[display]
-    extra = [d for d in estimators() if d not in EST_COLORS]
-    return _MORE_COLORS[extra.index(display) % len(_MORE_COLORS)] if display in extra else "tab:gray"
+    """The observer's colour, declared in the observer catalog (the paper's Fig. 5: KF red, GMO
+    green, KF-M purple); grey for a name the catalog does not know."""
+    from anklebot_hil.observers.catalog import current
+
+    return current().colours().get(display, "tab:gray")
 
 
 def est_columns() -> dict[str, str]:
@@ -248,7 +248,7 @@ def plot_interaction(df: pd.DataFrame, model: str, path: str | Path, title: str 
 
 
 def synthetic_timeseries(
-    seed: int = 0, duration_s: float = 60.0, fs_hz: float = 2000.0, with_active: bool = True
+    seed: int = 0, duration_s: float = 60.0, fs_hz: float = DEFAULT_RATE_HZ, with_active: bool = True
 ) -> pd.DataFrame:
     """Seeded demo session (sine 0.1745 rad at 0.25 Hz, modes switching every 20 s) with the
     time-series columns the figures expect. For tests and demos only."""

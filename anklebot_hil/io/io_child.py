@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from anklebot_hil.io.heap import TRIM_PERIOD_S, fix_mmap_threshold, trim_heap
 from anklebot_hil.io.shm import SharedCanLog, SharedClaimTable, SharedRecordRing
-from anklebot_hil.loop.signals import ignore_stop_signals
+from anklebot_hil.process.signals import ignore_stop_signals
 
 if TYPE_CHECKING:
     import zenoh
@@ -56,7 +56,7 @@ class ChildConfig:
     log: dict | None = None
     zen: dict | None = None
     flag_names: dict[int, str] = field(default_factory=dict)
-    observers: list = field(default_factory=list)  # bank.export() of the parent (same record layout)
+    observers: list | None = None  # the parent's observer catalog, exported (same record layout)
     claims_name: str = ""
     claims_slots: int = 0
 
@@ -263,10 +263,10 @@ class IOChild:
 
 def run_child(config: ChildConfig, links: ChildLinks) -> None:
     """The spawned process's target."""
-    if config.observers:  # observers registered in the parent: the same record layout, names and bounds
-        from anklebot_hil.observers import bank
+    if config.observers is not None:  # the parent's observer catalog: the same record layout and bounds
+        from anklebot_hil.observers.catalog import Catalog, use
 
-        bank.adopt(config.observers)
+        use(Catalog.from_export(config.observers))
     # SIGTERM/SIGINT to the process group (systemd, Ctrl-C, `timeout`) reach us too: ignored, the
     # parent stops us in order through ``stop`` once its loop has ramped down. Never set a
     # multiprocessing primitive from a signal handler (issue #16: it deadlocked on the Event's lock).

@@ -37,18 +37,13 @@ from pathlib import Path
 from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.io.io_child import ChildConfig, ChildLinks, CommandItem, SharedWord, run_child
 from anklebot_hil.io.shm import SharedCanLog, SharedClaimTable, SharedRecordRing
-from anklebot_hil.loop.signals import stop_signals_blocked
+from anklebot_hil.observers.catalog import Catalog, current, use
+from anklebot_hil.process.signals import stop_signals_blocked
 
 _CTX = mp.get_context("spawn")  # never fork a process that runs zenoh / python-can threads
 #: Bound on the wait for the child to finish the MCAP file at shutdown (s); systemd's
 #: TimeoutStopSec=10s covers the shutdown ramp (0.5 s) plus this.
 CLOSE_TIMEOUT_S = 8.0
-
-
-def _registered_observers() -> list:
-    from anklebot_hil.observers import bank
-
-    return bank.export()
 
 
 class IOProcess:
@@ -62,9 +57,13 @@ class IOProcess:
         flag_names: dict[int, str] | None = None,
         ring_capacity: int = 1 << 16,
         can_capacity: int = 1 << 18,
+        catalog: Catalog | None = None,
     ) -> None:
         """``log``: {dir, device_id, metadata}; ``zenoh``: {device_id, config, batch_s}; either may be
-        None."""
+        None. ``catalog``: the observer catalog of the daemon (default: the one in force), put in
+        force here before the ring is sized and passed to the child as plain data."""
+        if catalog is not None:
+            use(catalog)
         self.ring = SharedRecordRing(ring_capacity)
         self.can = SharedCanLog(can_capacity) if log is not None else None
         # what the loop did with each gate command (commands/gate.py): the loop writes, the gate reads
@@ -100,7 +99,7 @@ class IOProcess:
             log=log,
             zen=zenoh,
             flag_names=dict(flag_names or {}),
-            observers=_registered_observers(),
+            observers=current().export(),
             claims_name=self.claims.name if self.claims is not None else "",
             claims_slots=self.claims.slots if self.claims is not None else 0,
         )

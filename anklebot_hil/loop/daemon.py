@@ -2,9 +2,10 @@
 send, record.
 
 Imperative shell around the pure core (controller, observer bank, supervisor). The robot is a
-:class:`~anklebot_hil.device.hardware.Hardware` (``read`` / ``write`` / a lifecycle), the
-implementation the profile's ``[can] protocol`` names: the cycle never sees a frame. The observers are
-in :mod:`anklebot_hil.observers.bank`. The hot path allocates nothing heavy, does no I/O besides the
+:class:`~anklebot_hil.device.hardware.Hardware` (``read`` / ``write`` / a lifecycle), the implementation
+the profile's ``[can] protocol`` names: the cycle never sees a frame; the other ports are in
+:mod:`~anklebot_hil.loop.ports`. The observers are those of the daemon's catalog
+(:mod:`anklebot_hil.observers.catalog`). The hot path allocates nothing heavy, does no I/O besides the
 hardware's, no logging and no JSON: each cycle's record goes into a preallocated
 :class:`~anklebot_hil.core.record.RecordRing` that the I/O process (MCAP logger, Zenoh publisher)
 reads through shared memory.
@@ -17,7 +18,6 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
-from typing import Protocol as TypingProtocol
 
 import can
 
@@ -25,6 +25,8 @@ from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.commands.replies import reply
 from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
+from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ, LoopRate
+from anklebot_hil.core.protocol_of_use import Mode
 from anklebot_hil.core.record import COL, RecordRing
 from anklebot_hil.core.timing import LoopTiming
 from anklebot_hil.device.bounds import unsafe_for_testing
@@ -37,47 +39,14 @@ from anklebot_hil.device.frames import (  # re-exported (CAN_ERR_*: SocketCAN er
 )
 from anklebot_hil.device.hardware import Hardware, HardwareSetup, HwState, Sensors
 from anklebot_hil.device.hardware import build as build_hardware
-from anklebot_hil.device.profile import Mode, Profile
+from anklebot_hil.device.profile import Profile
 from anklebot_hil.loop import param_log
+from anklebot_hil.loop.ports import CanLog, CommandSource, SimLink
 from anklebot_hil.observers import ObserverParams, bank
+from anklebot_hil.observers.catalog import Catalog, current, use
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor
 
 __all__ = ["CAN_ERR_BUSOFF", "CAN_ERR_RESTARTED", "SENSORS", "UPTIME_WRAP_S", "Daemon", "FrameCounters"]
-
-
-class CanLog(TypingProtocol):
-    """Where raw frames go for the log (``mcap_log.CanFrameLog`` or ``shm.SharedCanLog``), for the
-    hardware implementations that have frames (:class:`~anklebot_hil.device.hardware.HardwareSetup`)."""
-
-    def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None: ...
-
-    def log_tx(self, t: float, arb_id: int, data: bytes) -> None: ...
-
-
-class SimLink(TypingProtocol):
-    """In-process stand-in for the emulator's sim channel (ground truth in, display out).
-
-    Never read for control: the truth only goes into the record for evaluation.
-    """
-
-    def truth_sample(self) -> tuple[float, float, float, float]:
-        """``(theta, dtheta, tau_int, tau_a)`` of the plant now (what the sim bus would carry)."""
-        ...
-
-    def display(self, theta_ref: float, mode: int) -> None: ...
-
-
-class CommandSource(TypingProtocol):
-    """Optional hook the cycle consults after the impedance controller (identification, app/identify.py).
-
-    ``command(te, theta, dtheta, tau_req, tau_ff) -> (tau_req, tau_ff)``: replace the controller's request
-    (open-loop torque mode) or add to it (perturbation); float-only, no allocation. The result still goes
-    through the shutdown ramp and the safety supervisor like any request.
-    """
-
-    def command(
-        self, te: float, theta: float, dtheta: float, tau_req: float, tau_ff: float
-    ) -> tuple[float, float]: ...
 
 
 class Daemon:
@@ -93,7 +62,7 @@ class Daemon:
         profile: Profile,
         bus: can.BusABC | None,
         *,
-        rate_hz: float = 2000.0,
+        rate_hz: float = DEFAULT_RATE_HZ,
         sim_bus: can.BusABC | None = None,
         experiment: int | Experiment = 1,
         user: int = 1,
@@ -110,14 +79,18 @@ class Daemon:
         inbox: CommandInbox | None = None,
         command_source: CommandSource | None = None,
         hardware: Hardware | None = None,
+        catalog: Catalog | None = None,
     ) -> None:
         self.profile = profile
+        # the observer catalog: which observers run, the record layout (in force before the ring)
+        self.catalog = catalog or current()
+        use(self.catalog)
         self.command_source = command_source
         self.bus = bus
         self.sim_link = sim_link if sim_bus is None else None
         self.inbox = inbox
         self.rate_hz = rate_hz
-        self.ts = 1.0 / rate_hz
+        self.ts = LoopRate(rate_hz).period_s
         if hardware is None:
             opts = {"protocol": protocol} if protocol is not None else None
             hardware = build_hardware(HardwareSetup(profile, bus, rate_hz, sim_bus, can_log, opts))
@@ -158,7 +131,7 @@ class Daemon:
         self._staging_failed = 0  # failures since the last cycle (SafetyInput.staging_failures)
         self.log_health: Any = None  # Outputs.attach: shared int, 1 = the MCAP log cannot be written
         self.staging_last_error: str | None = None
-        self._row = record_row(self.ring.buf.shape[1])
+        self._row = record_row(self.ring.buf.shape[1], self.catalog)
         # experiment
         self.experiment: Experiment | None = None
         self.user = user
@@ -197,7 +170,9 @@ class Daemon:
         def build() -> Callable[[], None]:
             trajectory = exp.make_trajectory(self._ramp_s)
             mode0 = exp.segments[0].mode
-            observers = bank.build(self.profile, user, mode0, trajectory.omegas, self.ts, self.obs_params)
+            observers = bank.build(
+                self.profile, user, mode0, trajectory.omegas, self.ts, self.obs_params, self.catalog
+            )
 
             def apply() -> None:
                 self.experiment = exp
@@ -254,8 +229,8 @@ class Daemon:
     def set_observer_param(self, observer: str, param: str, value: float) -> tuple[bool, str]:
         """Change one observer's parameter; gains are recomputed off the loop, then swapped in."""
         try:
-            idx = bank.names().index(observer)
-            field_name = bank.param_field(observer, param)
+            idx = self.catalog.names().index(observer)
+            field_name = self.catalog.param_field(observer, param)
         except (ValueError, KeyError):
             return False, f"unknown observer parameter {observer}.{param}"
         if self._staged is not None:
@@ -341,8 +316,7 @@ class Daemon:
 
     def status(self) -> dict:
         """Snapshot for the ``status`` queryable (called from other threads; reads only)."""
-        exp = self.experiment
-        sup = self.supervisor
+        exp, sup, sen = self.experiment, self.supervisor, self.sensors
         dec = sup.decision
         return {
             "device_profile": self.profile.name,
@@ -360,11 +334,7 @@ class Daemon:
             "rate_hz": self.rate_hz,
             "motor_enable_requested": self.enable_requested,
             "motor_enabled": bool(dec.motor_enable and self.enable_requested and self.running),
-            "firmware": {
-                "state": self.sensors.state,
-                "fault_word": self.sensors.fault_word,
-                "reboots": self.sensors.reboots,
-            },
+            "firmware": {"state": sen.state, "fault_word": sen.fault_word, "reboots": sen.reboots},
             "hardware": {"protocol": self.hw.name, "state": self.hw.lifecycle.state.name.lower()},
             "safety": {
                 "flags": sup.flag_names(dec.flags),
@@ -520,13 +490,13 @@ class Daemon:
             self.sim_link.display(theta_ref, int(mode))
 
 
-def record_row(width: int) -> struct.Struct:
+def record_row(width: int, catalog: Catalog | None = None) -> struct.Struct:
     """The packer of one record row (float64 x ``width``), after checking the layout it assumes: the
-    bank's estimates are the paper's six in RECORD_FIELDS' middle, then every column after
-    ``compute_s`` (the SAKF's and any registered observer's, in bank order)."""
-    cols = [COL[c] for c in bank.columns()]
+    catalog's estimates are the paper's in RECORD_FIELDS' middle (six: three observers on two
+    models), then every column after ``compute_s`` (the other observers', in catalog order)."""
+    cols = [COL[c] for c in (catalog or current()).columns()]
     head = COL["compute_s"] + 1
-    paper = list(range(COL["est_gmo_int_nm"], COL["est_kfm_act_nm"] + 1))
-    if cols[:6] != paper or cols[6:] != list(range(head, width)):
+    paper = list(range(COL["bv_nms_per_rad"] + 1, COL["true_theta_rad"]))
+    if len(paper) != 6 or cols[:6] != paper or cols[6:] != list(range(head, width)):
         raise RuntimeError(f"record layout {cols} (width {width}) is not the one Daemon.cycle packs")
     return struct.Struct(f"={width}d")
