@@ -23,12 +23,12 @@ from anklebot_hil.device.profile import load_profile
 from anklebot_hil.io.mcap_columns import ENCODING, SCHEMA_ENCODING, decode_rows
 from anklebot_hil.io.mcap_log import (
     ROWS_PER_SLICE,
-    CanFrameLog,
     McapLogger,
     build_session_metadata,
     session_filename,
 )
 from anklebot_hil.io.mcap_recover import load_records, read_session, read_session_info, recover
+from anklebot_hil.io.ports import CanFrameLog
 from anklebot_hil.io.streaming.fields import MCAP_ROW_TOPICS
 
 DT = 5e-4
