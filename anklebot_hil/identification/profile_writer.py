@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from anklebot_hil.device.profile import Profile
 
-
 FRICTION_MARK = "friction identified (anklebot-hil identify)"
 KEPT = "kept from the input profile"
 

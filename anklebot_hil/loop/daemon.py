@@ -381,7 +381,7 @@ class Daemon:
         self.tau_cmd = tau_cmd
         self._transmit(t, tau_cmd, enable, theta_ref, mode)  # hardware out: command (and display)
         # record: the whole row in one struct.pack_into (RECORD_FIELDS order: the paper's six estimates
-        # in the middle, the others after compute_s)
+        # in the middle, the device's last EMCY after compute_s, then the catalog's other observers')
         e = ests
         tr = self.sensors.truth
         slots = self._slots
@@ -393,7 +393,7 @@ class Daemon:
             1.0 if enable else 0.0, kv, bv, e[0], e[1], e[2], e[3], e[4], e[5],
             tr[0], tr[1], tr[2], tr[3], dec.flags, dec.severity,
             slots["encoder"].seq, slots["current"].seq, slots["load_cell"].seq, self.sensors.cmd_seq,
-            lateness, compute, *e[6:],
+            lateness, compute, self.sensors.emcy_code, self.sensors.emcy_node, *e[6:],
         )  # fmt: skip
         self.ring.commit()
         self.cycle_no += 1
@@ -493,10 +493,15 @@ class Daemon:
 def record_row(width: int, catalog: Catalog | None = None) -> struct.Struct:
     """The packer of one record row (float64 x ``width``), after checking the layout it assumes: the
     catalog's estimates are the paper's in RECORD_FIELDS' middle (six: three observers on two
-    models), then every column after ``compute_s`` (the other observers', in catalog order)."""
+    models), then every column after ``emcy_node`` (the other observers', in catalog order)."""
     cols = [COL[c] for c in (catalog or current()).columns()]
-    head = COL["compute_s"] + 1
+    head = COL["emcy_node"] + 1
     paper = list(range(COL["bv_nms_per_rad"] + 1, COL["true_theta_rad"]))
-    if len(paper) != 6 or cols[:6] != paper or cols[6:] != list(range(head, width)):
+    if (
+        len(paper) != 6
+        or cols[:6] != paper
+        or [COL["compute_s"], COL["emcy_code"]] != [head - 3, head - 2]
+        or cols[6:] != list(range(head, width))
+    ):
         raise RuntimeError(f"record layout {cols} (width {width}) is not the one Daemon.cycle packs")
     return struct.Struct(f"={width}d")
