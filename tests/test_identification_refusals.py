@@ -5,12 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from anklebot_hil.identification.plan import SOFT_MARGIN
 from typer.testing import CliRunner
 
 from anklebot_hil.app import identify as ident
 from anklebot_hil.app.cli import app
 from anklebot_hil.device.profile import load_profile
+from anklebot_hil.identification.plan import SOFT_MARGIN
 from anklebot_hil.identification.profile_writer import IncompleteIdentification, identified_profile, to_toml
 
 

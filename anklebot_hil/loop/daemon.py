@@ -21,6 +21,8 @@ from typing import Any
 
 import can
 
+from anklebot_hil.commands.inbox import CommandInbox
+from anklebot_hil.commands.replies import reply
 from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
 from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ, LoopRate
@@ -39,7 +41,6 @@ from anklebot_hil.device.hardware import Hardware, HardwareSetup, HwState, Senso
 from anklebot_hil.device.hardware import build as build_hardware
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.loop import param_log
-from anklebot_hil.loop.commands import CommandInbox, reply
 from anklebot_hil.loop.ports import CanLog, CommandSource, SimLink
 from anklebot_hil.observers import ObserverParams, bank
 from anklebot_hil.observers.catalog import Catalog, current, use

@@ -7,7 +7,7 @@ from typing import Protocol
 
 
 class CanLog(Protocol):
-    """Where raw frames go for the log (``mcap_log.CanFrameLog`` or ``shm.SharedCanLog``), for the
+    """Where raw frames go for the log (``io.ports.CanFrameLog`` or ``shm.SharedCanLog``), for the
     hardware implementations that have frames (:class:`~anklebot_hil.device.hardware.HardwareSetup`)."""
 
     def log_rx(self, t: float, arb_id: int, data: bytes | bytearray) -> None: ...
