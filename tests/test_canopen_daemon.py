@@ -285,6 +285,7 @@ def _tap(r: Rig) -> tuple[list, list]:
         return msg
 
     r.d_bus.send, r.d_bus.recv = tap_send, tap_recv  # type: ignore[method-assign]
+    r.hw._recv = lambda: tap_recv(0.0)  # the receive the hardware chose at construction (its poll)
     return sent, got
 
 

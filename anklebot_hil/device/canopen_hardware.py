@@ -39,7 +39,7 @@ import canopen
 from canopen.objectdictionary import ODVariable
 
 from anklebot_hil.device.canopen_profile import CanopenSettings, eds_file
-from anklebot_hil.device.hardware import HardwareSetup, Lifecycle, Sensors, register
+from anklebot_hil.device.hardware import HardwareSetup, Lifecycle, Sensors, receiver, register
 from anklebot_hil.device.protocol import FaultBit, FwState
 from anklebot_hil.device.units import Units
 
@@ -134,6 +134,7 @@ class CanopenHardware:
             raise ValueError("the canopen hardware needs a CAN bus")
         self.settings = co
         self.bus: can.BusABC = setup.bus
+        self._recv = receiver(self.bus)  # non-blocking receive, chosen once (hardware.receiver)
         self.rate_hz = setup.rate_hz
         self.can_log = setup.can_log
         self.units = Units.of(setup.profile)
@@ -254,7 +255,7 @@ class CanopenHardware:
                 self._advance()
             return self.configured
         self._waited += 1
-        while (msg := self.bus.recv(0.0)) is not None:
+        while (msg := self._recv()) is not None:
             self._check_answer(step, msg)
             if not self._sent:
                 break
@@ -351,7 +352,7 @@ class CanopenHardware:
         log = self.can_log
         seq = self.syncs & 0xFF
         while True:
-            msg = self.bus.recv(0.0)
+            msg = self._recv()
             if msg is None:
                 return
             counters.received += 1

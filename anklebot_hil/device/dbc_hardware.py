@@ -18,7 +18,7 @@ from collections.abc import Callable
 import can
 
 from anklebot_hil.device.frames import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, UPTIME_WRAP_S
-from anklebot_hil.device.hardware import HardwareSetup, Lifecycle, Sensors, register
+from anklebot_hil.device.hardware import HardwareSetup, Lifecycle, Sensors, receiver, register
 from anklebot_hil.device.protocol import EncodeFailed, FaultBit, MalformedFrame, MessagePool, Protocol
 from anklebot_hil.device.units import Units
 
@@ -33,6 +33,8 @@ class DbcHardware:
             raise ValueError("the dbc hardware needs a CAN bus")
         self.bus: can.BusABC = setup.bus
         self.sim_bus = setup.sim_bus
+        self._recv = receiver(self.bus)  # non-blocking receive, chosen once (hardware.receiver)
+        self._sim_recv = receiver(self.sim_bus) if self.sim_bus is not None else None
         self.can_log = setup.can_log  # raw frames for the MCAP log (O(1) per frame, never blocks)
         proto: Protocol = opts.get("protocol") or Protocol()
         self.proto = proto
@@ -70,9 +72,9 @@ class DbcHardware:
         """Drain both buses; then every sensor's freshness for this cycle and the torques."""
         s = self.sensors
         s.freshness.begin_cycle()
-        self._drain(self.bus, self._decoders, t)
-        if self.sim_bus is not None:
-            self._drain(self.sim_bus, self._sim_decoders, t)
+        self._drain(self._recv, self._decoders, t)
+        if self._sim_recv is not None:
+            self._drain(self._sim_recv, self._sim_decoders, t)
         s.status_age += 1
         s.freshness.end_drain()
         u = self.units
@@ -104,9 +106,9 @@ class DbcHardware:
         deadline = time.monotonic() + timeout_s
         s = self.sensors
         while time.monotonic() < deadline and not (stop is not None and stop()):
-            self._drain(self.bus, self._decoders, 0.0)
-            if self.sim_bus is not None:
-                self._drain(self.sim_bus, self._sim_decoders, 0.0)
+            self._drain(self._recv, self._decoders, 0.0)
+            if self._sim_recv is not None:
+                self._drain(self._sim_recv, self._sim_decoders, 0.0)
             if s.freshness.all_seen():
                 s.freshness.restart_ages()
                 s.status_age = 0
@@ -176,13 +178,15 @@ class DbcHardware:
         tr[3] = sig["tau_a_nm"]
 
     # ----------------------------------------------------------------- bus I/O
-    def _drain(self, bus: can.BusABC, handlers: dict[int, Callable[[dict], None]], t: float) -> None:
+    def _drain(
+        self, recv: Callable[[], can.Message | None], handlers: dict[int, Callable[[dict], None]], t: float
+    ) -> None:
         proto = self.proto
         s = self.sensors
         counters = self.counters
         log = self.can_log
         while True:
-            msg = bus.recv(0.0)
+            msg = recv()
             if msg is None:
                 return
             counters.received += 1

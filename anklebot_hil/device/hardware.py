@@ -13,6 +13,7 @@ registers itself when imported. A new implementation is one such module plus the
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import pkgutil
@@ -243,3 +244,13 @@ def factory(name: str) -> Factory:
 def build(setup: HardwareSetup) -> Hardware:
     """The implementation the profile names (``[can] protocol``), constructed (UNCONFIGURED)."""
     return factory(setup.profile.can.protocol)(setup)
+
+
+def receiver(bus: Any) -> Callable[[], Any]:
+    """The non-blocking receive an implementation's drain calls: ``bus.poll`` where the bus has one
+    (the project's in-process and shared-memory buses: python-can's ``recv(0)`` adds a timestamp and
+    a log call per frame on the hot path), else ``bus.recv(0.0)`` (SocketCAN, python-can's own buses)."""
+    poll = getattr(bus, "poll", None)
+    if callable(poll):
+        return poll  # type: ignore[no-any-return]
+    return functools.partial(bus.recv, 0.0)

@@ -62,6 +62,14 @@ class InprocBus(can.BusABC):
         """``set_filters``' hook: the filters are matched in software, in :meth:`_recv_internal`."""
         self._filtering = bool(filters)
 
+    def poll(self) -> can.Message | None:
+        """The next frame passing the filters, or None, never waiting: ``recv(0)`` without python-can's
+        per-call timestamp and log call (the loop's drain calls it several times a cycle)."""
+        rx = self.rx
+        if self._open and not self._filtering:
+            return rx.popleft() if rx else None
+        return self._recv_internal(0.0)[0]
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         """Non-blocking for ``timeout=0`` (the loop's case); otherwise polls until ``timeout``.
         Frames not passing the filters are consumed and dropped here (so ``recv(0)`` returns the

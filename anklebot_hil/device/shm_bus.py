@@ -219,6 +219,13 @@ class ShmBus(can.BusABC):
         """``set_filters``' hook: the filters are matched in software, in :meth:`_recv_internal`."""
         self._filtering = bool(filters)
 
+    def poll(self) -> can.Message | None:
+        """The next frame passing the filters, or None, never waiting: ``recv(0)`` without python-can's
+        per-call timestamp and log call (the loop's drain calls it several times a cycle)."""
+        if self._open and self._rx_idx[_HEAD] == self._rx_tail:
+            return None
+        return self._recv_internal(0.0)[0]
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         """Next frame passing the filters (the others are consumed and dropped) or None;
         ``timeout=0`` never waits, a longer one sleep-polls every 0.2 ms."""
