@@ -21,10 +21,14 @@ from dataclasses import dataclass
 #: generator (``device.codec``; its output for the package DBC, ``device.dbc_codecs``, is here), the
 #: buses (python-can ``BusABC`` subclasses) and the fault injector.
 COMPILED_MODULES: tuple[str, ...] = (
+    "firmware_sim.bus_io",
     "firmware_sim.firmware",
     "firmware_sim.noise",
     "firmware_sim.patient",
     "firmware_sim.plant",
+    "firmware_sim.realtime",
+    "firmware_sim.robot",
+    "firmware_sim.sensor_faults",
     "firmware_sim.sensors",
     "anklebot_hil.core.controller",
     "anklebot_hil.core.model",

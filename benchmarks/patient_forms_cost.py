@@ -19,7 +19,7 @@ import time
 
 from anklebot_hil.device.patient_forms import FORMS
 from anklebot_hil.device.profile import Mode, load_profile, with_patient_form
-from firmware_sim.firmware import Robot, build_robot, physics_step
+from firmware_sim.robot import Robot, build_robot, physics_step
 
 DT = 5e-4
 PERIOD_US = DT * 1e6

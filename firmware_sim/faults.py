@@ -299,6 +299,19 @@ class ActiveFaults:
     def __bool__(self) -> bool:
         return bool(self.faults)
 
+    def newly_active(self, before: ActiveFaults) -> list[Fault]:
+        """The faults active here that were not in ``before``, in plan order."""
+        was = set(before.faults)
+        return [f for f in self.faults if f not in was]
+
+    def truncated(self, name: str, data: bytes) -> bytes:
+        """``data`` of frame ``name`` cut (zero-padded) to the DLC its ``dlc`` fault gives (-1: one byte
+        short), or as it is."""
+        dlc = self.dlc_tx.get(name)
+        if dlc is None:
+            return data
+        return (data + bytes(8))[: max(0, min(8, len(data) - 1 if dlc < 0 else dlc))]
+
 
 class FaultPlan:
     """``FaultPlan([Fault(...), ...], seed=0)``; ``at(t)`` returns the :class:`ActiveFaults` at ``t``."""
@@ -351,6 +364,10 @@ class FaultPlan:
         x = self._ubuf[self._ui]
         self._ui += 1
         return x
+
+    def hits(self, p: float | None) -> bool:
+        """Whether a fault of probability ``p`` (None: no such fault) strikes now (draws only if p < 1)."""
+        return p is not None and (p >= 1.0 or self.uniform() < p)
 
     def specs(self) -> list[str]:
         return [f.spec() for f in self.faults]

@@ -38,16 +38,11 @@ ENABLED when the motor runs, else READY.
 from __future__ import annotations
 
 import math
-import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import replace as dc_replace
 from pathlib import Path
-from typing import NamedTuple
-from typing import Protocol as TypingProtocol
 
 import can
-import numpy as np
 
 from anklebot_hil.device.profile import Mode, Profile, load_profile
 from anklebot_hil.device.protocol import (
@@ -60,119 +55,29 @@ from anklebot_hil.device.protocol import (
     Protocol,
     to_message,
 )
+from firmware_sim.bus_io import discard_pending, send
 from firmware_sim.faults import ActiveFaults, Fault, FaultPlan
-from firmware_sim.noise import child_rngs
-from firmware_sim.patient import Patient, PatientParams
-from firmware_sim.plant import Plant, PlantParams, PlantState, true_parameters
-from firmware_sim.sensors import Sensors
+from firmware_sim.patient import PatientParams
+from firmware_sim.realtime import Pacing, run_realtime
+from firmware_sim.robot import (
+    SimLinkEnd,
+    Stoppable,
+    Truth,
+    build_robot,
+    clip,
+    physics_step,
+    robot_stats,
+    robot_truth,
+    truth_sample,
+)
+from firmware_sim.sensor_faults import faulted_sensor_frames
+
+__all__ = ["Firmware", "build_robot", "physics_step"]  # the robot's two names importable from here as before
 
 STATUS_PERIOD_S = 0.010
 HEARTBEAT_PERIOD_S = 0.100
 OVERVELOCITY_FACTOR = 2.0
 _NO_FAULTS = ActiveFaults(())
-
-
-class _Stoppable(TypingProtocol):
-    """What :meth:`Firmware.run_realtime` polls: a ``threading.Event`` or the CLI's signal flag."""
-
-    def is_set(self) -> bool: ...
-
-
-class SimLinkEnd(TypingProtocol):
-    """The firmware's end of a sim channel that is not a bus
-    (:class:`~anklebot_hil.device.shm_sim_link.ShmSimLink`)."""
-
-    def write_truth(self, theta: float, dtheta: float, tau_int: float, tau_a: float) -> None: ...
-
-    def read_display(self) -> tuple[float, int, int] | None: ...
-
-
-class Truth(NamedTuple):
-    """Ground truth at the end of the last tick (in-process evaluation; also sent as SIM_TRUTH_A/B)."""
-
-    t: float
-    seq: int
-    theta: float
-    dtheta: float
-    ddtheta: float
-    tau_int: float
-    tau_a: float
-    tau_motor: float
-    tau_friction: float
-    mode: int
-    stuck: bool
-
-
-def plant_rng(seed: int | None) -> np.random.Generator:
-    """The stream an emulator seeded ``seed`` draws its true plant from (the first of its three child
-    streams: plant, patient, sensors). ``Firmware(plant_seed=S)`` and reports that rebuild the plant of
-    ``identify --seed S`` use this one rule."""
-    return child_rngs(seed, 3)[0]
-
-
-class Robot(NamedTuple):
-    """The emulated robot and user without a bus: true parameters, plant, patient and sensor models."""
-
-    params: PlantParams
-    plant: Plant
-    patient: Patient
-    sensors: Sensors
-
-
-def build_robot(
-    prof: Profile,
-    user_id: int | str,
-    seed: int | None,
-    dt: float,
-    *,
-    mode: Mode = Mode.PASSIVE,
-    identification_error: float | None = None,
-    theta0: float = 0.0,
-    patient_params: PatientParams | None = None,
-    friction: bool = True,
-    gravity: bool = True,
-    end_stops: bool = True,
-    foot_attached: bool = True,
-    plant_seed: int | None = None,
-) -> Robot:
-    """The robot every emulated device front end (:class:`Firmware`, the CANopen nodes of
-    :mod:`firmware_sim.canopen_devices`) drives: ``seed`` splits into the plant, patient and sensor
-    streams (:func:`plant_rng`); the arguments are :class:`Firmware`'s of the same names."""
-    r_plant, r_patient, r_sensors = child_rngs(seed, 3)
-    if plant_seed is not None:  # the same robot and users in every session (identify --seed S)
-        r_plant = plant_rng(plant_seed)
-    params: PlantParams = true_parameters(prof, user_id, r_plant, identification_error)
-    if not foot_attached:  # unloaded robot (friction identification): no foot, no gravity, no patient
-        params = dc_replace(
-            params, foot_inertia=0.0, impedance={m: (0.0, 0.0) for m in Mode}, gravity_mgx=0.0
-        )
-    plant = Plant(
-        params,
-        prof.emulator.substeps,
-        theta0=theta0,
-        mode=mode,
-        friction=friction,
-        gravity=gravity,
-        end_stops=end_stops,
-    )
-    pp = patient_params if patient_params is not None else PatientParams.from_profile(prof)
-    if not foot_attached:
-        pp = dc_replace(pp, effort_noise_nm=0.0)
-    patient = Patient(pp, params, dt, r_patient, mode=mode)
-    sensors = Sensors(prof, r_sensors)
-    return Robot(params, plant, patient, sensors)
-
-
-def physics_step(
-    plant: Plant, patient: Patient, sensors: Sensors, tau_cmd: float, theta_ref: float, mode: int
-) -> PlantState:
-    """One period: the patient's torque from what it sees, then the plant with the torque the drive applies
-    for the command ``tau_cmd`` (torque-gain error)."""
-    s = plant.state
-    tau_a = patient.update(s.theta, s.dtheta, theta_ref, mode)
-    plant.foot_damping = patient.damping
-    plant.foot_stiffness = patient.stiffness
-    return plant.step(sensors.applied_torque(tau_cmd), tau_a, patient.dt)
 
 
 class Firmware:
@@ -195,17 +100,17 @@ class Firmware:
         rate_hz: float = 2000.0,
         faults: FaultPlan | list[Fault] | None = None,
         *,
+        protocol: Protocol | None = None,
+        sim_link: SimLinkEnd | None = None,
         mode: Mode = Mode.PASSIVE,
         identification_error: float | None = None,
         theta0: float = 0.0,
         patient_params: PatientParams | None = None,
-        protocol: Protocol | None = None,
+        plant_seed: int | None = None,
         friction: bool = True,
         gravity: bool = True,
         end_stops: bool = True,
         foot_attached: bool = True,
-        plant_seed: int | None = None,
-        sim_link: SimLinkEnd | None = None,
     ) -> None:
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError("rate_hz must be a positive finite number")
@@ -220,11 +125,7 @@ class Firmware:
         self.rate_hz = float(rate_hz)
         self.dt = 1.0 / self.rate_hz
         self.proto = protocol if protocol is not None else Protocol()
-        if faults is None:
-            faults = FaultPlan((), seed=seed)
-        elif not isinstance(faults, FaultPlan):
-            faults = FaultPlan(faults, seed=seed)
-        self.faults = faults
+        self.faults = faults if isinstance(faults, FaultPlan) else FaultPlan(faults or (), seed=seed)
         self.params, self.plant, self.patient, self.sensors = build_robot(
             prof, user_id, seed, self.dt, mode=mode, identification_error=identification_error, theta0=theta0,
             patient_params=patient_params, friction=friction, gravity=gravity, end_stops=end_stops,
@@ -295,39 +196,18 @@ class Firmware:
 
     @property
     def truth(self) -> Truth:
-        s = self.plant.state
-        return Truth(
-            self.t,
-            (self.tick_count - 1) & 0xFF,
-            s.theta,
-            s.dtheta,
-            s.ddtheta,
-            s.tau_int,
-            s.tau_a,
-            s.tau_motor,
-            s.tau_friction,
-            int(self.patient.mode),
-            s.stuck,
-        )
+        return robot_truth(self.plant, self.patient, self.t, (self.tick_count - 1) & 0xFF)
 
     def truth_sample(self) -> tuple[float, float, float, float]:
-        """``(theta, dtheta, tau_int, tau_a)`` of :attr:`truth` without building it (the daemon's
-        in-process :class:`~anklebot_hil.loop.daemon.SimLink`, every cycle)."""
-        s = self.plant.state
-        return s.theta, s.dtheta, s.tau_int, s.tau_a
+        """``(theta, dtheta, tau_int, tau_a)`` of :attr:`truth` without building it (every cycle)."""
+        return truth_sample(self.plant)
 
     def stats(self) -> dict[str, object]:
         """Counters (rx/malformed/fault/watchdog/tx errors), state and the true parameter factors."""
-        return {
-            "ticks": self.total_ticks,
-            "t_s": self.t,
-            "state": self.state.name,
-            "fault_word": int(self.fault_word),
-            "counters": dict(self.counters),
-            "faults": self.faults.specs(),
-            "true_parameter_factors": dict(self.params.factors),
-            "torque_gain": self.sensors.torque_gain,
-        }
+        return robot_stats(
+            self.total_ticks, self.faults, self.params, self.sensors, t_s=self.t, state=self.state.name,
+            fault_word=int(self.fault_word), counters=dict(self.counters),
+        )  # fmt: skip
 
     def display(self, theta_ref: float, mode: int) -> None:
         """Set what the simulated patient sees (in-process alternative to SIM_DISPLAY)."""
@@ -362,11 +242,9 @@ class Firmware:
             except Exception:  # a malformed frame must never crash the node
                 self._count("malformed_payload")
                 continue
-            if af.drop_rx:
-                p = af.drop_rx.get(name)
-                if p is not None and (p >= 1.0 or self.faults.uniform() < p):
-                    self._count(f"fault_drop_rx_{name}")
-                    continue
+            if af.drop_rx and self.faults.hits(af.drop_rx.get(name)):
+                self._count(f"fault_drop_rx_{name}")
+                continue
             if name == "MOTOR_CMD":
                 self._count("rx_motor_cmd")
                 self.cmd_tick = self.tick_count
@@ -492,26 +370,14 @@ class Firmware:
     def _drain_discard(self) -> None:
         """Frames queued while the MCU was down are lost."""
         for bus in (self.bus, self.sim_bus):
-            if bus is None:
-                continue
-            n = 0
-            while True:
-                try:
-                    m = bus.recv(timeout=0.0)
-                except (can.CanError, OSError, ValueError):
-                    break
-                if m is None:
-                    break
-                n += 1
+            n = discard_pending(bus) if bus is not None else 0
             if n:
                 self._count("rx_lost_in_reboot", n)
 
     def _on_faults_changed(self, af: ActiveFaults) -> None:
-        old = set(self._active.faults)
+        new = af.newly_active(self._active)
         self._active = af
-        for f in af.faults:
-            if f in old:
-                continue
+        for f in new:
             self._count(f"fault_{f.kind}")
             if f.kind == "reboot" and f not in self._handled_reboots:
                 self._handled_reboots.add(f)
@@ -519,31 +385,13 @@ class Firmware:
                 self.enabled = False
                 self.tau_cmd = 0.0
             elif f.kind == "freeze":
-                self._frozen[f] = self._sensor_value(f.target)
+                self._frozen[f] = self._last_values[f.target]
         self._estop_pressed = af.estop
         for f in list(self._frozen):
             if f not in af.faults:
                 del self._frozen[f]
 
-    def _sensor_value(self, target: str) -> float:
-        """Last value (rad, A, N) put on the wire for a sensor (what a freeze holds)."""
-        return self._last_values[target]
-
     # ------------------------------------------------------------------------------------------- tx
-    def _apply_sensor_fault(self, target: str, value: float, af: ActiveFaults) -> float | None:
-        """Faulted physical value (rad, A, N); None = send a raw out-of-DBC-range value."""
-        f = af.sensor.get(target)
-        if f is None:
-            return value
-        kind = f.kind
-        if kind == "freeze":
-            return self._frozen.get(f, value)
-        if kind == "stuck":
-            return f.params["value"]
-        if kind == "noise":
-            return value + f.params["sigma"] * self.faults.gauss.next()
-        return None  # range
-
     def _send_samples(self, st, af: ActiveFaults) -> None:  # noqa: ANN001 - PlantState
         seq = self.tick_count & 0xFF
         sens = self.sensors
@@ -558,32 +406,14 @@ class Firmware:
         en = 1 if self.enabled else 0
         pk = self._pk
         if af.sensor:
-            theta_f = self._apply_sensor_fault("encoder", theta, af)
-            current_f = self._apply_sensor_fault("current", current, af)
-            force_f = self._apply_sensor_fault("load_cell", force, af)
-            motor_f = self._apply_sensor_fault("motor_encoder", theta, af)
-            mc = sens.motor_counts(theta if motor_f is None else motor_f)
-            enc = (
-                b"\xff\x7f" + bytes((seq,))
-                if theta_f is None
-                else pk["ENCODER"](sens.encoder_counts(theta_f), seq)
-            )
-            cur = (
-                b"\xff\x7f" + bytes((en | fault_bit << 1 | estop << 2 | wd << 3, seq, mc & 0xFF, mc >> 8))
-                if current_f is None
-                else pk["MOTOR_CURRENT"](_clip(current_f, 20.0), en, fault_bit, estop, wd, seq, mc)
-            )
-            lc = (
-                b"\xff\x7f" + bytes((1, seq))
-                if force_f is None
-                else pk["LOAD_CELL"](
-                    _clip(force_f, 100.0), 1 if sat or abs(force_f) >= sens.range_n else 0, seq
-                )
+            bits = (en, fault_bit, estop, wd)
+            enc, cur, lc = faulted_sensor_frames(
+                pk, sens, af, self.faults, self._frozen, theta, current, force, sat, seq, bits
             )
         else:
             enc = pk["ENCODER"](sens.encoder_counts(theta), seq)
             cur = pk["MOTOR_CURRENT"](
-                _clip(current, 20.0), en, fault_bit, estop, wd, seq, sens.motor_counts(theta)
+                clip(current, 20.0), en, fault_bit, estop, wd, seq, sens.motor_counts(theta)
             )
             lc = pk["LOAD_CELL"](force, 1 if sat else 0, seq)
         if sat:
@@ -604,12 +434,10 @@ class Firmware:
             send("FW_HEARTBEAT", pk["FW_HEARTBEAT"](self.heartbeat_counter, state), af, False)
             self.heartbeat_counter = (self.heartbeat_counter + 1) & 0xFF
         if self.sim_bus is not None:
-            send(
-                "SIM_TRUTH_A", pk["SIM_TRUTH_A"](_clip(theta, 100.0), _clip(st.dtheta, 100.0), seq), af, True
-            )
+            send("SIM_TRUTH_A", pk["SIM_TRUTH_A"](clip(theta, 100.0), clip(st.dtheta, 100.0), seq), af, True)
             send(
                 "SIM_TRUTH_B",
-                pk["SIM_TRUTH_B"](_clip(st.tau_int, 100.0), _clip(st.tau_a, 100.0), seq),
+                pk["SIM_TRUTH_B"](clip(st.tau_int, 100.0), clip(st.tau_a, 100.0), seq),
                 af,
                 True,
             )
@@ -630,15 +458,10 @@ class Firmware:
         if af.faults:  # (not `if af:`, a Python __bool__ call per frame)
             if af.silence and not sim:
                 return
-            p = af.drop_tx.get(name)
-            if p is not None and (p >= 1.0 or self.faults.uniform() < p):
+            if self.faults.hits(af.drop_tx.get(name)):
                 self._count(f"fault_drop_tx_{name}")
                 return
-            dlc = af.dlc_tx.get(name)
-            if dlc is not None:
-                n = len(data) - 1 if dlc < 0 else dlc
-                data = (data + bytes(8))[: max(0, min(8, n))]
-            msg = to_message(self._ids[name], data)
+            msg = to_message(self._ids[name], af.truncated(name, data))
             n_send = 1 + af.dup_tx.get(name, 0)
             delay = af.delay_tx.get(name)
             if delay is not None:  # only the delayed type waits; the others are not blocked behind it
@@ -652,95 +475,24 @@ class Firmware:
         self._tx(bus, self._tx_pool.message(self._ids[name], data))
 
     def _tx(self, bus: can.BusABC | None, msg: can.Message) -> None:
-        if bus is None:
-            return
-        try:
-            bus.send(msg, timeout=0.0)
-        except (can.CanError, OSError, ValueError):
-            self._count("tx_error")
+        if bus is not None:
+            send(bus, msg, self.counters)
 
     # ------------------------------------------------------------------------------------ realtime
     def run_realtime(
         self,
-        stop_event: _Stoppable,
+        stop_event: Stoppable,
         spin_s: float = 0.0,
         max_catchup_ticks: int = 20,
         wait_command: Callable[[float], bool] | None = None,
         pace_timeout_s: float = 1.0,
         pace_idle_s: float = 0.0,
     ) -> dict[str, float]:
-        """Tick at ``rate_hz`` on absolute deadlines (sleep, then spin the last ``spin_s``) until
-        ``stop_event`` is set. Late ticks are caught up back-to-back (emulator time stays ``k Ts``);
-        beyond ``max_catchup_ticks`` behind, the schedule is re-based and the missed periods counted.
-        The default ``spin_s=0`` (sleep only, ~0.1 ms jitter) suits a thread sharing the GIL with the daemon;
-        a separate process (``python -m firmware_sim``) spins 0.2 ms. Returns timing statistics.
-
-        ``wait_command`` (paced mode, ``--paced``): once the daemon has sent a MOTOR_CMD, each tick
-        also waits (up to ``pace_timeout_s``) for the next one, and the schedule is re-anchored instead
-        of caught up: emulator time never runs ahead of the wall clock and stretches when the daemon
-        is slow, so a slow host changes how long a run takes, not its physics. Real firmware does not
-        wait for its host; the watchdog still trips (in ticks) when the commands stop. Until the first
-        command, a paced node ticks at most once per ``pace_idle_s`` of wall time (0: at its rate): the
-        daemon's handshake needs one frame of each kind, and a daemon that decodes more slowly than the
-        full-rate stream arrives (CI's emulated guest on a loaded host) drains in its first cycle until
-        it catches up, if ever (seen: 50 s, then the command watchdog; docs/emulator.md)."""
-        dt = self.dt
-        perf = time.perf_counter
-        t0 = perf()
-        n = 0
-        late_max = 0.0
-        late_max_at = 0.0  # emulator time of that tick (s): when in a session the worst stall came
-        overruns = 0
-        rebased = 0
-        paced = 0
-        pace_timeouts = 0
-        idle = 0  # paced ticks before the first command, slowed to pace_idle_s
-        while not stop_event.is_set():
-            if wait_command is not None and self.cmd_tick >= 0:
-                if not wait_command(pace_timeout_s):
-                    pace_timeouts += 1
-                now = perf()
-                if now > t0 + n * dt:  # the command came after this tick's deadline: re-anchor
-                    t0 = now - n * dt
-                    paced += 1
-            elif wait_command is not None and pace_idle_s > 0.0 and n > 0:  # paced, not commanded yet
-                time.sleep(pace_idle_s)
-                t0 = perf() - n * dt  # re-anchored: no catch-up burst
-                idle += 1
-            deadline = t0 + n * dt
-            now = perf()
-            rem = deadline - now
-            if rem > spin_s:
-                time.sleep(rem - spin_s)
-            while perf() < deadline:
-                pass
-            late = perf() - deadline
-            if late > late_max:
-                late_max = late
-                late_max_at = n * dt
-            if late > dt:
-                overruns += 1
-                if late > max_catchup_ticks * dt:
-                    skip = int(late / dt)
-                    t0 += skip * dt
-                    rebased += skip
-            self.tick()
-            n += 1
-        self._count("rt_overruns", overruns)
-        self._count("rt_rebased_ticks", rebased)
-        out = {
-            "ticks": float(n),
-            "late_max_s": late_max,
-            "late_max_at_s": late_max_at,
-            "overruns": float(overruns),
-        }
-        out["rebased"] = float(rebased)
-        if wait_command is not None:
-            out["paced_ticks"] = float(paced)
-            out["pace_timeouts"] = float(pace_timeouts)
-            out["idle_ticks"] = float(idle)
+        """Tick at ``rate_hz`` on absolute deadlines until ``stop_event`` is set
+        (:func:`firmware_sim.realtime.run_realtime`; ``wait_command``: paced mode); timing statistics."""
+        out = run_realtime(
+            self, stop_event, Pacing(spin_s, max_catchup_ticks, wait_command, pace_timeout_s, pace_idle_s)
+        )
+        self._count("rt_overruns", int(out["overruns"]))
+        self._count("rt_rebased_ticks", int(out["rebased"]))
         return out
-
-
-def _clip(x: float, lim: float) -> float:
-    return lim if x > lim else (-lim if x < -lim else x)

@@ -60,8 +60,8 @@ def compare_tables(
 def true_profile(base: Profile, plant_seed: int) -> Profile:
     """The input profile with the emulator's true robot, friction and user impedances for
     ``plant_seed`` (what a perfect identification would write; gravity stays the profile's average)."""
-    from firmware_sim.firmware import plant_rng
     from firmware_sim.plant import true_parameters
+    from firmware_sim.robot import plant_rng
 
     d = base.model_dump(exclude={"source"})
     for u in base.users:
