@@ -1,8 +1,9 @@
 """``anklebot-hil run --config FILE``: the service entry point (systemd unit, or by hand).
 
 Bus, profile, Zenoh and logs come from the config. Start-up order: bus-load check (refuse above
-the profile's limit), buses, logger process, firmware handshake (every sensor frame type seen),
-Zenoh, then READY=1 to systemd, real-time scheduling for the loop thread, and the loop itself.
+the profile's limit), buses, logger process, firmware handshake (every sensor frame type seen; CANopen:
+its start-up, where a refused or mismatched node is one ``refusing to start:`` line and exit 2), Zenoh,
+then READY=1 to systemd, real-time scheduling for the loop thread, and the loop itself.
 SIGTERM/SIGINT ramp the torque to zero, disable the motor, finish the MCAP file and exit 0
 (before the loop runs: stop waiting, exit 0). The handler only sets a flag
 (:mod:`anklebot_hil.loop.signals`); if the I/O process does not report closing within
@@ -23,6 +24,7 @@ import orjson
 from anklebot_hil.app.config import BusConfig, DaemonConfig
 from anklebot_hil.app.session import Collector
 from anklebot_hil.device.busload import BusLoadError, check_profile_bus_load
+from anklebot_hil.device.canopen_hardware import CanopenConfigError
 from anklebot_hil.device.frame_sync import FrameSync
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.device.protocol import Protocol, ProtocolError
@@ -144,7 +146,12 @@ def run_service(
     try:
         notifier.extend_timeout(120)
         log.info("waiting for the firmware on %s/%s", cfg.bus.interface, cfg.bus.channel)
-        if not daemon.wait_for_firmware(timeout_s=120.0, stop=stop.is_set):
+        try:
+            ready = daemon.wait_for_firmware(timeout_s=120.0, stop=stop.is_set)
+        except CanopenConfigError as exc:  # the CANopen start-up: one line saying what to fix
+            log.error("refusing to start: %s", exc)
+            return EXIT_CONFIG
+        if not ready:
             if stop.is_set():
                 log.info("stopped (%s) before the firmware handshake", stop.name)
                 return EXIT_OK
