@@ -118,8 +118,8 @@ def check(log: Path, profile: Path, summary_path: Path) -> list[str]:
         bad.append(f"the daemon counted {frames.get('sent')} frames sent, the bus carried {sent} from it")
     if not 0 < (frames.get("received") or 0) <= total - sent:
         bad.append(f"the daemon counted {frames.get('received')} received of {total - sent} node frames")
-    if frames.get("unknown"):
-        bad.append(f"the daemon counted {frames.get('unknown')} frames of unknown id")
+    if frames.get("unknown_id"):
+        bad.append(f"the daemon counted {frames.get('unknown_id')} frames of unknown id")
     for kind in ("drive_rpdo", "drive_tpdo", "force_tpdo"):
         n = counts[kind]  # one RPDO before every SYNC; each node's TPDO answers it (the last may be cut off)
         if not syncs - (0 if kind == "drive_rpdo" else 1) <= n <= syncs:

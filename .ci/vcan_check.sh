@@ -16,8 +16,8 @@
 # and relative RMS error per mode, no stop latched) and zero malformed / dropped frames, and `python -m cantools decode device_profiles/anklebot.dbc` must decode the log.
 # The same VM then runs the CANopen profile on vcan0 (PROTOCOLS, default "dbc canopen"): python -m firmware_sim
 # --protocol canopen (CiA 402 drive + CiA 404 force sensor, one tick per SYNC: paced by the daemon, the SYNC
-# producer) and the daemon on device_profiles/anklebot_canopen.toml (realtime clock, limits for TCG as
-# PACED=0's); the same summary assertions, and its candump decoded by .ci/canopen_candump.py (the
+# producer) and the daemon on device_profiles/anklebot_canopen.toml ("firmware" clock: each cycle starts on
+# the force sensor's TPDO, so paced as the DBC run); the same summary assertions, and its candump decoded by .ci/canopen_candump.py (the
 # `canopen` package's PDO maps of the EDS): every frame accounted for, counts checked against the daemon's.
 #
 # Never skips: if the VM cannot start, it says so loudly and exits non-zero.
@@ -27,7 +27,7 @@
 #   TRACKING_REL_MAX (0.75; the lockstep demo's passive segment is ~0.5), MAX_SEQ_GAPS (-1 = report only),
 #   PACED (1; 0 = the old wall-clock run: realtime clock, free-running emulator), PACE_TIMEOUT_MS (10000: a daemon stall longer than this trips the firmware watchdog),
 #   FW_WATCHDOG_MS / FW_HB_TIMEOUT_S / SAFETY_MISSING_CYCLES (empty = the profile's and defaults; the
-#   PACED=0 run sets 500 / 2.0 / 200), LOG (0: no MCAP logger in the guest), VM_TIMEOUT (2400 s),
+#   PACED=0 run sets 500 / 2.0 / RATE, the most [safety] allows: 1 s), LOG (0: no MCAP logger in the guest), VM_TIMEOUT (2400 s),
 #   FW_START_TIMEOUT (420 s; exit 40 if the emulator is not up by then), VCAN_VM_TOOL, DAEMON_CMD / FW_CMD (override the two commands),
 #   DAEMON_ARGS (extra `run` options), DAEMON_DBC (the daemon's [bus].dbc; the log is still decoded
 #   with DBC), NO_RETRY=1 (no second attempt at half the rate), KEEP=1 (keep the work dir),
@@ -76,7 +76,7 @@ PACE_TIMEOUT_MS=${PACE_TIMEOUT_MS:-10000} # a guest process stalled >2 s at load
 if [ "$PACED" = 1 ]; then
 	FW_WATCHDOG_MS=${FW_WATCHDOG_MS:-} FW_HB_TIMEOUT_S=${FW_HB_TIMEOUT_S:-} SAFETY_MISSING_CYCLES=${SAFETY_MISSING_CYCLES:-}
 else
-	FW_WATCHDOG_MS=${FW_WATCHDOG_MS:-500} FW_HB_TIMEOUT_S=${FW_HB_TIMEOUT_S:-2.0} SAFETY_MISSING_CYCLES=${SAFETY_MISSING_CYCLES:-200}
+	FW_WATCHDOG_MS=${FW_WATCHDOG_MS:-500} FW_HB_TIMEOUT_S=${FW_HB_TIMEOUT_S:-2.0} SAFETY_MISSING_CYCLES=${SAFETY_MISSING_CYCLES:-$RATE}
 fi
 VM_TIMEOUT=${VM_TIMEOUT:-2400} # both runs on a loaded host: seen 635 s before the DBC emulator was up
 FW_START_TIMEOUT=${FW_START_TIMEOUT:-420}
@@ -193,11 +193,12 @@ daemon_toml vcancheck "$PROFILE" \
 	else echo 'clock = "realtime"'; fi)" \
 	"$([ -n "$SAFETY_MISSING_CYCLES" ] && printf '%s\nmissing_after_cycles = %s' "$TCG_SAFETY" "$SAFETY_MISSING_CYCLES")" \
 	>"$W/daemon.toml"
-# The CANopen daemon: it is the SYNC producer and the devices tick once per SYNC, so the run is paced by
-# the daemon whatever the guest's speed; its own clock is the wall clock (a "firmware" clock waits for a
-# DBC frame), so its timing limits are PACED=0's (a TCG cycle costs 20-40x the lab PC's).
-daemon_toml vcancheck-canopen "$CO_DAEMON_PROFILE" "" 'clock = "realtime"' \
-	"$(printf '%s\nmissing_after_cycles = 200' "$TCG_SAFETY")" >"$W/daemon-canopen.toml"
+# The CANopen daemon, paced as the DBC run is: it is the SYNC producer and the devices tick once per SYNC,
+# and its "firmware" clock starts each cycle on the force sensor's TPDO (the last frame a SYNC brings), so
+# both share device time over vcan0 whatever the guest's speed: the profile's limits and the defaults hold.
+daemon_toml vcancheck-canopen "$CO_DAEMON_PROFILE" "" \
+	"$(printf 'clock = "firmware"  # a cycle per SYNC answered (the force TPDO): device time\nsync_timeout_ms = %s' \
+		"$PACE_TIMEOUT_MS")" "" >"$W/daemon-canopen.toml"
 
 DAEMON_CMD=${DAEMON_CMD:-$VENV/bin/anklebot-hil}
 CO_DAEMON_CMD=${CO_DAEMON_CMD:-$VENV/bin/anklebot-hil}

@@ -59,7 +59,8 @@ class SimBusConfig(BusConfig):
 class LoopConfig(_Strict):
     rate_hz: float = Field(default=2000.0, ge=RATE_MIN_HZ, le=RATE_MAX_HZ)
     # realtime: wall-clock deadlines (the lab default); lockstep: simulated, as fast as possible;
-    # firmware: one cycle per firmware tick, started by its `sync_frame` (loop.clock.FirmwareClock)
+    # firmware: one cycle per firmware tick, started by its `sync_frame` (loop.clock.FirmwareClock;
+    # CANopen: by the force sensor's TPDO, the last frame the daemon's SYNC brings)
     clock: Literal["realtime", "lockstep", "firmware"] = "realtime"
     sync_frame: Literal["ENCODER", "MOTOR_CURRENT", "LOAD_CELL"] = "LOAD_CELL"  # the tick's last
     sync_timeout_ms: float = Field(default=100.0, gt=0.0, le=10_000.0)

@@ -89,7 +89,12 @@ def run_service(
             tune_can_socket(b)
     sync = None
     if cfg.loop.clock == "firmware":  # a second socket that sees only the firmware's sync frame
-        sync_id = (protocol or Protocol()).ids[cfg.loop.sync_frame]
+        co = getattr(profile.can, "canopen", None)  # CANopen: the force sensor's TPDO, the last of a SYNC's
+        sync_id = (
+            0x180 + co.force_sensor.node_id
+            if co is not None
+            else (protocol or Protocol()).ids[cfg.loop.sync_frame]
+        )
         try:
             sync = FrameSync(cfg.bus.interface, cfg.bus.channel, sync_id)
         except (can.CanError, OSError, ValueError) as exc:
