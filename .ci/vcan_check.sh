@@ -179,12 +179,12 @@ enabled = $([ "$LOG" = 1 ] && echo true || echo false)
 dir = "$W/logs"
 EOF
 }
-TCG_SAFETY='# PACED=0: TCG makes the Python loop ~40x slower (a 200 Hz cycle computes ~4.5 ms): overrun/clock-jump/
-# missing limits sized for the lab PC would latch a stop within a second (paced: defaults).
+TCG_SAFETY="# PACED=0: TCG makes the Python loop ~40x slower (a 200 Hz cycle computes ~4.5 ms): overrun/clock-jump/
+# missing limits sized for the lab PC would latch a stop within a second: 1 s, the most allowed (paced: defaults).
 [safety]
-fw_status_timeout_cycles = 2000
-overrun_stop_cycles = 5000
-clock_jump_periods = 5000.0'
+fw_status_timeout_cycles = $RATE
+overrun_stop_cycles = $RATE
+clock_jump_periods = $RATE"
 daemon_toml vcancheck "$PROFILE" \
 	"$([ -n "${DAEMON_DBC:-}" ] && echo "dbc = \"$DAEMON_DBC\"  # DAEMON_DBC: another DBC for the daemon only")" \
 	"$(if [ "$PACED" = 1 ]; then
