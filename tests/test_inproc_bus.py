@@ -96,7 +96,7 @@ def test_inproc_and_compiled_codecs_give_bit_identical_records(faults):
 
 def test_the_packed_record_row_holds_every_column_where_record_fields_says():
     from anklebot_hil.core.record import COL, RECORD_FIELDS
-    from anklebot_hil.loop.daemon import record_row
+    from anklebot_hil.loop.record_row import record_row
     from anklebot_hil.observers import bank
 
     rec = _session("inproc", compiled=True, seconds=0.5)
@@ -113,7 +113,7 @@ def test_the_packed_record_row_holds_every_column_where_record_fields_says():
 
 def test_record_row_refuses_a_layout_it_does_not_pack():
     from anklebot_hil.core.record import RECORD_FIELDS
-    from anklebot_hil.loop.daemon import record_row
+    from anklebot_hil.loop.record_row import record_row
     from anklebot_hil.observers.catalog import DEFAULT, Catalog
 
     gmo, kf, *rest = DEFAULT.specs

@@ -13,7 +13,6 @@ reads through shared memory.
 
 from __future__ import annotations
 
-import struct
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -27,7 +26,7 @@ from anklebot_hil.core.controller import ImpedanceController, VelocityFilter
 from anklebot_hil.core.experiments import Experiment, get_experiment
 from anklebot_hil.core.loop_rate import DEFAULT_RATE_HZ, LoopRate
 from anklebot_hil.core.protocol_of_use import Mode
-from anklebot_hil.core.record import COL, RecordRing
+from anklebot_hil.core.record import RecordRing
 from anklebot_hil.core.timing import LoopTiming
 from anklebot_hil.device.bounds import unsafe_for_testing
 from anklebot_hil.device.frames import (  # re-exported (CAN_ERR_*: SocketCAN error classes)
@@ -42,6 +41,7 @@ from anklebot_hil.device.hardware import build as build_hardware
 from anklebot_hil.device.profile import Profile
 from anklebot_hil.loop import param_log
 from anklebot_hil.loop.ports import CanLog, CommandSource, SimLink
+from anklebot_hil.loop.record_row import record_row
 from anklebot_hil.observers import ObserverParams, bank
 from anklebot_hil.observers.catalog import Catalog, current, use
 from anklebot_hil.safety import SafetyConfig, ShutdownRamp, Supervisor
@@ -488,20 +488,3 @@ class Daemon:
         self._hw_write(t, tau_cmd, enable, theta_ref, int(mode))
         if self.sim_link is not None:
             self.sim_link.display(theta_ref, int(mode))
-
-
-def record_row(width: int, catalog: Catalog | None = None) -> struct.Struct:
-    """The packer of one record row (float64 x ``width``), after checking the layout it assumes: the
-    catalog's estimates are the paper's in RECORD_FIELDS' middle (six: three observers on two
-    models), then every column after ``emcy_node`` (the other observers', in catalog order)."""
-    cols = [COL[c] for c in (catalog or current()).columns()]
-    head = COL["emcy_node"] + 1
-    paper = list(range(COL["bv_nms_per_rad"] + 1, COL["true_theta_rad"]))
-    if (
-        len(paper) != 6
-        or cols[:6] != paper
-        or [COL["compute_s"], COL["emcy_code"]] != [head - 3, head - 2]
-        or cols[6:] != list(range(head, width))
-    ):
-        raise RuntimeError(f"record layout {cols} (width {width}) is not the one Daemon.cycle packs")
-    return struct.Struct(f"={width}d")
