@@ -105,8 +105,6 @@ def demo(
         _fail("--plant-seed needs an in-process emulator: lockstep or --realtime --emulator thread")
     prof = load_cli_profile(profile, patient_form)
     cv.check_rate(prof, rate)  # before the I/O process and the emulator start
-    if realtime and prof.can.protocol == "canopen":
-        _fail(f"{profile}: can.protocol = canopen runs lockstep only (drop --realtime)")
     emu_prof = load_cli_profile(emulator_profile, patient_form) if emulator_profile else None
     try:
         preflight_demo(prof, profile, user, output, zenoh, zenoh_config)

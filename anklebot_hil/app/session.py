@@ -218,10 +218,8 @@ def run_emulated(
     if plant_seed is not None and realtime and emulator == "process":
         raise ValueError("plant_seed is for in-process emulators (lockstep or emulator='thread')")
     canopen = profile.can.protocol == "canopen"
-    if canopen and realtime:
-        raise ValueError(
-            "the CANopen profile runs lockstep only (the realtime demo emulates the dbc firmware)"
-        )
+    if canopen and realtime:  # the emulator process speaks the dbc protocol: the CANopen nodes run in a
+        emulator = "thread"  # thread beside the loop, on python-can's virtual bus
     if catalog is not None:
         use(catalog)
     ring = outputs.ring if outputs is not None else RecordRing(ring_capacity)
@@ -287,7 +285,7 @@ def run_emulated(
     )
     # refuses (BusLoadError) above the profile's limit, as the service does
     daemon.bus_load = bus_load_dict(check_profile_bus_load(profile.can, rate_hz))
-    if canopen:  # NMT, SDO start-up, NMT start before the first cycle (one-line error on a mismatch)
+    if canopen and not realtime:  # NMT, SDO start-up, NMT start before the first cycle (one line on error)
         daemon.hw.configure_lockstep(fw.poll)  # type: ignore[attr-defined,union-attr]
     # with every record kept the figures are computed from them at the end (the batch reference, and the
     # study reuses its estimator table); otherwise streamed, memory flat (#16)
@@ -368,6 +366,10 @@ def run_lockstep(
         every_block(clock.now())
 
 
+#: how long the realtime demo waits for the CANopen nodes' start-up (NMT, SDO, NMT start) on the wall clock
+CANOPEN_START_S = 30.0
+
+
 def _run_realtime(
     daemon: Daemon,
     fw: Firmware | EmulatorProcess,
@@ -424,6 +426,16 @@ def _run_realtime(
     time.sleep(0.02)  # let the firmware produce its first samples
     if process is not None:  # its first ticks may come later: wait for every sensor frame (handshake)
         daemon.wait_for_firmware(2.0, stop=stop_run)
+    elif daemon.hw.name == "canopen" and not daemon.wait_for_firmware(CANOPEN_START_S, stop=stop_run):
+        # on the wall clock: NMT, SDO start-up, NMT start did not complete (or a stop was asked)
+        stop.set()
+        drain_stop.set()
+        fw_thread.join(2.0)
+        drain_thread.join(2.0)
+        sys.setswitchinterval(old_switch)
+        if stop_run is not None and stop_run():
+            return
+        raise RuntimeError(f"CANopen start-up did not complete within {CANOPEN_START_S:.0f} s")
     old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
     if rt_priority is not None:
         _try_fifo(rt_priority)

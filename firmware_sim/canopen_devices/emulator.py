@@ -188,6 +188,11 @@ class CanopenEmulator:
                 next_free = max(next_free + idle_dt, now)
         return {"sync_ticks": float(synced), "free_ticks": float(free)}
 
+    def run_realtime(self, stop: Stoppable) -> dict[str, float]:
+        """The realtime demo's emulator thread: :meth:`run`, ticking on the daemon's SYNC (the drive's
+        watchdog is the SYNC/RPDO deadline), free-running at 200 Hz while no SYNC comes (start-up)."""
+        return self.run(stop, sync_wait_s=0.05, idle_hz=200.0)
+
     # ------------------------------------------------------------------------------------ rx
     def routes_changed(self) -> None:
         self._routes = {p.cob_id: (n, p) for n in getattr(self, "nodes", ()) for p in n.rpdos}
