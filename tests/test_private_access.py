@@ -17,11 +17,6 @@ PATCH_MODULE = "anklebot_hil/io/mcap_writer_patch.py"
 
 #: (file, expression) -> why it is justified.
 ALLOWED: dict[tuple[str, str], str] = {
-    ("anklebot_hil/observers/bank.py", "obs._model"): (
-        "ObserverBank.step (the hot path) shares one gravity/friction evaluation between members on the"
-        " same nominal model: it reads its own package's observers' model (observers/base.py)"
-    ),
-    ("anklebot_hil/observers/bank.py", "obs._c"): "as obs._model: the model's constants, same loop",
     (PATCH_MODULE, "builder.record_writer._buffer"): "mcap's chunk buffer: the one patch module",
     (PATCH_MODULE, "getattr(getattr(builder, 'record_writer', None), '_buffer', None)"): (
         "the layout check of the one patch module"

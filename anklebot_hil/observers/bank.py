@@ -143,10 +143,10 @@ class ObserverSet(list[Observer]):
             # attributes from its inline values into a dict for good, and every attribute access in
             # the observers' updates slower (22k of 98k instructions per step of the default set)
             if own_update is not None and obs.update == own_update:
-                m = obs._model
+                m = obs.model
                 if m is not model:
                     model = m
-                    g, f = gravity_friction(obs._c, theta, dtheta, tau_r)
+                    g, f = gravity_friction(obs.consts, theta, dtheta, tau_r)
                 out.append(obs.update_known(theta, dtheta, tau_r, g, f))
             else:
                 out.append(obs.update(theta, dtheta, tau_r))

@@ -197,8 +197,12 @@ class Observer(ABC):
     #: (:meth:`~anklebot_hil.observers.bank.ObserverSet.step`) computes G and tau_f once per nominal
     #: model and cycle for all such observers on it and calls their :meth:`update_known`
     shares_known_torque: ClassVar[bool] = False
-    #: the model in force flattened to floats (set by every algorithm when its model is bound)
-    _c: ModelConsts
+    #: the nominal model in force: read-only outside the class (switch it with :meth:`set_model`); a
+    #: plain attribute, not a property, because the bank reads it every cycle
+    model: NominalModel
+    #: the model in force flattened to floats (set by every algorithm when its model is bound; read
+    #: per cycle by the bank, read-only outside the class)
+    consts: ModelConsts
 
     def __init__(
         self,
@@ -216,7 +220,7 @@ class Observer(ABC):
         self._cache: dict[NominalModel, Any] = {}
         for m in (model, *extra):
             self.prepare(m)
-        self._model = model
+        self.model = model
         self._plan = self._cache[model]
         self.d_hat = 0.0
         self._on_model(None, self._plan)
@@ -224,19 +228,14 @@ class Observer(ABC):
 
     # ----------------------------------------------------------------------- public API
     @property
-    def model(self) -> NominalModel:
-        """The nominal model in force."""
-        return self._model
-
-    @property
     def kind(self) -> str:
         """``"interaction"`` or ``"active"`` (the model's kind)."""
-        return self._model.kind
+        return self.model.kind
 
     @property
     def column(self) -> str:
         """The record column this observer fills, e.g. ``est_kf_act_nm``."""
-        return f"est_{self.name}_{'int' if self._model.kind == 'interaction' else 'act'}_nm"
+        return f"est_{self.name}_{'int' if self.model.kind == 'interaction' else 'act'}_nm"
 
     def prepare(self, model: NominalModel) -> None:
         """Precompute everything for ``model`` (idempotent; heavy: call off the hot path)."""
@@ -249,13 +248,13 @@ class Observer(ABC):
         The estimator state carries over (bumpless); states in momentum units are rescaled by the
         inertia ratio. Call it before :meth:`update` of the first cycle the new model is in force.
         """
-        if model is self._model:
+        if model is self.model:
             return
         plan = self._cache.get(model)
         if plan is None:
             self.prepare(model)
             plan = self._cache[model]
-        self._model = model
+        self.model = model
         if plan is self._plan:  # an equal model: nothing to rebind
             return
         old = self._plan
@@ -276,7 +275,7 @@ class Observer(ABC):
         old = self._plan
         self.params = params
         self._cache = dict(plans)
-        self._plan = self._cache[self._model]
+        self._plan = self._cache[self.model]
         self._on_model(old, self._plan)
         self._on_params()
 
@@ -286,7 +285,7 @@ class Observer(ABC):
 
     def describe(self) -> dict[str, Any]:
         """Everything besides the per-cycle inputs that fixes the output (for log metadata)."""
-        m = self._model
+        m = self.model
         return {
             "algorithm": self.name,
             "column": self.column,
@@ -351,7 +350,7 @@ class KnownTorqueObserver(Observer):
     def update(self, theta: float, dtheta: float, tau_r: float) -> float:
         if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
             return self.d_hat
-        g, f = gravity_friction(self._c, theta, dtheta, tau_r)
+        g, f = gravity_friction(self.consts, theta, dtheta, tau_r)
         return self.update_known(theta, dtheta, tau_r, g, f)
 
     @abstractmethod

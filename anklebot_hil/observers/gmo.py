@@ -43,7 +43,7 @@ class GMO(KnownTorqueObserver):
         self._i = c.inertia
         self._b = c.damping
         self._k = c.stiffness
-        self._c = c
+        self.consts = c
         self._k_i = self.params.gmo_k_i
         if old is not None and old.inertia != new.inertia and not self._fresh:
             # momentum units change with the inertia (user change): shift p_hat so that the

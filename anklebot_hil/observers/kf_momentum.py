@@ -89,7 +89,7 @@ class KFMomentum(LazyFilterpy, KnownTorqueObserver):
         return KFMomentumPlan(ModelConsts.of(model), F, B, H, Q, R, P, K)
 
     def _on_model(self, old: KFMomentumPlan | None, new: KFMomentumPlan) -> None:
-        self._c = new.consts
+        self.consts = new.consts
         self._k0 = float(new.K[0, 0])
         self._k1 = float(new.K[1, 0])
         self._f11 = float(new.F[1, 1])
@@ -137,7 +137,7 @@ class KFMomentum(LazyFilterpy, KnownTorqueObserver):
         return self._kf.x[:, 0].copy()
 
     def update_known(self, theta: float, dtheta: float, tau_r: float, g: float, f: float) -> float:
-        c = self._c
+        c = self.consts
         p_meas = c.inertia * dtheta
         # u = tau_bar, as NominalModel.known_torque (same operation order, bit-identical)
         u = tau_r - c.damping * dtheta - c.stiffness * theta - g - f

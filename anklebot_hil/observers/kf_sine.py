@@ -174,7 +174,7 @@ class KFSine(LazyFilterpy, KnownTorqueObserver):
         return KFSinePlan(ModelConsts.of(model), F, B, H, Q, R, P, K, G)
 
     def _on_model(self, old: KFSinePlan | None, new: KFSinePlan) -> None:
-        self._c = new.consts
+        self.consts = new.consts
         self._G = new.G
         if self._kf_built is not None:
             share_matrices(self._kf_built, new)

@@ -190,10 +190,10 @@ class StickAwareKF(Observer):
         d = super().describe()
         d["model"]["kind"] = self._output_kind
         d["lumped_model"] = {
-            "inertia": self._model.inertia,
-            "damping": self._model.damping,
-            "stiffness": self._model.stiffness,
-            "gravity_mgx": self._model.gravity_mgx,
+            "inertia": self.model.inertia,
+            "damping": self.model.damping,
+            "stiffness": self.model.stiffness,
+            "gravity_mgx": self.model.gravity_mgx,
         }
         d["omegas_rad_s"] = list(self.omegas)
         return d
@@ -218,7 +218,7 @@ class StickAwareKF(Observer):
 
     def _on_model(self, old: SAKFPlan | None, new: SAKFPlan) -> None:
         c = new.consts
-        self._c = c
+        self.consts = c
         self._plan_g = (new.G_slide, new.G_stick)
         self._b_h = new.foot_damping
         self._hold_alpha = self.ts / (self.params.sakf_hold_s + self.ts)
@@ -283,7 +283,7 @@ class StickAwareKF(Observer):
     def update(self, theta: float, dtheta: float, tau_r: float) -> float:
         if not (math.isfinite(theta) and math.isfinite(dtheta) and math.isfinite(tau_r)):
             return self.d_hat
-        c = self._c
+        c = self.consts
         n = self.n
         v = self._v
         p = c.inertia * dtheta
