@@ -17,16 +17,17 @@ a few frames. Unlike ``virtual``, ``timestamp``/``channel``/``is_rx`` of a messa
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from typing import Any
 
 import can
 
+from anklebot_hil.device.polled_bus import PolledBus
+
 DEFAULT_RX_CAPACITY = 4096
 
 
-class InprocBus(can.BusABC):
+class InprocBus(PolledBus):
     """One end of an in-process link; create both ends with :func:`inproc_pair`."""
 
     def __init__(
@@ -58,9 +59,9 @@ class InprocBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info}: peer receive queue full")
         rx.append(msg)
 
-    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
-        """``set_filters``' hook: the filters are matched in software, in :meth:`_recv_internal`."""
-        self._filtering = bool(filters)
+    def _pop(self) -> can.Message | None:
+        rx = self.rx
+        return rx.popleft() if rx else None
 
     def poll(self) -> can.Message | None:
         """The next frame passing the filters, or None, never waiting: ``recv(0)`` without python-can's
@@ -80,17 +81,7 @@ class InprocBus(can.BusABC):
                 return rx.popleft(), True
             if timeout == 0.0:  # the drain's last call: nothing waiting
                 return None, True
-        if not self._open:
-            raise can.CanOperationError(f"{self.channel_info}: bus closed")
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            while rx:
-                msg = rx.popleft()
-                if not self._filtering or self._matches_filters(msg):
-                    return msg, True
-            if deadline is not None and time.monotonic() >= deadline:
-                return None, True
-            time.sleep(0.0002)
+        return self._wait_recv(timeout)
 
     def shutdown(self) -> None:
         self._open = False

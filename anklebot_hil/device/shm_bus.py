@@ -52,6 +52,8 @@ from typing import Any
 
 import can
 
+from anklebot_hil.device.polled_bus import PolledBus
+
 DEFAULT_CAPACITY = 1024  # slots per direction: ~0.25 s of the emulator's frames at 2 kHz
 RX_POOL = 4  # received messages the daemon's and the emulator's ends rewrite in turn (module docstring)
 NAME_PREFIX = "anklebot-can-"
@@ -78,7 +80,7 @@ def _ring_bytes(capacity: int) -> int:
     return _RING_HDR + capacity * _SLOT_BYTES
 
 
-class ShmBus(can.BusABC):
+class ShmBus(PolledBus):
     """One end of a shared-memory link; make them with :func:`create_link` / :func:`attach_link`
     (or :func:`shm_pair` for both ends in one process)."""
 
@@ -215,10 +217,6 @@ class ShmBus(can.BusABC):
             error_state_indicator=bool(flags & _ESI),
         )
 
-    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
-        """``set_filters``' hook: the filters are matched in software, in :meth:`_recv_internal`."""
-        self._filtering = bool(filters)
-
     def poll(self) -> can.Message | None:
         """The next frame passing the filters, or None, never waiting: ``recv(0)`` without python-can's
         per-call timestamp and log call (the loop's drain calls it several times a cycle)."""
@@ -231,16 +229,7 @@ class ShmBus(can.BusABC):
         ``timeout=0`` never waits, a longer one sleep-polls every 0.2 ms."""
         if self._open and self._rx_idx[_HEAD] == self._rx_tail and timeout == 0:
             return None, True  # the loop's most frequent call: the ring is drained
-        if not self._open:
-            raise can.CanOperationError(f"{self.channel_info}: bus closed")
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            while (msg := self._pop()) is not None:
-                if not self._filtering or self._matches_filters(msg):
-                    return msg, True
-            if deadline is not None and time.monotonic() >= deadline:
-                return None, True
-            time.sleep(0.0002)
+        return self._wait_recv(timeout)
 
     def pending(self) -> int:
         """Frames from the peer not read yet."""
