@@ -147,6 +147,9 @@ class LazyFilterpy:
     the hooks skip it: the fast path never reads it, and a switch to the full path overwrites its
     state (``_on_params``), so building it late changes no estimate."""
 
+    #: initial covariance of the full recursion after a reset: ``p0 * I`` (filterpy's default,
+    #: ``p0 = 1``), or the steady-state prior covariance (the DARE solution) when None
+    p0: float | None = 1.0
     _kf_dims: tuple[int, int]
     _kf_built: Any = None
     _plan: Any

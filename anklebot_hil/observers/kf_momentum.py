@@ -66,9 +66,6 @@ class KFMomentum(LazyFilterpy, KnownTorqueObserver):
     """KF-M (Eqs. 13-15)."""
 
     name = "kfm"
-    #: initial covariance of the full recursion after a reset: ``p0 * I`` (filterpy's default,
-    #: ``p0 = 1``), or the steady-state prior covariance (the DARE solution) when None
-    p0: float | None = 1.0
 
     def __init__(
         self,

@@ -128,9 +128,6 @@ class KFSine(LazyFilterpy, KnownTorqueObserver):
     """KF with a sinusoidal disturbance model (Eqs. 11-12, 18-20); ``omegas`` in rad/s."""
 
     name = "kf"
-    #: initial covariance of the full recursion after a reset: ``p0 * I`` (filterpy's default,
-    #: ``p0 = 1``), or the steady-state prior covariance (the DARE solution) when None
-    p0: float | None = 1.0
 
     def __init__(
         self,
