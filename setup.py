@@ -3,9 +3,10 @@ mypyc (the same source, no second implementation); without the variable this is 
 pure-Python build. Everything else about the package is in pyproject.toml.
 
 The modules (``anklebot_hil.hot_path.COMPILED_MODULES``) are the loop's per-cycle code that mypyc
-compiles unchanged; the records stay bit-identical to the pure-Python build's (tests/test_install_wheel.py
-builds the compiled wheel and compares a session's record hash). ``-ffp-contract=off``: no fused
-multiply-add even if CFLAGS target a CPU with FMA, so every float is rounded where Python rounds it.
+compiles unchanged; the records stay bit-identical to the pure-Python build's
+(tests/acceptance/test_install_wheel.py builds the compiled wheel and compares a session's record
+hash). ``-ffp-contract=off``: no fused multiply-add even if CFLAGS target a CPU with FMA, so every
+float is rounded where Python rounds it.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 ``ANKLEBOT_HIL_MYPYC=1 pip install .`` compiles :data:`COMPILED_MODULES` with mypyc (``setup.py``; the
 same source, no second implementation; docs/hot-path.md "The compiled build"). Records are bit-identical
-either way (tests/test_install_wheel.py). ``anklebot-hil doctor`` and the demo's summary say which
+either way (tests/acceptance/test_install_wheel.py). ``anklebot-hil doctor`` and the demo's summary say which
 build is in use; a dev checkout with a compiled module older than its source is flagged (the import
 system would load the stale extension, not the edited ``.py``).
 """

@@ -17,7 +17,7 @@ a fault; counts false ``ENC_FROZEN`` / ``ENC_MISMATCH`` and, over every healthy 
 count unchanged for >= 10 frames after the first 2 s), the largest ``|R|`` and the largest load-cell
 change 10 ms after the last count change (EMA, 5 ms), per mode. Where these healthy figures overlap the
 matrix's evidence, no threshold on that signal separates a stuck joint from a frozen encoder
-(docs/safety-plausibility.md). Not a test (tests/test_frozen_encoder_matrix.py asserts the bound): the
+(docs/safety-plausibility.md). Not a test (tests/safety/test_frozen_encoder_matrix.py asserts the bound): the
 figures are quoted in
 docs/safety-plausibility.md.
 """

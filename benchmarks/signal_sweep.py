@@ -7,7 +7,8 @@ Moments cycle through start-up, mid-run and a second signal during shutdown, eac
 delay. Prints one line per run, then X/N per kind and mode with the signal-to-all-gone times
 (median / max, seconds and in loop units: the time of a 10^6-iteration ``s += i`` loop measured at
 the start). ``--hogs 2`` runs two busy-loop processes meanwhile (timing windows are what deadlocks
-need). The checks are those of ``tests/test_shutdown_signals.py`` (tests/signal_harness.py).
+need). The checks are those of ``tests/acceptance/test_shutdown_signals.py``
+(tests/helpers/signal_harness.py).
 """
 
 from __future__ import annotations
@@ -21,8 +22,8 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from helpers.signal_harness import KINDS, MODES, MOMENTS, run_case  # noqa: E402
 from loopunit import loop_unit  # noqa: E402
-from signal_harness import KINDS, MODES, MOMENTS, run_case  # noqa: E402
 
 
 def _hog() -> None:

@@ -55,7 +55,7 @@ def butter2_lowpass(wn: float) -> tuple[tuple[float, float, float], tuple[float,
 
     scipy's own steps for ``scipy.signal.butter(2, wn)`` (prototype poles, pre-warped ``lp2lp``,
     bilinear transform, ``poly``) in the same operation order, so the coefficients are bit-identical
-    to it (``tests/test_velocity_periods.py`` compares 2 000 cut-offs). Written out because importing
+    to it (``tests/core/test_velocity_periods.py`` compares 2 000 cut-offs). Written out because importing
     ``scipy.signal`` (it pulls in ``scipy.stats``) costs ~1.5 s of CPU at every daemon start.
     """
     if not 0.0 < wn < 1.0:

@@ -3,7 +3,7 @@
 Two patches of the pure-Python writer, each writing the same bytes as the unpatched writer (tested
 at three chunk sizes and compressions), both reaching into name-mangled attributes of
 ``mcap.writer.Writer``. mcap is pinned in ``pyproject.toml`` to the range whose layout was checked,
-and ``tests/test_mcap_writer_patch.py`` fails when :func:`writer_layout_problems` finds the
+and ``tests/io/test_mcap_writer_patch.py`` fails when :func:`writer_layout_problems` finds the
 installed writer laid out otherwise. At run time a writer laid out otherwise is left alone with a
 warning: slower and more RAM, never a wrong file. Why a patch and not the public API, with the
 figures of both: docs/memory.md, "The MCAP writer's patch".

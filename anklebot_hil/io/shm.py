@@ -96,7 +96,7 @@ class SharedRecordRing(RecordRing):
 
 _TX = 1 << 40  # direction bit of a logged frame's meta word
 _SLOT = struct.Struct("<dq8s")  # one logged frame: time, id | dlc << 32 | direction, payload
-_SLOT_BYTES: Final = 24  # _SLOT.size as a literal, folded by a compiled build (tests/test_io_shm.py)
+_SLOT_BYTES: Final = 24  # _SLOT.size as a literal, folded by a compiled build (tests/io/test_io_shm.py)
 
 
 class SharedCanLog:

@@ -37,7 +37,7 @@ class RealtimeClock:
     ages the sensor slots by a cycle each time although no time passed: after a 7 ms stall, 14 cycles
     in 0.3 ms (a 20 us cycle) count as 14 periods without a frame, and ``*_MISSING`` (10 cycles)
     stops the session. Slower cycles (300 us) drain a 9 ms backlog in 45 late cycles in a row:
-    ``OVERRUN_STREAK`` (40). ``tests/test_clock_stall.py`` shows both in simulated time. The
+    ``OVERRUN_STREAK`` (40). ``tests/loop/test_clock_stall.py`` shows both in simulated time. The
     firmware clock also drops missed ticks (:class:`FirmwareClock`).
 
     ``now`` and ``sleep`` (defaults ``time.perf_counter``, ``time.sleep``) are the time source, for

@@ -1,0 +1,1 @@
+"""Code shared by the test files (rigs, fakes, case tables); imported as ``helpers.<module>``."""
