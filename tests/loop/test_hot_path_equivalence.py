@@ -1,4 +1,4 @@
-"""Issue #11, round 4: the cheaper pieces give the same frames, estimates, lags and logs as before."""
+"""The hot path's cheaper pieces (issue #11) give the same frames, estimates, lags and logs."""
 
 from __future__ import annotations
 
