@@ -9,13 +9,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import orjson
-from helpers.faultlib import DEVICE, PROFILE, Rig
 from mcap.reader import make_reader
 
 from anklebot_hil.commands.inbox import CommandInbox
 from anklebot_hil.io.io_process import IOProcess
 from anklebot_hil.io.mcap_log import build_session_metadata
 from anklebot_hil.io.streaming.session import free_loopback_port
+from helpers.faultlib import DEVICE, PROFILE, Rig
 
 ROOT = Path(__file__).resolve().parents[2]
 PEER = Path(__file__).with_name("cmdpeer.py")  # run as a script by the tests
